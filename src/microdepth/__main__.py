@@ -1,0 +1,5 @@
+import sys
+
+from microdepth.cli import main
+
+sys.exit(main())

@@ -1,0 +1,38 @@
+"""Exception types shared by every module.
+
+Each error names the file or argument at fault and what was expected, so the
+CLI can print it as one line without a traceback.
+"""
+
+from __future__ import annotations
+
+
+class MicrodepthError(Exception):
+    """Base class of every error microdepth raises on purpose."""
+
+
+class InputError(MicrodepthError, ValueError):
+    """Bad input data: an unreadable file, a wrong shape, a non-finite value."""
+
+
+class FrameError(InputError):
+    """A frame file or array that cannot be used, with the file named."""
+
+    def __init__(self, source: object, problem: str) -> None:
+        self.source = str(source)
+        self.problem = problem
+        super().__init__(f"{self.source}: {problem}")
+
+
+class DatasetError(InputError):
+    """A dataset on disk with one or more problems, all listed in the message."""
+
+    def __init__(self, source: object, problems: list[str]) -> None:
+        self.source = str(source)
+        self.problems = list(problems)
+        lines = "\n".join(f"  - {p}" for p in self.problems)
+        super().__init__(f"{self.source}: {len(self.problems)} problem(s) found:\n{lines}")
+
+
+class ConfigError(MicrodepthError, ValueError):
+    """An option with a value outside its allowed set or range."""

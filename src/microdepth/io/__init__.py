@@ -1,0 +1,23 @@
+"""Reading frames and datasets from disk, and writing results.
+
+Frames come back as float32 (H, W) gray arrays in [0, 1] whatever their file
+type, bit depth or colour layout.
+"""
+
+from microdepth.io._frames import (
+    FRAME_SUFFIXES,
+    list_frames,
+    read_frame,
+    read_image,
+    stack_frames,
+    to_gray,
+)
+
+__all__ = [
+    "FRAME_SUFFIXES",
+    "list_frames",
+    "read_frame",
+    "read_image",
+    "stack_frames",
+    "to_gray",
+]

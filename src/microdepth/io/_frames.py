@@ -1,0 +1,183 @@
+"""Reading single frames from disk and turning any image array into float gray."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+
+import cv2
+import numpy as np
+import tifffile
+
+from microdepth._errors import FrameError
+
+#: File suffixes read as frames (lower case, with the dot).
+FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+_TIFF_SUFFIXES = (".tif", ".tiff")
+
+
+def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
+    """Convert an image array of any common type to a float32 gray frame in [0, 1].
+
+    Parameters
+    ----------
+    image : (H, W), (H, W, 3) or (H, W, 4) ndarray
+        uint8 is divided by 255, uint16 by 65535, other integers by their dtype
+        maximum; float data must be finite and is taken as is when it lies in
+        [0, 1], otherwise it is rescaled from its own min..max to 0..1. Colour
+        channels are in RGB(A) order and combined with ITU-R 601 weights.
+    source : str, optional
+        Name used in error messages (a file path, usually).
+
+    Returns
+    -------
+    (H, W) float32 ndarray in [0, 1].
+
+    Examples
+    --------
+    >>> to_gray(np.full((4, 4), 255, np.uint8)).max()
+    np.float32(1.0)
+    """
+    arr = np.asarray(image)
+    if arr.dtype == bool or not (
+        np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
+    ):
+        raise FrameError(source, f"unsupported pixel type {arr.dtype}; expected integer or float")
+    if arr.ndim == 3 and arr.shape[2] in (3, 4):
+        rgb = arr[..., :3].astype(np.float64)
+        arr_gray = rgb @ np.array([0.299, 0.587, 0.114])
+    elif arr.ndim == 3 and arr.shape[2] == 1:
+        arr_gray = arr[..., 0].astype(np.float64)
+    elif arr.ndim == 2:
+        arr_gray = arr.astype(np.float64)
+    else:
+        raise FrameError(
+            source,
+            f"array of shape {arr.shape} ({arr.ndim}-D) is not one frame; expected (H, W) gray "
+            "or (H, W, 3|4) colour",
+        )
+    if arr_gray.size == 0 or min(arr_gray.shape) < 2:
+        raise FrameError(source, f"image of shape {arr_gray.shape} is too small; need at least 2x2")
+    if np.issubdtype(arr.dtype, np.integer):
+        return (arr_gray / float(np.iinfo(arr.dtype).max)).astype(np.float32)
+    if not np.all(np.isfinite(arr_gray)):
+        n_bad = int(np.count_nonzero(~np.isfinite(arr_gray)))
+        raise FrameError(source, f"float image holds {n_bad} NaN or Inf pixel(s)")
+    lo, hi = float(arr_gray.min()), float(arr_gray.max())
+    if lo >= 0.0 and hi <= 1.0:
+        return arr_gray.astype(np.float32)
+    if hi == lo:
+        return np.zeros(arr_gray.shape, np.float32)
+    return ((arr_gray - lo) / (hi - lo)).astype(np.float32)
+
+
+def read_image(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read an image file as stored: (H, W) or (H, W, C) in RGB(A) order, native dtype.
+
+    TIFF files go through tifffile (first page only; see `read_frame` for
+    stacks), everything else through OpenCV.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise FrameError(p, "no such file" if not p.exists() else "not a regular file")
+    if p.stat().st_size == 0:
+        raise FrameError(p, "file is empty (0 bytes)")
+    if p.suffix.lower() in _TIFF_SUFFIXES:
+        try:
+            with tifffile.TiffFile(p) as tif:
+                if not tif.pages:
+                    raise FrameError(p, "TIFF file holds no image")
+                arr = tif.asarray(key=0)
+        except FrameError:
+            raise
+        except Exception as exc:  # tifffile raises many types for damaged files
+            raise FrameError(p, f"unreadable TIFF ({exc})") from None
+        return np.asarray(arr)
+    data = np.fromfile(p, dtype=np.uint8)
+    arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if arr is None:
+        raise FrameError(p, "not a readable image (unknown format or damaged file)")
+    if arr.ndim == 3 and arr.shape[2] == 3:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
+    elif arr.ndim == 3 and arr.shape[2] == 4:
+        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2RGBA)
+    if _looks_truncated(p, data):
+        raise FrameError(p, "file is truncated (image data ends early)")
+    return arr
+
+
+def _looks_truncated(path: Path, data: np.ndarray) -> bool:
+    """OpenCV silently pads truncated JPEG/PNG files; check their end markers."""
+    suffix = path.suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        tail = bytes(data[-64:]) if data.size else b""
+        return b"\xff\xd9" not in tail
+    if suffix == ".png":
+        return bytes(data[-12:])[4:8] != b"IEND"
+    return False
+
+
+def read_frame(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read one frame file as a float32 (H, W) gray image in [0, 1].
+
+    A multi-page TIFF is not one frame: read it with ``read_stack`` instead.
+
+    Raises
+    ------
+    FrameError
+        Naming the file and the problem: missing, empty, damaged, truncated,
+        non-image, too small, NaN/Inf, or not a single 2-D frame.
+    """
+    p = Path(path)
+    if p.suffix.lower() in _TIFF_SUFFIXES:
+        arr = _read_tiff_single(p)
+    else:
+        arr = read_image(p)
+    return to_gray(arr, source=p)
+
+
+def _read_tiff_single(p: Path) -> np.ndarray:
+    arr = read_image(p)  # validates existence and readability
+    try:
+        with tifffile.TiffFile(p) as tif:
+            n_pages = len(tif.pages)
+            if n_pages > 1 or len(tif.series) and tif.series[0].ndim > 3:
+                full_shape = tif.series[0].shape
+                raise FrameError(
+                    p,
+                    f"holds {n_pages} pages of shape {full_shape}; one frame expected "
+                    "(read z-stacks with microdepth.io.read_stack)",
+                )
+    except FrameError:
+        raise
+    except Exception as exc:
+        raise FrameError(p, f"unreadable TIFF ({exc})") from None
+    return arr
+
+
+def list_frames(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
+    """Expand files and folders into a sorted list of frame files.
+
+    A folder contributes its frame files (by suffix, not recursive) in sorted
+    order; a file is kept as given, whatever its suffix, so that a bad file
+    named on the command line is reported rather than skipped.
+    """
+    out: list[Path] = []
+    for item in paths:
+        p = Path(item)
+        if p.is_dir():
+            out.extend(sorted(q for q in p.iterdir() if q.suffix.lower() in FRAME_SUFFIXES))
+        else:
+            out.append(p)
+    return out
+
+
+def stack_frames(frames: Sequence[np.ndarray], *, source: object = "frames") -> np.ndarray:
+    """Stack equally sized 2-D frames into (B, H, W), with a clear error otherwise."""
+    if len(frames) == 0:
+        raise FrameError(source, "no frames given")
+    shapes = {f.shape for f in frames}
+    if len(shapes) != 1:
+        raise FrameError(source, f"frames differ in size: {sorted(shapes)}")
+    return np.stack(frames)
