@@ -1,0 +1,259 @@
+"""Checkpoint files: safetensors tensors plus one JSON metadata record, never pickle.
+
+A checkpoint is one ``.safetensors`` file. Its tensors are the model's state
+dict under ``model.`` (physics normalisation statistics included, as the
+buffers ``physics.feature_mean`` / ``physics.feature_std``) and, in a
+training checkpoint, the optimizer state under ``optimizer.``. The file's
+string metadata holds one key, ``microdepth``, whose value is a JSON object:
+
+``format``, ``version``
+    ``"microdepth-checkpoint"`` and `VERSION`;
+``model``
+    ``{"name": ..., "kwargs": {...}}`` as given to `create_model`;
+``preprocess``
+    how frames were prepared (``enabled``, ``roi_size``, ``image_size``);
+``metrics``, ``epoch``, ...
+    whatever the writer adds (training history, the best validation MSE).
+
+Reading never executes code from the file: the safetensors header is JSON,
+tensors are raw bytes, and the metadata goes through ``json.loads``. A file in
+PyTorch's pickle format (``torch.save``) is refused before anything is parsed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import struct
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from microdepth._errors import InputError
+
+FORMAT = "microdepth-checkpoint"
+VERSION = 1
+MODEL_FILE = "model.safetensors"
+LAST_FILE = "last.safetensors"
+_META_KEY = "microdepth"
+_MAX_HEADER = 100 * 1024 * 1024
+
+
+class CheckpointError(InputError):
+    """A checkpoint file that is missing, corrupt, pickled or does not fit the model."""
+
+    def __init__(self, source: object, problem: str) -> None:
+        self.source = str(source)
+        self.problem = problem
+        super().__init__(f"{self.source}: {problem}")
+
+
+def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
+    """A checkpoint file, or the ``model.safetensors`` of a run folder."""
+    p = Path(path)
+    if p.is_dir():
+        p = p / MODEL_FILE
+    if not p.is_file():
+        raise CheckpointError(
+            p, "no such checkpoint; give a run folder holding model.safetensors or the file itself"
+        )
+    return p
+
+
+def _check_header(path: Path) -> None:
+    with open(path, "rb") as fh:
+        head = fh.read(16)
+    if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
+        raise CheckpointError(
+            path,
+            "is a pickled PyTorch file (torch.save); microdepth refuses pickled checkpoints "
+            "because unpickling can run arbitrary code. Save tensors with safetensors instead",
+        )
+    if len(head) < 9:
+        raise CheckpointError(path, f"is {len(head)} bytes long, too short for a checkpoint")
+    (n_header,) = struct.unpack("<Q", head[:8])
+    if n_header > _MAX_HEADER or n_header + 8 > path.stat().st_size or head[8:9] != b"{":
+        raise CheckpointError(path, "is not a safetensors file (bad header); corrupt or truncated")
+
+
+def write_checkpoint(
+    path: str | os.PathLike[str], tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+) -> Path:
+    """Write tensors and metadata atomically (temporary file in the same folder + ``os.replace``).
+
+    Parameters
+    ----------
+    path : path
+        Destination ``.safetensors`` file; its folder is created.
+    tensors : dict of str to Tensor
+        Saved as CPU, contiguous copies.
+    meta : dict
+        JSON-serialisable; ``format`` and ``version`` are added.
+    """
+    from safetensors.torch import save_file
+
+    dest = Path(path)
+    dest.parent.mkdir(parents=True, exist_ok=True)
+    record = {"format": FORMAT, "version": VERSION, **meta}
+    text = json.dumps(record, sort_keys=True)
+    flat = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
+    fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
+    os.close(fd)
+    try:
+        save_file(flat, tmp, metadata={_META_KEY: text})
+        os.replace(tmp, dest)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return dest
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Read a checkpoint written by `write_checkpoint`.
+
+    Returns
+    -------
+    tensors : dict of str to Tensor (CPU)
+    meta : dict
+        The JSON metadata record.
+
+    Raises
+    ------
+    CheckpointError
+        Missing, pickled, corrupt, or not a microdepth checkpoint, or of a
+        newer format version.
+    """
+    from safetensors import safe_open
+
+    p = resolve_checkpoint(path)
+    _check_header(p)
+    try:
+        with safe_open(str(p), framework="pt", device="cpu") as fh:
+            raw_meta = fh.metadata() or {}
+            tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+    except Exception as exc:
+        raise CheckpointError(
+            p, f"corrupt safetensors data ({type(exc).__name__}: {exc})"
+        ) from None
+    if _META_KEY not in raw_meta:
+        raise CheckpointError(p, "safetensors file without microdepth metadata; not a checkpoint")
+    try:
+        meta = json.loads(raw_meta[_META_KEY])
+    except json.JSONDecodeError as exc:
+        raise CheckpointError(p, f"metadata is not valid JSON ({exc})") from None
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise CheckpointError(p, f"metadata does not describe a {FORMAT}")
+    if int(meta.get("version", 0)) > VERSION:
+        raise CheckpointError(
+            p, f"format version {meta['version']} is newer than this microdepth reads ({VERSION})"
+        )
+    if not isinstance(meta.get("model"), dict) or "name" not in meta["model"]:
+        raise CheckpointError(p, "metadata lacks the model architecture ('model': {'name': ...})")
+    return tensors, meta
+
+
+def model_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """The model's state dict with keys prefixed ``model.``."""
+    return {f"model.{k}": v for k, v in model.state_dict().items()}
+
+
+def optimizer_tensors(
+    optimizer: torch.optim.Optimizer,
+) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+    """Split an optimizer state dict into tensors (``optimizer.<param>.<key>``) and JSON."""
+    sd = optimizer.state_dict()
+    tensors: dict[str, torch.Tensor] = {}
+    scalars: dict[str, Any] = {}
+    for pid, state in sd["state"].items():
+        for key, value in state.items():
+            if isinstance(value, torch.Tensor):
+                tensors[f"optimizer.{pid}.{key}"] = value
+            else:
+                scalars[f"{pid}.{key}"] = value
+    return tensors, {"param_groups": sd["param_groups"], "scalars": scalars}
+
+
+def load_optimizer_state(
+    optimizer: torch.optim.Optimizer,
+    tensors: dict[str, torch.Tensor],
+    meta: dict[str, Any],
+    *,
+    source: object = "checkpoint",
+) -> None:
+    """Inverse of `optimizer_tensors`."""
+    state: dict[int, dict[str, Any]] = {}
+    for name, value in tensors.items():
+        if not name.startswith("optimizer."):
+            continue
+        _, pid, key = name.split(".", 2)
+        state.setdefault(int(pid), {})[key] = value
+    for name, value in meta.get("scalars", {}).items():
+        pid, key = name.split(".", 1)
+        state.setdefault(int(pid), {})[key] = value
+    try:
+        optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+    except (KeyError, ValueError) as exc:
+        raise CheckpointError(source, f"optimizer state does not fit this model ({exc})") from None
+
+
+def load_model_state(
+    model: torch.nn.Module, tensors: dict[str, torch.Tensor], *, source: object = "checkpoint"
+) -> None:
+    """Load the ``model.`` tensors into ``model`` strictly, with a clear error on mismatch."""
+    state = {k[len("model.") :]: v for k, v in tensors.items() if k.startswith("model.")}
+    own = model.state_dict()
+    missing = sorted(set(own) - set(state))
+    unexpected = sorted(set(state) - set(own))
+    wrong = sorted(k for k in set(own) & set(state) if own[k].shape != state[k].shape)
+    if missing or unexpected or wrong:
+        parts = []
+        if missing:
+            parts.append(f"{len(missing)} missing (e.g. {missing[:2]})")
+        if unexpected:
+            parts.append(f"{len(unexpected)} unexpected (e.g. {unexpected[:2]})")
+        if wrong:
+            parts.append(f"{len(wrong)} of another shape (e.g. {wrong[:2]})")
+        raise CheckpointError(
+            source,
+            "weights do not fit the architecture named in the checkpoint: " + "; ".join(parts),
+        )
+    model.load_state_dict(state)
+
+
+def load_model(
+    path: str | os.PathLike[str], *, expect: str | None = None
+) -> tuple[Any, dict[str, Any]]:
+    """Rebuild the model a checkpoint describes and load its weights.
+
+    Parameters
+    ----------
+    path : path
+        Checkpoint file or run folder.
+    expect : str, optional
+        Model name the caller needs; a checkpoint of another architecture is
+        refused with `CheckpointError`.
+
+    Returns
+    -------
+    model : DepthRegressor
+        In eval mode, on the CPU.
+    meta : dict
+        The checkpoint's metadata.
+    """
+    from microdepth._errors import ConfigError
+    from microdepth.models import create_model, resolve_model_name
+
+    p = resolve_checkpoint(path)
+    tensors, meta = read_checkpoint(p)
+    spec = meta["model"]
+    if expect is not None and resolve_model_name(expect) != spec["name"]:
+        raise CheckpointError(p, f"holds a {spec['name']} model, not {resolve_model_name(expect)}")
+    try:
+        model = create_model(spec["name"], **dict(spec.get("kwargs", {})))
+    except ConfigError as exc:
+        raise CheckpointError(p, f"cannot rebuild its architecture: {exc}") from None
+    load_model_state(model, tensors, source=p)
+    model.eval()
+    return model, meta

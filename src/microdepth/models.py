@@ -1,0 +1,614 @@
+"""Depth regressors: a registry of architectures and the physics fusion wrapper.
+
+Every model maps a batch of gray frames ``(B, 1, H, W)`` in [0, 1] to depths
+in micrometres ``(B,)`` and exposes the same seam:
+
+``forward_features(images) -> (B, D)``
+    everything up to the final regression layer (for a ResNet the pooled
+    2048-vector, for the OTMR CNN the 256-unit hidden layer);
+``forward_head(features) -> (B,)``
+    the final linear layer.
+
+The physics models (``physics-<backbone>``) concatenate the standardised
+physics features of `microdepth.physics.PhysicsBranch` with the backbone's
+``forward_features`` and feed the result to a new final linear layer, as in
+the paper (Fig. 1).
+
+Input convention
+----------------
+Backbones see the gray frame repeated on three channels, normalised with the
+ImageNet mean and standard deviation *inside* the model
+(`GrayToImageNet`). ImageNet weights therefore apply unchanged, and a
+checkpoint needs no preprocessing outside the model beyond the ROI crop and
+resize of `microdepth.preprocess`. The OTMR CNN goes through the same step so
+that every model is fed identically (this is also how the paper's 0.53
+GFLOPs come out: the first convolution has three input channels).
+
+Registry
+--------
+`create_model` builds a registered model by name; names not registered are
+resolved as ``tv:<name>`` or a bare torchvision classification model name
+(a `TorchvisionRegressor`) and ``physics-<backbone>`` for any backbone that
+resolves. `register_model` refuses a name that is already taken.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+
+from microdepth._errors import ConfigError, InputError
+
+__all__ = [
+    "IMAGENET_MEAN",
+    "IMAGENET_STD",
+    "OTMRCNN",
+    "DepthRegressor",
+    "GrayToImageNet",
+    "PhysicsFusionRegressor",
+    "PhysicsOnlyRegressor",
+    "TorchvisionRegressor",
+    "count_macs",
+    "count_parameters",
+    "create_model",
+    "imagenet_weights_path",
+    "list_models",
+    "model_table",
+    "register_model",
+    "resolve_model_name",
+]
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+ModelBuilder = Callable[..., "DepthRegressor"]
+_REGISTRY: dict[str, ModelBuilder] = {}
+
+
+# ----------------------------------------------------------------------------
+# building blocks
+# ----------------------------------------------------------------------------
+class GrayToImageNet(nn.Module):
+    """Repeat a gray frame on three channels and normalise with ImageNet statistics.
+
+    ``(B, 1, H, W)`` in [0, 1] -> ``(B, 3, H, W)``, channel ``c`` equal to
+    ``(x - mean[c]) / std[c]``. Plain tensor arithmetic, so it adds nothing
+    to a thop MAC count and exports to ONNX as elementwise ops.
+    """
+
+    mean: torch.Tensor
+    std: torch.Tensor
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.register_buffer("mean", torch.tensor(IMAGENET_MEAN).view(1, 3, 1, 1), persistent=False)
+        self.register_buffer("std", torch.tensor(IMAGENET_STD).view(1, 3, 1, 1), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        return (images.expand(-1, 3, -1, -1) - self.mean) / self.std
+
+
+class DepthRegressor(nn.Module):
+    """Base class: gray frames ``(B, 1, S, S)`` in [0, 1] -> depth in um ``(B,)``.
+
+    Subclasses implement `forward_features` and set ``num_features``; the head
+    is one ``nn.Linear(num_features, 1)`` named ``head``.
+
+    Attributes
+    ----------
+    image_size : int
+        Side S of the square input the model was built for; `forward` checks it.
+    num_features : int
+        D, the width of `forward_features`.
+    model_name, model_kwargs
+        What `create_model` was called with (set by it), so a checkpoint can
+        rebuild the architecture.
+    """
+
+    image_size: int
+    num_features: int
+    head: nn.Module
+    model_name: str
+    model_kwargs: dict[str, Any]
+
+    def __init__(self, image_size: int) -> None:
+        super().__init__()
+        if int(image_size) < 16:
+            raise ConfigError(f"image_size must be at least 16 pixels, got {image_size}")
+        self.image_size = int(image_size)
+        self.model_name = type(self).__name__
+        self.model_kwargs = {}
+
+    def check_input(self, images: torch.Tensor) -> None:
+        """Raise `InputError` unless ``images`` is a float ``(B, 1, S, S)`` batch."""
+        if not isinstance(images, torch.Tensor):
+            raise InputError(f"images must be a torch.Tensor, got {type(images).__name__}")
+        if images.ndim != 4 or images.shape[1] != 1:
+            raise InputError(
+                f"images must have shape (B, 1, H, W) (one gray channel), got {tuple(images.shape)}"
+            )
+        if images.shape[2] != self.image_size or images.shape[3] != self.image_size:
+            raise InputError(
+                f"{self.model_name} was built for {self.image_size}x{self.image_size} frames, got "
+                f"{images.shape[2]}x{images.shape[3]}; resize the frames or rebuild the model with "
+                f"image_size={images.shape[2]}"
+            )
+        if not images.is_floating_point():
+            raise InputError(f"images must be float in [0, 1], got dtype {images.dtype}")
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:  # pragma: no cover
+        raise NotImplementedError
+
+    def forward_head(self, features: torch.Tensor) -> torch.Tensor:
+        """``(B, D)`` features -> ``(B,)`` depths in um."""
+        out: torch.Tensor = self.head(features)
+        return out.squeeze(-1)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        """``(B, 1, S, S)`` float frames in [0, 1] -> ``(B,)`` depths in um."""
+        self.check_input(images)
+        return self.forward_head(self.forward_features(images))
+
+
+class OTMRCNN(DepthRegressor):
+    """The OTMR baseline CNN.
+
+    Three 3x3 convolutions with 32, 64 and 128 channels, each followed by ReLU
+    and 2x2 max-pooling, a 256-unit hidden layer with ReLU and one output.
+    At 224x224: 25.78 M parameters, 0.53 GMACs (Table I).
+    """
+
+    def __init__(self, image_size: int = 224) -> None:
+        super().__init__(image_size)
+        if image_size % 8:
+            raise ConfigError(f"cnn needs an image_size divisible by 8, got {image_size}")
+        side = image_size // 8
+        self.stem = GrayToImageNet()
+        self.body = nn.Sequential(
+            nn.Conv2d(3, 32, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(2),
+            nn.Conv2d(32, 64, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(2),
+            nn.Conv2d(64, 128, 3, padding=1),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(2),
+            nn.Flatten(),
+            nn.Linear(128 * side * side, 256),
+            nn.ReLU(inplace=True),
+        )
+        self.num_features = 256
+        self.head = nn.Linear(256, 1)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.body(self.stem(images))
+        return out
+
+
+def _torchvision_models() -> set[str]:
+    import torchvision
+
+    return set(torchvision.models.list_models(module=torchvision.models))
+
+
+def imagenet_weights_path(arch: str) -> Path:
+    """Where torchvision's cache keeps the default ImageNet weights of ``arch``.
+
+    ``$TORCH_HOME/hub/checkpoints/<file>`` (``~/.cache/torch/hub/checkpoints``
+    when ``TORCH_HOME`` is unset), the file name taken from the weights URL.
+    """
+    import torchvision
+
+    try:
+        weights = torchvision.models.get_model_weights(arch).DEFAULT
+    except (ValueError, KeyError) as exc:
+        raise ConfigError(f"torchvision has no ImageNet weights for {arch!r}") from exc
+    filename = str(weights.url).rsplit("/", 1)[-1]
+    return Path(torch.hub.get_dir()) / "checkpoints" / filename
+
+
+def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
+    """Read a state dict without running code: safetensors, or torch's weights-only loader."""
+    if not path.is_file():
+        raise ConfigError(f"weights file {path} does not exist")
+    if path.suffix == ".safetensors":
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(path))
+        except Exception as exc:
+            raise InputError(f"{path}: not a readable safetensors file ({exc})") from None
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise InputError(
+            f"{path}: cannot read as a weights-only state dict ({type(exc).__name__}: {exc})"
+        ) from None
+    if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
+        state = state["state_dict"]
+    if not isinstance(state, dict):
+        raise InputError(f"{path}: expected a state dict, found {type(state).__name__}")
+    return state
+
+
+def _last_linear(net: nn.Module) -> tuple[str, nn.Linear]:
+    found: tuple[str, nn.Linear] | None = None
+    for name, module in net.named_modules():
+        if isinstance(module, nn.Linear):
+            found = (name, module)
+    if found is None:
+        raise ConfigError(f"{type(net).__name__} has no linear classifier to replace")
+    return found
+
+
+def _set_submodule(root: nn.Module, dotted: str, new: nn.Module) -> None:
+    parent_name, _, child = dotted.rpartition(".")
+    parent = root.get_submodule(parent_name) if parent_name else root
+    setattr(parent, child, new)
+
+
+class TorchvisionRegressor(DepthRegressor):
+    """Any torchvision classification backbone with a one-output regression head.
+
+    The backbone's last ``nn.Linear`` (``fc`` of a ResNet, ``classifier[-1]``
+    of a MobileNet, ...) is replaced by ``nn.Identity``; its input becomes
+    ``forward_features`` and a new ``nn.Linear(D, 1)`` the head.
+
+    Parameters
+    ----------
+    arch : str
+        torchvision model name, e.g. ``"resnet50"``.
+    image_size : int
+        Input side S.
+    weights : {"none", "imagenet"} or path
+        ``"imagenet"`` loads torchvision's default ImageNet weights from the
+        local cache only (see `imagenet_weights_path`); a path loads a state
+        dict (``.safetensors`` or a weights-only ``.pth``) in torchvision's
+        key layout. Nothing is ever downloaded.
+    """
+
+    def __init__(self, arch: str, image_size: int = 224, weights: str | None = "none") -> None:
+        super().__init__(image_size)
+        import torchvision
+
+        if arch not in _torchvision_models():
+            raise ConfigError(f"torchvision has no classification model named {arch!r}")
+        extra: dict[str, Any] = {}
+        if arch in ("inception_v3", "googlenet"):
+            extra = {"aux_logits": False, "init_weights": False}
+        net = torchvision.models.get_model(arch, weights=None, **extra)
+        self.weights_source = _load_backbone_weights(net, arch, weights)
+        name, linear = _last_linear(net)
+        _set_submodule(net, name, nn.Identity())
+        self.arch = arch
+        self.stem = GrayToImageNet()
+        self.net = net
+        self.num_features = int(linear.in_features)
+        self.head = nn.Linear(self.num_features, 1)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        out = self.net(self.stem(images))
+        if not isinstance(out, torch.Tensor):  # torchvision's named-tuple outputs
+            out = out[0]
+        return out.flatten(1)
+
+
+def _load_backbone_weights(net: nn.Module, arch: str, weights: str | None) -> str:
+    """Load ``weights`` into a fresh torchvision ``net``; return a description of the source."""
+    if weights is None or str(weights).lower() == "none":
+        return "none"
+    if str(weights).lower() == "imagenet":
+        path = imagenet_weights_path(arch)
+        if not path.is_file():
+            raise ConfigError(
+                f"ImageNet weights for {arch} are not in the local torch cache: expected "
+                f"{path}. microdepth never downloads; copy that file there (torchvision's "
+                f"file {path.name}, or set TORCH_HOME to a folder holding "
+                f"hub/checkpoints/{path.name}), pass --weights /path/to/{path.name}, "
+                "or train with --weights none"
+            )
+    else:
+        path = Path(weights)
+    state = _read_state_dict(path)
+    own = net.state_dict()
+    # The classifier (ImageNet's 1000 classes) is about to be dropped: skip it
+    # when its shape does not fit rather than failing on it.
+    usable = {k: v for k, v in state.items() if k in own and own[k].shape == v.shape}
+    missing = [k for k in own if k not in usable]
+    head_name, _ = _last_linear(net)
+    missing_body = [k for k in missing if not k.startswith(head_name + ".")]
+    if missing_body:
+        raise InputError(
+            f"{path}: does not fit torchvision {arch}: {len(missing_body)} tensor(s) missing or "
+            f"of another shape, e.g. {missing_body[:3]}"
+        )
+    net.load_state_dict(usable, strict=False)
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    return f"{path} (sha256 {digest})"
+
+
+class PhysicsFusionRegressor(DepthRegressor):
+    """The paper's model: physics features concatenated before the final linear layer.
+
+    ``forward_features(images) = cat(backbone.forward_features(images),
+    physics(images))``, width ``backbone.num_features + physics.num_features``
+    (2048 + 312 for ``physics-resnet50`` on the adaptive grid); the head is a
+    new ``nn.Linear`` over that concatenation. The backbone's own head is
+    dropped.
+
+    Parameters
+    ----------
+    backbone : DepthRegressor
+        Any model of this module except another fusion model.
+    grid : str
+        ``"adaptive"`` or ``"uniform:N"``, passed to `PhysicsBranch`.
+    """
+
+    def __init__(self, backbone: DepthRegressor, grid: str = "adaptive") -> None:
+        super().__init__(backbone.image_size)
+        from microdepth.physics import PhysicsBranch
+
+        backbone.head = nn.Identity()  # unused: the fused head replaces it
+        self.backbone = backbone
+        self.physics = PhysicsBranch(grid=grid)
+        self.grid = grid
+        self.num_features = backbone.num_features + int(self.physics.num_features)
+        self.head = nn.Linear(self.num_features, 1)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        deep = self.backbone.forward_features(images)
+        phys = self.physics(images).to(deep.dtype)
+        return torch.cat([deep, phys], dim=1)
+
+
+class PhysicsOnlyRegressor(DepthRegressor):
+    """Physics features alone through a small MLP (``312 -> 256 -> 64 -> 1`` by default)."""
+
+    def __init__(
+        self, image_size: int = 224, grid: str = "adaptive", hidden: tuple[int, ...] = (256, 64)
+    ) -> None:
+        super().__init__(image_size)
+        from microdepth.physics import PhysicsBranch
+
+        self.physics = PhysicsBranch(grid=grid)
+        self.grid = grid
+        layers: list[nn.Module] = []
+        width = int(self.physics.num_features)
+        for h in hidden:
+            layers += [nn.Linear(width, int(h)), nn.ReLU(inplace=True)]
+            width = int(h)
+        self.mlp = nn.Sequential(*layers)
+        self.num_features = width
+        self.head = nn.Linear(width, 1)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.mlp(self.physics(images))
+        return out
+
+
+# ----------------------------------------------------------------------------
+# registry
+# ----------------------------------------------------------------------------
+def register_model(name: str) -> Callable[[ModelBuilder], ModelBuilder]:
+    """Decorator registering a builder ``(**kwargs) -> DepthRegressor`` under ``name``.
+
+    Raises
+    ------
+    ConfigError
+        If ``name`` is already registered.
+    """
+
+    def decorate(builder: ModelBuilder) -> ModelBuilder:
+        if name in _REGISTRY:
+            raise ConfigError(f"a model named {name!r} is already registered")
+        _REGISTRY[name] = builder
+        return builder
+
+    return decorate
+
+
+def list_models() -> list[str]:
+    """Names of the registered models, sorted.
+
+    Any torchvision classification model name (also as ``tv:<name>``) and
+    ``physics-<backbone>`` for any of them are accepted by `create_model`
+    as well.
+    """
+    return sorted(_REGISTRY)
+
+
+def resolve_model_name(name: str) -> str:
+    """Canonical form of a model name, or `ConfigError` listing the valid ones."""
+    if name in _REGISTRY:
+        return name
+    if name.startswith("physics-"):
+        return "physics-" + resolve_model_name(name[len("physics-") :])
+    tv_name = name[3:] if name.startswith("tv:") else name
+    if tv_name in _torchvision_models():
+        return tv_name if tv_name in _REGISTRY else f"tv:{tv_name}"
+    raise ConfigError(
+        f"unknown model {name!r}; registered models: {', '.join(list_models())}; also any "
+        "torchvision classification model as tv:<name> (e.g. tv:mobilenet_v3_small) and "
+        "physics-<backbone> for any of these"
+    )
+
+
+def create_model(name: str, **kwargs: Any) -> DepthRegressor:
+    """Build a depth regressor by name.
+
+    Parameters
+    ----------
+    name : str
+        A registered name (`list_models`), ``tv:<torchvision name>``, a bare
+        torchvision name, or ``physics-<backbone>``.
+    **kwargs
+        ``image_size`` (default 224) for all; ``weights`` (``"none"``,
+        ``"imagenet"`` or a path) for torchvision backbones; ``grid``
+        (``"adaptive"`` or ``"uniform:N"``) for physics models.
+
+    Returns
+    -------
+    DepthRegressor
+        Maps ``(B, 1, S, S)`` frames in [0, 1] to ``(B,)`` depths in um.
+
+    Examples
+    --------
+    >>> model = create_model("cnn", image_size=64)
+    >>> model(torch.zeros(2, 1, 64, 64)).shape
+    torch.Size([2])
+    """
+    canonical = resolve_model_name(name)
+    if canonical in _REGISTRY:
+        try:
+            model = _REGISTRY[canonical](**kwargs)
+        except TypeError as exc:
+            raise ConfigError(f"model {canonical!r}: bad keyword argument ({exc})") from None
+    elif canonical.startswith("physics-"):
+        grid = kwargs.pop("grid", "adaptive")
+        backbone = create_model(canonical[len("physics-") :], **kwargs)
+        if isinstance(backbone, PhysicsFusionRegressor | PhysicsOnlyRegressor):
+            raise ConfigError(f"{name!r}: the backbone of a physics model cannot be physics")
+        model = PhysicsFusionRegressor(backbone, grid=grid)
+    else:
+        model = _build_torchvision(canonical[3:], **kwargs)
+    model.model_name = canonical
+    model.model_kwargs = {k: v for k, v in kwargs.items() if k != "weights"}
+    return model
+
+
+def _build_torchvision(arch: str, **kwargs: Any) -> TorchvisionRegressor:
+    allowed = {"image_size", "weights"}
+    bad = sorted(set(kwargs) - allowed)
+    if bad:
+        raise ConfigError(f"model {arch!r} takes only {sorted(allowed)}, got {bad}")
+    return TorchvisionRegressor(arch, **kwargs)
+
+
+@register_model("cnn")
+def _cnn(image_size: int = 224, weights: str | None = "none") -> DepthRegressor:
+    if weights is not None and str(weights).lower() == "imagenet":
+        raise ConfigError("cnn has no ImageNet weights; use --weights none or a file")
+    model = OTMRCNN(image_size=image_size)
+    if weights is not None and str(weights).lower() != "none":
+        model.load_state_dict(_read_state_dict(Path(weights)))
+    return model
+
+
+@register_model("resnet18")
+def _resnet18(image_size: int = 224, weights: str | None = "none") -> DepthRegressor:
+    return TorchvisionRegressor("resnet18", image_size=image_size, weights=weights)
+
+
+@register_model("resnet50")
+def _resnet50(image_size: int = 224, weights: str | None = "none") -> DepthRegressor:
+    return TorchvisionRegressor("resnet50", image_size=image_size, weights=weights)
+
+
+def _physics_builder(backbone: str) -> ModelBuilder:
+    def build(grid: str = "adaptive", **kwargs: Any) -> DepthRegressor:
+        return PhysicsFusionRegressor(_REGISTRY[backbone](**kwargs), grid=grid)
+
+    build.__doc__ = f"{backbone} fused with the physics branch."
+    return build
+
+
+for _backbone in ("cnn", "resnet18", "resnet50"):
+    register_model(f"physics-{_backbone}")(_physics_builder(_backbone))
+
+
+@register_model("physics-only")
+def _physics_only(
+    image_size: int = 224, grid: str = "adaptive", weights: str | None = "none"
+) -> DepthRegressor:
+    if weights is not None and str(weights).lower() != "none":
+        raise ConfigError("physics-only has no pretrained weights; use --weights none")
+    return PhysicsOnlyRegressor(image_size=image_size, grid=grid)
+
+
+# ----------------------------------------------------------------------------
+# cost
+# ----------------------------------------------------------------------------
+def count_parameters(model: nn.Module) -> int:
+    """Number of parameters (learned tensors' elements); buffers are not counted."""
+    return sum(p.numel() for p in model.parameters())
+
+
+def count_macs(model: DepthRegressor, image_size: int | None = None) -> int:
+    """Multiply-accumulates of one forward pass of one frame, as ``thop.profile`` counts them.
+
+    This is the convention of the paper's Table I ("GFLOPs" there are thop's
+    MACs / 1e9): convolutions, linear and normalisation layers count, ReLU,
+    pooling and plain tensor arithmetic (the ImageNet normalisation, the
+    physics branch's focus maps) do not.
+    """
+    import thop
+
+    size = image_size or model.image_size
+    clone = copy.deepcopy(model).cpu().float().eval()
+    x = torch.rand(1, 1, size, size, generator=torch.Generator().manual_seed(0))
+    with torch.no_grad(), warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # thop's own deprecation noise
+        macs, _ = thop.profile(clone, inputs=(x,), verbose=False)
+    return int(macs)
+
+
+def model_table(image_size: int = 224, grid: str = "adaptive") -> list[dict[str, Any]]:
+    """Parameters and MACs of every registered model, with what the physics fusion adds.
+
+    Returns
+    -------
+    list of dict
+        One per `list_models` name: ``name``, ``params`` (int), ``params_m``,
+        ``macs``, ``gflops`` (thop MACs / 1e9), ``notes``; or ``name`` and
+        ``error`` when the model cannot be built here.
+    """
+    rows: list[dict[str, Any]] = []
+    base: dict[str, tuple[int, int]] = {}
+    # backbones before the physics models built on them, so the latter can report the difference
+    for name in sorted(list_models(), key=lambda n: (n.startswith("physics-"), n)):
+        kwargs: dict[str, Any] = {"image_size": image_size}
+        if name.startswith("physics-"):
+            kwargs["grid"] = grid
+        try:
+            model = create_model(name, **kwargs)
+        except (ImportError, ConfigError) as exc:
+            rows.append({"name": name, "error": str(exc)})
+            continue
+        params, macs = count_parameters(model), count_macs(model)
+        base[name] = (params, macs)
+        notes = ""
+        if isinstance(model, PhysicsFusionRegressor):
+            n_phys = model.num_features - model.backbone.num_features
+            backbone = name[len("physics-") :]
+            if backbone in base:
+                d_params = params - base[backbone][0]
+                d_macs = macs - base[backbone][1]
+                notes = (
+                    f"{backbone} + {n_phys} physics features ({grid}): "
+                    f"+{d_params} params, +{d_macs} MACs"
+                )
+        elif isinstance(model, PhysicsOnlyRegressor):
+            notes = f"{model.physics.num_features} physics features ({grid}) -> MLP"
+        elif isinstance(model, OTMRCNN):
+            notes = "OTMR baseline CNN"
+        elif isinstance(model, TorchvisionRegressor):
+            notes = f"torchvision {model.arch}, {model.num_features} pooled features"
+        rows.append(
+            {
+                "name": name,
+                "params": params,
+                "params_m": params / 1e6,
+                "macs": macs,
+                "gflops": macs / 1e9,
+                "notes": notes,
+            }
+        )
+    return rows

@@ -1,0 +1,236 @@
+"""Tests for microdepth.models and the checkpoint format."""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+from pathlib import Path
+
+import pytest
+import torch
+
+from microdepth import _checkpoint as ckpt
+from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth.models import (
+    OTMRCNN,
+    count_macs,
+    count_parameters,
+    create_model,
+    imagenet_weights_path,
+    list_models,
+    register_model,
+)
+
+HAVE_PHYSICS = importlib.util.find_spec("microdepth.physics") is not None
+needs_physics = pytest.mark.skipif(not HAVE_PHYSICS, reason="microdepth.physics not available")
+
+
+def _frames(batch: int, size: int, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return torch.rand(batch, 1, size, size, generator=g)
+
+
+def run_cli(module: str, argv: list[str]) -> int:
+    """Run one sub-command the way ``microdepth.cli.main`` does."""
+    mod = importlib.import_module(f"microdepth.cli.{module}")
+    parser = argparse.ArgumentParser(prog="microdepth")
+    mod.add_parser(parser.add_subparsers(dest="command", required=True))
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args))
+    except MicrodepthError as exc:
+        print(f"microdepth {args.command}: error: {exc}")
+        return 2
+
+
+# ---------------------------------------------------------------------------
+# every registered model
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize("name", list_models())
+def test_every_registered_model_forward_backward(name: str) -> None:
+    if "physics" in name and not HAVE_PHYSICS:
+        pytest.skip("microdepth.physics not available")
+    torch.manual_seed(0)
+    model = create_model(name, image_size=64)
+    images = _frames(2, 64)
+    depth = model(images)
+    assert depth.shape == (2,)
+    assert torch.isfinite(depth).all()
+    depth.sum().backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert grads and all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert any(float(g.abs().sum()) > 0 for g in grads if g is not None)
+    features = model.forward_features(images)
+    assert features.shape == (2, model.num_features)
+    assert torch.allclose(model.forward_head(features), depth, atol=1e-5)
+
+
+def test_torchvision_backbone_by_name() -> None:
+    model = create_model("tv:mobilenet_v3_small", image_size=64)
+    assert model.model_name == "tv:mobilenet_v3_small"
+    assert model(_frames(2, 64)).shape == (2,)
+    assert create_model("shufflenet_v2_x0_5", image_size=64).model_name == "tv:shufflenet_v2_x0_5"
+
+
+# ---------------------------------------------------------------------------
+# Table I
+# ---------------------------------------------------------------------------
+@pytest.mark.parametrize(
+    ("name", "params_m", "gflops"),
+    [("cnn", "25.78", "0.53"), ("resnet18", "11.18", "1.82"), ("resnet50", "23.51", "4.13")],
+)
+def test_table_one_params_and_gflops(name: str, params_m: str, gflops: str) -> None:
+    model = create_model(name)
+    assert f"{count_parameters(model) / 1e6:.2f}" == params_m
+    assert f"{count_macs(model) / 1e9:.2f}" == gflops
+
+
+def test_cnn_parameter_count_by_hand() -> None:
+    convs = (3 * 9 + 1) * 32 + (32 * 9 + 1) * 64 + (64 * 9 + 1) * 128
+    dense = (128 * 28 * 28 + 1) * 256 + 257
+    assert count_parameters(OTMRCNN(224)) == convs + dense
+
+
+@needs_physics
+def test_fusion_adds_one_weight_per_physics_feature() -> None:
+    fused = create_model("physics-resnet50")
+    plain = create_model("resnet50")
+    assert fused.num_features == 2048 + fused.physics.num_features
+    assert count_parameters(fused) - count_parameters(plain) == fused.physics.num_features
+    assert create_model("physics-resnet18", grid="uniform:4").physics.num_cells == 16
+
+
+def test_models_cli_prints_table_one(capsys: pytest.CaptureFixture[str]) -> None:
+    assert run_cli("_models", ["models"]) == 0
+    lines = {ln.split()[0]: ln.split() for ln in capsys.readouterr().out.splitlines() if ln}
+    assert lines["cnn"][1:3] == ["25.78", "0.53"]
+    assert lines["resnet18"][1:3] == ["11.18", "1.82"]
+    assert lines["resnet50"][1:3] == ["23.51", "4.13"]
+
+
+# ---------------------------------------------------------------------------
+# registry and bad input
+# ---------------------------------------------------------------------------
+def test_unknown_model_lists_valid_names() -> None:
+    with pytest.raises(ConfigError, match=r"unknown model 'resnet51'.*cnn.*resnet50"):
+        create_model("resnet51")
+
+
+def test_duplicate_registration_is_an_error() -> None:
+    with pytest.raises(ConfigError, match="already registered"):
+        register_model("cnn")(lambda **kw: OTMRCNN())
+
+
+@pytest.mark.parametrize(
+    ("shape", "match"),
+    [
+        ((2, 3, 64, 64), "one gray channel"),
+        ((2, 1, 32, 32), "built for 64x64"),
+        ((1, 64, 64), r"\(B, 1, H, W\)"),
+    ],
+)
+def test_bad_input_shape(shape: tuple[int, ...], match: str) -> None:
+    model = create_model("cnn", image_size=64)
+    with pytest.raises(InputError, match=match):
+        model(torch.zeros(shape))
+
+
+def test_imagenet_weights_never_downloaded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+
+    def no_download(*args: object, **kwargs: object) -> None:
+        raise AssertionError("a download was attempted")
+
+    monkeypatch.setattr(torch.hub, "load_state_dict_from_url", no_download)
+    monkeypatch.setattr(torch.hub, "download_url_to_file", no_download)
+    expected = tmp_path / "hub" / "checkpoints" / "resnet18-f37072fd.pth"
+    assert imagenet_weights_path("resnet18") == expected
+    with pytest.raises(ConfigError, match=r"resnet18-f37072fd\.pth.*never downloads"):
+        create_model("resnet18", weights="imagenet")
+
+
+def test_imagenet_weights_load_from_cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    import torchvision
+
+    monkeypatch.setenv("TORCH_HOME", str(tmp_path))
+    reference = torchvision.models.resnet18()
+    path = imagenet_weights_path("resnet18")
+    path.parent.mkdir(parents=True)
+    torch.save(reference.state_dict(), path)
+    model = create_model("resnet18", weights="imagenet", image_size=64)
+    assert torch.equal(model.net.conv1.weight, reference.conv1.weight)
+    assert "weights" not in model.model_kwargs
+    with pytest.raises(ConfigError, match="no ImageNet weights"):
+        create_model("cnn", weights="imagenet")
+
+
+# ---------------------------------------------------------------------------
+# checkpoints
+# ---------------------------------------------------------------------------
+def _save(model: torch.nn.Module, path: Path) -> Path:
+    meta = {"model": {"name": model.model_name, "kwargs": model.model_kwargs}}
+    return ckpt.write_checkpoint(path, ckpt.model_tensors(model), meta)
+
+
+def test_checkpoint_round_trip(tmp_path: Path) -> None:
+    model = create_model("cnn", image_size=32)
+    path = _save(model, tmp_path / "run" / "model.safetensors")
+    loaded, meta = ckpt.load_model(tmp_path / "run")
+    assert meta["model"] == {"name": "cnn", "kwargs": {"image_size": 32}}
+    x = _frames(3, 32)
+    model.eval()
+    assert torch.equal(loaded(x), model(x))
+    assert not list(path.parent.glob("*.tmp"))
+
+
+def test_pickled_checkpoint_is_rejected(tmp_path: Path) -> None:
+    model = create_model("cnn", image_size=32)
+    path = tmp_path / "model.safetensors"
+    torch.save({"model": model.state_dict(), "payload": os.system}, path)
+    with pytest.raises(ckpt.CheckpointError, match="pickled PyTorch file"):
+        ckpt.load_model(path)
+    assert issubclass(ckpt.CheckpointError, InputError)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty", "no-meta"])
+def test_corrupt_checkpoint_is_rejected(tmp_path: Path, damage: str) -> None:
+    model = create_model("cnn", image_size=32)
+    path = _save(model, tmp_path / "model.safetensors")
+    data = path.read_bytes()
+    if damage == "truncate":
+        path.write_bytes(data[: len(data) // 2])
+    elif damage == "garbage":
+        path.write_bytes(b"not a checkpoint at all, just text" * 10)
+    elif damage == "empty":
+        path.write_bytes(b"")
+    else:
+        from safetensors.torch import save_file
+
+        save_file({"w": torch.zeros(2)}, str(path))
+    with pytest.raises(ckpt.CheckpointError):
+        ckpt.load_model(path)
+
+
+def test_checkpoint_of_another_architecture(tmp_path: Path) -> None:
+    small = create_model("cnn", image_size=32)
+    path = _save(small, tmp_path / "model.safetensors")
+    with pytest.raises(ckpt.CheckpointError, match="holds a cnn model, not resnet18"):
+        ckpt.load_model(path, expect="resnet18")
+    # Metadata that names one architecture over the weights of another.
+    other = create_model("tv:shufflenet_v2_x0_5", image_size=32)
+    tensors = ckpt.model_tensors(other)
+    meta = {"model": {"name": "cnn", "kwargs": {"image_size": 32}}}
+    ckpt.write_checkpoint(path, tensors, meta)
+    with pytest.raises(ckpt.CheckpointError, match="do not fit the architecture"):
+        ckpt.load_model(path)
+
+
+def test_checkpoint_metadata_is_plain_json(tmp_path: Path) -> None:
+    from safetensors import safe_open
+
+    path = _save(create_model("cnn", image_size=32), tmp_path / "m.safetensors")
+    with safe_open(str(path), framework="pt") as fh:
+        meta = json.loads(fh.metadata()["microdepth"])
+    assert meta["format"] == "microdepth-checkpoint"
