@@ -1,0 +1,375 @@
+"""Synthetic datasets: z-scans of randomised poses, written in the OTMR layout.
+
+A dataset is a set of scans. Each scan is one pose of one robot (in-plane
+rotation, small tilt, lateral offset, size, resist and water index, optics
+and camera drawn from `RANGES`) recorded at many depths, either drawn
+uniformly in ``z_range`` (then sorted, as a sweep) or stepped like a piezo
+scan with ``z_step``; the robot drifts slowly sideways from frame to frame and
+every frame has its own lamp flicker and noise.
+
+On disk (``out_dir``)::
+
+    s0000_f0000.png ...   frames; sorted order is scan order, then frame order
+    labels.txt            "<frame_name> <scan_id> <depth_um>" per frame
+    simulation.json       every parameter, global and per scan; written last
+
+An interrupted run leaves a ``.simulation-incomplete`` marker and no
+``simulation.json``, so it is never mistaken for a complete dataset.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from microdepth import __version__
+from microdepth._errors import ConfigError, InputError
+from microdepth.simulate._camera import Camera
+from microdepth.simulate._optics import PRESETS, Optics
+from microdepth.simulate._render import MIN_SIZE, Microscope, Sample
+from microdepth.simulate._sample import Pose, create_robot, list_robots
+
+__all__ = ["RANGES", "DatasetSummary", "draw_scan", "scan_depths", "simulate_dataset"]
+
+#: Ranges each scan's parameters are drawn from (uniform unless noted).
+RANGES: dict[str, tuple[float, float]] = {
+    "rotation_deg": (0.0, 360.0),
+    "tilt_deg": (0.0, 8.0),
+    "tilt_azimuth_deg": (0.0, 360.0),
+    "offset_um": (-0.8, 0.8),  # per axis
+    "scale": (0.9, 1.1),  # robot size factor
+    "n_particle": (1.49, 1.55),
+    "n_medium": (1.330, 1.338),
+    "na": (1.15, 1.33),
+    "condenser_na": (0.12, 0.45),
+    "wavelength_centroid_um": (0.52, 0.62),  # every wavelength of the preset is scaled
+    "pixel_um": (0.050, 0.062),
+    "defocus_scale": (0.80, 0.95),
+    "spherical_waves": (-0.1, 0.1),
+    "background_dn": (65.0, 95.0),
+    "gain_e_per_dn": (3.0, 25.0),  # log-uniform; noise at background 0.7-2.4 DN
+    "gradient": (0.04, 0.14),
+    "drift_um_per_frame": (0.0, 0.012),  # speed, random direction
+    "flicker_std": (0.0, 0.008),
+}
+
+_FRAME_RE = re.compile(r"^s\d{4,}_f\d{4,}\.(png|tmp)$")
+_OWN_FILES = {"labels.txt", "simulation.json", ".simulation-incomplete", "labels.txt.tmp",
+              "simulation.json.tmp"}  # fmt: skip
+_MARKER = ".simulation-incomplete"
+
+
+@dataclass(frozen=True)
+class DatasetSummary:
+    """What `simulate_dataset` wrote."""
+
+    out_dir: Path
+    n_frames: int
+    n_scans: int
+    labels: Path
+    metadata: Path
+
+
+@dataclass(frozen=True)
+class ScanSpec:
+    """Everything needed to render one scan."""
+
+    sample: Sample
+    optics: Optics
+    camera: Camera
+    scale: float
+    drift_um_per_frame: tuple[float, float]
+    flicker_std: float
+
+
+def _u(rng: np.random.Generator, key: str) -> float:
+    lo, hi = RANGES[key]
+    return float(rng.uniform(lo, hi))
+
+
+def draw_scan(
+    rng: np.random.Generator, robot: str, preset: str, *, randomize: bool = True
+) -> ScanSpec:
+    """Draw the pose, sample, optics and camera of one scan from `RANGES`.
+
+    With ``randomize=False`` the nominal values are used (pose at rest,
+    preset optics, default camera, no drift or flicker).
+    """
+    base = Optics.preset(preset)
+    if not randomize:
+        return ScanSpec(Sample(create_robot(robot)), base, Camera(), 1.0, (0.0, 0.0), 0.0)
+    scale = _u(rng, "scale")
+    rob = create_robot(robot, scale=scale, n_particle=_u(rng, "n_particle"))
+    pose = Pose(
+        rotation_deg=_u(rng, "rotation_deg"),
+        tilt_deg=_u(rng, "tilt_deg"),
+        tilt_azimuth_deg=_u(rng, "tilt_azimuth_deg"),
+        offset_um=(_u(rng, "offset_um"), _u(rng, "offset_um")),
+    )
+    centroid = float(np.average(base.wavelengths_um, weights=base.wavelength_weights))
+    factor = _u(rng, "wavelength_centroid_um") / centroid
+    optics = base.with_(
+        na=_u(rng, "na"),
+        condenser_na=_u(rng, "condenser_na"),
+        wavelengths_um=tuple(round(w * factor, 6) for w in base.wavelengths_um),
+        n_medium=_u(rng, "n_medium"),
+        pixel_um=_u(rng, "pixel_um"),
+        defocus_scale=_u(rng, "defocus_scale"),
+        spherical_waves=_u(rng, "spherical_waves"),
+    )
+    lo, hi = RANGES["gain_e_per_dn"]
+    camera = Camera(
+        background_dn=_u(rng, "background_dn"),
+        gain_e_per_dn=float(math.exp(rng.uniform(math.log(lo), math.log(hi)))),
+        gradient=_u(rng, "gradient"),
+        gradient_angle_deg=float(rng.normal(90.0, 15.0)),
+        n_dust=int(rng.integers(4, 11)),
+    )
+    speed = _u(rng, "drift_um_per_frame")
+    angle = float(rng.uniform(0, 2 * math.pi))
+    drift = (speed * math.sin(angle), speed * math.cos(angle))
+    return ScanSpec(Sample(rob, pose), optics, camera, scale, drift, _u(rng, "flicker_std"))
+
+
+def scan_depths(
+    rng: np.random.Generator,
+    count: int,
+    z_range: tuple[float, float],
+    z_step: float | None,
+) -> np.ndarray:
+    """Depths of one scan's frames, in recording order.
+
+    Uniform draws in ``z_range`` sorted ascending, or, with ``z_step``, a run of
+    ``count`` consecutive piezo steps ``lo, lo + z_step, ...`` (<= hi) starting
+    at a random step.
+    """
+    lo, hi = z_range
+    if z_step is None:
+        return np.sort(rng.uniform(lo, hi, size=count))
+    steps = lo + z_step * np.arange(math.floor((hi - lo) / z_step + 1e-9) + 1)
+    first = int(rng.integers(0, steps.size - count + 1))
+    return steps[first : first + count]
+
+
+def _check_args(
+    robot: str,
+    n: int,
+    z_range: tuple[float, float],
+    z_step: float | None,
+    size: int,
+    preset: str,
+    frames_per_scan: int | None,
+) -> int:
+    """Validate the arguments; return the number of frames per scan."""
+    if robot not in list_robots():
+        raise ConfigError(f"unknown robot {robot!r}; valid robots: {', '.join(list_robots())}")
+    if not isinstance(n, int) or n <= 0:
+        raise ConfigError(f"n (number of frames) must be a positive integer, got {n!r}")
+    lo, hi = (float(v) for v in z_range)
+    if not (math.isfinite(lo) and math.isfinite(hi)) or lo >= hi:
+        raise ConfigError(f"z-range LO HI needs LO < HI (um), got {lo:g} {hi:g}")
+    if not isinstance(size, int) or size < MIN_SIZE:
+        raise ConfigError(f"size must be an integer >= {MIN_SIZE} pixels, got {size!r}")
+    if preset not in PRESETS:
+        raise ConfigError(f"unknown preset {preset!r}; valid presets: {', '.join(PRESETS)}")
+    n_steps = None
+    if z_step is not None:
+        if not (z_step > 0 and math.isfinite(z_step)):
+            raise ConfigError(f"z-step must be a positive number of um, got {z_step!r}")
+        n_steps = math.floor((hi - lo) / z_step + 1e-9) + 1
+    if frames_per_scan is None:
+        return n_steps if n_steps is not None else 20
+    if not isinstance(frames_per_scan, int) or frames_per_scan <= 0:
+        raise ConfigError(f"frames-per-scan must be a positive integer, got {frames_per_scan!r}")
+    if n_steps is not None and frames_per_scan > n_steps:
+        raise ConfigError(
+            f"frames-per-scan {frames_per_scan} exceeds the {n_steps} steps of size {z_step:g} "
+            f"in z-range {lo:g}..{hi:g}"
+        )
+    return frames_per_scan
+
+
+def _prepare_dir(out: Path, overwrite: bool) -> None:
+    """Make ``out`` ready: empty, a previous simulation (cleared), or ``overwrite``."""
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; choose another --out")
+    out.mkdir(parents=True, exist_ok=True)
+    entries = list(out.iterdir())
+    foreign = [p.name for p in entries if not (p.name in _OWN_FILES or _FRAME_RE.match(p.name))]
+    if foreign and not overwrite:
+        shown = ", ".join(sorted(foreign)[:5]) + (" ..." if len(foreign) > 5 else "")
+        raise InputError(
+            f"{out}: folder is not empty and is not a previous simulation output "
+            f"(found {shown}); choose an empty folder or pass --overwrite"
+        )
+    (out / _MARKER).write_text("simulation in progress or interrupted\n")
+    for p in entries:  # our own earlier files only; anything else is left alone
+        if p.name != _MARKER and (p.name in _OWN_FILES or _FRAME_RE.match(p.name)):
+            p.unlink()
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def _spec_record(spec: ScanSpec) -> dict[str, object]:
+    pose = spec.sample.pose
+    return {
+        "robot": {
+            "name": spec.sample.robot.name,
+            "scale": spec.scale,
+            "span_um": spec.sample.robot.span_um(),
+            "n_particle": spec.sample.robot.n_particle,
+        },
+        "pose": {
+            "rotation_deg": pose.rotation_deg,
+            "tilt_deg": pose.tilt_deg,
+            "tilt_azimuth_deg": pose.tilt_azimuth_deg,
+            "offset_um": list(pose.offset_um),
+        },
+        "optics": {**asdict(spec.optics), "eta": spec.optics.eta},
+        "camera": asdict(spec.camera),
+        "drift_um_per_frame": list(spec.drift_um_per_frame),
+        "flicker_std": spec.flicker_std,
+    }
+
+
+def simulate_dataset(
+    out_dir: str | os.PathLike[str],
+    *,
+    robot: str = "spring",
+    n: int = 100,
+    z_range: tuple[float, float] = (-8.0, 8.0),
+    z_step: float | None = None,
+    seed: int = 0,
+    size: int = 256,
+    preset: str = "fast",
+    frames_per_scan: int | None = None,
+    randomize: bool = True,
+    overwrite: bool = False,
+    device: str | torch.device = "cpu",
+    progress: bool = True,
+) -> DatasetSummary:
+    """Render ``n`` frames of z-scans of ``robot`` into ``out_dir`` (OTMR layout).
+
+    Parameters
+    ----------
+    out_dir : path
+        Empty folder, a previous simulation output (replaced), or any folder
+        with ``overwrite=True`` (only earlier simulation files are removed).
+    robot : str
+        Registered robot name (`list_robots`).
+    n : int
+        Total number of frames.
+    z_range : (float, float)
+        Depth range LO < HI, um.
+    z_step : float, optional
+        Piezo step, um: depths on the grid LO, LO + z_step, ... instead of uniform.
+    seed : int
+        Same seed, same bytes in every file.
+    size : int
+        Frame side, pixels.
+    preset : {"fast", "hifi"}
+    frames_per_scan : int, optional
+        Frames per pose (default 20, or every step of the grid with ``z_step``).
+    randomize : bool
+        Draw each scan's parameters from `RANGES` (else the nominal values).
+    overwrite : bool
+        Allow writing into a non-empty folder that is not a simulation output.
+    device : str or torch.device
+    progress : bool
+        Show a tqdm progress bar.
+
+    Returns
+    -------
+    DatasetSummary
+
+    Raises
+    ------
+    ConfigError
+        For a bad argument, with the argument named.
+    InputError
+        For an unusable output folder.
+    """
+    per_scan = _check_args(robot, n, z_range, z_step, size, preset, frames_per_scan)
+    z_lo, z_hi = float(z_range[0]), float(z_range[1])
+    out = Path(out_dir)
+    _prepare_dir(out, overwrite)
+    n_scans = math.ceil(n / per_scan)
+    children = np.random.SeedSequence(seed).spawn(n_scans)
+    width = max(4, len(str(max(n_scans, per_scan) - 1)))
+    labels: list[str] = []
+    scans: list[dict[str, object]] = []
+    bar = tqdm(total=n, desc="simulate", unit="frame", disable=not progress)
+    try:
+        for scan_id, child in enumerate(children):
+            rng = np.random.default_rng(child)
+            count = min(per_scan, n - scan_id * per_scan)
+            spec = draw_scan(rng, robot, preset, randomize=randomize)
+            depths = scan_depths(rng, count, (z_lo, z_hi), z_step)
+            steps = np.arange(count, dtype=np.float64)[:, None]
+            shifts = steps * np.asarray(spec.drift_um_per_frame)[None, :]
+            flicker = 1.0 + spec.flicker_std * rng.standard_normal(count)
+            scope = Microscope(spec.optics, spec.camera, size=size, device=device)
+            images, illum = scope.record(
+                spec.sample, depths, rng, shifts_um=shifts, flicker=flicker
+            )
+            names = []
+            for k, (img, depth) in enumerate(zip(images, depths, strict=True)):
+                name = f"s{scan_id:0{width}d}_f{k:0{width}d}.png"
+                ok, buf = cv2.imencode(".png", img)
+                if not ok:  # pragma: no cover - OpenCV fails only on broken installs
+                    raise InputError(f"{out / name}: PNG encoding failed")
+                (out / name).write_bytes(buf.tobytes())
+                labels.append(f"{name} {scan_id} {depth:.6f}")
+                names.append(name)
+                bar.update(1)
+            scans.append(
+                {
+                    "scan_id": scan_id,
+                    "n_frames": count,
+                    "first_frame": names[0],
+                    **_spec_record(spec),
+                    "depths_um": [round(float(d), 6) for d in depths],
+                    "flicker": [round(float(f), 6) for f in flicker],
+                    "dust": [[round(v, 3) for v in d] for d in illum.dust],
+                }
+            )
+    finally:
+        bar.close()
+    labels_path = out / "labels.txt"
+    _write_atomic(labels_path, "\n".join(labels) + "\n")
+    meta = {
+        "generator": "microdepth.simulate",
+        "version": __version__,
+        "seed": seed,
+        "robot": robot,
+        "n": n,
+        "n_scans": n_scans,
+        "frames_per_scan": per_scan,
+        "z_range_um": [z_lo, z_hi],
+        "z_step_um": z_step,
+        "size": size,
+        "preset": preset,
+        "preset_optics": asdict(Optics.preset(preset)),
+        "randomize": randomize,
+        "ranges": {k: list(v) for k, v in RANGES.items()},
+        "depth_convention": "depth_um > 0: focal plane downstream of the robot along the light",
+        "labels": "labels.txt: <frame_name> <scan_id> <depth_um>",
+        "scans": scans,
+    }
+    meta_path = out / "simulation.json"
+    _write_atomic(meta_path, json.dumps(meta, indent=1, sort_keys=False) + "\n")
+    (out / _MARKER).unlink()
+    return DatasetSummary(out, n, n_scans, labels_path, meta_path)
