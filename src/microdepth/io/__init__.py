@@ -4,6 +4,12 @@ Frames come back as float32 (H, W) gray arrays in [0, 1] whatever their file
 type, bit depth or colour layout.
 """
 
+from microdepth.io._datasets import (
+    DatasetIndex,
+    read_dataset,
+    read_stack,
+    read_tiff_page,
+)
 from microdepth.io._frames import (
     FRAME_SUFFIXES,
     list_frames,
@@ -15,9 +21,13 @@ from microdepth.io._frames import (
 
 __all__ = [
     "FRAME_SUFFIXES",
+    "DatasetIndex",
     "list_frames",
+    "read_dataset",
     "read_frame",
     "read_image",
+    "read_stack",
+    "read_tiff_page",
     "stack_frames",
     "to_gray",
 ]
