@@ -1,0 +1,650 @@
+"""Torch datasets of labelled frames, train/val/test splits and training fractions.
+
+A split is a set of index arrays into a `microdepth.io.DatasetIndex`, made in
+one of two ways:
+
+- ``random``: the OTMR protocol, a seeded permutation cut 90/5/5 (seed 42).
+- ``blocked``: frames are grouped into blocks that go to one split whole: one
+  block per z-scan when the dataset holds several scans, otherwise runs of
+  consecutive frames in recording order (or bands of depth). Neighbouring
+  frames of a z-stepped recording are near-duplicates; a random split puts
+  them on both sides and flatters the test error.
+
+`training_subset` draws the nested 100/80/60/40/20 % training sets of the
+data-size study from the training split only. Every draw takes an explicit
+seed; nothing touches a global random state.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from torch.utils.data import Dataset
+
+from microdepth._errors import ConfigError, FrameError, InputError
+from microdepth.io import DatasetIndex
+
+#: Names of the three splits, in the order of `fractions`.
+SPLIT_NAMES = ("train", "val", "test")
+#: The OTMR protocol: 90 % train, 5 % validation, 5 % test.
+OTMR_FRACTIONS = (0.9, 0.05, 0.05)
+#: Training-set fractions of the paper's data-size study.
+TRAINING_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)
+
+_METHODS = ("random", "blocked")
+_BLOCK_BY = ("auto", "scan", "order", "depth")
+#: Default number of blocks when blocks are runs of frames or depth bands.
+_DEFAULT_N_BLOCKS = 100
+
+
+@dataclass(frozen=True, eq=False)
+class Split:
+    """Train, validation and test indices into a dataset of ``n`` frames.
+
+    The three arrays are sorted, disjoint and together hold every index
+    ``0..n-1`` exactly once.
+
+    Attributes
+    ----------
+    train, val, test : (N_s,) int64 ndarray
+        Frame indices of each split.
+    method : {"random", "blocked"}
+        How the split was made.
+    seed : int
+        Seed of the draw.
+    fractions : tuple of 3 float
+        Requested train, val, test fractions.
+    params : dict
+        Further settings of the draw (for ``blocked``: what the blocks are,
+        their size, how many there were), recorded with a run.
+    """
+
+    train: np.ndarray
+    val: np.ndarray
+    test: np.ndarray
+    method: str
+    seed: int
+    fractions: tuple[float, float, float]
+    params: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        parts = {}
+        for name in SPLIT_NAMES:
+            raw = np.asarray(getattr(self, name))
+            if raw.size and not np.issubdtype(raw.dtype, np.integer):
+                raise ConfigError(f"split '{name}' holds {raw.dtype} values; expected integers")
+            arr = np.sort(raw.astype(np.int64).reshape(-1))
+            arr.flags.writeable = False
+            parts[name] = arr
+            object.__setattr__(self, name, arr)
+        everything = np.sort(np.concatenate(list(parts.values())))
+        n = everything.size
+        if n == 0:
+            raise ConfigError("split holds no indices")
+        if not np.array_equal(everything, np.arange(n)):
+            dupes = np.unique(everything[1:][np.diff(everything) == 0])
+            detail = (
+                f"indices {dupes[:5].tolist()} sit in more than one split"
+                if dupes.size
+                else f"indices do not cover 0..{n - 1}"
+            )
+            raise ConfigError(f"not a valid split of {n} frames: {detail}")
+        object.__setattr__(self, "fractions", tuple(float(f) for f in self.fractions))
+        object.__setattr__(self, "seed", int(self.seed))
+        object.__setattr__(self, "params", dict(self.params))
+
+    @property
+    def n(self) -> int:
+        """Number of frames split."""
+        return int(self.train.size + self.val.size + self.test.size)
+
+    def sizes(self) -> dict[str, int]:
+        """Number of frames in each split."""
+        return {name: int(getattr(self, name).size) for name in SPLIT_NAMES}
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-ready record of the split (method, seed, fractions, params, indices)."""
+        return {
+            "method": self.method,
+            "seed": self.seed,
+            "fractions": list(self.fractions),
+            "n": self.n,
+            "params": _json_ready(self.params),
+            **{name: getattr(self, name).tolist() for name in SPLIT_NAMES},
+        }
+
+    @classmethod
+    def from_dict(cls, record: Mapping[str, Any], *, n: int | None = None) -> Split:
+        """Rebuild a split written by `to_dict`.
+
+        Parameters
+        ----------
+        record : mapping
+            As returned by `to_dict` (after a JSON round trip, say).
+        n : int, optional
+            Size of the dataset the split is meant for; a mismatch is an error.
+        """
+        missing = [k for k in ("method", "seed", "fractions", *SPLIT_NAMES) if k not in record]
+        if missing:
+            raise ConfigError(f"split record lacks {', '.join(missing)}")
+        split = cls(
+            train=np.asarray(record["train"], dtype=np.int64),
+            val=np.asarray(record["val"], dtype=np.int64),
+            test=np.asarray(record["test"], dtype=np.int64),
+            method=str(record["method"]),
+            seed=int(record["seed"]),
+            fractions=tuple(record["fractions"]),
+            params=dict(record.get("params", {})),
+        )
+        recorded_n = record.get("n")
+        if recorded_n is not None and int(recorded_n) != split.n:
+            raise ConfigError(f"split record says n={recorded_n} but holds {split.n} indices")
+        if n is not None and split.n != n:
+            raise ConfigError(
+                f"split is for a dataset of {split.n} frames; this dataset has {n} frames"
+            )
+        return split
+
+
+def _json_ready(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {str(k): _json_ready(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_ready(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    return value
+
+
+# --------------------------------------------------------------------------- splits
+
+
+def split_indices(
+    index_or_n: DatasetIndex | int,
+    *,
+    method: str = "random",
+    fractions: Sequence[float] = OTMR_FRACTIONS,
+    seed: int = 42,
+    block_by: str = "auto",
+    block_size: int | None = None,
+    band_um: float | None = None,
+    groups: Sequence[Any] | np.ndarray | None = None,
+) -> Split:
+    """Split a dataset into train, validation and test indices.
+
+    Parameters
+    ----------
+    index_or_n : DatasetIndex or int
+        The dataset, or just its number of frames (then ``blocked`` can only
+        block by recording order or by explicit `groups`).
+    method : {"random", "blocked"}
+        ``random``: a seeded permutation cut by `fractions` (the OTMR
+        protocol with the defaults). ``blocked``: blocks of frames (see
+        `block_ids`) shuffled with the seed and handed out whole.
+    fractions : 3 floats
+        Train, val, test fractions; non-negative, summing to 1, train > 0.
+    seed : int
+        Seed of the permutation or of the block shuffle.
+    block_by, block_size, band_um, groups
+        What a block is, for ``blocked``; see `block_ids`.
+
+    Returns
+    -------
+    Split
+
+    Notes
+    -----
+    ``random`` cuts at the largest-remainder sizes of ``fractions * n``, and
+    gives every split with a positive fraction at least one frame when
+    ``n >= 3``. ``blocked`` hands the shuffled blocks out one at a time, each
+    to the split that is furthest below its target size relative to that
+    target, so every split with a positive fraction gets a block before any
+    gets a second and the sizes come close to the fractions when blocks are
+    small.
+
+    Examples
+    --------
+    >>> s = split_indices(1000)
+    >>> s.sizes()
+    {'train': 900, 'val': 50, 'test': 50}
+    """
+    n = _dataset_size(index_or_n)
+    fracs = _check_fractions(fractions)
+    seed = _check_seed(seed)
+    if method not in _METHODS:
+        raise ConfigError(f"method={method!r}: expected one of {', '.join(_METHODS)}")
+    if method == "random":
+        if (
+            block_by != "auto"
+            or block_size is not None
+            or band_um is not None
+            or groups is not None
+        ):
+            raise ConfigError(
+                "block_by, block_size, band_um and groups apply only to method='blocked'"
+            )
+        sizes = _split_sizes(n, fracs)
+        perm = np.random.default_rng(seed).permutation(n)
+        cuts = np.cumsum(sizes)[:-1]
+        train, val, test = np.split(perm, cuts)
+        return Split(train, val, test, method="random", seed=seed, fractions=fracs)
+
+    blocks, params = _blocks(index_or_n, n, block_by, block_size, band_um, groups)
+    n_blocks = int(blocks.max()) + 1
+    n_active = sum(f > 0 for f in fracs)
+    if n_blocks < n_active:
+        raise ConfigError(
+            f"a blocked split into {n_active} non-empty parts needs at least {n_active} blocks; "
+            f"blocking by {params['block_by']} gives {n_blocks}: use a smaller block_size or "
+            "band_um, or method='random'"
+        )
+    block_sizes = np.bincount(blocks, minlength=n_blocks)
+    targets = np.asarray(fracs) * n
+    owner = _assign_blocks(block_sizes, targets, np.random.default_rng(seed))
+    split_of = owner[blocks]
+    train, val, test = (np.flatnonzero(split_of == s) for s in range(3))
+    params["n_blocks"] = n_blocks
+    return Split(train, val, test, method="blocked", seed=seed, fractions=fracs, params=params)
+
+
+def block_ids(
+    index_or_n: DatasetIndex | int,
+    *,
+    block_by: str = "auto",
+    block_size: int | None = None,
+    band_um: float | None = None,
+    groups: Sequence[Any] | np.ndarray | None = None,
+) -> np.ndarray:
+    """The block each frame belongs to in a ``blocked`` split.
+
+    Parameters
+    ----------
+    index_or_n : DatasetIndex or int
+        The dataset or its number of frames.
+    block_by : {"auto", "scan", "order", "depth"}
+        ``scan``: one block per scan id. ``order``: runs of `block_size`
+        consecutive frames in recording order. ``depth``: bands of depth
+        `band_um` wide. ``auto``: ``scan`` when the dataset holds several
+        scans, else ``order``.
+    block_size : int, optional
+        Frames per run for ``order``; default ``ceil(n / 100)``.
+    band_um : float, optional
+        Band width for ``depth``; default the depth range / 100.
+    groups : (N,) array-like, optional
+        Explicit block labels (any hashable values), overriding `block_by`.
+
+    Returns
+    -------
+    (N,) int64 ndarray
+        Block ids ``0..n_blocks-1``, numbered by first appearance.
+    """
+    n = _dataset_size(index_or_n)
+    return _blocks(index_or_n, n, block_by, block_size, band_um, groups)[0]
+
+
+def _blocks(
+    index_or_n: DatasetIndex | int,
+    n: int,
+    block_by: str,
+    block_size: int | None,
+    band_um: float | None,
+    groups: Sequence[Any] | np.ndarray | None,
+) -> tuple[np.ndarray, dict[str, Any]]:
+    index = index_or_n if isinstance(index_or_n, DatasetIndex) else None
+    if block_by not in _BLOCK_BY:
+        raise ConfigError(f"block_by={block_by!r}: expected one of {', '.join(_BLOCK_BY)}")
+    if groups is not None:
+        if block_by != "auto" or block_size is not None or band_um is not None:
+            raise ConfigError("give either groups or block_by/block_size/band_um, not both")
+        labels = np.asarray(groups)
+        if labels.shape != (n,):
+            raise ConfigError(f"groups has shape {labels.shape}; expected ({n},), one per frame")
+        return _first_appearance_ids(labels), {"block_by": "groups"}
+    if block_by == "auto":
+        several_scans = index is not None and len(np.unique(index.scan)) > 1
+        block_by = "scan" if several_scans else "order"
+    if block_by != "order" and block_size is not None:
+        raise ConfigError(f"block_size applies to block_by='order', not {block_by!r}")
+    if block_by != "depth" and band_um is not None:
+        raise ConfigError(f"band_um applies to block_by='depth', not {block_by!r}")
+    if block_by in ("scan", "depth") and index is None:
+        raise ConfigError(
+            f"block_by={block_by!r} needs a DatasetIndex (scan ids, depths), not a frame count"
+        )
+    if block_by == "scan":
+        assert index is not None
+        return _first_appearance_ids(index.scan), {"block_by": "scan"}
+    if block_by == "order":
+        size = math.ceil(n / _DEFAULT_N_BLOCKS) if block_size is None else block_size
+        if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 1:
+            raise ConfigError(f"block_size={block_size!r}: expected an integer >= 1 (frames)")
+        return np.arange(n, dtype=np.int64) // int(size), {
+            "block_by": "order",
+            "block_size": int(size),
+        }
+    assert index is not None
+    depth = index.depth_um
+    lo, hi = float(depth.min()), float(depth.max())
+    width = (hi - lo) / _DEFAULT_N_BLOCKS if band_um is None else float(band_um)
+    if band_um is not None and not (math.isfinite(width) and width > 0):
+        raise ConfigError(f"band_um={band_um!r}: expected a positive width in um")
+    if width <= 0:  # every frame at one depth: one band
+        bands = np.zeros(n, np.int64)
+    else:
+        bands = np.floor((depth - lo) / width).astype(np.int64)
+        bands = np.minimum(bands, max(math.ceil((hi - lo) / width) - 1, 0))
+    return _first_appearance_ids(bands), {"block_by": "depth", "band_um": width}
+
+
+def _first_appearance_ids(labels: np.ndarray) -> np.ndarray:
+    _, first, inverse = np.unique(labels, return_index=True, return_inverse=True)
+    rank = np.empty(first.size, np.int64)
+    rank[np.argsort(first, kind="stable")] = np.arange(first.size)
+    return rank[inverse.reshape(-1)]
+
+
+def _assign_blocks(
+    block_sizes: np.ndarray, targets: np.ndarray, rng: np.random.Generator
+) -> np.ndarray:
+    """Split id (0 train, 1 val, 2 test) of each block, greedy on relative deficit."""
+    owner = np.full(block_sizes.size, -1, np.int64)
+    counts = np.zeros(3)
+    active = [s for s in range(3) if targets[s] > 0]
+    for b in rng.permutation(block_sizes.size):
+        # ties go to the smallest target, so val and test get a block before
+        # train takes a second one
+        s = max(active, key=lambda s: ((targets[s] - counts[s]) / targets[s], -targets[s], -s))
+        owner[b] = s
+        counts[s] += block_sizes[b]
+    return owner
+
+
+def _split_sizes(n: int, fractions: tuple[float, float, float]) -> np.ndarray:
+    raw = np.asarray(fractions) * n
+    sizes = np.floor(raw).astype(np.int64)
+    order = np.argsort(-(raw - sizes), kind="stable")
+    sizes[order[: n - int(sizes.sum())]] += 1
+    positive = [s for s in range(3) if fractions[s] > 0]
+    if n >= len(positive):
+        for s in positive:
+            if sizes[s] == 0:
+                sizes[int(np.argmax(sizes))] -= 1
+                sizes[s] = 1
+    return sizes
+
+
+def _dataset_size(index_or_n: DatasetIndex | int) -> int:
+    if isinstance(index_or_n, DatasetIndex):
+        n = len(index_or_n)
+    elif isinstance(index_or_n, bool) or not isinstance(index_or_n, int | np.integer):
+        raise ConfigError(
+            f"index_or_n: expected a DatasetIndex or a frame count, got {type(index_or_n).__name__}"
+        )
+    else:
+        n = int(index_or_n)
+    if n < 1:
+        raise ConfigError(f"cannot split a dataset of {n} frames")
+    return n
+
+
+def _check_fractions(fractions: Sequence[float]) -> tuple[float, float, float]:
+    try:
+        fracs = tuple(float(f) for f in fractions)
+    except (TypeError, ValueError):
+        raise ConfigError(
+            f"fractions={fractions!r}: expected three numbers (train, val, test)"
+        ) from None
+    if len(fracs) != 3 or not all(math.isfinite(f) and f >= 0 for f in fracs):
+        raise ConfigError(
+            f"fractions={fractions!r}: expected three non-negative numbers (train, val, test)"
+        )
+    if abs(sum(fracs) - 1.0) > 1e-6 or fracs[0] <= 0:
+        raise ConfigError(
+            f"fractions={fractions!r}: must sum to 1 with a positive train fraction, "
+            "e.g. (0.9, 0.05, 0.05)"
+        )
+    return fracs[0], fracs[1], fracs[2]
+
+
+def _check_seed(seed: int) -> int:
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"seed={seed!r}: expected an integer >= 0")
+    return int(seed)
+
+
+# --------------------------------------------------------------------------- fractions
+
+
+def training_subset(
+    split: Split | Sequence[int] | np.ndarray, fraction: float, *, seed: int = 42
+) -> np.ndarray:
+    """A fraction of the training indices, for the data-size study.
+
+    Subsets drawn with one seed are nested: the 20 % subset lies inside the
+    40 % one, which lies inside the 60 % one, and so on, because each is a
+    prefix of the same seeded permutation of the (sorted) training indices.
+    Validation and test indices are never touched.
+
+    Parameters
+    ----------
+    split : Split or (N_train,) array-like of int
+        The split (its ``train`` part is used) or the training indices.
+    fraction : float
+        In (0, 1]; the subset holds ``round(fraction * N_train)`` indices, at
+        least one.
+    seed : int
+        Seed of the permutation.
+
+    Returns
+    -------
+    (M,) int64 ndarray
+        Sorted training indices.
+
+    Examples
+    --------
+    >>> s = split_indices(100)
+    >>> small, large = training_subset(s, 0.2), training_subset(s, 0.4)
+    >>> bool(np.isin(small, large).all()), small.size, large.size
+    (True, 18, 36)
+    """
+    train = np.sort(np.asarray(split.train if isinstance(split, Split) else split, np.int64))
+    try:
+        frac = float(fraction)
+    except (TypeError, ValueError):
+        raise ConfigError(f"fraction={fraction!r}: expected a number in (0, 1]") from None
+    if not 0.0 < frac <= 1.0:
+        raise ConfigError(f"fraction={fraction!r}: expected a number in (0, 1]")
+    if train.size == 0:
+        raise ConfigError("training split is empty; nothing to draw a fraction from")
+    seed = _check_seed(seed)
+    k = max(1, min(train.size, math.floor(frac * train.size + 0.5)))
+    order = np.random.default_rng(seed).permutation(train.size)
+    return np.sort(train[order[:k]])
+
+
+# --------------------------------------------------------------------------- datasets
+
+
+class FrameDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
+    """Labelled frames as ``(image, depth_um)`` tensors for a DataLoader.
+
+    Parameters
+    ----------
+    index : DatasetIndex
+        Where the frames are and their labels.
+    indices : (M,) array-like of int, optional
+        Which frames of `index` this dataset serves (a split); all by default.
+    preprocess : bool
+        Run `microdepth.preprocess.preprocess_frame` (denoise, locate the
+        robot, crop a `roi_size` ROI around it, resize to `image_size`). When
+        False, frames are only resized (``cv2.INTER_AREA``) to `image_size`
+        if they differ, aspect ratio not kept.
+    image_size : int
+        Side S of the square images returned.
+    roi_size : int
+        Side of the region cropped around the robot before resizing (with
+        `preprocess`).
+    cache : bool
+        Keep each prepared (S, S) frame in memory after its first use, so
+        epochs after the first skip reading and preprocessing (a few thousand
+        224x224 float32 frames take a few hundred MB). With DataLoader
+        workers each worker fills its own cache; call `preload` first to fill
+        it once in the main process.
+    transform : callable, optional
+        Applied to the (1, S, S) image tensor on every access, after the
+        cache (augmentation).
+
+    Returns (per item)
+    ------------------
+    image : (1, S, S) float32 tensor in [0, 1]
+    depth_um : () float32 tensor
+
+    Raises
+    ------
+    FrameError
+        On access, naming the file (and TIFF page) of a frame that cannot be
+        read or preprocessed.
+    """
+
+    def __init__(
+        self,
+        index: DatasetIndex,
+        indices: Sequence[int] | np.ndarray | None = None,
+        *,
+        preprocess: bool = True,
+        image_size: int = 224,
+        roi_size: int = 256,
+        cache: bool = False,
+        transform: Callable[[torch.Tensor], torch.Tensor] | None = None,
+    ) -> None:
+        if not isinstance(index, DatasetIndex):
+            raise ConfigError(f"index: expected a DatasetIndex, got {type(index).__name__}")
+        for name, value in (("image_size", image_size), ("roi_size", roi_size)):
+            if isinstance(value, bool) or not isinstance(value, int | np.integer) or value < 8:
+                raise ConfigError(f"{name}={value!r}: expected an integer >= 8 (pixels)")
+        n = len(index)
+        idx = np.arange(n) if indices is None else np.asarray(indices).reshape(-1)
+        if idx.size and not np.issubdtype(idx.dtype, np.integer):
+            raise ConfigError(f"indices hold {idx.dtype} values; expected integers")
+        idx = idx.astype(np.int64)
+        bad = idx[(idx < 0) | (idx >= n)]
+        if bad.size:
+            raise ConfigError(
+                f"indices {bad[:5].tolist()} out of range for a dataset of {n} frame(s)"
+            )
+        self.index = index
+        self.indices = idx
+        self.preprocess = bool(preprocess)
+        self.image_size = int(image_size)
+        self.roi_size = int(roi_size)
+        self.cache = bool(cache)
+        self.transform = transform
+        self._cache: dict[int, np.ndarray] = {}
+
+    def __len__(self) -> int:
+        return int(self.indices.size)
+
+    @property
+    def depth_um(self) -> np.ndarray:
+        """(M,) float64 depth labels of the frames served, in order."""
+        return self.index.depth_um[self.indices]
+
+    def frame(self, k: int) -> np.ndarray:
+        """Prepared (S, S) float32 image of item `k`, from the cache when there."""
+        i = int(self.indices[self._check(k)])
+        if i in self._cache:
+            return self._cache[i]
+        image = self._prepare(i)
+        if self.cache:
+            image.flags.writeable = False
+            self._cache[i] = image
+        return image
+
+    def __getitem__(self, k: int) -> tuple[torch.Tensor, torch.Tensor]:
+        k = self._check(k)
+        image = torch.from_numpy(np.array(self.frame(k), np.float32, copy=True))[None]
+        if self.transform is not None:
+            image = self.transform(image)
+        depth = torch.tensor(float(self.index.depth_um[self.indices[k]]), dtype=torch.float32)
+        return image, depth
+
+    def preload(self, *, progress: bool = False) -> None:
+        """Prepare every frame into the cache now (requires ``cache=True``)."""
+        if not self.cache:
+            raise ConfigError("preload needs cache=True")
+        items = range(len(self))
+        if progress:
+            from tqdm import tqdm
+
+            items = tqdm(items, desc="frames", unit="frame")
+        for k in items:
+            self.frame(k)
+
+    def _check(self, k: int) -> int:
+        k = operator.index(k)
+        n = len(self)
+        if not -n <= k < n:
+            raise IndexError(f"item {k} out of range for a dataset of {n} item(s)")
+        return k + n if k < 0 else k
+
+    def _prepare(self, i: int) -> np.ndarray:
+        frame = self.index.load(i)
+        name = self.index.frame_name(i)
+        size = self.image_size
+        image: np.ndarray
+        if self.preprocess:
+            from microdepth.preprocess import preprocess_frame
+
+            try:
+                result = preprocess_frame(frame, roi_size=self.roi_size, out_size=size)
+            except InputError as exc:
+                problem = exc.problem if isinstance(exc, FrameError) else str(exc)
+                raise FrameError(name, f"preprocessing failed: {problem}") from exc
+            image = np.asarray(result.image, dtype=np.float32)
+        elif frame.shape != (size, size):
+            image = cv2.resize(frame, (size, size), interpolation=cv2.INTER_AREA)
+        else:
+            image = frame
+        if image.shape != (size, size):
+            raise FrameError(
+                name, f"prepared image has shape {image.shape}; expected {size}x{size}"
+            )
+        if not np.all(np.isfinite(image)):
+            raise FrameError(name, "prepared image holds NaN or Inf pixels")
+        return np.clip(image, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+def split_datasets(
+    index: DatasetIndex,
+    split: Split,
+    *,
+    train_fraction: float = 1.0,
+    fraction_seed: int = 42,
+    **dataset_options: Any,
+) -> dict[str, FrameDataset]:
+    """One `FrameDataset` per split, the training one cut to `train_fraction`.
+
+    `dataset_options` go to every `FrameDataset` (``preprocess``,
+    ``image_size``, ``cache``...). A `transform` is applied to the training
+    set only.
+    """
+    if split.n != len(index):
+        raise ConfigError(
+            f"split is for a dataset of {split.n} frames; this dataset has {len(index)} frames"
+        )
+    transform = dataset_options.pop("transform", None)
+    train = training_subset(split, train_fraction, seed=fraction_seed)
+    return {
+        "train": FrameDataset(index, train, transform=transform, **dataset_options),
+        "val": FrameDataset(index, split.val, **dataset_options),
+        "test": FrameDataset(index, split.test, **dataset_options),
+    }
