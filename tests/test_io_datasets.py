@@ -142,6 +142,13 @@ class TestOtmrFolder:
         assert "holds no frame files" in message
         assert "no labels file" in message
 
+    def test_interrupted_simulation_is_refused(self, tmp_path: Path) -> None:
+        write_png(tmp_path / "s0000_f0000.png", 10)
+        (tmp_path / "labels.txt").write_text("s0000_f0000.png 0 1.0\n")
+        (tmp_path / ".simulation-incomplete").write_text("")
+        with pytest.raises(DatasetError, match="still running or was interrupted"):
+            read_dataset(tmp_path)
+
     def test_frames_without_labels_file(self, tmp_path: Path) -> None:
         write_png(tmp_path / "a.png", 10)
         (tmp_path / "simulation.json").write_text("{}")

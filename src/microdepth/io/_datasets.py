@@ -31,6 +31,8 @@ _TIFF_SUFFIXES = (".tif", ".tiff")
 _CSV_SUFFIXES = (".csv",)
 _LABEL_SUFFIX = ".txt"
 _REQUIRED_CSV_COLUMNS = ("path", "depth_um")
+#: Left in its output folder by `microdepth.simulate` until a dataset is complete.
+_INCOMPLETE_MARKER = ".simulation-incomplete"
 
 #: Problems of one kind listed in full before the rest are counted, so that a
 #: folder of 5000 unlabelled frames gives a readable message.
@@ -511,6 +513,12 @@ def _read_otmr_folder(
             "layout",
             f"{prefix}{len(texts)} .txt files ({', '.join(t.name for t in texts)}); "
             "expected exactly one labels file",
+        )
+    if (folder / _INCOMPLETE_MARKER).exists():
+        problems.add(
+            "layout",
+            f"{prefix}'{_INCOMPLETE_MARKER}' is present: the simulation writing this folder is "
+            "still running or was interrupted; run it again to completion",
         )
     if len(texts) != 1:
         return None
