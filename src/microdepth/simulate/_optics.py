@@ -138,20 +138,25 @@ def fast_size(n: int) -> int:
 
 
 def _freqs(n: int, pixel_um: float, device: torch.device) -> tuple[torch.Tensor, torch.Tensor]:
-    """(n, n) row and column spatial frequencies, cycles/um, in FFT order."""
-    f = torch.fft.fftfreq(n, d=pixel_um, dtype=torch.float64, device=device)
-    return f[:, None].expand(n, n), f[None, :].expand(n, n)
+    """(n, 1) row and (1, n) column spatial frequencies, cycles/um, in FFT order."""
+    f = torch.fft.fftfreq(n, d=pixel_um, dtype=torch.float32, device=device)
+    return f[:, None], f[None, :]
 
 
 def _kz_minus_km(
     f_row: torch.Tensor, f_col: torch.Tensor, n_medium: float, wavelength_um: float
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """kz - km (rad/um) and the propagating mask for frequencies (cycles/um)."""
-    k_cut2 = (n_medium / wavelength_um) ** 2
+    """kz - km (rad/um) and the propagating mask for frequencies (cycles/um), broadcast.
+
+    Written as -2 pi f^2 / (sqrt(k^2 - f^2) + k), k = n / lambda, which keeps float32
+    accurate near f = 0 where kz and km nearly cancel.
+    """
+    k = n_medium / wavelength_um
     f2 = f_row * f_row + f_col * f_col
-    prop = f2 < k_cut2
-    kz = 2.0 * math.pi * torch.sqrt(torch.clamp(k_cut2 - f2, min=0.0))
-    return torch.where(prop, kz - 2.0 * math.pi * n_medium / wavelength_um, 0.0), prop
+    prop = f2 < k * k
+    root = torch.sqrt(torch.clamp(k * k - f2, min=0.0))
+    kzm = (-2.0 * math.pi) * f2 / (root + k)
+    return torch.where(prop, kzm, 0.0), prop
 
 
 def exit_spectrum(
@@ -290,35 +295,32 @@ class Imager:
         # frequencies of the compute grid, in bins, FFT order
         idx = torch.fft.fftfreq(m, d=1.0 / m, dtype=torch.float64, device=device).round()
         self._idx = idx.long()
-        n_src = bins.shape[0]
-        pupil = torch.empty((n_src, m, m), dtype=torch.float32, device=device)
-        kz = torch.empty((n_src, m, m), dtype=torch.float32, device=device)
-        aberration = torch.zeros((n_src, m, m), dtype=torch.float32, device=device)
+        shift = torch.as_tensor(bins, dtype=torch.float32, device=device)
+        idx32 = idx.to(torch.float32)
+        f_row = (idx32[None, :, None] + shift[:, 0, None, None]) * df  # (S, M, 1)
+        f_col = (idx32[None, None, :] + shift[:, 1, None, None]) * df  # (S, 1, M)
+        kzm, prop = _kz_minus_km(f_row, f_col, optics.n_medium, wavelength_um)
         cut = na_eff / wavelength_um
-        for s, (br, bc) in enumerate(bins.tolist()):
-            f_row = ((idx + br) * df)[:, None].expand(m, m)
-            f_col = ((idx + bc) * df)[None, :].expand(m, m)
-            kzm, prop = _kz_minus_km(f_row, f_col, optics.n_medium, wavelength_um)
-            rho = torch.sqrt(f_row**2 + f_col**2) / cut
-            # a one-bin soft edge keeps the pupil from ringing on the grid
-            edge = torch.clamp((1.0 - rho) * cut / df + 0.5, 0.0, 1.0) * prop
-            pupil[s] = edge.to(torch.float32)
-            kz[s] = (kzm * optics.eta).to(torch.float32)
+        rho = torch.sqrt(f_row * f_row + f_col * f_col) / cut
+        # a one-bin soft edge keeps the pupil from ringing on the grid
+        self._pupil = torch.clamp((1.0 - rho) * (cut / df) + 0.5, 0.0, 1.0) * prop
+        self._kz = kzm * optics.eta
+        self._ab: torch.Tensor | None = None
+        if optics.spherical_waves:
             r2 = torch.clamp(rho, max=1.0) ** 2
             zernike = 6.0 * r2 * r2 - 6.0 * r2 + 1.0
-            aberration[s] = (2.0 * math.pi * optics.spherical_waves * zernike).to(torch.float32)
-        self._pupil = pupil
-        self._kz = kz
-        self._ab = aberration if optics.spherical_waves else None
+            self._ab = (2.0 * math.pi * optics.spherical_waves) * zernike
         self._weights = torch.as_tensor(weights, dtype=torch.float32, device=device)
         self.source_bins = bins
         self.source_weights = weights
-        # pixel integration and the N-grid frequencies for the interpolation
-        f = torch.fft.fftfreq(grid, d=optics.pixel_um, dtype=torch.float64, device=device)
-        sinc = torch.special.sinc(f * optics.pixel_um)
-        h = grid // 2 + 1
-        self._mtf = (sinc[:, None] * torch.abs(sinc[None, :h])).to(torch.float32)
-        self._f_abs = torch.sqrt(f[:, None] ** 2 + f[None, :h] ** 2).to(torch.float32)
+        # transfer functions on the half spectrum of the compute grid (rows in FFT order)
+        f_rows = (self._idx.to(torch.float64) * df)[:, None]
+        f_cols = (torch.arange(m // 2 + 1, device=device, dtype=torch.float64) * df)[None, :]
+        sinc_r = torch.special.sinc(f_rows * optics.pixel_um)
+        sinc_c = torch.special.sinc(f_cols * optics.pixel_um)
+        scale = (grid / m) ** 2
+        self._mtf = (sinc_r * sinc_c * scale).to(torch.float32)
+        self._f_abs = torch.sqrt(f_rows**2 + f_cols**2).to(torch.float32)
         n_eff = max(1, bins.shape[0])
         self._blur_per_um = (
             optics.eta * optics.condenser_na / (optics.n_medium * math.sqrt(n_eff))
@@ -364,7 +366,7 @@ class Imager:
         u = self.crop_spectrum(spectrum)
         depths = depths_um.to(self.device, torch.float32)
         z_count = depths.shape[0]
-        if shifts_um is not None:
+        if shifts_um is not None and bool(torch.any(shifts_um != 0)):
             df = 1.0 / (n * self.optics.pixel_um)
             f = (self._idx * df).to(torch.float32)
             sh = shifts_um.to(self.device, torch.float32)
@@ -383,7 +385,8 @@ class Imager:
                 phase = phase + self._ab[None]
             h = torch.polar(self._pupil[None].expand_as(phase), phase)
             fields = torch.fft.ifft2(u_z[z0 : z0 + per, None] * h)
-            inten = torch.einsum("zsrc,s->zrc", fields.real**2 + fields.imag**2, self._weights)
+            power = fields.real**2 + fields.imag**2
+            inten = torch.einsum("zsrc,s->zrc", power, self._weights)
             out[z0 : z0 + per] = self._to_grid(inten, dz)
         return out
 
@@ -396,11 +399,9 @@ class Imager:
             safe = torch.where(arg > 1e-6, arg, 1.0)
             jinc = torch.where(arg > 1e-6, 2.0 * torch.special.bessel_j1(safe) / safe, 1.0)
             transfer = transfer * jinc
-        spec = torch.fft.rfft2(inten)
+        spec = torch.fft.rfft2(inten) * transfer
         if m == n:
-            return torch.fft.irfft2(spec * transfer, s=(n, n))
+            return torch.fft.irfft2(spec, s=(n, n))
         full = torch.zeros((inten.shape[0], n, n // 2 + 1), dtype=spec.dtype, device=spec.device)
-        rows = self._idx % n
-        full[:, rows, : m // 2 + 1] = spec
-        full = full * (transfer * ((n / m) ** 2))
+        full[:, self._idx % n, : m // 2 + 1] = spec
         return torch.fft.irfft2(full, s=(n, n))

@@ -11,6 +11,7 @@ depth, with source points x depths batched into one FFT call.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -59,6 +60,12 @@ class Scan:
     shifts_um: np.ndarray
     flicker: np.ndarray
     illumination: IlluminationField
+
+
+@functools.lru_cache(maxsize=4)
+def _imager(optics: Optics, wavelength_um: float, grid: int, device: str) -> Imager:
+    """Imagers are reused across scans with the same optics (their set-up is not free)."""
+    return Imager(optics, wavelength_um, grid, torch.device(device))
 
 
 class Microscope:
@@ -170,7 +177,7 @@ class Microscope:
         z_t = torch.as_tensor(depths, dtype=torch.float32)
         s_t = torch.as_tensor(shifts, dtype=torch.float32)
         for wl, w, spec in zip(opt.wavelengths_um, weights, spectra, strict=True):
-            imager = Imager(opt, wl, grid, self.device)
+            imager = _imager(opt, wl, grid, str(self.device))
             frames = imager.intensity(spec, z_t, s_t)
             crop = frames[:, start : start + self.size, start : start + self.size]
             total += float(w) * crop.cpu()
