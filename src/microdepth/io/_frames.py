@@ -95,16 +95,17 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
             raise FrameError(p, f"unreadable TIFF ({exc})") from None
         return np.asarray(arr)
     data = np.fromfile(p, dtype=np.uint8)
-    arr = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
-    if arr is None:
+    decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    if decoded is None:
         raise FrameError(p, "not a readable image (unknown format or damaged file)")
-    if arr.ndim == 3 and arr.shape[2] == 3:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGR2RGB)
-    elif arr.ndim == 3 and arr.shape[2] == 4:
-        arr = cv2.cvtColor(arr, cv2.COLOR_BGRA2RGBA)
+    image: np.ndarray = decoded
+    if image.ndim == 3 and image.shape[2] == 3:
+        image = cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    elif image.ndim == 3 and image.shape[2] == 4:
+        image = cv2.cvtColor(image, cv2.COLOR_BGRA2RGBA)
     if _looks_truncated(p, data):
         raise FrameError(p, "file is truncated (image data ends early)")
-    return arr
+    return image
 
 
 def _looks_truncated(path: Path, data: np.ndarray) -> bool:
@@ -142,7 +143,7 @@ def _read_tiff_single(p: Path) -> np.ndarray:
     try:
         with tifffile.TiffFile(p) as tif:
             n_pages = len(tif.pages)
-            if n_pages > 1 or len(tif.series) and tif.series[0].ndim > 3:
+            if n_pages > 1 or (len(tif.series) and tif.series[0].ndim > 3):
                 full_shape = tif.series[0].shape
                 raise FrameError(
                     p,

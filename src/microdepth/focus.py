@@ -1,0 +1,360 @@
+"""The six focus measures, as per-pixel maps and pooled per cell, batched in torch.
+
+Every measure is computed on the whole frame once and pooled over the cells of
+a *partition*, so cell borders see their real neighbours and the same code
+serves one frame in a control loop and a batch of hundreds in training, on
+CPU and CUDA alike. There is no Python loop over images or cells.
+
+A partition splits each frame into rectangular *blocks* by sorted row edges
+``(B, R + 1)`` and column edges ``(B, C + 1)``; ``block_cell`` ``(B, R, C)``
+names the cell each block belongs to (``num_cells`` for none). Grids
+(`microdepth.grids`) build partitions from cell boxes; `whole_frame_partition`
+gives the one-cell partition. Sums are pooled per block through integral
+images, maxima and histograms through one scatter over the pixels.
+
+Definitions (DESIGN.md): intensities in [0, 255] (a float frame in [0, 1] is
+scaled by 255); borders reflected without repeating the edge pixel (OpenCV's
+reflect-101); Gaussian 9 taps, sigma 1, normalised; Laplacian the 5-point
+stencil; Sobel 3x3.
+
+==============  ==============================================  =====================
+name            per-pixel map                                   pooled per cell
+==============  ==============================================  =====================
+entropy         -                                               -sum p log2 p, 256 bins
+log             Laplacian of the Gaussian-smoothed frame        mean of |response|
+tenengrad       Gx^2 + Gy^2                                     mean
+brenner         (I[r, c+2] - I[r, c])^2, c < W - 2              mean over defined px
+gray_variance   -                                               population variance
+max_gradient    sqrt(Gx^2 + Gy^2)                               max
+==============  ==============================================  =====================
+"""
+
+from __future__ import annotations
+
+import math
+import warnings
+from typing import NamedTuple
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+#: Metric names in feature order (the last axis of every feature tensor).
+METRICS = ("entropy", "log", "tenengrad", "brenner", "gray_variance", "max_gradient")
+NUM_METRICS = len(METRICS)
+
+_GAUSS_SIGMA = 1.0
+_GAUSS_RADIUS = 4
+_PAD = _GAUSS_RADIUS + 1  # Gaussian radius plus one for the Laplacian / Sobel ring
+_SCALE = 255.0
+
+# index_reduce_ (the per-segment maximum) is flagged beta but stable in use here.
+warnings.filterwarnings("ignore", message="index_reduce\\(\\) is in beta")
+
+
+def gaussian_taps(sigma: float = _GAUSS_SIGMA, radius: int = _GAUSS_RADIUS) -> list[float]:
+    """Sampled, normalised 1-D Gaussian of ``2 * radius + 1`` taps (centre first half)."""
+    w = [math.exp(-(k * k) / (2.0 * sigma * sigma)) for k in range(-radius, radius + 1)]
+    total = sum(w)
+    return [v / total for v in w]
+
+
+class FocusMaps(NamedTuple):
+    """Per-pixel maps on the [0, 1] intensity scale, each (B, H, W).
+
+    ``brenner`` has its last two columns zero (undefined there); multiply by
+    255 (``log``, ``gradient``) or 255**2 (``tenengrad``, ``brenner``) for the
+    DESIGN.md scale.
+    """
+
+    log: torch.Tensor
+    tenengrad: torch.Tensor
+    brenner: torch.Tensor
+    gradient: torch.Tensor
+
+
+class Partition(NamedTuple):
+    """Cells of each frame as unions of rectangular blocks.
+
+    row_edges : (B, R + 1) int64, non-decreasing, first 0, last H.
+    col_edges : (B, C + 1) int64, non-decreasing, first 0, last W.
+    block_cell : (B, R, C) int64, cell index of each block, ``num_cells`` for none.
+    num_cells : int
+    """
+
+    row_edges: torch.Tensor
+    col_edges: torch.Tensor
+    block_cell: torch.Tensor
+    num_cells: int
+
+
+def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """Normalise input frames to a (B, H, W) float32 tensor in [0, 1].
+
+    Accepts (B, H, W) or (B, 1, H, W) uint8 (scaled by 1/255) or float (taken
+    as [0, 1]) arrays or tensors.
+    """
+    t = torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
+    if not isinstance(t, torch.Tensor):
+        raise TypeError(f"frames: expected a torch.Tensor or numpy.ndarray, got {type(frames)}")
+    if t.ndim == 4:
+        if t.shape[1] != 1:
+            raise ValueError(
+                f"frames: expected (B, 1, H, W) with one channel, got {tuple(t.shape)}"
+            )
+        t = t[:, 0]
+    if t.ndim != 3:
+        raise ValueError(
+            f"frames: expected (B, H, W) or (B, 1, H, W), got {t.ndim}-D shape {tuple(t.shape)}"
+        )
+    if t.shape[-2] < 2 or t.shape[-1] < 3:
+        raise ValueError(f"frames: need frames of at least 2x3 pixels, got {tuple(t.shape[-2:])}")
+    if t.dtype == torch.uint8:
+        return t.to(torch.float32).mul_(1.0 / 255.0)
+    if not t.is_floating_point():
+        raise TypeError(f"frames: expected uint8 or float, got {t.dtype}")
+    return t.to(torch.float32)
+
+
+def focus_maps(frames: torch.Tensor) -> FocusMaps:
+    """Per-pixel maps of the LoG, Tenengrad, Brenner and gradient-magnitude measures.
+
+    Parameters
+    ----------
+    frames : (B, H, W) float32 tensor in [0, 1]
+
+    Returns
+    -------
+    FocusMaps of four (B, H, W) tensors on the [0, 1] scale.
+    """
+    n, h, w = frames.shape
+    if h <= _PAD or w <= _PAD:
+        raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
+    p = F.pad(frames[:, None], (_PAD, _PAD, _PAD, _PAD), mode="reflect")[:, 0]
+    taps = gaussian_taps()
+    r = _GAUSS_RADIUS
+    # Separable Gaussian over the padded frame; the result keeps a one-pixel
+    # ring, which equals reflect-101 padding of the smoothed frame because the
+    # kernel is symmetric.
+    horiz = p[:, :, r : w + r + 2] * taps[r]
+    for k in range(1, r + 1):
+        horiz.add_(
+            p[:, :, r - k : w + r + 2 - k] + p[:, :, r + k : w + r + 2 + k], alpha=taps[r + k]
+        )
+    smooth = horiz[:, r : h + r + 2] * taps[r]
+    for k in range(1, r + 1):
+        smooth.add_(
+            horiz[:, r - k : h + r + 2 - k] + horiz[:, r + k : h + r + 2 + k], alpha=taps[r + k]
+        )
+    centre = smooth[:, 1:-1, 1:-1]
+    lap = smooth[:, :-2, 1:-1] + smooth[:, 2:, 1:-1]
+    lap.add_(smooth[:, 1:-1, :-2]).add_(smooth[:, 1:-1, 2:]).sub_(centre, alpha=4.0).abs_()
+
+    q = p[:, r : h + r + 2, r : w + r + 2]  # frame with a one-pixel reflect-101 ring
+    dcol = q[:, :, 2:] - q[:, :, :-2]
+    gx = dcol[:, :-2] + dcol[:, 2:]
+    gx.add_(dcol[:, 1:-1], alpha=2.0)
+    srow = q[:, :, :-2] + q[:, :, 2:]
+    srow.add_(q[:, :, 1:-1], alpha=2.0)
+    gy = srow[:, 2:] - srow[:, :-2]
+    ten = gx.mul_(gx).addcmul_(gy, gy)
+    grad = ten.sqrt()
+
+    brenner = frames.new_zeros((n, h, w))
+    torch.sub(frames[:, :, 2:], frames[:, :, :-2], out=brenner[:, :, :-2])
+    brenner.mul_(brenner)
+    return FocusMaps(lap, ten, brenner, grad)
+
+
+def whole_frame_partition(
+    batch: int, height: int, width: int, device: torch.device | str = "cpu"
+) -> Partition:
+    """The one-cell partition: every pixel in cell 0."""
+    rows = torch.tensor([0, height], dtype=torch.int64, device=device).expand(batch, 2)
+    cols = torch.tensor([0, width], dtype=torch.int64, device=device).expand(batch, 2)
+    cell = torch.zeros((batch, 1, 1), dtype=torch.int64, device=device)
+    return Partition(rows, cols, cell, 1)
+
+
+def _segment_index(edges: torch.Tensor, length: int) -> torch.Tensor:
+    """(B, length) index of the segment [edges[k], edges[k+1]) holding each position."""
+    pos = torch.arange(length, device=edges.device)
+    return (pos[None, :, None] >= edges[:, None, 1:-1]).sum(-1)
+
+
+def _row_segments(
+    maps: torch.Tensor, flat_rows: torch.Tensor, n_segments: int, reduce: str
+) -> torch.Tensor:
+    """Reduce (B, H, W) maps over row segments: (B, S, W).
+
+    ``flat_rows`` (B * H,) holds ``b * S + segment`` per row, so one
+    vectorised index operation serves the whole batch.
+    """
+    b, h, w = maps.shape
+    src = maps.reshape(b * h, w)
+    out = maps.new_zeros((b * n_segments, w))
+    if reduce == "sum":
+        out.index_add_(0, flat_rows, src)
+    else:
+        out.index_reduce_(0, flat_rows, src, "amax", include_self=True)
+    return out.view(b, n_segments, w)
+
+
+def _col_sums(per_row: torch.Tensor, col_edges: torch.Tensor) -> torch.Tensor:
+    """Sum (B, M, R, W) over column segments: (B, M, R, C) (small tensors, float64)."""
+    b, m, r, _ = per_row.shape
+    cols = F.pad(per_row.to(torch.float64).cumsum(dim=3), (1, 0))
+    idx = col_edges[:, None, None, :].expand(b, m, r, col_edges.shape[1])
+    at = cols.gather(3, idx)
+    return at[..., 1:] - at[..., :-1]
+
+
+#: Frames per chunk on the CPU: small enough that a chunk's maps stay in cache.
+CPU_CHUNK = 8
+
+
+def focus_features(
+    frames: torch.Tensor | np.ndarray, partition: Partition | None = None
+) -> torch.Tensor:
+    """The six focus measures pooled over the cells of a partition.
+
+    Parameters
+    ----------
+    frames : (B, H, W) or (B, 1, H, W) uint8 or float-in-[0, 1] tensor or array
+    partition : Partition, optional
+        Cells to pool over; the whole frame (one cell) when omitted.
+
+    Returns
+    -------
+    (B, N, 6) float32 tensor, metrics in `METRICS` order, on the DESIGN.md
+    scale (intensities 0..255). A cell with no pixels gives zeros.
+
+    Examples
+    --------
+    >>> f = focus_features(torch.full((1, 32, 32), 0.5))
+    >>> f.shape, float(f.abs().max())
+    (torch.Size([1, 1, 6]), 0.0)
+    """
+    raw = (
+        frames
+        if isinstance(frames, torch.Tensor)
+        else torch.from_numpy(np.ascontiguousarray(frames))
+    )
+    if raw.ndim == 4:
+        raw = raw[:, 0] if raw.shape[1] == 1 else raw
+    x = as_float_frames(raw)
+    b, h, w = x.shape
+    if partition is None:
+        partition = whole_frame_partition(b, h, w, x.device)
+    if partition.row_edges.shape[0] != b or partition.block_cell.shape[0] != b:
+        raise ValueError(f"partition: built for {partition.row_edges.shape[0]} frames, got {b}")
+    levels = raw if raw.dtype == torch.uint8 else None
+    chunk = b if x.device.type != "cpu" else CPU_CHUNK
+    if b <= chunk:
+        return _focus_features(x, levels, partition)
+    parts = []
+    for start in range(0, b, chunk):
+        sl = slice(start, start + chunk)
+        sub = Partition(
+            partition.row_edges[sl],
+            partition.col_edges[sl],
+            partition.block_cell[sl],
+            partition.num_cells,
+        )
+        parts.append(_focus_features(x[sl], None if levels is None else levels[sl], sub))
+    return torch.cat(parts)
+
+
+def _focus_features(
+    x: torch.Tensor, levels: torch.Tensor | None, partition: Partition
+) -> torch.Tensor:
+    b, h, w = x.shape
+    dev = x.device
+    row_edges, col_edges, block_cell, n_cells = (
+        partition.row_edges.to(dev),
+        partition.col_edges.to(dev),
+        partition.block_cell.to(dev),
+        partition.num_cells,
+    )
+    n_rb, n_cb = block_cell.shape[1], block_cell.shape[2]
+    slots = n_cells + 1  # the last slot collects blocks that belong to no cell
+    frame_ids = torch.arange(b, device=dev)[:, None]
+    rseg = _segment_index(row_edges, h)  # (B, H)
+    cseg = _segment_index(col_edges, w)  # (B, W)
+    flat_rows = (rseg + frame_ids * n_rb).reshape(-1)
+
+    maps = focus_maps(x)
+
+    # Sums: rows through one vectorised index_add per map, columns on the
+    # small per-row-block result. The intensity is centred on the first
+    # pixel and summed in float64 so the variance keeps its digits and a
+    # constant frame gives exactly zero.
+    centred = (x - x[:, :1, :1]).to(torch.float64)
+    per_row = torch.stack(
+        [
+            _row_segments(m, flat_rows, n_rb, "sum").to(torch.float64)
+            for m in (maps.log, maps.tenengrad, maps.brenner)
+        ]
+        + [_row_segments(m, flat_rows, n_rb, "sum") for m in (centred, centred * centred)],
+        dim=1,
+    )  # (B, 5, R, W)
+    sums = _col_sums(per_row, col_edges)  # (B, 5, R, C)
+
+    heights = (row_edges[:, 1:] - row_edges[:, :-1]).to(torch.float64)  # (B, R)
+    widths = (col_edges[:, 1:] - col_edges[:, :-1]).to(torch.float64)  # (B, C)
+    defined = (col_edges[:, 1:].clamp(max=w - 2) - col_edges[:, :-1].clamp(max=w - 2)).to(
+        torch.float64
+    )
+    per_block = torch.cat(
+        (
+            sums.reshape(b, 5, -1),
+            (heights[:, :, None] * widths[:, None, :]).reshape(b, 1, -1),
+            (heights[:, :, None] * defined[:, None, :]).reshape(b, 1, -1),
+        ),
+        dim=1,
+    )  # (B, 7, R*C)
+    flat_cells = (block_cell.reshape(b, -1) + frame_ids * slots).reshape(-1)  # (B*R*C,)
+    per_cell = per_block.new_zeros((b * slots, 7))
+    per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, 7))
+    per_cell = per_cell.view(b, slots, 7)[:, :n_cells]
+    s_log, s_ten, s_bren, s_i, s_i2, count, count_b = per_cell.unbind(-1)
+    safe = count.clamp(min=1.0)
+    mean_i = s_i / safe
+    variance = (s_i2 / safe - mean_i * mean_i).clamp(min=0.0)
+
+    # Maximum: rows as above, then the small per-row-block maxima to blocks and cells.
+    row_max = _row_segments(maps.gradient, flat_rows, n_rb, "amax")  # (B, R, W)
+    block_max = row_max.new_zeros((b, n_rb, n_cb))
+    block_max.scatter_reduce_(2, cseg[:, None, :].expand(b, n_rb, w), row_max, "amax")
+    cell_max = block_max.new_zeros((b * slots,))
+    cell_max.scatter_reduce_(0, flat_cells, block_max.reshape(-1), "amax")
+    cell_max = cell_max.view(b, slots)[:, :n_cells]
+
+    # Entropy: one histogram per block, 256 bins, then summed into cells.
+    if levels is None:
+        lv = torch.round(x * _SCALE).clamp_(0, 255).to(torch.int32)
+    else:
+        lv = levels.reshape(b, h, w).to(torch.int32)
+    row_off = ((frame_ids * n_rb + rseg) * (n_cb * 256)).to(torch.int32)  # (B, H)
+    col_off = (cseg * 256).to(torch.int32)  # (B, W)
+    bins = (row_off[:, :, None] + col_off[:, None, :]).add_(lv)
+    block_hist = torch.bincount(bins.reshape(-1), minlength=b * n_rb * n_cb * 256)
+    block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
+    hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
+    hist = hist.view(b, slots, 256)[:, :n_cells]
+    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+    entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
+
+    scale2 = _SCALE * _SCALE
+    features = torch.stack(
+        (
+            entropy,
+            s_log / safe * _SCALE,
+            s_ten / safe * scale2,
+            s_bren / count_b.clamp(min=1.0) * scale2,
+            variance * scale2,
+            cell_max.to(torch.float64) * _SCALE,
+        ),
+        dim=-1,
+    )
+    return features.masked_fill((count == 0)[..., None], 0.0).to(torch.float32)

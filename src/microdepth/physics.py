@@ -1,0 +1,240 @@
+"""The physics branch: frames -> robot boxes -> grid cells -> focus features.
+
+`extract_features` is the functional form (raw features, no normalisation);
+`PhysicsBranch` is the `nn.Module` the fused models use, which adds log1p and
+standardisation with training-set statistics held as buffers.
+`features_for_files` runs the branch over frame files, keeping every good
+result when some files are bad.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from microdepth._errors import FrameError, InputError
+from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, focus_features
+from microdepth.grids import GridSpec, grid_partition, localise, parse_grid
+from microdepth.io import read_frame
+from microdepth.preprocess import OUT_SIZE, ROI_SIZE, preprocess_frame, to_uint8
+
+__all__ = [
+    "FeatureTable",
+    "PhysicsBranch",
+    "extract_features",
+    "feature_names",
+    "features_for_files",
+    "locate_robots",
+]
+
+
+def feature_names(grid: str | GridSpec = "adaptive") -> list[str]:
+    """Column names ``c{cell:02d}_{metric}`` in feature order (cell-major)."""
+    spec = parse_grid(grid)
+    return [f"c{cell:02d}_{metric}" for cell in range(spec.num_cells) for metric in METRICS]
+
+
+def locate_robots(
+    frames: torch.Tensor, *, expand: float = 1.2
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Robot boxes of a batch of (B, H, W) float frames in [0, 1].
+
+    Returns
+    -------
+    boxes : (B, 4) int64 (row0, col0, row1, col1)
+    found : (B,) bool
+    """
+    arr = frames.detach().to("cpu", torch.float32).numpy()
+    boxes = np.empty((len(arr), 4), np.int64)
+    found = np.empty(len(arr), bool)
+    for i, frame in enumerate(arr):  # OpenCV contours work one image at a time
+        loc = localise(to_uint8(frame), expand=expand)
+        boxes[i] = loc.box
+        found[i] = loc.found
+    return torch.from_numpy(boxes), torch.from_numpy(found)
+
+
+def extract_features(
+    frames: np.ndarray | torch.Tensor,
+    grid: str | GridSpec = "adaptive",
+    *,
+    boxes: np.ndarray | torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Raw focus features of a batch of frames on a grid.
+
+    Parameters
+    ----------
+    frames : (B, H, W) uint8 ndarray, or (B, 1, H, W) / (B, H, W) float tensor in [0, 1]
+        Used as given: no crop, no denoising (see `microdepth.preprocess`).
+    grid : str
+        ``"adaptive"`` (robot localised in each frame), ``"adaptive:FxC"`` or
+        ``"uniform:N"``; ``"uniform:1"`` gives the six whole-frame measures.
+    boxes : (B, 4), optional
+        Robot boxes for the adaptive grid, if already known (skips localisation).
+
+    Returns
+    -------
+    (B, cells, 6) float32 tensor on the frames' device, metrics in
+    `microdepth.focus.METRICS` order, cells in the grid's slot order, raw
+    scale (no log, no standardisation).
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> extract_features(rng.integers(0, 255, (2, 64, 64), dtype=np.uint8), "uniform:2").shape
+    torch.Size([2, 4, 6])
+    """
+    spec = parse_grid(grid)
+    raw = (
+        torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
+    )
+    x = as_float_frames(raw)
+    b, h, w = x.shape
+    if spec.kind == "adaptive" and boxes is None:
+        boxes, _ = locate_robots(x)
+    part = grid_partition(spec, (h, w), boxes, batch=b, device=x.device)
+    return focus_features(raw, part)
+
+
+class PhysicsBranch(nn.Module):
+    """Physics features as a network branch: (B, 1, H, W) frames -> (B, cells * 6).
+
+    The features are computed without gradient (they are inputs, like the
+    image), passed through log1p and standardised with ``feature_mean`` and
+    ``feature_std``, buffers fitted on the training set (`fit_normalisation`)
+    and saved with the model.
+
+    Parameters
+    ----------
+    grid : str
+        Any grid `parse_grid` accepts.
+    """
+
+    def __init__(self, grid: str | GridSpec = "adaptive") -> None:
+        super().__init__()
+        self.spec = parse_grid(grid)
+        self.grid = self.spec.name
+        self.num_cells = self.spec.num_cells
+        self.num_features = self.num_cells * NUM_METRICS
+        self.feature_mean: torch.Tensor
+        self.feature_std: torch.Tensor
+        self.register_buffer("feature_mean", torch.zeros(self.num_features))
+        self.register_buffer("feature_std", torch.ones(self.num_features))
+
+    @torch.no_grad()
+    def raw_features(self, images: torch.Tensor, boxes: torch.Tensor | None = None) -> torch.Tensor:
+        """(B, 1, H, W) images in [0, 1] -> (B, cells, 6) raw features."""
+        return extract_features(images, self.spec, boxes=boxes)
+
+    def normalise(self, raw: torch.Tensor) -> torch.Tensor:
+        """(B, cells, 6) raw features -> (B, cells * 6) standardised log1p features."""
+        flat = torch.log1p(raw.reshape(raw.shape[0], -1).clamp(min=0.0))
+        return (flat - self.feature_mean) / self.feature_std
+
+    @torch.no_grad()
+    def fit_normalisation(self, raw: torch.Tensor) -> None:
+        """Set the standardisation buffers from (N, cells, 6) raw training features."""
+        if raw.ndim != 3 or raw.shape[1:] != (self.num_cells, NUM_METRICS):
+            raise InputError(
+                f"raw: expected (N, {self.num_cells}, {NUM_METRICS}) features, "
+                f"got {tuple(raw.shape)}"
+            )
+        flat = torch.log1p(raw.reshape(raw.shape[0], -1).to(torch.float64).clamp(min=0.0))
+        mean = flat.mean(0)
+        std = flat.std(0, unbiased=False)
+        # Features constant over the training set (e.g. a coarse cell always
+        # covered by the robot) carry no information; keep them at zero.
+        std = torch.where(std > 1e-6, std, torch.ones_like(std))
+        self.feature_mean.copy_(mean.to(self.feature_mean.dtype))
+        self.feature_std.copy_(std.to(self.feature_std.dtype))
+
+    def forward(self, images: torch.Tensor, boxes: torch.Tensor | None = None) -> torch.Tensor:
+        return self.normalise(self.raw_features(images, boxes))
+
+    def extra_repr(self) -> str:
+        return f"grid={self.grid!r}, num_features={self.num_features}"
+
+
+@dataclass
+class FeatureTable:
+    """Result of `features_for_files`: good rows plus the files that failed."""
+
+    files: list[Path] = field(default_factory=list)
+    features: list[np.ndarray] = field(default_factory=list)  # each (cells, 6)
+    found: list[bool] = field(default_factory=list)
+    failures: list[tuple[Path, str]] = field(default_factory=list)
+
+
+def _load_for_features(
+    path: Path, preprocess: bool, out_size: int, roi_size: int | None
+) -> np.ndarray:
+    frame = read_frame(path)
+    if float(frame.max() - frame.min()) == 0.0:
+        raise FrameError(
+            path, f"image is constant (every pixel = {frame.flat[0]:.4g}); nothing to see"
+        )
+    if preprocess:
+        return preprocess_frame(frame, roi_size=roi_size, out_size=out_size, source=path).image
+    return frame
+
+
+def features_for_files(
+    paths: Iterable[str | os.PathLike[str]],
+    grid: str | GridSpec = "adaptive",
+    *,
+    preprocess: bool = True,
+    out_size: int = OUT_SIZE,
+    roi_size: int | None = ROI_SIZE,
+    batch_size: int = 64,
+    progress: bool = False,
+) -> FeatureTable:
+    """Physics features of frame files; a bad file is recorded, never fatal.
+
+    Frames of equal size are batched together. With ``preprocess`` each frame
+    goes through `microdepth.preprocess.preprocess_frame` first (ROI and
+    resize, so all frames end up ``out_size`` square); without it the frame
+    is used as read.
+    """
+    from tqdm.auto import tqdm
+
+    spec = parse_grid(grid)
+    table = FeatureTable()
+    done: dict[int, tuple[Path, np.ndarray, bool]] = {}
+    pending: list[tuple[int, Path, np.ndarray]] = []
+
+    def flush() -> None:
+        by_shape: dict[tuple[int, ...], list[tuple[int, Path, np.ndarray]]] = {}
+        for item in pending:
+            by_shape.setdefault(item[2].shape, []).append(item)
+        for items in by_shape.values():
+            x = torch.from_numpy(np.stack([a for _, _, a in items]))
+            found = torch.ones(len(items), dtype=torch.bool)
+            boxes = None
+            if spec.kind == "adaptive":
+                boxes, found = locate_robots(x)
+            feats = extract_features(x, spec, boxes=boxes).numpy()
+            for k, (i, p, _) in enumerate(items):
+                done[i] = (p, feats[k], bool(found[k]))
+        pending.clear()
+
+    path_list: Sequence[Path] = [Path(p) for p in paths]
+    for i, p in enumerate(tqdm(path_list, desc="features", unit="frame", disable=not progress)):
+        try:
+            pending.append((i, p, _load_for_features(p, preprocess, out_size, roi_size)))
+        except FrameError as exc:
+            table.failures.append((p, exc.problem))
+        if len(pending) >= batch_size:
+            flush()
+    flush()
+    for i in sorted(done):
+        p, feats, found = done[i]
+        table.files.append(p)
+        table.features.append(feats)
+        table.found.append(found)
+    return table

@@ -1,0 +1,297 @@
+"""Preprocessing of raw frames (paper, section III-B), each step callable alone.
+
+grayscale -> pixel-wise adaptive Wiener filter -> automatic threshold on the
+deviation from the background -> Canny edges -> robot centroid -> square ROI
+centred on the robot (padded with the background level, never wrapped) ->
+resize to the network's input size.
+
+A transparent robot is both brighter and darker than the background (bright
+focal spots, dark halos), so every threshold here is taken on the absolute
+deviation from the background level rather than on raw intensity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+import scipy.signal
+
+from microdepth._errors import FrameError
+from microdepth.io import to_gray
+
+__all__ = [
+    "PreprocessResult",
+    "background_level",
+    "background_plane",
+    "canny_edges",
+    "centroid",
+    "crop_roi",
+    "deviation_threshold",
+    "grayscale",
+    "noise_level",
+    "preprocess_frame",
+    "resize",
+    "to_uint8",
+    "wiener",
+]
+
+#: ROI side of the OTMR protocol and the network's input side.
+ROI_SIZE = 256
+OUT_SIZE = 224
+
+
+def grayscale(image: np.ndarray, *, source: object = "array") -> np.ndarray:
+    """Any image array (gray, RGB, RGBA; 8/16-bit or float) to float32 (H, W) in [0, 1]."""
+    return to_gray(image, source=source)
+
+
+def to_uint8(frame: np.ndarray) -> np.ndarray:
+    """A float frame in [0, 1] to uint8 (rounded, clipped); uint8 passes through."""
+    if frame.dtype == np.uint8:
+        return frame
+    return np.clip(np.rint(np.asarray(frame, np.float32) * 255.0), 0, 255).astype(np.uint8)
+
+
+def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
+    """Pixel-wise adaptive Wiener filter (Lim 1990; MATLAB's ``wiener2``).
+
+    Parameters
+    ----------
+    frame : (H, W) float array
+    size : int
+        Side of the square window of local mean and variance.
+
+    Notes
+    -----
+    The noise power is the mean of the local variances. A frame with no
+    local variance anywhere (constant) is returned unchanged instead of
+    dividing zero by zero.
+    """
+    f = np.asarray(frame, np.float64)
+    if f.ndim != 2:
+        raise ValueError(f"frame: expected a 2-D (H, W) array, got shape {f.shape}")
+    if size < 1:
+        raise ValueError(f"size: expected a window side >= 1, got {size}")
+    if float(f.max() - f.min()) == 0.0:
+        return f.astype(np.float32)
+    k = min(size, f.shape[0], f.shape[1])
+    return np.asarray(scipy.signal.wiener(f, (k, k)), np.float32)
+
+
+def background_level(frame_u8: np.ndarray) -> int:
+    """Median intensity of a uint8 frame, through its histogram."""
+    hist = cv2.calcHist([np.ascontiguousarray(frame_u8)], [0], None, [256], [0, 256]).ravel()
+    return int(np.searchsorted(np.cumsum(hist), 0.5 * frame_u8.size))
+
+
+def _median(values: np.ndarray) -> float:
+    return float(np.median(values))
+
+
+def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
+    """Background as a tilted plane fitted to the frame's border ring, (H, W) float32.
+
+    Illumination in brightfield frames is shaded (several DN across a frame),
+    so a single background level would show the shading as deviation. The
+    robot sits inside the ROI, so the border ring is background; the plane
+    goes through the medians of the four border strips.
+    """
+    f = np.asarray(frame)
+    h, w = f.shape
+    k = max(1, min(ring, h // 4, w // 4))
+    top, bottom = _median(f[:k]), _median(f[-k:])
+    left, right = _median(f[:, :k]), _median(f[:, -k:])
+    rows = (np.arange(h, dtype=np.float32) - (h - 1) / 2.0) * np.float32(
+        (bottom - top) / max(h - k, 1)
+    )
+    cols = (np.arange(w, dtype=np.float32) - (w - 1) / 2.0) * np.float32(
+        (right - left) / max(w - k, 1)
+    )
+    level = np.float32(0.25 * (top + bottom + left + right))
+    return level + rows[:, None] + cols[None, :]
+
+
+def noise_level(frame_u8: np.ndarray) -> float:
+    """Robust standard deviation of the pixel noise of a uint8 frame, in DN.
+
+    1.4826 times the median absolute residual after a 3x3 box mean, corrected
+    for the residual's own variance (factor sqrt(9/8)); robot edges cover too
+    few pixels to move the median. The residual is taken in quarter DN.
+    """
+    f = np.asarray(frame_u8, np.float32)
+    residual = cv2.absdiff(f, cv2.blur(f, (3, 3), borderType=cv2.BORDER_REFLECT_101))
+    quarter = np.minimum(residual * 4.0 + 0.5, 255.0).astype(np.uint8)
+    return 1.4826 * np.sqrt(9.0 / 8.0) * background_level(quarter) / 4.0
+
+
+@dataclass(frozen=True)
+class Threshold:
+    """Result of `deviation_threshold`: the mask and how it was found."""
+
+    mask: np.ndarray  # (H, W) uint8, 255 on the robot
+    deviation: np.ndarray  # (H, W) uint8, |blurred frame - background plane| in DN
+    level: float  # threshold on |I - background| in DN
+    background: float  # mean background level in DN
+    noise: float  # robust pixel-noise level in DN
+    significant: bool  # the threshold stands clear of the noise
+
+
+def deviation_threshold(
+    frame: np.ndarray, *, blur_sigma: float = 1.5, min_contrast: float = 3.0, min_level: float = 3.0
+) -> Threshold:
+    """Otsu threshold of the absolute deviation from the background.
+
+    Parameters
+    ----------
+    frame : (H, W) float in [0, 1] or uint8
+    blur_sigma : float
+        Gaussian blur (pixels) applied first, against noise.
+    min_contrast : float
+        The threshold counts as significant only above this many times the
+        pixel noise level...
+    min_level : float
+        ... and above this many DN.
+
+    Returns
+    -------
+    Threshold
+    """
+    u8 = to_uint8(np.asarray(frame))
+    blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
+    plane = background_plane(blurred)
+    dev = cv2.absdiff(blurred.astype(np.float32), plane)
+    dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
+    noise = noise_level(u8)
+    level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    significant = bool(level >= max(min_level, min_contrast * noise))
+    return Threshold(mask, dev, float(level), float(plane.mean()), float(noise), significant)
+
+
+def canny_edges(mask: np.ndarray, low: float = 50.0, high: float = 150.0) -> np.ndarray:
+    """Canny edges (OpenCV) of a binary uint8 mask: (H, W) uint8, 255 on edges."""
+    return cv2.Canny(np.ascontiguousarray(mask, np.uint8), low, high)
+
+
+def centroid(edges: np.ndarray) -> tuple[float, float] | None:
+    """(row, col) centroid of the nonzero pixels of an edge map, or None if empty."""
+    m = cv2.moments(np.ascontiguousarray(edges, np.uint8), binaryImage=True)
+    if m["m00"] == 0:
+        return None
+    return (m["m01"] / m["m00"], m["m10"] / m["m00"])
+
+
+def crop_roi(
+    frame: np.ndarray,
+    centre: tuple[float, float],
+    size: int = ROI_SIZE,
+    *,
+    fill: float | None = None,
+) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    """Square ``size`` x ``size`` crop centred on ``centre`` (row, col).
+
+    Parts of the ROI outside the frame are filled with ``fill`` (default: the
+    frame's median), never wrapped or mirrored, so no second copy of the robot
+    can appear.
+
+    Returns
+    -------
+    roi : (size, size) array of the frame's dtype
+    box : (row0, col0, row1, col1), half-open, in frame coordinates (may
+        extend beyond the frame)
+    """
+    if size < 1:
+        raise ValueError(f"size: expected a positive ROI side, got {size}")
+    h, w = frame.shape
+    row0 = round(centre[0] - size / 2.0)
+    col0 = round(centre[1] - size / 2.0)
+    row1, col1 = row0 + size, col0 + size
+    value = float(np.median(frame)) if fill is None else fill
+    roi = np.full((size, size), value, dtype=frame.dtype)
+    r0, r1 = max(row0, 0), min(row1, h)
+    c0, c1 = max(col0, 0), min(col1, w)
+    if r1 > r0 and c1 > c0:
+        roi[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = frame[r0:r1, c0:c1]
+    return roi, (row0, col0, row1, col1)
+
+
+def resize(frame: np.ndarray, size: int = OUT_SIZE) -> np.ndarray:
+    """Resize to ``size`` x ``size`` (area averaging when shrinking, bilinear when growing)."""
+    if frame.shape == (size, size):
+        return frame
+    interp = cv2.INTER_AREA if min(frame.shape) >= size else cv2.INTER_LINEAR
+    return cv2.resize(frame, (size, size), interpolation=interp)
+
+
+@dataclass(frozen=True)
+class PreprocessResult:
+    """Output of `preprocess_frame`.
+
+    image : (out_size, out_size) float32 in [0, 1], the network's input
+    centroid : (row, col) of the robot in the input frame (frame centre if not found)
+    roi : (row0, col0, row1, col1) of the ROI in input-frame coordinates
+    found : whether a robot stood out of the background
+    """
+
+    image: np.ndarray
+    centroid: tuple[float, float]
+    roi: tuple[int, int, int, int]
+    found: bool
+
+
+def preprocess_frame(
+    frame: np.ndarray,
+    *,
+    roi_size: int | None = ROI_SIZE,
+    out_size: int = OUT_SIZE,
+    wiener_size: int = 5,
+    denoise: bool = True,
+    source: object = "frame",
+) -> PreprocessResult:
+    """Run the whole preprocessing chain on one frame.
+
+    Parameters
+    ----------
+    frame : (H, W) or (H, W, C) array
+        Any dtype `grayscale` accepts.
+    roi_size : int or None
+        Side of the robot-centred crop (256 in the OTMR protocol); None keeps
+        the whole frame.
+    out_size : int
+        Side of the output image.
+    wiener_size : int
+        Window of the Wiener filter.
+    denoise : bool
+        Apply the Wiener filter (the output image is the denoised frame).
+    source : str
+        Name used in error messages.
+
+    Returns
+    -------
+    PreprocessResult
+
+    Raises
+    ------
+    FrameError
+        For a frame that cannot be used (see `grayscale`) or is constant.
+    """
+    gray = grayscale(frame, source=source)
+    if float(gray.max() - gray.min()) == 0.0:
+        raise FrameError(
+            source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
+        )
+    clean = wiener(gray, wiener_size) if denoise else gray
+    clean = np.clip(clean, 0.0, 1.0)
+    h, w = clean.shape
+    thr = deviation_threshold(clean)
+    centre = centroid(canny_edges(thr.mask)) if thr.significant else None
+    found = centre is not None
+    if centre is None:
+        centre = ((h - 1) / 2.0, (w - 1) / 2.0)
+    if roi_size is None:
+        roi, box = clean, (0, 0, h, w)
+    else:
+        roi, box = crop_roi(clean, centre, roi_size, fill=thr.background / 255.0)
+    image = np.ascontiguousarray(resize(roi, out_size), np.float32)
+    return PreprocessResult(image, (float(centre[0]), float(centre[1])), box, found)
