@@ -365,7 +365,10 @@ class PhysicsFusionRegressor(DepthRegressor):
 
     def forward_features(self, images: torch.Tensor) -> torch.Tensor:
         deep = self.backbone.forward_features(images)
-        phys = self.physics(images).to(deep.dtype)
+        # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            phys = self.physics(images.float())
+        phys = phys.to(deep.dtype)
         return torch.cat([deep, phys], dim=1)
 
 
@@ -390,7 +393,9 @@ class PhysicsOnlyRegressor(DepthRegressor):
         self.head = nn.Linear(width, 1)
 
     def forward_features(self, images: torch.Tensor) -> torch.Tensor:
-        out: torch.Tensor = self.mlp(self.physics(images))
+        with torch.autocast(device_type=images.device.type, enabled=False):
+            phys = self.physics(images.float())
+        out: torch.Tensor = self.mlp(phys)
         return out
 
 

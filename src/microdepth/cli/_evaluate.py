@@ -1,0 +1,77 @@
+"""``microdepth evaluate``: accuracy and cost of a checkpoint (see `microdepth.evaluate`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "evaluate",
+        help="MSE, RMSE, MAE, R^2 of a checkpoint, by depth band, with plots",
+        description=(
+            "Evaluate a checkpoint on its run's test split (default) or on all of --data: "
+            "MSE (um^2), RMSE, MAE (um), R^2, errors by depth band, predicted-vs-true and "
+            "residual-vs-depth plots; --cost adds params, GFLOPs, throughput and latency."
+        ),
+    )
+    p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
+    p.add_argument("--data", help="dataset to evaluate on, all frames (default: run's test split)")
+    p.add_argument("--out", help="folder for plots and evaluation.json (default <run>/eval)")
+    p.add_argument("--batch-size", type=int, default=64)
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--bands", type=int, default=5, help="number of depth bands (default 5)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--cost", action="store_true", help="also time throughput and latency")
+    p.add_argument("--cost-batch-size", type=int, default=128)
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _fmt(x: float) -> str:
+    return "-" if isinstance(x, float) and math.isnan(x) else f"{x:.4g}"
+
+
+def run(args: argparse.Namespace) -> int:
+    from microdepth.evaluate import evaluate
+
+    res = evaluate(
+        args.checkpoint,
+        args.data,
+        out_dir=args.out,
+        batch_size=args.batch_size,
+        device=args.device,
+        n_bands=args.bands,
+        plots=not args.no_plots,
+        cost=args.cost,
+        cost_batch_size=args.cost_batch_size,
+        progress=not args.json,
+    )
+    if args.json:
+        print(json.dumps(res.to_dict()))
+        return 0
+    m = res.metrics
+    print(f"{res.model} on {res.source}")
+    print(
+        f"MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  MAE {_fmt(m['mae'])} um  "
+        f"R^2 {_fmt(m['r2'])}  bias {_fmt(m['bias'])} um  n={m['n']}"
+    )
+    print("depth band (um)        n        MSE        MAE       bias")
+    for b in res.bands:
+        band = f"{b['lo_um']:8.3f} .. {b['hi_um']:8.3f}"
+        print(
+            f"{band}  {b['n']:5d} {_fmt(b['mse']):>10} {_fmt(b['mae']):>10} {_fmt(b['bias']):>10}"
+        )
+    if res.cost:
+        c = res.cost
+        print(
+            f"cost: {c['params_m']:.2f} M params, {c['gflops']:.2f} GFLOPs, "
+            f"{c['throughput_fps']:.1f} frames/s at batch {c['batch_size']} FP32, "
+            f"latency {c['latency_ms']:.2f} ms/frame on {c['device']} ({c['device_name']}, "
+            f"{c['threads']} threads)"
+        )
+    for p in res.plots:
+        print(f"plot: {p}")
+    return 0

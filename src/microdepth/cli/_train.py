@@ -1,0 +1,110 @@
+"""``microdepth train``: fit a model (see `microdepth.train`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import Any
+
+# option name on the command line -> TrainConfig field
+_FLAGS = {
+    "data": "data",
+    "model": "model",
+    "grid": "grid",
+    "weights": "weights",
+    "out": "out",
+    "epochs": "epochs",
+    "image_size": "image_size",
+    "batch_size": "batch_size",
+    "lr": "lr",
+    "weight_decay": "weight_decay",
+    "split": "split",
+    "fraction": "fraction",
+    "seed": "seed",
+    "device": "device",
+    "amp": "amp",
+    "num_workers": "num_workers",
+    "robot": "simulate_robot",
+    "n_simulated": "simulate_n",
+    "no_preprocess": "preprocess",
+    "roi_size": "roi_size",
+    "no_resume": "resume",
+    "no_progress": "progress",
+}
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a depth model; resumes an interrupted run in --out",
+        description=(
+            "Train a depth regressor (paper defaults: Adam, lr 1e-3, 20 epochs, MSE, batch 16, "
+            "best model on the validation split). Without --data, frames are simulated first. "
+            "Running the same command again resumes after the last finished epoch. For "
+            "several GPUs or processes: torchrun --nproc-per-node N -m microdepth train ..."
+        ),
+    )
+    p.add_argument("--data", help="dataset: OTMR folder, CSV manifest or TIFF stack")
+    p.add_argument("--model", help="model name (microdepth models); default physics-resnet50")
+    p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
+    p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
+    p.add_argument("--out", help="run folder (default runs/train)")
+    p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--image-size", type=int, help="network input side (default 224)")
+    p.add_argument("--batch-size", type=int, help="global batch size (default 16)")
+    p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--weight-decay", type=float)
+    p.add_argument("--split", choices=("random", "blocked"), help="default random")
+    p.add_argument("--fraction", type=float, help="share of the training split used (default 1)")
+    p.add_argument("--seed", type=int, help="default 42")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    p.add_argument("--amp", action="store_const", const=True, help="mixed precision on CUDA")
+    p.add_argument("--num-workers", type=int, help="DataLoader workers (default 0)")
+    p.add_argument("--robot", help="robot to simulate when --data is not given")
+    p.add_argument("--n-simulated", type=int, help="frames to simulate without --data")
+    p.add_argument("--roi-size", type=int, help="ROI cropped around the robot (default 256)")
+    p.add_argument(
+        "--no-preprocess", action="store_const", const=False, help="only resize the frames"
+    )
+    p.add_argument("--no-resume", action="store_const", const=False, help="refuse to resume")
+    p.add_argument("--no-progress", action="store_const", const=False, help="no progress bars")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+    p.set_defaults(func=run)
+
+
+def config_from_args(args: argparse.Namespace) -> Any:
+    """TrainConfig defaults, overridden by ``-c`` YAML, overridden by explicit flags."""
+    from microdepth.train import TrainConfig, load_config
+
+    values: dict[str, Any] = load_config(args.config) if args.config else {}
+    for flag, name in _FLAGS.items():
+        value = getattr(args, flag, None)
+        if value is not None:
+            values[name] = value
+    return TrainConfig.from_dict(values, source=args.config or "options")
+
+
+def run(args: argparse.Namespace) -> int:
+    from microdepth.train import train
+
+    cfg = config_from_args(args)
+    result = train(cfg)
+    summary = {
+        "run_dir": str(result.run_dir),
+        "checkpoint": str(result.checkpoint),
+        "best_epoch": result.best_epoch,
+        "best_val_mse": result.best_val_mse,
+        "test": result.test_metrics,
+    }
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        test = result.test_metrics
+        line = f"best epoch {result.best_epoch}, val MSE {result.best_val_mse:.4g} um^2"
+        if test:
+            line += f"; test MSE {test['mse']:.4g} um^2, R^2 {test['r2']:.4f} (n={test['n']})"
+        print(line)
+        print(f"checkpoint: {result.checkpoint}", file=sys.stderr)
+    return 0

@@ -1,0 +1,239 @@
+"""Tests for microdepth.train: learning, checkpoints, resume, DDP, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from microdepth import _checkpoint as ckpt
+from microdepth._errors import ConfigError, InputError
+from microdepth.train import TrainConfig, load_config, train
+
+
+def make_blur_dataset(folder: Path, n: int = 96, size: int = 64, seed: int = 0) -> np.ndarray:
+    """Write an OTMR-layout folder of a ring target whose blur grows with depth.
+
+    The Gaussian blur sigma is 0.4 + 0.35 z px for depths z uniform in
+    [0, 10] um, so sharpness alone determines the depth. Returns the depths.
+    """
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    depths = rng.uniform(0.0, 10.0, n)
+    rows, cols = np.mgrid[:size, :size]
+    lines = []
+    for i, z in enumerate(depths):
+        r0, c0 = size / 2 + rng.uniform(-4, 4, 2)
+        radius = np.hypot(rows - r0, cols - c0)
+        target = np.full((size, size), 200.0)
+        target[(radius > size * 0.12) & (radius < size * 0.22)] = 60.0
+        target[(np.abs(rows - r0) < 1.5) & (radius < size * 0.12)] = 90.0
+        image = cv2.GaussianBlur(target, (0, 0), 0.4 + 0.35 * z)
+        image += rng.normal(0.0, 2.0, image.shape)
+        name = f"frame_{i:04d}.png"
+        cv2.imwrite(str(folder / name), np.clip(image, 0, 255).astype(np.uint8))
+        lines.append(f"{name} 0 {z:.4f}")
+    (folder / "labels.txt").write_text("\n".join(lines) + "\n")
+    return depths
+
+
+@pytest.fixture(scope="module")
+def blur_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    folder = tmp_path_factory.mktemp("blur") / "data"
+    make_blur_dataset(folder, n=72, size=48)
+    return folder
+
+
+def tiny_config(data: Path, out: Path, **kw: object) -> TrainConfig:
+    values: dict[str, object] = {
+        "out": str(out),
+        "data": str(data),
+        "model": "cnn",
+        "image_size": 32,
+        "epochs": 2,
+        "batch_size": 8,
+        "preprocess": False,
+        "fractions": (0.6, 0.2, 0.2),
+        "device": "cpu",
+        "progress": False,
+    }
+    values.update(kw)
+    return TrainConfig.from_dict(values)
+
+
+def _weights(path: Path) -> dict[str, torch.Tensor]:
+    tensors, _ = ckpt.read_checkpoint(path)
+    return {k: v for k, v in tensors.items() if k.startswith("model.")}
+
+
+def test_physics_resnet18_beats_the_mean(blur_data: Path, tmp_path: Path) -> None:
+    cfg = tiny_config(blur_data, tmp_path / "run", model="physics-resnet18", image_size=48)
+    cfg.epochs = 8
+    cfg.batch_size = 16
+    torch.set_num_threads(2)
+    result = train(cfg)
+    test = result.test_metrics
+    run = json.loads((tmp_path / "run" / "run.json").read_text())
+    true = np.asarray(
+        [float(ln.split()[2]) for ln in (blur_data / "labels.txt").read_text().splitlines()]
+    )
+    test_idx = np.asarray(run["split"]["test"])
+    train_idx = np.asarray(run["split"]["train"])
+    mean_mse = float(np.mean((true[test_idx] - true[train_idx].mean()) ** 2))
+    assert test["n"] == len(test_idx) > 10
+    assert test["mse"] < 0.2 * mean_mse, (test, mean_mse)
+    assert test["r2"] > 0.8
+    # The physics statistics come from the training split and travel with the model.
+    model, meta = ckpt.load_model(result.checkpoint)
+    assert meta["preprocess"] == {"enabled": False, "roi_size": 256, "image_size": 48}
+    assert meta["model"] == {
+        "name": "physics-resnet18",
+        "kwargs": {"image_size": 48, "grid": "adaptive"},
+    }
+    assert float(model.physics.feature_std.min()) > 0
+    assert float(model.physics.feature_mean.abs().sum()) > 0
+    assert run["finished"] and run["config"]["model"] == "physics-resnet18"
+    assert {"torch", "torchvision", "microdepth"} <= set(run["versions"])
+
+
+def test_resume_equals_an_uninterrupted_run(blur_data: Path, tmp_path: Path) -> None:
+    straight = train(tiny_config(blur_data, tmp_path / "a", epochs=3))
+    train(tiny_config(blur_data, tmp_path / "b", epochs=2))
+    resumed = train(tiny_config(blur_data, tmp_path / "b", epochs=3))
+    assert resumed.resumed_from_epoch == 2
+    assert [h["epoch"] for h in resumed.history] == [1, 2, 3]
+    wa, wb = (
+        _weights(tmp_path / "a" / "last.safetensors"),
+        _weights(tmp_path / "b" / "last.safetensors"),
+    )
+    assert wa.keys() == wb.keys()
+    for key in wa:
+        torch.testing.assert_close(wa[key], wb[key], rtol=1e-5, atol=1e-6)
+    assert resumed.best_val_mse == pytest.approx(straight.best_val_mse, rel=1e-4)
+
+
+def test_interrupted_run_keeps_finished_epochs(
+    blur_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    calls = {"n": 0}
+    real_step = torch.optim.Adam.step
+
+    def step_then_interrupt(self: torch.optim.Adam, *a: object, **k: object) -> object:
+        calls["n"] += 1
+        if calls["n"] == 9:  # in epoch 2 (6 steps per epoch)
+            raise KeyboardInterrupt
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.Adam, "step", step_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(tiny_config(blur_data, tmp_path / "run", epochs=3))
+    monkeypatch.setattr(torch.optim.Adam, "step", real_step)
+    _, meta = ckpt.read_checkpoint(tmp_path / "run" / "last.safetensors")
+    assert meta["epoch"] == 1
+    assert not list((tmp_path / "run").glob(".*tmp"))
+    result = train(tiny_config(blur_data, tmp_path / "run", epochs=3))
+    assert result.resumed_from_epoch == 1 and len(result.history) == 3
+
+
+def test_resume_with_other_settings_is_refused(blur_data: Path, tmp_path: Path) -> None:
+    train(tiny_config(blur_data, tmp_path / "run", epochs=1))
+    with pytest.raises(ConfigError, match=r"other settings.*image_size"):
+        train(tiny_config(blur_data, tmp_path / "run", epochs=2, image_size=64))
+
+
+def test_fewer_frames_than_one_batch(tmp_path: Path) -> None:
+    make_blur_dataset(tmp_path / "data", n=10, size=32)
+    with pytest.raises(InputError, match="fewer than one batch of 8"):
+        train(tiny_config(tmp_path / "data", tmp_path / "run"))
+
+
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        ({"epochs": 0}, "epochs"),
+        ({"lr": -1.0}, "lr"),
+        ({"model": "resnet51"}, "unknown model"),
+        ({"fractions": (0.5, 0.2, 0.2)}, "fractions"),
+        ({"split": "time"}, "split"),
+    ],
+)
+def test_bad_config(tmp_path: Path, change: dict[str, object], match: str) -> None:
+    cfg = tiny_config(tmp_path, tmp_path / "run", **change)
+    with pytest.raises(ConfigError, match=match):
+        train(cfg)
+
+
+def test_yaml_config_and_cli_override(tmp_path: Path) -> None:
+    from microdepth.cli._train import add_parser, config_from_args
+
+    path = tmp_path / "cfg.yaml"
+    path.write_text("model: resnet18\nepochs: 3\nbatch-size: 4\nlr: 0.01\n")
+    assert load_config(path)["batch_size"] == 4
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train", "-c", str(path), "--epochs", "5", "--no-preprocess"])
+    cfg = config_from_args(args)
+    assert (cfg.model, cfg.epochs, cfg.batch_size, cfg.lr, cfg.preprocess) == (
+        "resnet18",
+        5,
+        4,
+        0.01,
+        False,
+    )
+    path.write_text("modle: resnet18\n")
+    with pytest.raises(ConfigError, match=r"unknown option.*modle"):
+        config_from_args(parser.parse_args(["train", "-c", str(path)]))
+
+
+def test_train_cli(blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from test_models import run_cli
+
+    argv = ["train", "--data", str(blur_data), "--model", "cnn", "--out", str(tmp_path / "r")]
+    argv += ["--image-size", "32", "--epochs", "1", "--batch-size", "8", "--no-preprocess"]
+    argv += ["--device", "cpu", "--no-progress", "--json"]
+    assert run_cli("_train", argv) == 0
+    summary = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert summary["best_epoch"] == 1 and summary["test"]["n"] > 0
+    bad = ["train", "--data", str(tmp_path / "missing"), "--out", str(tmp_path / "r2")]
+    assert run_cli("_train", [*bad, "--no-progress"]) == 2
+
+
+_DDP_SCRIPT = """
+import json, sys
+import torch
+from microdepth.train import TrainConfig, train
+torch.set_num_threads(1)
+cfg = TrainConfig.from_dict(json.loads(sys.argv[1]))
+train(cfg)
+"""
+
+
+def test_ddp_two_processes_equal_one(tmp_path: Path) -> None:
+    # 32 training frames: whole global batches, so no process pads its share.
+    make_blur_dataset(tmp_path / "data", n=40, size=32, seed=3)
+    script = tmp_path / "ddp_train.py"
+    script.write_text(textwrap.dedent(_DDP_SCRIPT))
+    common = tiny_config(tmp_path / "data", tmp_path / "x", fractions=(0.8, 0.1, 0.1)).to_dict()
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    for out, nproc in (("one", 1), ("two", 2)):
+        cfg = {**common, "out": str(tmp_path / out)}
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone"]
+        cmd += [f"--nproc-per-node={nproc}", str(script), json.dumps(cfg)]
+        proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    run = json.loads((tmp_path / "two" / "run.json").read_text())
+    assert run["world_size"] == 2
+    wa = _weights(tmp_path / "one" / "last.safetensors")
+    wb = _weights(tmp_path / "two" / "last.safetensors")
+    for key in wa:
+        torch.testing.assert_close(wa[key], wb[key], rtol=1e-3, atol=1e-5)
