@@ -17,7 +17,7 @@ from microdepth import __version__
 from microdepth._errors import MicrodepthError
 
 #: Sub-command modules, in the order ``microdepth --help`` lists them.
-COMMANDS = ("_demo", "_features", "_grid")
+COMMANDS = ("_demo", "_features", "_grid", "_simulate")
 
 
 def build_parser() -> argparse.ArgumentParser:
