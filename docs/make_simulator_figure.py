@@ -1,6 +1,6 @@
 """Make docs/figures/simulator_real_vs_sim.png: real OTMR frames beside simulated springs.
 
-    python docs/make_simulator_figure.py
+python docs/make_simulator_figure.py
 """
 
 from __future__ import annotations
