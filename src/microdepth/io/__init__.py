@@ -18,10 +18,12 @@ from microdepth.io._frames import (
     stack_frames,
     to_gray,
 )
+from microdepth.io._writers import atomic_write_text, write_csv
 
 __all__ = [
     "FRAME_SUFFIXES",
     "DatasetIndex",
+    "atomic_write_text",
     "list_frames",
     "read_dataset",
     "read_frame",
@@ -30,4 +32,5 @@ __all__ = [
     "read_tiff_page",
     "stack_frames",
     "to_gray",
+    "write_csv",
 ]

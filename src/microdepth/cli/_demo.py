@@ -1,0 +1,24 @@
+"""``microdepth demo``: the main job on the built-in default data."""
+
+from __future__ import annotations
+
+import argparse
+
+from microdepth.experiments import run_demo
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+    p = sub.add_parser(
+        "demo", help="run the main job on the built-in data", description=run_demo.__doc__
+    )
+    p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = run_demo(args.out)
+    for name, path in result.files.items():
+        print(f"{name:>24}: {path}")
+    for note in result.notes:
+        print(f"note: {note}")
+    return 0
