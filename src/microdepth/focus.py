@@ -48,9 +48,6 @@ _GAUSS_RADIUS = 4
 _PAD = _GAUSS_RADIUS + 1  # Gaussian radius plus one for the Laplacian / Sobel ring
 _SCALE = 255.0
 
-# index_reduce_ (the per-segment maximum) is flagged beta but stable in use here.
-warnings.filterwarnings("ignore", message="index_reduce\\(\\) is in beta")
-
 
 def gaussian_taps(sigma: float = _GAUSS_SIGMA, radius: int = _GAUSS_RADIUS) -> list[float]:
     """Sampled, normalised 1-D Gaussian of ``2 * radius + 1`` taps (centre first half)."""
@@ -196,7 +193,9 @@ def _row_segments(
     if reduce == "sum":
         out.index_add_(0, flat_rows, src)
     else:
-        out.index_reduce_(0, flat_rows, src, "amax", include_self=True)
+        with warnings.catch_warnings():  # flagged beta, stable in use here
+            warnings.filterwarnings("ignore", message="index_reduce")
+            out.index_reduce_(0, flat_rows, src, "amax", include_self=True)
     return out.view(b, n_segments, w)
 
 

@@ -272,7 +272,7 @@ def adaptive_grid(
 def _as_long(values: np.ndarray | torch.Tensor, device: torch.device | str) -> torch.Tensor:
     if isinstance(values, torch.Tensor):
         return values.to(device=device, dtype=torch.int64)
-    return torch.as_tensor(np.asarray(values), dtype=torch.int64, device=device)
+    return torch.as_tensor(np.array(values, dtype=np.int64), device=device)
 
 
 def _split_t(start: torch.Tensor, stop: torch.Tensor, n: int) -> torch.Tensor:

@@ -65,7 +65,8 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
 
     Notes
     -----
-    The noise power is the mean of the local variances. A frame with no
+    Borders are reflected (scipy itself zero-pads). The noise power is the
+    mean of the local variances. A frame with no
     local variance anywhere (constant) is returned unchanged instead of
     dividing zero by zero.
     """
@@ -77,7 +78,16 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     if float(f.max() - f.min()) == 0.0:
         return f.astype(np.float32)
     k = min(size, f.shape[0], f.shape[1])
-    return np.asarray(scipy.signal.wiener(f, (k, k)), np.float32)
+    r = k // 2
+    # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
+    # border; reflect instead. Where the local variance is zero scipy divides
+    # by it, then replaces the result by the local mean: the warning is noise.
+    padded = np.pad(f, r, mode="reflect") if r else f
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = scipy.signal.wiener(padded, (k, k))
+    if r:
+        out = out[r:-r, r:-r]
+    return np.asarray(out, np.float32)
 
 
 def background_level(frame_u8: np.ndarray) -> int:

@@ -12,6 +12,10 @@ import tifffile
 
 from microdepth._errors import FrameError
 
+# Decoding problems are reported as FrameError; OpenCV's own log lines would
+# only repeat them on stderr.
+cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+
 #: File suffixes read as frames (lower case, with the dot).
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 _TIFF_SUFFIXES = (".tif", ".tiff")
@@ -97,6 +101,10 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     data = np.fromfile(p, dtype=np.uint8)
     decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if decoded is None:
+        head = bytes(data[:8])
+        kind = "JPEG" if head[:2] == b"\xff\xd8" else "PNG" if head[:4] == b"\x89PNG" else ""
+        if kind:
+            raise FrameError(p, f"{kind} data is truncated or damaged; the image cannot be decoded")
         raise FrameError(p, "not a readable image (unknown format or damaged file)")
     image: np.ndarray = decoded
     if image.ndim == 3 and image.shape[2] == 3:

@@ -1,0 +1,143 @@
+"""Preprocessing chain: each step alone, and the whole chain on raw-sized frames."""
+
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import pytest
+
+from microdepth._errors import FrameError
+from microdepth.preprocess import (
+    background_plane,
+    canny_edges,
+    centroid,
+    crop_roi,
+    deviation_threshold,
+    grayscale,
+    noise_level,
+    preprocess_frame,
+    resize,
+    wiener,
+)
+from test_grids import synthetic_robot
+
+
+def test_grayscale_rgb_and_16_bit() -> None:
+    rgb = np.zeros((4, 5, 3), np.uint8)
+    rgb[..., 1] = 255
+    assert grayscale(rgb) == pytest.approx(np.full((4, 5), 0.587), abs=1e-6)
+    g16 = np.full((4, 5), 65535, np.uint16)
+    assert grayscale(g16).max() == 1.0
+
+
+def test_wiener_lowers_noise_keeps_mean_and_edges() -> None:
+    rng = np.random.default_rng(0)
+    clean = np.full((96, 96), 0.3, np.float32)
+    clean[:, 48:] = 0.7
+    noisy = clean + rng.normal(0, 0.02, clean.shape).astype(np.float32)
+    out = wiener(noisy, 5)
+    flat_in, flat_out = noisy[10:-10, 5:40], out[10:-10, 5:40]
+    assert flat_out.std() < 0.6 * flat_in.std()
+    assert flat_out.mean() == pytest.approx(0.3, abs=2e-3)
+    # the step stays a step: contrast across it is kept
+    assert out[:, 52:].mean() - out[:, :44].mean() == pytest.approx(0.4, abs=5e-3)
+
+
+def test_wiener_constant_and_flat_regions_give_no_nan() -> None:
+    assert np.array_equal(
+        wiener(np.full((10, 10), 0.5, np.float32)), np.full((10, 10), 0.5, np.float32)
+    )
+    frame = np.zeros((40, 40), np.float32)
+    frame[:, 20:] = 1.0  # each half perfectly flat
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        out = wiener(frame)
+    assert np.isfinite(out).all()
+    np.testing.assert_allclose(out[:, :15], 0.0, atol=1e-6)
+    np.testing.assert_allclose(out[:, 25:], 1.0, atol=1e-6)
+
+
+def test_background_plane_recovers_shading() -> None:
+    rows, cols = np.indices((120, 160))
+    shaded = 80 + 0.05 * rows - 0.02 * cols
+    plane = background_plane(shaded.astype(np.float32))
+    assert np.abs(plane - shaded).max() < 0.3
+
+
+def test_noise_level_measures_pixel_noise() -> None:
+    rng = np.random.default_rng(2)
+    frame = np.clip(100 + rng.normal(0, 3.0, (200, 200)), 0, 255).astype(np.uint8)
+    assert noise_level(frame) == pytest.approx(3.0, rel=0.15)
+
+
+def test_threshold_centroid_on_a_known_robot() -> None:
+    frame = synthetic_robot((488, 678), (300, 420), 40)
+    thr = deviation_threshold(frame)
+    assert thr.significant and thr.level > 10
+    c = centroid(canny_edges(thr.mask))
+    assert c is not None
+    assert c[0] == pytest.approx(300, abs=2) and c[1] == pytest.approx(420, abs=2)
+
+
+def test_centroid_of_empty_edges_is_none() -> None:
+    assert centroid(np.zeros((8, 8), np.uint8)) is None
+
+
+def test_crop_roi_pads_never_wraps() -> None:
+    frame = np.arange(100, dtype=np.float32).reshape(10, 10)
+    roi, box = crop_roi(frame, (1.0, 8.0), 6, fill=-1.0)
+    assert box == (-2, 5, 4, 11)
+    assert (roi[:2] == -1).all() and (roi[:, 5:] == -1).all()
+    np.testing.assert_array_equal(roi[2:, :5], frame[0:4, 5:10])
+
+
+def test_resize_area_and_identity() -> None:
+    frame = np.zeros((256, 256), np.float32)
+    frame[:128] = 1.0
+    out = resize(frame, 224)
+    assert out.shape == (224, 224) and out[:100].min() == 1.0 and out[124:].max() == 0.0
+    assert resize(out, 224) is out
+
+
+class TestChain:
+    def test_raw_frame_roi_centred_on_robot(self) -> None:
+        frame = synthetic_robot((488, 678), (150, 500), 40)
+        res = preprocess_frame(frame)
+        assert res.found and res.image.shape == (224, 224) and res.image.dtype == np.float32
+        assert res.centroid[0] == pytest.approx(150, abs=2) and res.centroid[1] == pytest.approx(
+            500, abs=2
+        )
+        assert res.roi[2] - res.roi[0] == 256
+        # the robot's bright core is at the centre of the output
+        r, c = np.unravel_index(np.argmax(res.image), res.image.shape)
+        assert abs(r - 112) < 12 and abs(c - 112) < 12
+
+    def test_robot_near_border_is_padded_with_background(self) -> None:
+        frame = synthetic_robot((300, 300), (20, 280), 18)
+        res = preprocess_frame(frame, out_size=256)
+        assert res.found and res.roi[0] < 0 and res.roi[3] > 300
+        # rows above the frame are background level, not a mirrored robot
+        pad_rows = -res.roi[0]
+        assert res.image[: pad_rows - 2].std() < 1e-6
+        assert res.image[: pad_rows - 2].mean() == pytest.approx(80 / 255, abs=6 / 255)
+
+    def test_small_frame_is_padded_up(self) -> None:
+        frame = synthetic_robot((120, 90), (60, 45), 15)
+        res = preprocess_frame(frame)
+        assert res.found and res.image.shape == (224, 224)
+
+    def test_no_robot_centres_on_frame(self) -> None:
+        rng = np.random.default_rng(4)
+        frame = np.clip(rng.normal(80, 1.5, (300, 400)), 0, 255).astype(np.uint8)
+        res = preprocess_frame(frame)
+        assert not res.found and res.centroid == (149.5, 199.5)
+
+    def test_constant_frame_is_a_clear_error(self) -> None:
+        with pytest.raises(FrameError, match=r"cam\.png: image is constant"):
+            preprocess_frame(np.full((50, 50), 7, np.uint8), source="cam.png")
+
+    def test_roi_none_keeps_whole_frame(self) -> None:
+        frame = synthetic_robot((200, 240), (100, 120), 30)
+        res = preprocess_frame(frame, roi_size=None, out_size=100)
+        assert res.roi == (0, 0, 200, 240) and res.image.shape == (100, 100)
