@@ -9,7 +9,7 @@ from microdepth.io import list_frames, write_csv
 from microdepth.physics import feature_names, features_for_files
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "features",
         help="six focus measures per grid cell of each frame, as CSV",

@@ -7,7 +7,7 @@ import argparse
 from microdepth.report import grid_overlay_for_file
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "grid",
         help="draw the adaptive (or uniform) grid over a frame, as PNG",
