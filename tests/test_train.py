@@ -76,7 +76,7 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
 
 def test_physics_resnet18_beats_the_mean(blur_data: Path, tmp_path: Path) -> None:
     cfg = tiny_config(blur_data, tmp_path / "run", model="physics-resnet18", image_size=48)
-    cfg.epochs = 8
+    cfg.epochs = 6
     cfg.batch_size = 16
     torch.set_num_threads(2)
     result = train(cfg)

@@ -6,3 +6,29 @@ that every command runs without recorded data.
 """
 
 __version__ = "0.1.0"
+
+
+# Heavy modules (torch, torchvision) load on first use so that ``import
+# microdepth`` stays light.
+_LAZY = {
+    "extract_features": "microdepth.physics",
+    "adaptive_grid": "microdepth.grids",
+    "create_model": "microdepth.models",
+    "list_models": "microdepth.models",
+    "DepthEstimator": "microdepth.predict",
+}
+
+
+__all__ = ["__version__", *_LAZY]
+
+
+def __dir__() -> list[str]:
+    return sorted(__all__)
+
+
+def __getattr__(name: str) -> object:
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'microdepth' has no attribute {name!r}")

@@ -65,7 +65,13 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
 def _check_header(path: Path) -> None:
     with open(path, "rb") as fh:
         head = fh.read(16)
-    if head[:4] == b"PK\x03\x04" or head[:1] == b"\x80":
+    if len(head) >= 9:
+        (n_header,) = struct.unpack("<Q", head[:8])
+        if n_header <= _MAX_HEADER and n_header + 8 <= path.stat().st_size and head[8:9] == b"{":
+            return  # a safetensors header; its JSON is parsed by safetensors itself
+    # torch.save writes a zip archive (PK) or, in the legacy format, a pickle
+    # stream (protocol byte 0x80 followed by the protocol number).
+    if head[:4] == b"PK\x03\x04" or (head[:1] == b"\x80" and head[1:2] in b"\x02\x03\x04\x05"):
         raise CheckpointError(
             path,
             "is a pickled PyTorch file (torch.save); microdepth refuses pickled checkpoints "
@@ -73,9 +79,7 @@ def _check_header(path: Path) -> None:
         )
     if len(head) < 9:
         raise CheckpointError(path, f"is {len(head)} bytes long, too short for a checkpoint")
-    (n_header,) = struct.unpack("<Q", head[:8])
-    if n_header > _MAX_HEADER or n_header + 8 > path.stat().st_size or head[8:9] != b"{":
-        raise CheckpointError(path, "is not a safetensors file (bad header); corrupt or truncated")
+    raise CheckpointError(path, "is not a safetensors file (bad header); corrupt or truncated")
 
 
 def write_checkpoint(

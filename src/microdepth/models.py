@@ -151,10 +151,20 @@ class DepthRegressor(nn.Module):
         out: torch.Tensor = self.head(features)
         return out.squeeze(-1)
 
-    def forward(self, images: torch.Tensor) -> torch.Tensor:
-        """``(B, 1, S, S)`` float frames in [0, 1] -> ``(B,)`` depths in um."""
+    def forward(self, images: torch.Tensor, boxes: torch.Tensor | None = None) -> torch.Tensor:
+        """``(B, 1, S, S)`` float frames in [0, 1] -> ``(B,)`` depths in um.
+
+        ``boxes`` ``(B, 4)`` (row0, col0, row1, col1), optional: the robot
+        boxes for a physics model's adaptive grid, when already known (see
+        `microdepth.physics.locate_robots`); other models ignore them.
+        """
         self.check_input(images)
-        return self.forward_head(self.forward_features(images))
+        if boxes is None or not self.uses_boxes:
+            return self.forward_head(self.forward_features(images))
+        return self.forward_head(self.forward_features(images, boxes))  # type: ignore[call-arg]
+
+    #: Whether `forward_features` takes robot boxes (the physics models).
+    uses_boxes = False
 
 
 class OTMRCNN(DepthRegressor):
@@ -363,11 +373,15 @@ class PhysicsFusionRegressor(DepthRegressor):
         self.num_features = backbone.num_features + int(self.physics.num_features)
         self.head = nn.Linear(self.num_features, 1)
 
-    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+    uses_boxes = True
+
+    def forward_features(
+        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+    ) -> torch.Tensor:
         deep = self.backbone.forward_features(images)
         # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
         with torch.autocast(device_type=images.device.type, enabled=False):
-            phys = self.physics(images.float())
+            phys = self.physics(images.float(), boxes)
         phys = phys.to(deep.dtype)
         return torch.cat([deep, phys], dim=1)
 
@@ -392,9 +406,13 @@ class PhysicsOnlyRegressor(DepthRegressor):
         self.num_features = width
         self.head = nn.Linear(width, 1)
 
-    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+    uses_boxes = True
+
+    def forward_features(
+        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+    ) -> torch.Tensor:
         with torch.autocast(device_type=images.device.type, enabled=False):
-            phys = self.physics(images.float())
+            phys = self.physics(images.float(), boxes)
         out: torch.Tensor = self.mlp(phys)
         return out
 

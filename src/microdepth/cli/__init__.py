@@ -17,7 +17,16 @@ from microdepth import __version__
 from microdepth._errors import MicrodepthError
 
 #: Sub-command modules, in the order ``microdepth --help`` lists them.
-COMMANDS = ("_demo", "_features", "_grid", "_simulate")
+COMMANDS = (
+    "_demo",
+    "_features",
+    "_grid",
+    "_models",
+    "_train",
+    "_evaluate",
+    "_predict",
+    "_simulate",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

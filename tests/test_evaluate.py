@@ -1,0 +1,92 @@
+"""Tests for microdepth.evaluate: metrics against hand values, the command, cost."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from microdepth._errors import InputError
+from microdepth.evaluate import depth_bands, evaluate, measure_cost, regression_metrics
+from microdepth.models import create_model
+from microdepth.train import train
+from test_models import run_cli
+from test_train import make_blur_dataset, tiny_config
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("eval")
+    make_blur_dataset(root / "data", n=48, size=32, seed=1)
+    train(tiny_config(root / "data", root / "run", model="physics-cnn", epochs=2))
+    return root
+
+
+def test_metrics_by_hand() -> None:
+    m = regression_metrics([1.0, 2.0, 3.0], [1.0, 2.0, 4.0])
+    # mean(true) = 7/3; SS_tot = 16/9 + 1/9 + 25/9 = 42/9; SS_res = 1.
+    assert m["n"] == 3
+    assert m["mse"] == pytest.approx(1 / 3)
+    assert m["rmse"] == pytest.approx(np.sqrt(1 / 3))
+    assert m["mae"] == pytest.approx(1 / 3)
+    assert m["bias"] == pytest.approx(-1 / 3)
+    assert m["r2"] == pytest.approx(1 - 9 / 42)
+
+
+def test_metrics_perfect_and_mean_predictors() -> None:
+    rng = np.random.default_rng(0)
+    true = rng.uniform(-5, 5, 50)
+    assert regression_metrics(true, true)["r2"] == 1.0
+    mean = regression_metrics(np.full(50, true.mean()), true)
+    assert mean["r2"] == pytest.approx(0.0, abs=1e-12)
+    assert mean["mse"] == pytest.approx(true.var())
+    with pytest.raises(InputError, match="0 frames"):
+        regression_metrics([], [])
+
+
+def test_depth_bands_partition_the_frames() -> None:
+    true = np.array([0.0, 1.0, 2.0, 3.0, 4.0, 10.0])
+    bands = depth_bands(true + 1.0, true, n_bands=5)
+    assert [b["n"] for b in bands] == [2, 2, 1, 0, 1]
+    assert bands[0]["bias"] == pytest.approx(1.0)
+    assert np.isnan(bands[3]["mse"])
+    assert bands[-1]["hi_um"] == 10.0
+
+
+def test_evaluate_on_the_runs_test_split(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["evaluate", "--checkpoint", str(run_dir / "run"), "--device", "cpu", "--json"]
+    assert run_cli("_evaluate", argv) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    run = json.loads((run_dir / "run" / "run.json").read_text())
+    assert out["n"] == run["n_test"] == len(run["split"]["test"])
+    assert {"mse", "rmse", "mae", "r2", "n", "bands"} <= set(out)
+    assert out["mse"] == pytest.approx(run["test_metrics"]["mse"], rel=1e-5)
+    assert out["rmse"] == pytest.approx(np.sqrt(out["mse"]))
+    for name in ("pred_vs_true.png", "residual_vs_depth.png", "evaluation.json"):
+        assert (run_dir / "run" / "eval" / name).stat().st_size > 0
+
+
+def test_evaluate_on_a_whole_dataset(run_dir: Path, tmp_path: Path) -> None:
+    res = evaluate(run_dir / "run", run_dir / "data", out_dir=tmp_path, device="cpu", plots=False)
+    assert res.metrics["n"] == 48
+    assert sum(b["n"] for b in res.bands) == 48
+    assert res.plots == []
+
+
+def test_cost_fields() -> None:
+    cost = measure_cost(
+        create_model("cnn", image_size=32), batch_size=4, warmup=1, repeats=1, latency_repeats=1
+    )
+    assert cost["batch_size"] == 4 and cost["device"] == "cpu" and cost["threads"] >= 1
+    assert cost["throughput_fps"] > 0 and cost["latency_ms"] > 0
+    assert cost["params"] == 618049
+
+
+def test_evaluate_bad_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    bad = tmp_path / "model.safetensors"
+    bad.write_bytes(b"\x00" * 64)
+    assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(bad)]) == 2
+    assert "not a safetensors file" in capsys.readouterr().out
+    assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(tmp_path / "nope")]) == 2
