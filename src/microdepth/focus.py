@@ -133,16 +133,15 @@ def focus_maps(frames: torch.Tensor) -> FocusMaps:
     # Separable Gaussian over the padded frame; the result keeps a one-pixel
     # ring, which equals reflect-101 padding of the smoothed frame because the
     # kernel is symmetric.
-    horiz = p[:, :, r : w + r + 2] * taps[r]
+    # Rows first: slices along rows are contiguous blocks.
+    vert = p[:, r : h + r + 2] * taps[r]
     for k in range(1, r + 1):
-        horiz.add_(
-            p[:, :, r - k : w + r + 2 - k] + p[:, :, r + k : w + r + 2 + k], alpha=taps[r + k]
-        )
-    smooth = horiz[:, r : h + r + 2] * taps[r]
+        vert.add_(p[:, r - k : h + r + 2 - k], alpha=taps[r + k])
+        vert.add_(p[:, r + k : h + r + 2 + k], alpha=taps[r + k])
+    smooth = vert[:, :, r : w + r + 2] * taps[r]
     for k in range(1, r + 1):
-        smooth.add_(
-            horiz[:, r - k : h + r + 2 - k] + horiz[:, r + k : h + r + 2 + k], alpha=taps[r + k]
-        )
+        smooth.add_(vert[:, :, r - k : w + r + 2 - k], alpha=taps[r + k])
+        smooth.add_(vert[:, :, r + k : w + r + 2 + k], alpha=taps[r + k])
     centre = smooth[:, 1:-1, 1:-1]
     lap = smooth[:, :-2, 1:-1] + smooth[:, 2:, 1:-1]
     lap.add_(smooth[:, 1:-1, :-2]).add_(smooth[:, 1:-1, 2:]).sub_(centre, alpha=4.0).abs_()

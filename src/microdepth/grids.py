@@ -19,6 +19,7 @@ between the sorted cell edges), which is how the focus measures see them.
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 
@@ -190,11 +191,15 @@ def _hysteresis(thr: Threshold, low_fraction: float) -> np.ndarray:
     if low_fraction >= 1.0:
         return thr.mask
     low = max(low_fraction * thr.level, 3.0 * thr.noise, 2.0)
-    weak = (thr.deviation >= low).astype(np.uint8)
-    n, labels = cv2.connectedComponents(weak, connectivity=8)
-    keep = np.zeros(n, np.uint8)
-    keep[labels[thr.mask > 0]] = 255
+    # deviation >= low, on integer DN: OpenCV's 8-bit threshold is a strict '>'.
+    _, weak = cv2.threshold(thr.deviation, math.ceil(low) - 1, 255, cv2.THRESH_BINARY)
+    n, labels = cv2.connectedComponents(weak, connectivity=8, ltype=cv2.CV_16U)
+    # Components of the weak mask that hold a pixel of the strong one.
+    touched = cv2.calcHist([labels], [0], thr.mask, [n], [0, n]).ravel()
+    keep = np.where(touched > 0, np.uint8(255), np.uint8(0))
     keep[0] = 0
+    if n <= 256:
+        return cv2.LUT(labels.astype(np.uint8), np.pad(keep, (0, 256 - n)))
     return keep[labels]
 
 

@@ -111,8 +111,12 @@ def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
     f = np.asarray(frame)
     h, w = f.shape
     k = max(1, min(ring, h // 4, w // 4))
-    top, bottom = _median(f[:k]), _median(f[-k:])
-    left, right = _median(f[:, :k]), _median(f[:, -k:])
+    if h == w:  # one call for the four strips
+        strips = np.stack((f[:k].ravel(), f[-k:].ravel(), f[:, :k].T.ravel(), f[:, -k:].T.ravel()))
+        top, bottom, left, right = (float(v) for v in np.median(strips, axis=1))
+    else:
+        top, bottom = _median(f[:k]), _median(f[-k:])
+        left, right = _median(f[:, :k]), _median(f[:, -k:])
     rows = (np.arange(h, dtype=np.float32) - (h - 1) / 2.0) * np.float32(
         (bottom - top) / max(h - k, 1)
     )

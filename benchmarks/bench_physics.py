@@ -1,0 +1,185 @@
+"""Speed of the physics branch against a straightforward per-cell OpenCV loop.
+
+Both run in this process, on one core (affinity pinned where the OS allows,
+torch and OpenCV at one thread), on the same 224x224 frames: the six real
+frames after preprocessing, shifted and flipped into a batch. The loop is
+what a user would write from the paper: per frame, localise the robot (blur,
+Otsu, largest contour, box x1.2), cut the 52 cells, and compute the six
+measures on each crop with OpenCV and NumPy.
+
+Reports the median over several runs after a warm-up, the ratio, a
+breakdown of the branch, and the machine and versions; writes the same to
+``benchmarks/results/physics.json``.
+
+    python benchmarks/bench_physics.py [--batch 256] [--repeats 7]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+import microdepth
+from microdepth.focus import as_float_frames, focus_features, focus_maps
+from microdepth.grids import adaptive_cells, expand_box, grid_partition
+from microdepth.io import read_frame
+from microdepth.physics import extract_features, locate_robots
+from microdepth.preprocess import preprocess_frame, to_uint8
+from microdepth.samples import real_frame_paths
+
+
+def make_frames(batch: int, seed: int = 0) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    base = [to_uint8(preprocess_frame(read_frame(p)).image) for p in real_frame_paths()]
+    out = np.empty((batch, 224, 224), np.uint8)
+    for k in range(batch):
+        f = base[k % len(base)]
+        f = np.roll(f, tuple(rng.integers(-12, 13, 2)), axis=(0, 1))
+        out[k] = f[:, ::-1] if rng.random() < 0.5 else f
+    return out
+
+
+def paper_loop(frames: np.ndarray) -> np.ndarray:
+    """Per frame, per cell, with OpenCV: the plain reading of the paper."""
+    out = np.zeros((len(frames), 52, 6))
+    for i, frame in enumerate(frames):
+        blur = cv2.GaussianBlur(frame, (5, 5), 0)
+        dev = cv2.absdiff(blur, np.full_like(blur, int(np.median(blur))))
+        _, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+        contours, _ = cv2.findContours(mask, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+        if contours:
+            c0, r0, w, h = cv2.boundingRect(max(contours, key=cv2.contourArea))
+            box = expand_box((r0, c0, r0 + h, c0 + w), 1.2, frame.shape)
+        else:
+            box = (0, 0, *frame.shape)
+        for k, (r0, c0, r1, c1) in enumerate(adaptive_cells(box, frame.shape)):
+            cell = frame[r0:r1, c0:c1]
+            if cell.size < 9:
+                continue
+            f = cell.astype(np.float64)
+            hist = np.bincount(cell.ravel(), minlength=256) / cell.size
+            hist = hist[hist > 0]
+            log = cv2.Laplacian(cv2.GaussianBlur(f, (9, 9), 1.0), cv2.CV_64F)
+            gx = cv2.Sobel(f, cv2.CV_64F, 1, 0, ksize=3)
+            gy = cv2.Sobel(f, cv2.CV_64F, 0, 1, ksize=3)
+            g2 = gx * gx + gy * gy
+            out[i, k] = (
+                -(hist * np.log2(hist)).sum(),
+                np.abs(log).mean(),
+                g2.mean(),
+                ((f[:, 2:] - f[:, :-2]) ** 2).mean(),
+                f.var(),
+                np.sqrt(g2.max()),
+            )
+    return out
+
+
+def timed(fn: Callable[[], object], repeats: int) -> float:
+    fn()  # warm-up
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        runs.append(time.perf_counter() - t0)
+    return statistics.median(runs)
+
+
+def pin_one_core() -> str:
+    try:
+        cpu = min(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpu})
+        return f"pinned to CPU {cpu}"
+    except (AttributeError, OSError):
+        return "not pinned (no affinity control)"
+
+
+def machine() -> dict[str, object]:
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(),
+        "cpu": model,
+        "logical_cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "opencv": cv2.__version__,
+        "numpy": np.__version__,
+        "microdepth": microdepth.__version__,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--batch", type=int, default=256)
+    parser.add_argument("--loop-frames", type=int, default=64, help="frames timed for the slow loop")
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "physics.json"))
+    args = parser.parse_args()
+
+    pinning = pin_one_core()
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    frames = make_frames(args.batch)
+    x = as_float_frames(torch.from_numpy(frames))
+
+    t_branch = timed(lambda: extract_features(frames, "adaptive"), args.repeats)
+    t_single = timed(lambda: [extract_features(frames[k : k + 1]) for k in range(32)], args.repeats) / 32
+    loop_frames = frames[: args.loop_frames]
+    t_loop = timed(lambda: paper_loop(loop_frames), max(3, args.repeats // 2)) / len(loop_frames)
+
+    boxes, _ = locate_robots(x)
+    part = grid_partition("adaptive", (224, 224), boxes)
+    t_loc = timed(lambda: locate_robots(x), args.repeats)
+    t_part = timed(lambda: grid_partition("adaptive", (224, 224), boxes), args.repeats)
+    t_maps = timed(lambda: [focus_maps(x[k : k + 8]) for k in range(0, len(x), 8)], args.repeats)
+    t_feat = timed(lambda: focus_features(frames, part), args.repeats)
+
+    fps_branch = args.batch / t_branch
+    fps_loop = 1.0 / t_loop
+    result = {
+        "frames": "224x224 uint8, the six real frames preprocessed, shifted and flipped",
+        "batch": args.batch,
+        "repeats": args.repeats,
+        "torch_threads": torch.get_num_threads(),
+        "opencv_threads": cv2.getNumThreads(),
+        "affinity": pinning,
+        "branch_fps": round(fps_branch, 1),
+        "branch_single_frame_ms": round(t_single * 1e3, 3),
+        "per_cell_loop_fps": round(fps_loop, 1),
+        "ratio": round(fps_branch / fps_loop, 2),
+        "breakdown_us_per_frame": {
+            "localise": round(t_loc / args.batch * 1e6, 1),
+            "partition": round(t_part / args.batch * 1e6, 1),
+            "focus_maps": round(t_maps / args.batch * 1e6, 1),
+            "focus_maps_and_pooling": round(t_feat / args.batch * 1e6, 1),
+        },
+        "machine": machine(),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2) + "\n")
+    print(json.dumps(result, indent=2))
+    print(
+        f"\nphysics branch {fps_branch:,.0f} frames/s vs per-cell OpenCV loop {fps_loop:,.0f} frames/s "
+        f"= {fps_branch / fps_loop:.1f}x  (one core, torch threads {torch.get_num_threads()}, batch {args.batch})"
+    )
+
+
+if __name__ == "__main__":
+    main()
