@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 import microdepth
+from microdepth import focus
 from microdepth.focus import as_float_frames, focus_features, focus_maps
 from microdepth.grids import adaptive_cells, expand_box, grid_partition
 from microdepth.io import read_frame
@@ -84,13 +85,25 @@ def paper_loop(frames: np.ndarray) -> np.ndarray:
     return out
 
 
-def timed(fn: Callable[[], object], repeats: int) -> float:
+#: CPU seconds of this thread, per call of `timed`, by label (see `main`).
+CPU_TIMES: dict[str, float] = {}
+
+
+def timed(fn: Callable[[], object], repeats: int, label: str = "") -> float:
+    """Median wall-clock seconds of ``fn`` after a warm-up; CPU seconds go to CPU_TIMES.
+
+    On a shared machine wall-clock time includes waiting for the core; the
+    thread's CPU time does not, so both are reported.
+    """
     fn()  # warm-up
-    runs = []
+    runs, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        c0, t0 = time.thread_time(), time.perf_counter()
         fn()
         runs.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    if label:
+        CPU_TIMES[label] = statistics.median(cpu)
     return statistics.median(runs)
 
 
@@ -125,9 +138,13 @@ def machine() -> dict[str, object]:
 
 
 def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     parser.add_argument("--batch", type=int, default=256)
-    parser.add_argument("--loop-frames", type=int, default=64, help="frames timed for the slow loop")
+    parser.add_argument(
+        "--loop-frames", type=int, default=64, help="frames timed for the slow loop"
+    )
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "physics.json"))
     args = parser.parse_args()
@@ -138,16 +155,22 @@ def main() -> None:
     frames = make_frames(args.batch)
     x = as_float_frames(torch.from_numpy(frames))
 
-    t_branch = timed(lambda: extract_features(frames, "adaptive"), args.repeats)
-    t_single = timed(lambda: [extract_features(frames[k : k + 1]) for k in range(32)], args.repeats) / 32
+    load_before = os.getloadavg()[0]
+    t_branch = timed(lambda: extract_features(frames, "adaptive"), args.repeats, "branch")
+    t_single = (
+        timed(lambda: [extract_features(frames[k : k + 1]) for k in range(32)], args.repeats) / 32
+    )
     loop_frames = frames[: args.loop_frames]
-    t_loop = timed(lambda: paper_loop(loop_frames), max(3, args.repeats // 2)) / len(loop_frames)
+    t_loop = timed(lambda: paper_loop(loop_frames), max(3, args.repeats // 2), "loop") / len(
+        loop_frames
+    )
 
     boxes, _ = locate_robots(x)
     part = grid_partition("adaptive", (224, 224), boxes)
     t_loc = timed(lambda: locate_robots(x), args.repeats)
     t_part = timed(lambda: grid_partition("adaptive", (224, 224), boxes), args.repeats)
-    t_maps = timed(lambda: [focus_maps(x[k : k + 8]) for k in range(0, len(x), 8)], args.repeats)
+    ch = focus.CPU_CHUNK
+    t_maps = timed(lambda: [focus_maps(x[k : k + ch]) for k in range(0, len(x), ch)], args.repeats)
     t_feat = timed(lambda: focus_features(frames, part), args.repeats)
 
     fps_branch = args.batch / t_branch
@@ -163,6 +186,17 @@ def main() -> None:
         "branch_single_frame_ms": round(t_single * 1e3, 3),
         "per_cell_loop_fps": round(fps_loop, 1),
         "ratio": round(fps_branch / fps_loop, 2),
+        "cpu_time": {
+            "branch_fps": round(args.batch / CPU_TIMES["branch"], 1),
+            "per_cell_loop_fps": round(len(loop_frames) / CPU_TIMES["loop"], 1),
+            "ratio": round(
+                args.batch / CPU_TIMES["branch"] / (len(loop_frames) / CPU_TIMES["loop"]), 2
+            ),
+        },
+        "load_average_1min": {
+            "before": round(load_before, 2),
+            "after": round(os.getloadavg()[0], 2),
+        },
         "breakdown_us_per_frame": {
             "localise": round(t_loc / args.batch * 1e6, 1),
             "partition": round(t_part / args.batch * 1e6, 1),
@@ -176,8 +210,9 @@ def main() -> None:
     out.write_text(json.dumps(result, indent=2) + "\n")
     print(json.dumps(result, indent=2))
     print(
-        f"\nphysics branch {fps_branch:,.0f} frames/s vs per-cell OpenCV loop {fps_loop:,.0f} frames/s "
-        f"= {fps_branch / fps_loop:.1f}x  (one core, torch threads {torch.get_num_threads()}, batch {args.batch})"
+        f"\nphysics branch {fps_branch:,.0f} frames/s vs per-cell OpenCV loop "
+        f"{fps_loop:,.0f} frames/s = {fps_branch / fps_loop:.1f}x  (one core, "
+        f"torch threads {torch.get_num_threads()}, batch {args.batch})"
     )
 
 

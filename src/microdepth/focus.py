@@ -208,7 +208,7 @@ def _col_sums(per_row: torch.Tensor, col_edges: torch.Tensor) -> torch.Tensor:
 
 
 #: Frames per chunk on the CPU: small enough that a chunk's maps stay in cache.
-CPU_CHUNK = 8
+CPU_CHUNK = 4
 
 
 def focus_features(
@@ -284,19 +284,17 @@ def _focus_features(
     maps = focus_maps(x)
 
     # Sums: rows through one vectorised index_add per map, columns on the
-    # small per-row-block result. The intensity is centred on the first
-    # pixel and summed in float64 so the variance keeps its digits and a
-    # constant frame gives exactly zero.
-    centred = (x - x[:, :1, :1]).to(torch.float64)
-    per_row = torch.stack(
-        [
-            _row_segments(m, flat_rows, n_rb, "sum").to(torch.float64)
-            for m in (maps.log, maps.tenengrad, maps.brenner)
-        ]
-        + [_row_segments(m, flat_rows, n_rb, "sum") for m in (centred, centred * centred)],
-        dim=1,
-    )  # (B, 5, R, W)
-    sums = _col_sums(per_row, col_edges)  # (B, 5, R, C)
+    # small per-row-block result. The gray-level moments come exactly from
+    # the histograms below when the frames are 8-bit; otherwise the
+    # intensity is centred on the first pixel and summed in float64 so the
+    # variance keeps its digits and a constant frame gives exactly zero.
+    summed = [maps.log, maps.tenengrad, maps.brenner]
+    per_row = [_row_segments(m, flat_rows, n_rb, "sum").to(torch.float64) for m in summed]
+    if levels is None:
+        centred = (x - x[:, :1, :1]).to(torch.float64)
+        per_row += [_row_segments(m, flat_rows, n_rb, "sum") for m in (centred, centred * centred)]
+    n_sums = len(per_row)
+    sums = _col_sums(torch.stack(per_row, dim=1), col_edges)  # (B, n_sums, R, C)
 
     heights = (row_edges[:, 1:] - row_edges[:, :-1]).to(torch.float64)  # (B, R)
     widths = (col_edges[:, 1:] - col_edges[:, :-1]).to(torch.float64)  # (B, C)
@@ -305,20 +303,19 @@ def _focus_features(
     )
     per_block = torch.cat(
         (
-            sums.reshape(b, 5, -1),
+            sums.reshape(b, n_sums, -1),
             (heights[:, :, None] * widths[:, None, :]).reshape(b, 1, -1),
             (heights[:, :, None] * defined[:, None, :]).reshape(b, 1, -1),
         ),
         dim=1,
-    )  # (B, 7, R*C)
+    )  # (B, n_sums + 2, R*C)
     flat_cells = (block_cell.reshape(b, -1) + frame_ids * slots).reshape(-1)  # (B*R*C,)
-    per_cell = per_block.new_zeros((b * slots, 7))
-    per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, 7))
-    per_cell = per_cell.view(b, slots, 7)[:, :n_cells]
-    s_log, s_ten, s_bren, s_i, s_i2, count, count_b = per_cell.unbind(-1)
+    per_cell = per_block.new_zeros((b * slots, n_sums + 2))
+    per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, n_sums + 2))
+    per_cell = per_cell.view(b, slots, n_sums + 2)[:, :n_cells]
+    s_log, s_ten, s_bren = per_cell[..., 0], per_cell[..., 1], per_cell[..., 2]
+    count, count_b = per_cell[..., -2], per_cell[..., -1]
     safe = count.clamp(min=1.0)
-    mean_i = s_i / safe
-    variance = (s_i2 / safe - mean_i * mean_i).clamp(min=0.0)
 
     # Maximum: rows as above, then the small per-row-block maxima to blocks and cells.
     row_max = _row_segments(maps.gradient, flat_rows, n_rb, "amax")  # (B, R, W)
@@ -342,6 +339,14 @@ def _focus_features(
     hist = hist.view(b, slots, 256)[:, :n_cells]
     prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
     entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
+
+    if levels is None:
+        mean_i = per_cell[..., 3] / safe
+        variance = (per_cell[..., 4] / safe - mean_i * mean_i).clamp(min=0.0)
+    else:  # exact moments of the 8-bit values, on the [0, 1] scale
+        v = torch.arange(256, dtype=torch.float64, device=dev) / _SCALE
+        mean_i = prob @ v
+        variance = (prob @ (v * v) - mean_i * mean_i).clamp(min=0.0)
 
     scale2 = _SCALE * _SCALE
     features = torch.stack(

@@ -43,18 +43,19 @@ def feature_names(grid: str | GridSpec = "adaptive") -> list[str]:
 def locate_robots(
     frames: torch.Tensor, *, expand: float = 1.2
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """Robot boxes of a batch of (B, H, W) float frames in [0, 1].
+    """Robot boxes of a batch of (B, H, W) frames: uint8, or float in [0, 1].
 
     Returns
     -------
     boxes : (B, 4) int64 (row0, col0, row1, col1)
     found : (B,) bool
     """
-    arr = frames.detach().to("cpu", torch.float32).numpy()
-    boxes = np.empty((len(arr), 4), np.int64)
-    found = np.empty(len(arr), bool)
-    for i, frame in enumerate(arr):  # OpenCV contours work one image at a time
-        loc = localise(to_uint8(frame), expand=expand)
+    arr = frames.detach().cpu()
+    u8 = arr.numpy() if arr.dtype == torch.uint8 else to_uint8(arr.to(torch.float32).numpy())
+    boxes = np.empty((len(u8), 4), np.int64)
+    found = np.empty(len(u8), bool)
+    for i, frame in enumerate(u8):  # OpenCV contours work one image at a time
+        loc = localise(frame, expand=expand)
         boxes[i] = loc.box
         found[i] = loc.found
     return torch.from_numpy(boxes), torch.from_numpy(found)
@@ -97,7 +98,7 @@ def extract_features(
     x = as_float_frames(raw)
     b, h, w = x.shape
     if spec.kind == "adaptive" and boxes is None:
-        boxes, _ = locate_robots(x)
+        boxes, _ = locate_robots(raw.reshape(x.shape) if raw.dtype == torch.uint8 else x)
     part = grid_partition(spec, (h, w), boxes, batch=b, device=x.device)
     return focus_features(raw, part)
 
