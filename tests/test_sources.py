@@ -1,0 +1,243 @@
+"""Tests for microdepth.sources: TIFF stacks, video, a folder being written, Micro-Manager."""
+
+from __future__ import annotations
+
+import sys
+import threading
+import time
+import types
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import tifffile
+
+from microdepth._errors import ConfigError, InputError
+from microdepth.sources import (
+    FolderSource,
+    MicroManagerSource,
+    SingleImageSource,
+    TiffStackSource,
+    VideoSource,
+    open_source,
+)
+
+
+def gradient_frames(
+    n: int, shape: tuple[int, int] = (24, 32), dtype: type = np.uint8
+) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    base = rng.integers(0, 50, shape)
+    return np.stack([(base + 20 * k).astype(dtype) for k in range(n)])
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", image)
+    assert ok
+    return buf.tobytes()
+
+
+# --------------------------------------------------------------------------- TIFF stack
+
+
+def test_tiff_stack_pages_times_and_names(tmp_path: Path) -> None:
+    stack = gradient_frames(5, dtype=np.uint16)
+    path = tmp_path / "stack.tif"
+    tifffile.imwrite(path, stack, imagej=True, metadata={"axes": "TYX", "finterval": 0.05})
+    with open_source(path) as source:
+        assert isinstance(source, TiffStackSource)
+        frames = list(source)
+    assert [f.index for f in frames] == [0, 1, 2, 3, 4]
+    assert [f.time_s for f in frames] == pytest.approx([0.0, 0.05, 0.1, 0.15, 0.2])
+    assert frames[3].name == "stack.tif[3]"
+    assert frames[3].image.dtype == np.uint16
+    np.testing.assert_array_equal(frames[3].image, stack[3])
+    plain = tmp_path / "plain.tif"
+    tifffile.imwrite(plain, stack[:3], photometric="minisblack")
+    assert [f.time_s for f in TiffStackSource(plain)] == [0.0, 1.0, 2.0]
+    assert [f.time_s for f in TiffStackSource(plain, interval_s=0.25)] == [0.0, 0.25, 0.5]
+
+
+def test_tiff_stack_bad_files(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no such TIFF"):
+        TiffStackSource(tmp_path / "missing.tif")
+    (tmp_path / "bad.tif").write_bytes(b"II*\x00 not a tiff")
+    with pytest.raises(InputError, match=r"unreadable TIFF|holds no image"):
+        TiffStackSource(tmp_path / "bad.tif")
+
+
+# --------------------------------------------------------------------------- video
+
+
+def write_video(path: Path, frames: np.ndarray, fps: float) -> None:
+    h, w = frames.shape[1:]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), fps, (w, h), False)
+    assert writer.isOpened()
+    for f in frames:
+        writer.write(f)
+    writer.release()
+
+
+def test_video_frames_in_gray_with_container_times(tmp_path: Path) -> None:
+    frames = np.stack([np.full((48, 64), 30 * k + 10, np.uint8) for k in range(6)])
+    path = tmp_path / "clip.avi"
+    write_video(path, frames, fps=20.0)
+    with open_source(path) as source:
+        assert isinstance(source, VideoSource)
+        got = list(source)
+    assert len(got) == 6
+    assert [f.time_s for f in got] == pytest.approx([0.0, 0.05, 0.1, 0.15, 0.2, 0.25])
+    assert got[0].image.shape == (48, 64) and got[0].image.dtype == np.uint8
+    # MJPEG is lossy; flat frames come back within a grey level or two
+    assert [round(float(f.image.mean())) for f in got] == pytest.approx(
+        [10, 40, 70, 100, 130, 160], abs=2
+    )
+    assert got[4].name == "clip.avi#4"
+    assert [f.time_s for f in VideoSource(path, fps=4.0)][:3] == [0.0, 0.25, 0.5]
+
+
+def test_video_that_cannot_be_opened(tmp_path: Path) -> None:
+    (tmp_path / "junk.avi").write_bytes(b"RIFF\x00\x00 this is no video")
+    with pytest.raises(InputError, match="cannot open this video"):
+        VideoSource(tmp_path / "junk.avi")
+
+
+# --------------------------------------------------------------------------- folder
+
+
+def test_folder_source_takes_files_only_when_complete(tmp_path: Path) -> None:
+    frames = gradient_frames(6)
+    (tmp_path / "old.png").write_bytes(png_bytes(frames[0]))  # there before the start
+
+    def camera() -> None:
+        time.sleep(0.15)
+        # frame 1: written in two parts with a pause, as a slow writer would
+        data = png_bytes(frames[1])
+        with open(tmp_path / "img2.png", "wb") as fh:
+            fh.write(data[: len(data) // 2])
+            fh.flush()
+            time.sleep(0.3)
+            fh.write(data[len(data) // 2 :])
+        # frame 2: written to a temporary name and renamed
+        (tmp_path / "img10.png.tmp").write_bytes(png_bytes(frames[2]))
+        (tmp_path / "img10.png.tmp").rename(tmp_path / "img10.png")
+        (tmp_path / ".hidden.png").write_bytes(png_bytes(frames[3]))
+        (tmp_path / "notes.txt").write_text("not a frame")
+        (tmp_path / "broken.png").write_bytes(b"\x89PNG\r\n\x1a\n garbage")
+        time.sleep(0.1)
+        (tmp_path / "img11.png").write_bytes(png_bytes(frames[4]))
+
+    writer = threading.Thread(target=camera)
+    source = FolderSource(
+        tmp_path, existing=False, poll_s=0.02, settle_s=0.05, idle_timeout_s=0.5, give_up_s=0.6
+    )
+    writer.start()
+    start = time.monotonic()
+    got = list(source)
+    writer.join()
+    assert [f.name for f in got] == ["img2.png", "img10.png", "img11.png"]
+    np.testing.assert_array_equal(got[0].image, frames[1])  # the whole frame, not half
+    np.testing.assert_array_equal(got[1].image, frames[2])
+    assert [f.index for f in got] == [0, 1, 2]
+    assert got[0].time_s == 0.0 and got[2].time_s >= got[1].time_s >= 0.0
+    assert [name for name, _ in source.skipped] == ["broken.png"]
+    # stopped by the idle timeout once nothing was pending, not before
+    assert 1.0 < time.monotonic() - start < 5.0
+
+
+def test_folder_source_existing_files_in_natural_order_and_stop(tmp_path: Path) -> None:
+    frames = gradient_frames(3)
+    for name, f in zip(["f10.png", "f9.png", "f1.png"], frames, strict=True):
+        (tmp_path / name).write_bytes(png_bytes(f))
+    source = FolderSource(tmp_path, poll_s=0.02, settle_s=0.0, idle_timeout_s=None, clock="arrival")
+    names = []
+    for frame in source:
+        names.append(frame.name)
+        if len(names) == 3:
+            # no idle timeout: only stop() (here from another thread) ends it
+            threading.Timer(0.2, source.stop).start()
+    assert names == ["f1.png", "f9.png", "f10.png"]
+
+
+def test_folder_source_bad_arguments(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="no such folder"):
+        FolderSource(tmp_path / "nowhere")
+    with pytest.raises(ConfigError, match="poll_s"):
+        FolderSource(tmp_path, poll_s=0)
+    with pytest.raises(ConfigError, match="clock"):
+        FolderSource(tmp_path, clock="wall")
+
+
+# --------------------------------------------------------------------------- Micro-Manager
+
+
+def test_micromanager_without_pycromanager_says_how_to_install(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    monkeypatch.setitem(sys.modules, "pycromanager", None)  # import fails even if installed
+    with pytest.raises(ConfigError, match="pip install pycromanager"):
+        open_source("mm:")
+    with pytest.raises(ConfigError, match="port number"):
+        open_source("mm:abc")
+
+
+class FakeCore:
+    """The part of pycromanager's Core that MicroManagerSource uses."""
+
+    def __init__(self, port: int | None = None) -> None:
+        self.port = port
+        self.images = [np.full((4, 6), k, np.uint16) for k in range(3)]
+        self.running = False
+        self.stopped = False
+
+    def start_continuous_sequence_acquisition(self, interval_ms: float) -> None:
+        self.running = True
+
+    def get_remaining_image_count(self) -> int:
+        return len(self.images) if self.running else 0
+
+    def pop_next_tagged_image(self) -> types.SimpleNamespace:
+        image = self.images.pop(0)
+        k = int(image[0, 0])
+        tags = {"Height": 4, "Width": 6, "ElapsedTime-ms": 1000.0 + 40.0 * k}
+        return types.SimpleNamespace(pix=image.ravel(), tags=tags)
+
+    def stop_sequence_acquisition(self) -> None:
+        self.stopped = True
+
+
+def test_micromanager_frames_through_pycromanager(monkeypatch: pytest.MonkeyPatch) -> None:
+    cores: list[FakeCore] = []
+
+    def core(port: int | None = None) -> FakeCore:
+        cores.append(FakeCore(port))
+        return cores[-1]
+
+    monkeypatch.setitem(sys.modules, "pycromanager", types.SimpleNamespace(Core=core))
+    source = open_source("mm:4827", idle_timeout_s=0.1)
+    assert isinstance(source, MicroManagerSource)
+    with source:
+        frames = list(source)
+    assert cores[0].port == 4827 and cores[0].stopped
+    assert [f.time_s for f in frames] == pytest.approx([0.0, 0.04, 0.08])
+    assert frames[2].image.shape == (4, 6) and int(frames[2].image[0, 0]) == 2
+    assert [f.name for f in frames] == ["mm#0", "mm#1", "mm#2"]
+
+
+# --------------------------------------------------------------------------- open_source
+
+
+def test_open_source_chooses_by_spec(tmp_path: Path) -> None:
+    cv2.imwrite(str(tmp_path / "one.png"), gradient_frames(1)[0])
+    assert isinstance(open_source(tmp_path), FolderSource)
+    single = open_source(tmp_path / "one.png")
+    assert isinstance(single, SingleImageSource)
+    assert [(f.index, f.time_s, f.name) for f in single] == [(0, 0.0, "one.png")]
+    with pytest.raises(InputError, match="no such file or folder"):
+        open_source(tmp_path / "missing.avi")
+    (tmp_path / "data.npy").write_bytes(b"x")
+    with pytest.raises(InputError, match=r"unknown source type '\.npy'"):
+        open_source(tmp_path / "data.npy")
+    with pytest.raises(ConfigError, match="does not take these options"):
+        open_source(tmp_path, fps=10)
