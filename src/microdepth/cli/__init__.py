@@ -25,6 +25,7 @@ COMMANDS = (
     "_train",
     "_evaluate",
     "_predict",
+    "_watch",
     "_simulate",
 )
 

@@ -1,0 +1,86 @@
+"""``microdepth watch``: live depth of frames as they arrive (see `microdepth.live`)."""
+
+from __future__ import annotations
+
+import argparse
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "watch",
+        help="depth, sigma and status of frames as they arrive (folder, video, TIFF, mm:)",
+        description=(
+            "Estimate the depth of every frame of SOURCE as it arrives and print depth, sigma, "
+            "status and the Kalman-filtered depth per frame. SOURCE is a folder a camera "
+            "writes frames into (watched until --idle-timeout or Ctrl-C), a video file, a "
+            "multi-page TIFF, or mm:[PORT] for Micro-Manager (needs pycromanager). "
+            "--csv appends one row per frame, flushed as it is written."
+        ),
+    )
+    p.add_argument("source", metavar="SOURCE", help="folder, video, .tif stack, or mm:[PORT]")
+    p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
+    p.add_argument("--csv", help="CSV file to append rows to (created with a header)")
+    p.add_argument("--no-track", action="store_true", help="no temporal filtering")
+    p.add_argument(
+        "--process-noise",
+        type=float,
+        default=10.0,
+        help="Kalman acceleration noise density q in um^2/s^3 (default 10; larger follows "
+        "fast moves more closely, smaller smooths more)",
+    )
+    p.add_argument(
+        "--sigma",
+        type=float,
+        help="measurement sigma in um for models without one (default: the checkpoint's "
+        "validation RMSE)",
+    )
+    p.add_argument(
+        "--gate",
+        type=float,
+        help="reject depths more than this many sigmas from the prediction (default: off)",
+    )
+    p.add_argument("--fps", type=float, help="frame rate of a video or TIFF stack")
+    p.add_argument(
+        "--idle-timeout",
+        type=float,
+        help="folder or mm: stop after this many seconds without a new frame (default 10; "
+        "0 waits for Ctrl-C)",
+    )
+    p.add_argument("--new-only", action="store_true", help="folder: skip the files already there")
+    p.add_argument("--max-frames", type=int, help="stop after this many frames")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--quiet", action="store_true", help="print only the summary")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+
+    from microdepth.live import open_live_source, watch
+    from microdepth.predict import DepthEstimator
+    from microdepth.tracking import DepthKalman
+
+    kalman = None
+    if not args.no_track:
+        kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)
+    estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
+    source = open_live_source(
+        args.source, fps=args.fps, idle_timeout_s=args.idle_timeout, new_only=args.new_only
+    )
+    summary = watch(
+        source,
+        estimator,
+        track=not args.no_track,
+        kalman=kalman,
+        csv_path=args.csv,
+        out=None if args.quiet else sys.stdout,
+        max_frames=args.max_frames,
+    )
+    counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.statuses.items())) or "none"
+    end = " (interrupted)" if summary.interrupted else ""
+    where = f" -> {summary.csv_path}" if summary.csv_path else ""
+    print(
+        f"{summary.n_frames} frame(s) in {summary.seconds:.1f} s: {counts}{where}{end}",
+        file=sys.stderr,
+    )
+    return 0
