@@ -1,0 +1,248 @@
+"""Single-frame latency: raw camera frame -> filtered depth, against a bare ResNet18.
+
+One frame at a time, as in a control loop: the raw frame goes through
+`microdepth.predict.DepthEstimator` (preprocessing: Wiener, threshold,
+Canny, centroid, 256x256 ROI, resize; robot localisation; the physics
+branch; the ResNet18 backbone; the fused head) and then the Kalman filter
+(`microdepth.tracking.DepthKalman`). The reference is torchvision's own
+``resnet18()`` on a ``(1, 3, S, S)`` tensor, timed in the same run and
+interleaved with the pipeline, so both see the same machine load.
+
+Raw frames: the camera's full 488x678 (rows x cols) uint8 frame, made from a
+shipped real 256x256 ROI placed on a background with camera-like noise, and
+the 256x256 ROI itself. Models are randomly initialised (the time does not
+depend on the weights).
+
+Per stage (timed separately on the same frames): ``preprocess``
+(`DepthEstimator.prepare`), ``localise`` (`microdepth.physics.locate_robots`),
+``physics`` (grid and focus features with normalisation, given the boxes),
+``backbone`` (ResNet18 features), ``model`` (the whole network, given the
+boxes), ``filter`` (one Kalman update); ``wiener`` is the part of
+``preprocess`` spent in the Wiener filter, ``rest`` what the end-to-end time
+holds beyond preprocess + localise + model + filter.
+Medians of ``--repeats`` timed calls after ``--warmup``; wall-clock and the
+process's CPU time (all threads) are reported, with the load average, the
+machine and versions. Results go to ``benchmarks/results/latency.json``.
+
+    python benchmarks/bench_latency.py [--sizes 224 112] [--repeats 50] [--threads 2]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+import torchvision
+
+import microdepth
+from microdepth.io import read_image, to_gray
+from microdepth.models import create_model
+from microdepth.physics import locate_robots
+from microdepth.predict import DepthEstimator
+from microdepth.preprocess import grayscale, wiener
+from microdepth.samples import real_frame_paths
+from microdepth.tracking import DepthKalman
+
+CAMERA_SHAPE = (488, 678)
+
+
+def camera_frame(seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """(488, 678) uint8 camera frame and its (256, 256) uint8 ROI, from a real frame."""
+    rng = np.random.default_rng(seed)
+    roi = (to_gray(read_image(real_frame_paths()[2])) * 255.0).round().astype(np.uint8)
+    border = np.concatenate([roi[:8].ravel(), roi[-8:].ravel(), roi[:, :8].ravel()])
+    level = float(np.median(border))
+    frame = level + rng.normal(0.0, 2.0, CAMERA_SHAPE)
+    rows = np.arange(CAMERA_SHAPE[0])[:, None]
+    frame += 6.0 * (rows / CAMERA_SHAPE[0] - 0.5)  # illumination gradient
+    r0, c0 = 97, 251  # off-centre, so the ROI crop has work to do
+    frame[r0 : r0 + 256, c0 : c0 + 256] = roi
+    return np.clip(frame, 0, 255).astype(np.uint8), roi
+
+
+class Clock:
+    """Median wall and CPU seconds of named calls."""
+
+    def __init__(self) -> None:
+        self.wall: dict[str, list[float]] = {}
+        self.cpu: dict[str, list[float]] = {}
+
+    def run(self, name: str, fn: Callable[[], object]) -> object:
+        c0, t0 = time.process_time(), time.perf_counter()
+        out = fn()
+        self.wall.setdefault(name, []).append(time.perf_counter() - t0)
+        self.cpu.setdefault(name, []).append(time.process_time() - c0)
+        return out
+
+    def median_ms(self, name: str, cpu: bool = False) -> float:
+        return statistics.median((self.cpu if cpu else self.wall)[name]) * 1e3
+
+    def reset(self) -> None:
+        self.wall.clear()
+        self.cpu.clear()
+
+
+def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int) -> dict:
+    torch.manual_seed(0)
+    model = create_model("physics-resnet18", image_size=size).eval()
+    meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": size}}
+    est = DepthEstimator(model, meta, device="cpu")
+    bare = torchvision.models.resnet18().eval()
+    bare_input = torch.rand(1, 3, size, size, generator=torch.Generator().manual_seed(0))
+    kalman = DepthKalman(process_noise=10.0, measurement_sigma_um=0.3)
+    clock = Clock()
+    t_frame = [0.0]
+
+    def end_to_end(frame: np.ndarray) -> tuple[float, float]:
+        depth = est.predict_detailed([frame])[0].depth_um
+        t_frame[0] += 0.05
+        return kalman.update(depth, None, t_frame[0])
+
+    def bare_resnet() -> torch.Tensor:
+        with torch.inference_mode():
+            return bare(bare_input)
+
+    result: dict[str, object] = {"image_size": size}
+    for kind, frame in frames.items():
+        image, _ = est.prepare(frame)
+        gray = grayscale(frame)
+        x = torch.from_numpy(image)[None, None]
+        boxes, found = locate_robots(x[:, 0])
+
+        def physics(x: torch.Tensor = x, boxes: torch.Tensor = boxes) -> torch.Tensor:
+            with torch.inference_mode():
+                return model.physics(x, boxes)
+
+        def backbone(x: torch.Tensor = x) -> torch.Tensor:
+            with torch.inference_mode():
+                return model.backbone.forward_features(x)
+
+        def model_only(x: torch.Tensor = x, boxes: torch.Tensor = boxes) -> torch.Tensor:
+            with torch.inference_mode():
+                return model(x, boxes)
+
+        stages: dict[str, Callable[[], object]] = {
+            "end_to_end": lambda frame=frame: end_to_end(frame),
+            "bare_resnet18": bare_resnet,
+            "preprocess": lambda frame=frame: est.prepare(frame),
+            "wiener": lambda gray=gray: wiener(gray),
+            "localise": lambda x=x: locate_robots(x[:, 0]),
+            "physics": physics,
+            "backbone": backbone,
+            "model": model_only,
+            "filter": lambda: kalman.update(1.0, 0.3, t_frame[0] + 1e-3),
+        }
+        for _ in range(warmup):
+            for fn in stages.values():
+                fn()
+        clock.reset()
+        for _ in range(repeats):  # interleaved: every stage sees the same load
+            for name, fn in stages.items():
+                clock.run(name, fn)
+        wall = {name: round(clock.median_ms(name), 3) for name in stages}
+        cpu = {name: round(clock.median_ms(name, cpu=True), 3) for name in stages}
+        # what the stages do not cover: conversions, the head, bookkeeping
+        parts = ("preprocess", "localise", "model", "filter")
+        wall["rest"] = round(wall["end_to_end"] - sum(wall[k] for k in parts), 3)
+        result[kind] = {
+            "frame_shape": list(frame.shape),
+            "robot_found": bool(found[0]),
+            "ms": wall,
+            "cpu_ms": cpu,
+            "ratio": round(wall["end_to_end"] / wall["bare_resnet18"], 3),
+            "ratio_cpu": round(cpu["end_to_end"] / cpu["bare_resnet18"], 3),
+            "added_ms": round(wall["end_to_end"] - wall["bare_resnet18"], 3),
+            # the same network twice: how far apart two equal timings land here
+            "backbone_over_bare": round(wall["backbone"] / wall["bare_resnet18"], 3),
+        }
+    return result
+
+
+def machine() -> dict[str, object]:
+    model = platform.processor()
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "platform": platform.platform(),
+        "cpu": model,
+        "logical_cpus": os.cpu_count(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "torchvision": torchvision.__version__,
+        "opencv": cv2.__version__,
+        "numpy": np.__version__,
+        "microdepth": microdepth.__version__,
+        "torch_threads": torch.get_num_threads(),
+        "opencv_threads": cv2.getNumThreads(),
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--sizes", type=int, nargs="+", default=[224, 112])
+    parser.add_argument("--warmup", type=int, default=5)
+    parser.add_argument("--repeats", type=int, default=50)
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: all)")
+    parser.add_argument("--out", default=str(Path(__file__).parent / "results" / "latency.json"))
+    args = parser.parse_args()
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    camera, roi = camera_frame()
+    frames = {"camera_488x678": camera, "roi_256x256": roi}
+    load_before = os.getloadavg()
+    results = [measure(s, frames, args.warmup, args.repeats) for s in args.sizes]
+    load_after = os.getloadavg()
+    report = {
+        "what": "batch-1 latency, raw uint8 frame -> filtered depth, physics-resnet18 vs "
+        "torchvision resnet18, FP32 CPU, medians",
+        "repeats": args.repeats,
+        "target_ratio": 1.15,
+        "load_average_1_5_15min": {
+            "before": [round(v, 2) for v in load_before],
+            "after": [round(v, 2) for v in load_after],
+        },
+        "results": results,
+        "machine": machine(),
+        "time": time.strftime("%Y-%m-%dT%H:%M:%S"),
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(report, indent=2) + "\n")
+    print(json.dumps(report, indent=2))
+    print()
+    for res in results:
+        for kind in frames:
+            r = res[kind]
+            ms = r["ms"]
+            print(
+                f"{res['image_size']}px {kind}: end-to-end {ms['end_to_end']:.1f} ms vs bare "
+                f"resnet18 {ms['bare_resnet18']:.1f} ms = {r['ratio']:.2f}x (CPU time "
+                f"{r['ratio_cpu']:.2f}x); preprocess {ms['preprocess']:.1f} (Wiener "
+                f"{ms['wiener']:.1f}), localise "
+                f"{ms['localise']:.1f}, physics {ms['physics']:.1f}, backbone "
+                f"{ms['backbone']:.1f}, filter {ms['filter'] * 1e3:.0f} us"
+            )
+    print(
+        f"load average {load_before[0]:.2f} -> {load_after[0]:.2f}, "
+        f"{torch.get_num_threads()} torch threads, {os.cpu_count()} logical CPUs"
+    )
+
+
+if __name__ == "__main__":
+    main()
