@@ -7,24 +7,69 @@ to PNG files on machines without a screen.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["grid_overlay_for_file", "plot_grid_overlay"]
+from microdepth._errors import ConfigError
+
+__all__ = [
+    "grid_overlay_for_file",
+    "markdown_table",
+    "plot_focus_vs_depth",
+    "plot_grid_comparison",
+    "plot_grid_overlay",
+    "plot_metric_bars",
+    "plot_metric_curves",
+    "plot_prediction_panels",
+]
 
 FINE_COLOUR = "#00e5ff"
 COARSE_COLOUR = "#ffb000"
 BOX_COLOUR = "#ff2d55"
 
 
-def _pyplot():  # type: ignore[no-untyped-def]
+def _pyplot():
     import matplotlib
 
     matplotlib.use("Agg", force=False)
     import matplotlib.pyplot as plt
 
     return plt
+
+
+def _draw_grid(
+    ax,
+    frame: np.ndarray,
+    cells: np.ndarray,
+    box: tuple[int, int, int, int],
+    *,
+    num_fine: int,
+    draw_box: bool = True,
+) -> None:
+    from matplotlib.patches import Rectangle
+
+    ax.imshow(frame, cmap="gray", interpolation="nearest")
+    for k, (r0, c0, r1, c1) in enumerate(np.asarray(cells)):
+        fine = k < num_fine
+        ax.add_patch(
+            Rectangle(
+                (c0 - 0.5, r0 - 0.5),
+                c1 - c0,
+                r1 - r0,
+                fill=False,
+                lw=0.6 if fine else 1.0,
+                ec=FINE_COLOUR if fine else COARSE_COLOUR,
+                ls="-" if fine else "--",
+            )
+        )
+    if draw_box:
+        r0, c0, r1, c1 = box
+        ax.add_patch(
+            Rectangle((c0 - 0.5, r0 - 0.5), c1 - c0, r1 - r0, fill=False, lw=1.6, ec=BOX_COLOUR)
+        )
+    ax.set_axis_off()
 
 
 def plot_grid_overlay(
@@ -53,33 +98,18 @@ def plot_grid_overlay(
     The path written.
     """
     plt = _pyplot()
-    from matplotlib.patches import Rectangle
-
     h, w = frame.shape
     fig, ax = plt.subplots(figsize=(5, 5 * h / w), dpi=150)
-    ax.imshow(frame, cmap="gray", interpolation="nearest")
-    for k, (r0, c0, r1, c1) in enumerate(np.asarray(cells)):
-        fine = k < num_fine
-        ax.add_patch(
-            Rectangle(
-                (c0 - 0.5, r0 - 0.5),
-                c1 - c0,
-                r1 - r0,
-                fill=False,
-                lw=0.6 if fine else 1.0,
-                ec=FINE_COLOUR if fine else COARSE_COLOUR,
-                ls="-" if fine else "--",
-            )
-        )
-    r0, c0, r1, c1 = box
-    ax.add_patch(
-        Rectangle((c0 - 0.5, r0 - 0.5), c1 - c0, r1 - r0, fill=False, lw=1.6, ec=BOX_COLOUR)
-    )
+    _draw_grid(ax, frame, cells, box, num_fine=num_fine)
     label = title or ""
     if not found:
         label = (label + "  " if label else "") + "(no robot found: whole frame)"
     ax.set_title(label, fontsize=8)
-    ax.set_axis_off()
+    return _save(fig, path)
+
+
+def _save(fig, path: str | os.PathLike[str]) -> Path:
+    plt = _pyplot()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, bbox_inches="tight", pad_inches=0.02)
@@ -121,3 +151,242 @@ def grid_overlay_for_file(
     return plot_grid_overlay(
         frame, cells, box, out, num_fine=n_fine, found=found, title=title
     ), found
+
+
+def plot_grid_comparison(
+    frames: Sequence[tuple[str, np.ndarray]],
+    grids: Sequence[str],
+    path: str | os.PathLike[str],
+) -> Path:
+    """One row per frame, one column per grid: the paper's Fig. 4 for several frames.
+
+    Parameters
+    ----------
+    frames : sequence of (label, (H, W) gray frame)
+        Frames as the model sees them (preprocessed).
+    grids : sequence of str
+        Grid names (`microdepth.grids.parse_grid`), e.g. ``"uniform:4"``, ``"adaptive"``.
+    path : output PNG
+
+    Returns
+    -------
+    The path written.
+    """
+    from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
+
+    plt = _pyplot()
+    n_rows, n_cols = len(frames), len(grids)
+    fig, axes = plt.subplots(
+        n_rows, n_cols, figsize=(2.0 * n_cols, 2.0 * n_rows + 0.3), dpi=130, squeeze=False
+    )
+    for i, (label, frame) in enumerate(frames):
+        h, w = frame.shape
+        for j, grid in enumerate(grids):
+            spec = parse_grid(grid)
+            ax = axes[i][j]
+            if spec.kind == "adaptive":
+                g = adaptive_grid(frame, fine=spec.fine, coarse=spec.coarse)
+                _draw_grid(ax, frame, g.cells, g.box, num_fine=spec.fine**2)
+                name = spec.name + ("" if g.found else " (not found)")
+            else:
+                cells = uniform_cells((h, w), spec.n)
+                _draw_grid(ax, frame, cells, (0, 0, h, w), num_fine=len(cells), draw_box=False)
+                name = f"uniform {spec.n}x{spec.n}"
+            if i == 0:
+                ax.set_title(name, fontsize=8)
+            if j == 0:
+                ax.text(
+                    -0.04, 0.5, label, transform=ax.transAxes, rotation=90,
+                    ha="right", va="center", fontsize=7,
+                )  # fmt: skip
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_prediction_panels(
+    panels: Mapping[tuple[str, str], tuple[np.ndarray, np.ndarray]],
+    path: str | os.PathLike[str],
+    *,
+    kind: str = "pred_vs_true",
+    title: str = "",
+) -> Path:
+    """Scatter panels of test predictions, one row per robot, one column per method.
+
+    Parameters
+    ----------
+    panels : mapping (row label, column label) -> (true, predicted)
+        Depths in um, (N,) each.
+    kind : {"pred_vs_true", "residual"}
+        Predicted against true depth (with the identity line), or the
+        residual predicted - true against true depth.
+    """
+    if kind not in ("pred_vs_true", "residual"):
+        raise ConfigError(f"kind must be 'pred_vs_true' or 'residual', got {kind!r}")
+    plt = _pyplot()
+    rows = list(dict.fromkeys(r for r, _ in panels))
+    cols = list(dict.fromkeys(c for _, c in panels))
+    fig, axes = plt.subplots(
+        len(rows), len(cols), figsize=(2.3 * len(cols), 2.2 * len(rows) + 0.4), dpi=120,
+        squeeze=False, sharex="row", sharey="row",
+    )  # fmt: skip
+    for i, r in enumerate(rows):
+        for j, c in enumerate(cols):
+            ax = axes[i][j]
+            if (r, c) not in panels:
+                ax.set_axis_off()
+                continue
+            t, p = (np.asarray(a, np.float64) for a in panels[(r, c)])
+            mse = float(np.mean((p - t) ** 2)) if t.size else float("nan")
+            if kind == "pred_vs_true":
+                lo, hi = float(t.min()), float(t.max())
+                ax.plot([lo, hi], [lo, hi], color="0.6", lw=0.8)
+                ax.scatter(t, p, s=4, alpha=0.6, lw=0)
+            else:
+                ax.axhline(0.0, color="0.6", lw=0.8)
+                ax.scatter(t, p - t, s=4, alpha=0.6, lw=0)
+            ax.text(
+                0.03, 0.97, f"MSE {mse:.3g}", transform=ax.transAxes, va="top", fontsize=7
+            )  # fmt: skip
+            ax.tick_params(labelsize=6)
+            if i == 0:
+                ax.set_title(c, fontsize=8)
+            if j == 0:
+                ylabel = "predicted (um)" if kind == "pred_vs_true" else "residual (um)"
+                ax.set_ylabel(f"{r}\n{ylabel}", fontsize=7)
+            if i == len(rows) - 1:
+                ax.set_xlabel("true depth (um)", fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_metric_bars(
+    categories: Sequence[str],
+    values: Mapping[str, Mapping[str, Sequence[tuple[float, float]]]],
+    path: str | os.PathLike[str],
+    *,
+    title: str = "",
+) -> Path:
+    """Grouped bars with error bars, one panel per metric (the paper's Fig. 5).
+
+    Parameters
+    ----------
+    categories : the bar groups along x (e.g. grids)
+    values : mapping metric -> series -> [(mean, spread) per category]
+        One panel per metric, one bar colour per series (e.g. split).
+    """
+    plt = _pyplot()
+    metrics = list(values)
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.2 * len(metrics), 3.2), dpi=120, squeeze=False
+    )
+    x = np.arange(len(categories))
+    for k, metric in enumerate(metrics):
+        ax = axes[0][k]
+        series = list(values[metric])
+        width = 0.8 / max(len(series), 1)
+        for s_i, s in enumerate(series):
+            mv = np.asarray(values[metric][s], np.float64).reshape(-1, 2)
+            offset = (s_i - (len(series) - 1) / 2) * width
+            ax.bar(x + offset, mv[:, 0], width, yerr=mv[:, 1], capsize=2, label=s)
+        ax.set_xticks(x, list(categories), fontsize=7)
+        ax.set_ylabel(metric, fontsize=8)
+        ax.tick_params(labelsize=7)
+        if len(series) > 1:
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_metric_curves(
+    x: Sequence[float],
+    curves: Mapping[str, Mapping[str, Sequence[tuple[float, float]]]],
+    path: str | os.PathLike[str],
+    *,
+    xlabel: str = "training data (%)",
+    title: str = "",
+) -> Path:
+    """Lines with error bars, one panel per metric (the paper's Fig. 6).
+
+    Parameters
+    ----------
+    x : the x values (e.g. training fractions in %)
+    curves : mapping metric -> series label -> [(mean, spread) per x]
+    """
+    plt = _pyplot()
+    metrics = list(curves)
+    fig, axes = plt.subplots(
+        1, len(metrics), figsize=(4.2 * len(metrics), 3.2), dpi=120, squeeze=False
+    )
+    for k, metric in enumerate(metrics):
+        ax = axes[0][k]
+        for label, points in curves[metric].items():
+            mv = np.asarray(points, np.float64).reshape(-1, 2)
+            ax.errorbar(x, mv[:, 0], yerr=mv[:, 1], marker="o", ms=3, capsize=2, label=label)
+        ax.set_xlabel(xlabel, fontsize=8)
+        ax.set_ylabel(metric, fontsize=8)
+        ax.tick_params(labelsize=7)
+        ax.invert_xaxis()
+        ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def plot_focus_vs_depth(
+    depth_um: Mapping[str, np.ndarray],
+    features: Mapping[str, Mapping[str, np.ndarray]],
+    path: str | os.PathLike[str],
+    *,
+    title: str = "",
+) -> Path:
+    """Focus measures against depth, one panel per measure, one colour per robot.
+
+    Parameters
+    ----------
+    depth_um : mapping robot -> (N,) depths
+    features : mapping measure -> robot -> (N,) values (any scale; each robot's
+        values are standardised so that the robots share an axis)
+    """
+    plt = _pyplot()
+    names = list(features)
+    n_cols = min(3, len(names))
+    n_rows = -(-len(names) // n_cols)
+    fig, axes = plt.subplots(
+        n_rows, n_cols, figsize=(3.2 * n_cols, 2.5 * n_rows), dpi=120, squeeze=False
+    )
+    for k, name in enumerate(names):
+        ax = axes[k // n_cols][k % n_cols]
+        for robot, values in features[name].items():
+            v = np.asarray(values, np.float64)
+            z = (v - v.mean()) / (v.std() or 1.0)
+            ax.scatter(depth_um[robot], z, s=3, alpha=0.5, lw=0, label=robot)
+        ax.axvline(0.0, color="0.6", lw=0.8)
+        ax.set_title(name, fontsize=8)
+        ax.set_xlabel("depth (um)", fontsize=7)
+        ax.set_ylabel("standardised value", fontsize=7)
+        ax.tick_params(labelsize=6)
+    for k in range(len(names), n_rows * n_cols):
+        axes[k // n_cols][k % n_cols].set_axis_off()
+    axes[0][0].legend(fontsize=6, markerscale=3)
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
+    """A GitHub markdown table; floats are written with 4 significant digits."""
+
+    def cell(v: object) -> str:
+        if isinstance(v, float):
+            return "nan" if v != v else f"{v:.4g}"
+        return str(v)
+
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
+    return "\n".join(lines)

@@ -7,7 +7,7 @@ import argparse
 from microdepth.experiments import run_demo
 
 
-def add_parser(sub: argparse._SubParsersAction) -> None:  # type: ignore[type-arg]
+def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo", help="run the main job on the built-in data", description=run_demo.__doc__
     )

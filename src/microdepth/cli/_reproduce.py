@@ -1,0 +1,100 @@
+"""``microdepth reproduce``: the paper's table, grid ablation and data-size study."""
+
+from __future__ import annotations
+
+import argparse
+import shlex
+from typing import Any
+
+from microdepth.experiments import PRESETS, ReproduceConfig, reproduce
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="reproduce the paper's Table I, grid ablation and data-size study",
+        description=(
+            "Train every method of the paper's Table I on three robots (simulated, or your "
+            "recordings with --data), the grid ablation and the training-data-size study on "
+            "robot 1, for random and blocked splits; write CSVs, figures and report.md. "
+            "Running the same command again skips finished runs and resumes interrupted ones. "
+            "Presets: quick (for a 2-core CPU: 48 px input, 200 frames per robot, 4 epochs, "
+            "three seeds), paper (the paper's settings, for a GPU), demo (the small version "
+            "`microdepth demo` runs)."
+        ),
+    )
+    p.add_argument("--preset", choices=sorted(PRESETS), default="quick", help="default quick")
+    p.add_argument(
+        "--data",
+        nargs="+",
+        metavar="DIR",
+        help="one dataset per robot (OTMR folder, CSV manifest or TIFF stack), in table order; "
+        "default: simulate spring, cross4 and dumbbell",
+    )
+    p.add_argument("--out", help="output folder (default runs/reproduce-<preset>)")
+    p.add_argument("--seeds", type=int, nargs="+", help="seeds of every study (override)")
+    p.add_argument("--epochs", type=int, help="epochs of every run (override)")
+    p.add_argument("--image-size", type=int, help="network input side (override)")
+    p.add_argument("--frames", type=int, help="simulated frames per robot (override)")
+    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto")
+    p.add_argument(
+        "--jobs", type=int, help="training runs in parallel processes (default: the preset's)"
+    )
+    p.add_argument(
+        "--threads", type=int, help="torch threads per run (default: cores divided by jobs)"
+    )
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    p.set_defaults(func=run)
+
+
+def _command_line(args: argparse.Namespace) -> str:
+    """The command as given, rebuilt from the parsed options (for the report)."""
+    parts = ["microdepth", "reproduce", "--preset", args.preset]
+    if args.data:
+        parts += ["--data", *args.data]
+    for flag in ("out", "epochs", "image_size", "frames", "device", "jobs", "threads"):
+        value = getattr(args, flag)
+        if value is not None:
+            parts += [f"--{flag.replace('_', '-')}", str(value)]
+    if args.seeds:
+        parts += ["--seeds", *map(str, args.seeds)]
+    if args.no_progress:
+        parts.append("--no-progress")
+    return " ".join(shlex.quote(p) for p in parts)
+
+
+def run(args: argparse.Namespace) -> int:
+    overrides: dict[str, Any] = {}
+    if args.data:
+        overrides["data"] = tuple(args.data)
+    if args.out:
+        overrides["out"] = args.out
+    if args.seeds:
+        seeds = tuple(args.seeds)
+        overrides.update(seeds=seeds, ablation_seeds=seeds, datasize_seeds=seeds, method_seeds={})
+    if args.epochs is not None:
+        overrides["epochs"] = args.epochs
+    if args.image_size is not None:
+        overrides["image_size"] = args.image_size
+    if args.frames is not None:
+        overrides["frames_per_robot"] = args.frames
+    if args.device:
+        overrides["device"] = args.device
+    if args.jobs is not None:
+        overrides["jobs"] = args.jobs
+    if args.threads is not None:
+        overrides["threads"] = args.threads
+    if args.no_progress:
+        overrides["progress"] = False
+    cfg = ReproduceConfig.preset_config(args.preset, **overrides)
+    command = _command_line(args)
+    result = reproduce(cfg, command=command)
+    print(
+        f"{len(result.runs)} runs ({result.trained} trained, {result.skipped} already done) "
+        f"in {result.seconds / 60:.1f} min"
+    )
+    for c in result.claims:
+        verdict = "holds" if c["holds"] else "does not hold"
+        print(f"{c['split']:>7}: {c['claim']}: {c['observed']} -> {verdict}")
+    print(f"report: {result.report}")
+    return 0
