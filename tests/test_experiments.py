@@ -24,7 +24,9 @@ from microdepth.experiments import (
     RunSpec,
     _ridge_fit,
     _run_dir,
+    _run_state,
     _train_all,
+    _train_config,
     plan_runs,
     reproduce,
     run_demo,
@@ -224,6 +226,28 @@ class TestInvestigations:
                 rtol=1e-4,
                 atol=1e-4,
             )
+
+
+def test_runs_made_with_other_settings_are_not_reused(smoke: ReproduceResult) -> None:
+    cfg = _config_of(smoke)
+    data = smoke.out_dir / "data" / "spring"
+    spec = RunSpec("spring", "physics-only", "adaptive", "random", 1.0, 0)
+    run_dir = _run_dir(smoke.out_dir, spec)
+    same = _train_config(spec, cfg, data, run_dir).to_dict()
+    assert _run_state(run_dir, same) == "done"
+    for change in ({"epochs": 2}, {"image_size": 48}, {"lr": 1e-2}):
+        other = _train_config(spec, dataclasses.replace(cfg, **change), data, run_dir)
+        assert _run_state(run_dir, other.to_dict()) == "stale", change
+    elsewhere = _train_config(spec, cfg, smoke.out_dir / "data" / "other", run_dir)
+    assert _run_state(run_dir, elsewhere.to_dict()) == "stale"
+
+
+def test_invocations_are_logged(smoke: ReproduceResult) -> None:
+    lines = (smoke.out_dir / "invocations.jsonl").read_text().splitlines()
+    first = json.loads(lines[0])
+    assert first["trained"] == len(smoke.runs) and first["skipped"] == 0
+    assert first["command"] == "microdepth reproduce --preset smoke"
+    assert 0 < first["seconds"] and first["cpu_seconds"] > 0
 
 
 def _config_of(result: ReproduceResult) -> ReproduceConfig:

@@ -37,6 +37,7 @@ import json
 import math
 import os
 import platform
+import shutil
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -410,6 +411,10 @@ def _datasets(cfg: ReproduceConfig, out: Path) -> dict[str, Path]:
         }
         stamp = target / "reproduce-dataset.json"
         if not (meta.is_file() and stamp.is_file() and json.loads(stamp.read_text()) == wanted):
+            # runs trained on the frames about to be replaced are no longer valid
+            stale = out / "runs" / robot
+            if stale.is_dir():
+                shutil.rmtree(stale)
             simulate_dataset(
                 target,
                 robot=robot,
@@ -444,14 +449,56 @@ def _resolve_weights(cfg: ReproduceConfig, method: str) -> str:
 # ----------------------------------------------------------------------------
 # one run
 # ----------------------------------------------------------------------------
-def _run_done(run_dir: Path) -> bool:
+#: TrainConfig fields that must match for a finished run to be reused.
+RUN_IDENTITY = (
+    "model", "grid", "weights", "epochs", "batch_size", "lr", "image_size", "split",
+    "fractions", "fraction", "seed", "data",
+)  # fmt: skip
+
+
+def _train_config(spec: RunSpec, cfg: ReproduceConfig, data: Path, run_dir: Path) -> Any:
+    from microdepth.train import TrainConfig
+
+    return TrainConfig(
+        out=str(run_dir),
+        data=str(data),
+        model=spec.method,
+        grid=spec.grid,
+        weights=_resolve_weights(cfg, spec.method),
+        epochs=cfg.epochs,
+        batch_size=cfg.batch_size,
+        lr=cfg.lr,
+        image_size=cfg.image_size,
+        split=spec.split,
+        fractions=cfg.fractions,
+        fraction=spec.fraction,
+        seed=spec.seed,
+        device=cfg.device,
+        progress=cfg.progress,
+    )
+
+
+def _identity(config: dict[str, Any]) -> dict[str, Any]:
+    ident = json.loads(json.dumps({k: config.get(k) for k in RUN_IDENTITY}))
+    if ident["data"]:
+        ident["data"] = os.path.realpath(ident["data"])
+    return ident
+
+
+def _run_state(run_dir: Path, wanted: dict[str, Any]) -> str:
+    """``"done"``, ``"stale"`` (finished or started with other settings) or ``"todo"``."""
     record = run_dir / "run.json"
-    if not (record.is_file() and (run_dir / "predictions.csv").is_file()):
-        return False
+    if not record.is_file():
+        return "todo"
     try:
-        return bool(json.loads(record.read_text()).get("finished"))
+        saved = json.loads(record.read_text())
     except (OSError, json.JSONDecodeError):
-        return False
+        return "todo"
+    if _identity(saved.get("config", {})) != _identity(wanted):
+        return "stale"
+    if saved.get("finished") and (run_dir / "predictions.csv").is_file():
+        return "done"
+    return "todo"
 
 
 def _read_predictions(path: Path) -> dict[str, np.ndarray]:
@@ -469,30 +516,22 @@ def _read_predictions(path: Path) -> dict[str, np.ndarray]:
 
 
 def _train_one(spec: RunSpec, cfg: ReproduceConfig, data: Path, run_dir: Path) -> None:
-    """Train (or resume) one run and write its test predictions (nothing when it is done)."""
+    """Train (or resume) one run and write its test predictions (nothing when it is done).
+
+    A run folder holding a run made with other settings (epochs, input size,
+    data, ...) is emptied first, so a result is never reused for a config it
+    was not made with.
+    """
     from microdepth.data import Split
     from microdepth.evaluate import evaluate
     from microdepth.io import read_dataset
-    from microdepth.train import TrainConfig, train
+    from microdepth.train import train
 
-    if not _run_done(run_dir):
-        tcfg = TrainConfig(
-            out=str(run_dir),
-            data=str(data),
-            model=spec.method,
-            grid=spec.grid,
-            weights=_resolve_weights(cfg, spec.method),
-            epochs=cfg.epochs,
-            batch_size=cfg.batch_size,
-            lr=cfg.lr,
-            image_size=cfg.image_size,
-            split=spec.split,
-            fractions=cfg.fractions,
-            fraction=spec.fraction,
-            seed=spec.seed,
-            device=cfg.device,
-            progress=cfg.progress,
-        )
+    tcfg = _train_config(spec, cfg, data, run_dir)
+    state = _run_state(run_dir, tcfg.to_dict())
+    if state == "stale":
+        shutil.rmtree(run_dir)
+    if state != "done":
         train(tcfg)
         result = evaluate(run_dir, plots=False, out_dir=run_dir / "eval", device=cfg.device)
         record = json.loads((run_dir / "run.json").read_text())
@@ -623,11 +662,73 @@ def _run_record(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 # ----------------------------------------------------------------------------
 # cost
 # ----------------------------------------------------------------------------
-def _cost(cfg: ReproduceConfig, methods: Sequence[str], out: Path) -> dict[str, dict[str, Any]]:
-    """Params, GFLOPs (at the run's size and at 224 px) and throughput per method, cached."""
+def _cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
+def _cost_frames(cfg: ReproduceConfig, data: Path) -> np.ndarray:
+    """``cost_batch_size`` preprocessed frames of a robot, (B, 1, S, S), for timing."""
+    from microdepth.data import FrameDataset
+    from microdepth.io import read_dataset
+
+    index = read_dataset(data)
+    picks = np.arange(cfg.cost_batch_size) % len(index)
+    ds = FrameDataset(index, picks, image_size=cfg.image_size)
+    return np.stack([ds.frame(k) for k in range(len(ds))])[:, None]
+
+
+def _time_model(
+    model: Any, frames: np.ndarray, *, device: str, repeats: int
+) -> tuple[float, float]:
+    """Frames per second at the batch of ``frames`` and one-frame latency (ms), FP32.
+
+    Medians over ``repeats`` timed passes after one untimed pass, in eval mode
+    under ``torch.inference_mode``, the device synchronised before each clock
+    read. Real frames rather than noise: the physics branch localises the
+    robot in every frame, and on noise that finds thousands of contours.
+    """
+    import statistics
+
     import torch
 
-    from microdepth.evaluate import measure_cost
+    dev = torch.device(device)
+    model = model.to(dev).float().eval()
+    batch = torch.from_numpy(frames).to(dev)
+    single = batch[:1].clone()
+
+    def clock(x: torch.Tensor) -> float:
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        t0 = time.perf_counter()
+        model(x)
+        if dev.type == "cuda":
+            torch.cuda.synchronize(dev)
+        return time.perf_counter() - t0
+
+    with torch.inference_mode():
+        clock(batch)
+        clock(single)
+        batch_s = statistics.median(clock(batch) for _ in range(repeats))
+        single_s = statistics.median(clock(single) for _ in range(max(3, repeats)))
+    return len(frames) / batch_s, 1e3 * single_s
+
+
+def _cost(
+    cfg: ReproduceConfig, methods: Sequence[str], out: Path, data: Path
+) -> dict[str, dict[str, Any]]:
+    """Params, GFLOPs (at the run's size and at 224 px) and throughput per method, cached.
+
+    Throughput is timed on frames of ``data`` (the first robot), with the
+    torch threads of this process.
+    """
+    import torch
+
     from microdepth.models import count_macs, count_parameters, create_model
 
     cache_path = out / "cost.json"
@@ -637,28 +738,39 @@ def _cost(cfg: ReproduceConfig, methods: Sequence[str], out: Path) -> dict[str, 
     device = (
         cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     )
-    key_extra = f"{cfg.image_size}px-b{cfg.cost_batch_size}-{device}"
+    key_extra = f"{cfg.image_size}px-b{cfg.cost_batch_size}-{device}-frames"
+    frames: np.ndarray | None = None
     for method in methods:
         key = f"{method}@{key_extra}"
         if key in cache:
             continue
+        if frames is None:
+            frames = _cost_frames(cfg, data)
         kwargs: dict[str, Any] = {"image_size": cfg.image_size}
         if method.startswith("physics"):
             kwargs["grid"] = "adaptive"
         torch.manual_seed(0)
         model = create_model(method, **kwargs)
-        c = measure_cost(
-            model,
-            batch_size=cfg.cost_batch_size,
-            device=device,
-            warmup=1,
-            repeats=cfg.cost_repeats,
-            latency_repeats=max(3, cfg.cost_repeats),
-        )
+        fps, latency = _time_model(model, frames, device=device, repeats=cfg.cost_repeats)
         big = create_model(method, **{**kwargs, "image_size": 224})
-        c["params_224"] = count_parameters(big)
-        c["gflops_224"] = count_macs(big, 224) / 1e9
-        cache[key] = c
+        cache[key] = {
+            "params": count_parameters(model),
+            "gflops": count_macs(model, cfg.image_size) / 1e9,
+            "params_224": count_parameters(big),
+            "gflops_224": count_macs(big, 224) / 1e9,
+            "throughput_fps": fps,
+            "latency_ms": latency,
+            "batch_size": len(frames),
+            "image_size": cfg.image_size,
+            "device": device,
+            "device_name": (
+                torch.cuda.get_device_name(torch.device(device))
+                if device.startswith("cuda")
+                else _cpu_name()
+            ),
+            "threads": torch.get_num_threads(),
+            "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"),
+        }
         atomic_write_text(cache_path, json.dumps(cache, indent=2) + "\n")
     return {m: cache[f"{m}@{key_extra}"] for m in methods}
 
@@ -914,6 +1026,52 @@ class ReproduceResult:
     seconds: float = 0.0
     trained: int = 0
     skipped: int = 0
+    invocations: list[dict[str, Any]] = field(default_factory=list)
+
+
+def _cpu_seconds() -> float:
+    """CPU time (user + system) of this process and of its finished worker processes."""
+    try:
+        import resource
+    except ImportError:  # not on Windows
+        return float("nan")
+    total = 0.0
+    for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN):
+        use = resource.getrusage(who)
+        total += use.ru_utime + use.ru_stime
+    return total
+
+
+def _log_invocation(
+    out: Path, result: ReproduceResult, command: str | None
+) -> list[dict[str, Any]]:
+    """Append this invocation to ``invocations.jsonl``; return every invocation so far.
+
+    A reproduction that was interrupted and run again is the sum of its
+    invocations; the report states them all.
+    """
+    path = out / "invocations.jsonl"
+    past: list[dict[str, Any]] = []
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                past.append(json.loads(line))
+            except json.JSONDecodeError:
+                continue
+    load = os.getloadavg() if hasattr(os, "getloadavg") else (float("nan"),) * 3
+    past.append(
+        {
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            "seconds": round(result.seconds, 1),
+            "cpu_seconds": round(_cpu_seconds(), 1),
+            "trained": result.trained,
+            "skipped": result.skipped,
+            "load_average_15min": round(load[2], 2),
+            "command": command or "",
+        }
+    )
+    atomic_write_text(path, "".join(json.dumps(p) + "\n" for p in past))
+    return past
 
 
 def reproduce(config: ReproduceConfig, *, command: str | None = None) -> ReproduceResult:
@@ -948,7 +1106,15 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     robots = list(datasets)
     plan = plan_runs(cfg, robots)
     result = ReproduceResult(out_dir=out, report=out / "report.md")
-    todo = [s for s in plan if not _run_done(_run_dir(out, s))]
+    todo = [
+        s
+        for s in plan
+        if _run_state(
+            _run_dir(out, s),
+            _train_config(s, cfg, datasets[s.robot], _run_dir(out, s)).to_dict(),
+        )
+        != "done"
+    ]
     result.skipped = len(plan) - len(todo)
     _train_all(cfg, todo, datasets, out)
     result.trained = len(todo)
@@ -960,7 +1126,7 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     result.runs = records
 
     table_methods = list(dict.fromkeys(cfg.methods))
-    cost = _cost(cfg, table_methods, out) if table_methods else {}
+    cost = _cost(cfg, table_methods, out, datasets[robots[0]]) if table_methods else {}
     focus_rows, focus_depth, focus_curves = _focus_diagnostics(cfg, datasets)
     probe_sizes = list(dict.fromkeys(cfg.probe_sizes or (cfg.image_size, 224)))
     probe_rows = _physics_probe(cfg, datasets, probe_sizes)
@@ -1040,7 +1206,7 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     )
     c_cols = ["method", "params", "gflops", "params_224", "gflops_224", "throughput_fps",
               "latency_ms", "batch_size", "image_size", "device", "device_name",
-              "threads"]  # fmt: skip
+              "threads", "load_average"]  # fmt: skip
     files["cost"] = write_csv(
         out / "cost.csv",
         c_cols,
@@ -1070,6 +1236,7 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     # -- claims and report
     result.claims = _claims(cfg, robots, table, ablation, datasize)
     result.seconds = time.perf_counter() - t0
+    result.invocations = _log_invocation(out, result, command)
     result.report = _write_report(
         cfg,
         out,
@@ -1304,7 +1471,9 @@ def _write_report(
         lines += ["Made by:", "", "```bash", command, "```", ""]
     lines += [
         f"{n_runs} training runs ({result.trained} trained now, {result.skipped} found done); "
-        f"wall time of this invocation {result.seconds / 60:.1f} min; microdepth {__version__}, "
+        f"wall time of this invocation {result.seconds / 60:.1f} min"
+        + _invocations_note(result.invocations)
+        + f"; microdepth {__version__}, "
         f"torch {torch.__version__}, {platform.machine()} {platform.system()}, "
         f"{torch.get_num_threads()} threads"
         + (f", {torch.cuda.get_device_name(0)}" if torch.cuda.is_available() else ", CPU only")
@@ -1342,6 +1511,10 @@ def _write_report(
         "over seeds includes the choice of test frames.",
         "- MSE in um^2 and R^2 on the test split; mean ± sample standard deviation over the "
         "seeds listed.",
+        f"- Runs: {cfg.jobs} at a time"
+        + (f", {_threads(cfg)} torch thread(s) each" if _threads(cfg) else "")
+        + f"; their training clocks (epochs only) add up to "
+        f"{sum(r['train_seconds'] for r in result.runs) / 60:.1f} min.",
     ]
     reduced = []
     for m in cfg.methods:
@@ -1375,10 +1548,10 @@ def _write_report(
         lines += [f"### {split} split", "", markdown_table(header, rows), ""]
         lines += [f"Seeds per cell: {seeds_note}.", ""]
     lines += [
-        f"Model size and speed ({cfg.image_size} px input; throughput at batch "
-        f"{cfg.cost_batch_size}, FP32, on "
-        f"{next(iter(cost.values()))['device_name'] if cost else '-'}, physics branch included; "
-        "GFLOPs are thop multiply-accumulates, the paper's convention):",
+        f"Model size and speed ({cfg.image_size} px input; throughput on batches of "
+        f"{cfg.cost_batch_size} frames of {robots[0]}, FP32, {_cost_device(cost)}, physics "
+        "branch (robot localisation included) counted; GFLOPs are thop multiply-accumulates, "
+        "the paper's convention; the paper's throughput is on an A100 at batch 128):",
         "",
     ]
     crow = [
@@ -1540,6 +1713,36 @@ def _write_report(
         "",
     ]
     return atomic_write_text(out / "report.md", "\n".join(lines))
+
+
+def _invocations_note(invocations: Sequence[dict[str, Any]]) -> str:
+    if len(invocations) <= 1:
+        if not invocations:
+            return ""
+        p = invocations[0]
+        return (
+            f" (CPU time {p.get('cpu_seconds', float('nan')) / 60:.1f} min; 15-min load "
+            f"average {p['load_average_15min']:.1f} on {os.cpu_count()} cores at the end)"
+        )
+    parts = [
+        f"{p['seconds'] / 60:.1f} min training {p['trained']} run(s) "
+        f"(load {p['load_average_15min']:.1f}, CPU {p.get('cpu_seconds', float('nan')) / 60:.0f}"
+        " min)"
+        for p in invocations
+    ]
+    total = sum(p["seconds"] for p in invocations) / 60
+    return f", {total:.1f} min over all {len(invocations)} invocations: " + ", ".join(parts)
+
+
+def _cost_device(cost: dict[str, dict[str, Any]]) -> str:
+    if not cost:
+        return "-"
+    c = next(iter(cost.values()))
+    text = f"on {c['device_name']}, {c['threads']} torch thread(s)"
+    load = c.get("load_average", float("nan"))
+    if c["device"] == "cpu" and math.isfinite(load):
+        text += f", 1-min load average {load:.1f} while timing"
+    return text
 
 
 def _get(
