@@ -9,9 +9,20 @@ string metadata holds one key, ``microdepth``, whose value is a JSON object:
 ``format``, ``version``
     ``"microdepth-checkpoint"`` and `VERSION`;
 ``model``
-    ``{"name": ..., "kwargs": {...}}`` as given to `create_model`;
+    ``{"name": ..., "kwargs": {...}}`` as given to `create_model` (the
+    output head among the kwargs), plus ``"ensemble": K`` for a
+    `microdepth.models.DeepEnsemble` of K members, whose tensors are
+    ``model.members.<k>.*``;
 ``preprocess``
     how frames were prepared (``enabled``, ``roi_size``, ``image_size``);
+``depth_range_um``
+    ``[lo, hi]``, the smallest and largest training depth (the range
+    outside which a prediction is refused as ``out_of_range``);
+``uncertainty``
+    how a prediction's sigma is formed (see `microdepth.train.calibrated_sigma`):
+    ``kind`` ``"residual"`` (a point model: the validation RMSE for every
+    frame, ``residual_um``) or ``"model"`` (a Gaussian head or an ensemble:
+    the model's own sigma times ``scale``, fitted on the validation split);
 ``metrics``, ``epoch``, ...
     whatever the writer adds (training history, the best validation MSE).
 
@@ -242,20 +253,23 @@ def load_model(
     Returns
     -------
     model : DepthRegressor
-        In eval mode, on the CPU.
+        In eval mode, on the CPU (a `microdepth.models.DeepEnsemble` for an
+        ensemble checkpoint).
     meta : dict
         The checkpoint's metadata.
     """
     from microdepth._errors import ConfigError
-    from microdepth.models import create_model, resolve_model_name
+    from microdepth.models import build_model, resolve_model_name
 
     p = resolve_checkpoint(path)
     tensors, meta = read_checkpoint(p)
     spec = meta["model"]
     if expect is not None and resolve_model_name(expect) != spec["name"]:
         raise CheckpointError(p, f"holds a {spec['name']} model, not {resolve_model_name(expect)}")
+    if not isinstance(spec.get("kwargs", {}), dict) or not isinstance(spec.get("ensemble", 1), int):
+        raise CheckpointError(p, "metadata 'model' entry is malformed (kwargs, ensemble)")
     try:
-        model = create_model(spec["name"], **dict(spec.get("kwargs", {})))
+        model = build_model(spec)
     except ConfigError as exc:
         raise CheckpointError(p, f"cannot rebuild its architecture: {exc}") from None
     load_model_state(model, tensors, source=p)

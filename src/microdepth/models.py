@@ -9,6 +9,17 @@ in micrometres ``(B,)`` and exposes the same seam:
 ``forward_head(features) -> (B,)``
     the final linear layer.
 
+Uncertainty
+-----------
+A model's head is ``"point"`` (one output, trained with MSE) or
+``"gaussian"`` (two outputs: the mean and the log-variance of a Gaussian
+over the depth, trained with its negative log-likelihood; see `HEADS`). In
+both cases `forward` returns the depth ``(B,)``; `predict_with_sigma`
+returns the depth and its standard deviation (NaN for a point head, which
+has no spread of its own). A `DeepEnsemble` of K members averages their
+depths and reports ``sigma^2 = mean(member variance) + variance(member
+depths)`` (Lakshminarayanan et al., NeurIPS 2017).
+
 The physics models (``physics-<backbone>``) concatenate the standardised
 physics features of `microdepth.physics.PhysicsBranch` with the backbone's
 ``forward_features`` and feed the result to a new final linear layer, as in
@@ -37,7 +48,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import warnings
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -47,19 +58,23 @@ from torch import nn
 from microdepth._errors import ConfigError, InputError
 
 __all__ = [
+    "HEADS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
     "OTMRCNN",
+    "DeepEnsemble",
     "DepthRegressor",
     "GrayToImageNet",
     "PhysicsFusionRegressor",
     "PhysicsOnlyRegressor",
     "TorchvisionRegressor",
+    "build_model",
     "count_macs",
     "count_parameters",
     "create_model",
     "imagenet_weights_path",
     "list_models",
+    "model_spec",
     "model_table",
     "register_model",
     "resolve_model_name",
@@ -67,6 +82,11 @@ __all__ = [
 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
+
+#: Output heads: ``point`` (depth, MSE) and ``gaussian`` (depth and log-variance, Gaussian NLL).
+HEADS = ("point", "gaussian")
+#: Log-variance range of a Gaussian head, um^2: sigma from about 2.5e-3 um to 400 um.
+LOG_VAR_RANGE = (-12.0, 12.0)
 
 ModelBuilder = Callable[..., "DepthRegressor"]
 _REGISTRY: dict[str, ModelBuilder] = {}
@@ -99,7 +119,8 @@ class DepthRegressor(nn.Module):
     """Base class: gray frames ``(B, 1, S, S)`` in [0, 1] -> depth in um ``(B,)``.
 
     Subclasses implement `forward_features` and set ``num_features``; the head
-    is one ``nn.Linear(num_features, 1)`` named ``head``.
+    is one ``nn.Linear(num_features, 1)`` named ``head`` (two outputs, mean
+    and log-variance, after ``set_head("gaussian")``).
 
     Attributes
     ----------
@@ -107,6 +128,8 @@ class DepthRegressor(nn.Module):
         Side S of the square input the model was built for; `forward` checks it.
     num_features : int
         D, the width of `forward_features`.
+    head_type : str
+        One of `HEADS`.
     model_name, model_kwargs
         What `create_model` was called with (set by it), so a checkpoint can
         rebuild the architecture.
@@ -117,6 +140,7 @@ class DepthRegressor(nn.Module):
     head: nn.Module
     model_name: str
     model_kwargs: dict[str, Any]
+    head_type: str = "point"
 
     def __init__(self, image_size: int) -> None:
         super().__init__()
@@ -125,6 +149,13 @@ class DepthRegressor(nn.Module):
         self.image_size = int(image_size)
         self.model_name = type(self).__name__
         self.model_kwargs = {}
+
+    def set_head(self, kind: str) -> None:
+        """Replace the head by a fresh one of kind ``kind`` (one of `HEADS`)."""
+        if kind not in HEADS:
+            raise ConfigError(f"head must be one of {', '.join(HEADS)}, got {kind!r}")
+        self.head_type = kind
+        self.head = nn.Linear(self.num_features, 2 if kind == "gaussian" else 1)
 
     def check_input(self, images: torch.Tensor) -> None:
         """Raise `InputError` unless ``images`` is a float ``(B, 1, S, S)`` batch."""
@@ -147,21 +178,62 @@ class DepthRegressor(nn.Module):
         raise NotImplementedError
 
     def forward_head(self, features: torch.Tensor) -> torch.Tensor:
-        """``(B, D)`` features -> ``(B,)`` depths in um."""
+        """``(B, D)`` features -> ``(B,)`` depths in um (the mean, for a Gaussian head)."""
         out: torch.Tensor = self.head(features)
-        return out.squeeze(-1)
+        return out[..., 0] if self.head_type == "gaussian" else out.squeeze(-1)
 
-    def forward(self, images: torch.Tensor, boxes: torch.Tensor | None = None) -> torch.Tensor:
+    def forward_head_dist(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``(B, D)`` features -> mean ``(B,)`` um and log-variance ``(B,)`` log um^2.
+
+        The log-variance is clamped to `LOG_VAR_RANGE`; a point head has no
+        variance and raises `ConfigError`.
+        """
+        if self.head_type != "gaussian":
+            raise ConfigError(f"{self.model_name} has a point head: no variance to return")
+        out: torch.Tensor = self.head(features)
+        return out[..., 0], out[..., 1].clamp(*LOG_VAR_RANGE)
+
+    def _features(self, images: torch.Tensor, boxes: torch.Tensor | None) -> torch.Tensor:
+        self.check_input(images)
+        if boxes is None or not self.uses_boxes:
+            return self.forward_features(images)
+        return self.forward_features(images, boxes)  # type: ignore[call-arg]
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        boxes: torch.Tensor | None = None,
+        *,
+        return_log_var: bool = False,
+    ) -> Any:
         """``(B, 1, S, S)`` float frames in [0, 1] -> ``(B,)`` depths in um.
 
         ``boxes`` ``(B, 4)`` (row0, col0, row1, col1), optional: the robot
         boxes for a physics model's adaptive grid, when already known (see
         `microdepth.physics.locate_robots`); other models ignore them.
+        With ``return_log_var`` (Gaussian heads only) the result is the pair
+        ``(depth, log_variance)``, as the training loss needs it.
         """
-        self.check_input(images)
-        if boxes is None or not self.uses_boxes:
-            return self.forward_head(self.forward_features(images))
-        return self.forward_head(self.forward_features(images, boxes))  # type: ignore[call-arg]
+        feats = self._features(images, boxes)
+        if return_log_var:
+            return self.forward_head_dist(feats)
+        return self.forward_head(feats)
+
+    def predict_with_sigma(
+        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Depth ``(B,)`` and its standard deviation ``(B,)``, both in um.
+
+        The sigma is the model's own: ``exp(log_var / 2)`` for a Gaussian
+        head, NaN for a point head (a checkpoint supplies a validation RMSE
+        for those; see `microdepth.predict.DepthEstimator`).
+        """
+        feats = self._features(images, boxes)
+        if self.head_type == "gaussian":
+            mean, log_var = self.forward_head_dist(feats)
+            return mean, torch.exp(0.5 * log_var)
+        depth = self.forward_head(feats)
+        return depth, torch.full_like(depth, float("nan"))
 
     #: Whether `forward_features` takes robot boxes (the physics models).
     uses_boxes = False
@@ -417,6 +489,94 @@ class PhysicsOnlyRegressor(DepthRegressor):
         return out
 
 
+class DeepEnsemble(DepthRegressor):
+    """K independently trained models of one architecture, read as one estimator.
+
+    `forward` returns the mean of the members' depths; `predict_with_sigma`
+    also returns ``sigma = sqrt(mean_k var_k + mean_k (mu_k - mu)^2)``: the
+    members' own variances (0 for point heads) plus the spread of their
+    depths (population variance over the K members). For physics members the
+    robot is located once and the boxes are shared.
+
+    Parameters
+    ----------
+    members : sequence of DepthRegressor
+        At least two, all built with the same `create_model` name and kwargs.
+    """
+
+    def __init__(self, members: Sequence[DepthRegressor]) -> None:
+        members = list(members)
+        if len(members) < 2:
+            raise ConfigError(f"an ensemble needs at least 2 members, got {len(members)}")
+        first = members[0]
+        for k, m in enumerate(members[1:], start=1):
+            if (m.model_name, m.model_kwargs) != (first.model_name, first.model_kwargs):
+                raise ConfigError(
+                    f"ensemble member {k} is {m.model_name} {m.model_kwargs}, member 0 is "
+                    f"{first.model_name} {first.model_kwargs}; members must share one architecture"
+                )
+        super().__init__(first.image_size)
+        self.members = nn.ModuleList(members)
+        self.num_features = first.num_features
+        self.head = nn.Identity()
+        self.head_type = first.head_type
+        self.uses_boxes = first.uses_boxes
+        self.model_name = first.model_name
+        self.model_kwargs = dict(first.model_kwargs)
+
+    @property
+    def size(self) -> int:
+        """Number of members K."""
+        return len(self.members)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        raise ConfigError("an ensemble has no single feature vector; use its members")
+
+    def _boxes(self, images: torch.Tensor, boxes: torch.Tensor | None) -> torch.Tensor | None:
+        if boxes is not None or not self.uses_boxes:
+            return boxes
+        from microdepth.physics import locate_robots
+
+        located, _ = locate_robots(images[:, 0])
+        return located.to(images.device)
+
+    def member_outputs(
+        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each member's depth and variance, ``(K, B)`` each (variance 0 for point heads)."""
+        self.check_input(images)
+        boxes = self._boxes(images, boxes)
+        means, variances = [], []
+        for m in self.members:
+            member: DepthRegressor = m  # type: ignore[assignment]
+            mean, sigma = member.predict_with_sigma(images, boxes)
+            means.append(mean)
+            variances.append(torch.nan_to_num(sigma * sigma, nan=0.0))
+        return torch.stack(means), torch.stack(variances)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        boxes: torch.Tensor | None = None,
+        *,
+        return_log_var: bool = False,
+    ) -> Any:
+        if return_log_var:
+            mean, sigma = self.predict_with_sigma(images, boxes)
+            return mean, 2.0 * torch.log(sigma)
+        self.check_input(images)
+        boxes = self._boxes(images, boxes)
+        return torch.stack([m(images, boxes) for m in self.members]).mean(0)
+
+    def predict_with_sigma(
+        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        means, variances = self.member_outputs(images, boxes)
+        mean = means.mean(0)
+        var = variances.mean(0) + ((means - mean) ** 2).mean(0)
+        return mean, torch.sqrt(var)
+
+
 # ----------------------------------------------------------------------------
 # registry
 # ----------------------------------------------------------------------------
@@ -475,7 +635,8 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
     **kwargs
         ``image_size`` (default 224) for all; ``weights`` (``"none"``,
         ``"imagenet"`` or a path) for torchvision backbones; ``grid``
-        (``"adaptive"`` or ``"uniform:N"``) for physics models.
+        (``"adaptive"`` or ``"uniform:N"``) for physics models; ``head``
+        (``"point"``, the default, or ``"gaussian"``; see `HEADS`) for all.
 
     Returns
     -------
@@ -489,6 +650,9 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
     torch.Size([2])
     """
     canonical = resolve_model_name(name)
+    head = kwargs.pop("head", "point")
+    if head not in HEADS:
+        raise ConfigError(f"head must be one of {', '.join(HEADS)}, got {head!r}")
     if canonical in _REGISTRY:
         try:
             model = _REGISTRY[canonical](**kwargs)
@@ -500,11 +664,32 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
         if isinstance(backbone, PhysicsFusionRegressor | PhysicsOnlyRegressor):
             raise ConfigError(f"{name!r}: the backbone of a physics model cannot be physics")
         model = PhysicsFusionRegressor(backbone, grid=grid)
+        kwargs["grid"] = grid
     else:
         model = _build_torchvision(canonical[3:], **kwargs)
+    if head != "point":
+        model.set_head(head)
+        kwargs["head"] = head
     model.model_name = canonical
     model.model_kwargs = {k: v for k, v in kwargs.items() if k != "weights"}
     return model
+
+
+def model_spec(model: DepthRegressor) -> dict[str, Any]:
+    """What a checkpoint records to rebuild ``model``: ``name``, ``kwargs`` (``ensemble``: K)."""
+    spec: dict[str, Any] = {"name": model.model_name, "kwargs": dict(model.model_kwargs)}
+    if isinstance(model, DeepEnsemble):
+        spec["ensemble"] = model.size
+    return spec
+
+
+def build_model(spec: dict[str, Any]) -> DepthRegressor:
+    """Inverse of `model_spec`: a fresh, untrained model of that architecture."""
+    kwargs = dict(spec.get("kwargs", {}))
+    k = int(spec.get("ensemble", 1))
+    if k > 1:
+        return DeepEnsemble([create_model(spec["name"], **kwargs) for _ in range(k)])
+    return create_model(spec["name"], **kwargs)
 
 
 def _build_torchvision(arch: str, **kwargs: Any) -> TorchvisionRegressor:
