@@ -4,6 +4,13 @@ Accuracy (`regression_metrics`): MSE (um^2), RMSE and MAE (um), R^2 = 1 -
 SS_res / SS_tot, bias (mean of predicted - true), per depth band as well
 (`depth_bands`), with predicted-vs-true and residual-vs-depth plots.
 
+Uncertainty (`calibration_metrics`): the fraction of true depths inside the
+central 68 % and 95 % Gaussian intervals ``depth +- z sigma`` and the mean
+widths of those intervals; an honest sigma covers about 0.68 and 0.95.
+Signed depth (`sign_metrics`): how often the predicted side of the focal
+plane is wrong, overall and near focus (``|z| < 1 um``), where the focus
+measures alone cannot tell above from below.
+
 Cost (`measure_cost`): parameters, GFLOPs (thop multiply-accumulates per
 frame, the paper's Table I convention), throughput in frames/s at batch 128
 FP32 and single-frame latency, both with warm-up and synchronised timing and
@@ -29,12 +36,20 @@ from microdepth._errors import ConfigError, InputError
 
 __all__ = [
     "EvalResult",
+    "calibration_metrics",
     "depth_bands",
     "evaluate",
     "measure_cost",
     "plot_predictions",
     "regression_metrics",
+    "sign_metrics",
+    "uncertainty_metrics",
 ]
+
+#: Central interval probabilities reported by `calibration_metrics`.
+INTERVALS = (0.68, 0.95)
+#: Half-width of the band around focus where sign errors are reported separately, um.
+NEAR_FOCUS_UM = 1.0
 
 
 def regression_metrics(predicted: np.ndarray, true: np.ndarray) -> dict[str, Any]:
@@ -78,6 +93,109 @@ def regression_metrics(predicted: np.ndarray, true: np.ndarray) -> dict[str, Any
         "max_abs_error": float(np.max(np.abs(err))),
         "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"),
     }
+
+
+def calibration_metrics(
+    predicted: np.ndarray, sigma: np.ndarray, true: np.ndarray
+) -> dict[str, Any]:
+    """Coverage and width of the Gaussian intervals a prediction's sigma implies.
+
+    For each probability p in `INTERVALS` (0.68, 0.95) the interval is
+    ``predicted +- z_p sigma`` with ``z_p = Phi^-1((1 + p) / 2)`` (0.994 and
+    1.960).
+
+    Parameters
+    ----------
+    predicted, sigma, true : (N,) array-like
+        Depths and standard deviations in um. Frames with a NaN or
+        non-positive sigma are left out (``n_sigma`` counts the rest).
+
+    Returns
+    -------
+    dict
+        ``coverage_68``, ``coverage_95`` (fraction of ``true`` inside),
+        ``mean_width_68_um``, ``mean_width_95_um`` (mean of ``2 z_p
+        sigma``), ``sigma_mean_um``, ``z_rms`` (RMS of ``(predicted - true) /
+        sigma``; 1 for a calibrated sigma), ``nll`` (mean Gaussian negative
+        log-likelihood, nats), ``n_sigma``; NaN when no frame has a sigma.
+
+    Examples
+    --------
+    >>> m = calibration_metrics([0.0, 0.0, 0.0, 0.0], [1.0, 1.0, 1.0, 1.0], [0.5, -0.5, 1.5, 3.0])
+    >>> m["coverage_68"], m["coverage_95"], round(m["mean_width_95_um"], 3)
+    (0.5, 0.75, 3.92)
+    """
+    from statistics import NormalDist
+
+    p = np.asarray(predicted, np.float64).ravel()
+    s = np.asarray(sigma, np.float64).ravel()
+    t = np.asarray(true, np.float64).ravel()
+    if not (p.shape == s.shape == t.shape):
+        raise InputError(
+            f"predicted, sigma and true differ in length: {p.size}, {s.size}, {t.size}"
+        )
+    good = np.isfinite(s) & (s > 0) & np.isfinite(p)
+    n = int(good.sum())
+    out: dict[str, Any] = {"n_sigma": n}
+    err = np.abs(p[good] - t[good])
+    sg = s[good]
+    for prob in INTERVALS:
+        z = NormalDist().inv_cdf(0.5 + prob / 2.0)
+        key = f"{round(100 * prob)}"
+        out[f"coverage_{key}"] = float(np.mean(err <= z * sg)) if n else float("nan")
+        out[f"mean_width_{key}_um"] = float(np.mean(2.0 * z * sg)) if n else float("nan")
+    out["sigma_mean_um"] = float(np.mean(sg)) if n else float("nan")
+    out["z_rms"] = float(np.sqrt(np.mean((err / sg) ** 2))) if n else float("nan")
+    out["nll"] = (
+        float(np.mean(0.5 * np.log(2 * np.pi * sg**2) + err**2 / (2 * sg**2)))
+        if n
+        else float("nan")
+    )
+    return out
+
+
+def sign_metrics(
+    predicted: np.ndarray, true: np.ndarray, *, near_um: float = NEAR_FOCUS_UM
+) -> dict[str, Any]:
+    """How often the predicted depth lies on the wrong side of the focal plane.
+
+    A sign error is ``sign(predicted) != sign(true)``, counted over frames
+    with ``true != 0``; near focus means ``|true| < near_um``.
+
+    Returns
+    -------
+    dict
+        ``sign_error_rate`` and ``n_signed`` (all frames with a sign),
+        ``sign_error_rate_near_focus`` and ``n_near_focus``, ``near_focus_um``.
+        A rate is NaN when it has no frames.
+
+    Examples
+    --------
+    >>> m = sign_metrics([0.4, -0.2, 3.0, -5.0], [-0.5, -0.3, 2.0, 4.0])
+    >>> m["sign_error_rate"], m["sign_error_rate_near_focus"], m["n_near_focus"]
+    (0.5, 0.5, 2)
+    """
+    p = np.asarray(predicted, np.float64).ravel()
+    t = np.asarray(true, np.float64).ravel()
+    if p.shape != t.shape:
+        raise InputError(f"predicted has {p.size} values but true has {t.size}")
+    signed = t != 0
+    wrong = np.sign(p) != np.sign(t)
+    near = signed & (np.abs(t) < near_um)
+    return {
+        "sign_error_rate": float(np.mean(wrong[signed])) if signed.any() else float("nan"),
+        "n_signed": int(signed.sum()),
+        "sign_error_rate_near_focus": float(np.mean(wrong[near])) if near.any() else float("nan"),
+        "n_near_focus": int(near.sum()),
+        "near_focus_um": float(near_um),
+    }
+
+
+def uncertainty_metrics(
+    predicted: np.ndarray, sigma: np.ndarray, true: np.ndarray
+) -> dict[str, Any]:
+    """`calibration_metrics` and `sign_metrics` in one dict."""
+    return {**calibration_metrics(predicted, sigma, true), **sign_metrics(predicted, true)}
 
 
 def depth_bands(predicted: np.ndarray, true: np.ndarray, n_bands: int = 5) -> list[dict[str, Any]]:
@@ -256,11 +374,16 @@ class EvalResult:
     model: str
     plots: list[Path] = field(default_factory=list)
     cost: dict[str, Any] | None = None
+    sigma: np.ndarray | None = None
+    uncertainty: dict[str, Any] = field(default_factory=dict)
+    sigma_source: dict[str, Any] = field(default_factory=dict)
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metrics at top level, as ``--json`` prints)."""
         return {
             **self.metrics,
+            **self.uncertainty,
+            "sigma_source": self.sigma_source,
             "checkpoint": self.checkpoint,
             "model": self.model,
             "source": self.source,
@@ -304,7 +427,7 @@ def evaluate(
     """
     from microdepth.data import Split
     from microdepth.io import read_dataset
-    from microdepth.train import frame_dataset, predict_arrays
+    from microdepth.train import calibrated_sigma, frame_dataset, predict_distribution
 
     path = ckpt.resolve_checkpoint(checkpoint)
     model, meta = ckpt.load_model(path)
@@ -328,10 +451,12 @@ def evaluate(
             raise InputError(f"{path}: the run's test split is empty; pass --data DIR")
     dataset = frame_dataset(index, indices, meta)
     model.to(dev)
-    pred, true = predict_arrays(
+    pred, raw_sigma, true = predict_distribution(
         model, dataset, batch_size=batch_size, device=dev, progress=progress, desc="evaluate"
     )
+    sigma = calibrated_sigma(raw_sigma, meta)
     metrics = regression_metrics(pred, true)
+    uncertainty = uncertainty_metrics(pred, sigma, true)
     bands = depth_bands(pred, true, n_bands)
     out = Path(out_dir) if out_dir is not None else path.parent / "eval"
     plot_paths = plot_predictions(pred, true, out, title=meta["model"]["name"]) if plots else []
@@ -348,7 +473,24 @@ def evaluate(
         model=meta["model"]["name"],
         plots=plot_paths,
         cost=cost_info,
+        sigma=sigma,
+        uncertainty=uncertainty,
+        sigma_source=_sigma_source(meta),
     )
     out.mkdir(parents=True, exist_ok=True)
     (out / "evaluation.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
     return result
+
+
+def _sigma_source(meta: dict[str, Any]) -> dict[str, Any]:
+    """Where the evaluated sigma comes from, for the report."""
+    rec = meta.get("uncertainty")
+    spec = meta.get("model", {})
+    head = (spec.get("kwargs") or {}).get("head", "point")
+    members = int(spec.get("ensemble", 1))
+    out: dict[str, Any] = {"head": head, "ensemble": members}
+    if isinstance(rec, dict):
+        out.update(rec)
+    else:
+        out["kind"] = "model" if head == "gaussian" or members > 1 else "validation_mse"
+    return out

@@ -16,6 +16,14 @@ A run folder holds
     the final config, the split, seed, library versions, device, per-epoch
     history and the test-split metrics of the best model.
 
+Uncertainty: ``head="gaussian"`` trains a mean and a log-variance with the
+Gaussian negative log-likelihood and keeps the epoch of lowest validation
+NLL; ``ensemble=K`` trains K members (initialisation and shuffling seeds
+``seed``, ``seed + 1``, ...; one split) into ``member<k>/`` and writes them
+as one checkpoint. After training the sigma is calibrated on the validation
+split (`fit_uncertainty`) and the record stored in the checkpoint, together
+with the training depth range, so a prediction can be refused outside it.
+
 Every file is written atomically (a temporary file, then ``os.replace``), so
 an interruption (Ctrl-C, a kill, a lost node) at any moment leaves the last
 finished epoch intact; running the same command again resumes after it.
@@ -37,7 +45,7 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,9 +58,19 @@ from torch import nn
 from microdepth import __version__
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
-from microdepth.models import DepthRegressor, create_model, resolve_model_name
+from microdepth.models import HEADS, DepthRegressor, create_model, model_spec, resolve_model_name
 
-__all__ = ["RunResult", "TrainConfig", "load_config", "train"]
+__all__ = [
+    "RunResult",
+    "TrainConfig",
+    "calibrated_sigma",
+    "fit_uncertainty",
+    "gaussian_nll",
+    "load_config",
+    "predict_distribution",
+    "robot_span_px",
+    "train",
+]
 
 RUN_FILE = "run.json"
 
@@ -81,6 +99,11 @@ class TrainConfig:
         ``"random"`` or ``"blocked"`` split with train/val/test fractions;
         the share of the training split used (data-size study); one seed for
         split, initialisation and shuffling.
+    head, ensemble, init_seed
+        Output head (``"point"``: MSE; ``"gaussian"``: mean and log-variance,
+        Gaussian NLL); number of ensemble members (1: a single model);
+        seed of initialisation and shuffling when it should differ from
+        ``seed`` (ensemble members; the split always follows ``seed``).
     device, amp
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; mixed
         precision on CUDA.
@@ -102,6 +125,9 @@ class TrainConfig:
     fractions: tuple[float, float, float] = (0.9, 0.05, 0.05)
     fraction: float = 1.0
     seed: int = 42
+    head: str = "point"
+    ensemble: int = 1
+    init_seed: int | None = None
     device: str = "auto"
     amp: bool = False
     num_workers: int = 0
@@ -125,6 +151,8 @@ class TrainConfig:
             (self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device),
             (self.simulate_n >= 2, "simulate_n", "at least 2", self.simulate_n),
             (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
+            (self.head in HEADS, "head", " or ".join(HEADS), self.head),
+            (self.ensemble >= 1, "ensemble", "at least 1 member", self.ensemble),
         ]
         for ok, name, expected, got in checks:
             if not ok:
@@ -184,6 +212,7 @@ class RunResult:
     history: list[dict[str, float]] = field(default_factory=list)
     test_metrics: dict[str, Any] = field(default_factory=dict)
     resumed_from_epoch: int = 0
+    members: list[RunResult] = field(default_factory=list)
 
 
 # ----------------------------------------------------------------------------
@@ -286,24 +315,139 @@ def predict_arrays(
     -------
     predicted, true : (N,) float64 ndarrays, in dataset order.
     """
+    pred, _, true = predict_distribution(
+        model,
+        dataset,
+        batch_size=batch_size,
+        device=device,
+        amp=amp,
+        progress=progress,
+        desc=desc,
+        with_sigma=False,
+    )
+    return pred, true
+
+
+def predict_distribution(
+    model: nn.Module,
+    dataset: Any,
+    *,
+    batch_size: int,
+    device: torch.device,
+    amp: bool = False,
+    progress: bool = False,
+    desc: str = "predict",
+    with_sigma: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Depths and the model's own sigmas over a dataset of ``(image, depth_um)`` pairs.
+
+    Returns
+    -------
+    predicted, sigma, true : (N,) float64 ndarrays, in dataset order
+        ``sigma`` is `DepthRegressor.predict_with_sigma`'s (NaN for a point
+        head; all NaN when ``with_sigma`` is False), before calibration
+        (`calibrated_sigma`).
+    """
     from torch.utils.data import DataLoader
     from tqdm import tqdm
 
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     preds: list[np.ndarray] = []
+    sigmas: list[np.ndarray] = []
     trues: list[np.ndarray] = []
     was_training = model.training
     model.eval()
     with torch.no_grad():
         for images, depth in tqdm(loader, desc=desc, disable=not progress, leave=False):
             with _autocast(device, amp):
-                out = model(images.to(device))
+                x = images.to(device)
+                if with_sigma and isinstance(model, DepthRegressor):
+                    out, sig = model.predict_with_sigma(x)
+                else:
+                    out = model(x)
+                    sig = torch.full_like(out, float("nan"))
             preds.append(out.float().cpu().numpy())
+            sigmas.append(sig.float().cpu().numpy())
             trues.append(np.asarray(depth, dtype=np.float64))
     model.train(was_training)
     if not preds:
-        return np.zeros(0), np.zeros(0)
-    return np.concatenate(preds).astype(np.float64), np.concatenate(trues)
+        return np.zeros(0), np.zeros(0), np.zeros(0)
+    return (
+        np.concatenate(preds).astype(np.float64),
+        np.concatenate(sigmas).astype(np.float64),
+        np.concatenate(trues),
+    )
+
+
+def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood, ``0.5 (log_var + (y - mu)^2 / exp(log_var))``.
+
+    The constant ``0.5 log(2 pi)`` is left out (it moves no gradient).
+    """
+    return 0.5 * torch.mean(log_var + (target - mean) ** 2 * torch.exp(-log_var))
+
+
+def fit_uncertainty(
+    model: DepthRegressor,
+    predicted: np.ndarray,
+    sigma: np.ndarray,
+    true: np.ndarray,
+    *,
+    split: str = "val",
+) -> dict[str, Any]:
+    """The checkpoint's ``uncertainty`` record, fitted on held-out predictions.
+
+    A point model has no sigma of its own: every prediction gets the RMSE
+    of ``predicted`` against ``true`` (``kind = "residual"``). A Gaussian
+    head or an ensemble keeps its own per-frame sigma, times one factor
+    ``scale = sqrt(mean(((predicted - true) / sigma)^2))`` so that the
+    normalised errors have unit variance on these frames (``kind =
+    "model"``; Kuleshov et al., ICML 2018, fit the same on held-out data).
+    With fewer than two frames the scale stays 1.
+
+    Returns
+    -------
+    dict
+        ``kind``, ``scale``, ``residual_um``, ``n``, ``split``.
+    """
+    err = np.asarray(predicted, np.float64) - np.asarray(true, np.float64)
+    s = np.asarray(sigma, np.float64)
+    n = int(err.size)
+    rmse = float(np.sqrt(np.mean(err**2))) if n else float("nan")
+    own = getattr(model, "head_type", "point") == "gaussian" or bool(
+        getattr(model, "members", None)
+    )
+    if not own:
+        return {"kind": "residual", "scale": 1.0, "residual_um": rmse, "n": n, "split": split}
+    scale = 1.0
+    good = np.isfinite(s) & (s > 0)
+    if int(good.sum()) >= 2:
+        value = float(np.sqrt(np.mean((err[good] / s[good]) ** 2)))
+        if math.isfinite(value) and value > 0:
+            scale = value
+    return {"kind": "model", "scale": scale, "residual_um": rmse, "n": n, "split": split}
+
+
+def calibrated_sigma(raw_sigma: np.ndarray, meta: dict[str, Any]) -> np.ndarray:
+    """Sigma of predictions in um, as the checkpoint's ``uncertainty`` record says.
+
+    ``raw_sigma`` is the model's own (`DepthRegressor.predict_with_sigma`).
+    ``kind = "residual"``: the validation RMSE for every frame; ``"model"``:
+    ``scale * raw_sigma``. A checkpoint without the record (written before
+    it existed) gives the model's raw sigma, or the square root of its best
+    validation MSE for a point model.
+    """
+    raw = np.asarray(raw_sigma, np.float64)
+    rec = meta.get("uncertainty")
+    if isinstance(rec, dict) and rec.get("kind") == "residual":
+        return np.full(raw.shape, float(rec.get("residual_um", float("nan"))))
+    if isinstance(rec, dict):
+        return raw * float(rec.get("scale", 1.0))
+    if np.all(np.isnan(raw)):
+        mse = (meta.get("metrics") or {}).get("best_val_mse")
+        value = math.sqrt(float(mse)) if mse is not None and float(mse) >= 0 else float("nan")
+        return np.full(raw.shape, value)
+    return raw
 
 
 @contextmanager
@@ -335,7 +479,7 @@ def _versions() -> dict[str, str]:
 
 def _model_meta(model: DepthRegressor, cfg: TrainConfig) -> dict[str, Any]:
     return {
-        "model": {"name": model.model_name, "kwargs": model.model_kwargs},
+        "model": model_spec(model),
         "grid": getattr(model, "grid", None),
         "preprocess": {
             "enabled": cfg.preprocess,
@@ -362,14 +506,19 @@ _RESUME_KEYS = (
     "batch_size",
     "simulate_robot",
     "simulate_n",
+    "head",
+    "init_seed",
+    "ensemble",
 )
 
 
 def _check_resumable(last: Path, saved: dict[str, Any], cfg: TrainConfig) -> None:
     now = cfg.to_dict()
-    diff = [k for k in _RESUME_KEYS if saved.get(k) != now.get(k)]
+    # Runs written before an option existed ran with its default.
+    defaults = TrainConfig().to_dict()
+    diff = [k for k in _RESUME_KEYS if saved.get(k, defaults[k]) != now.get(k)]
     if diff:
-        pairs = ", ".join(f"{k}: {saved.get(k)!r} -> {now.get(k)!r}" for k in diff)
+        pairs = ", ".join(f"{k}: {saved.get(k, defaults[k])!r} -> {now.get(k)!r}" for k in diff)
         raise ConfigError(
             f"{last}: the run in {cfg.out} was started with other settings ({pairs}); "
             "use another --out, or delete the folder to start over"
@@ -392,6 +541,8 @@ def _make_model(cfg: TrainConfig) -> DepthRegressor:
         kwargs["grid"] = cfg.grid
     if cfg.weights.lower() != "none":
         kwargs["weights"] = cfg.weights
+    if cfg.head != "point":
+        kwargs["head"] = cfg.head
     return create_model(name, **kwargs)
 
 
@@ -413,13 +564,56 @@ def _fit_physics(
     physics.fit_normalisation(torch.cat(raws))
 
 
+def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) -> float | None:
+    """The most room one robot takes in a dataset's raw frames, frame pixels.
+
+    The 99th percentile of `microdepth.quality.FrameQuality.span_px` over up
+    to ``max_frames`` frames spread evenly over ``indices``, plus 10 %. The
+    checkpoint keeps it so that a robot seen as separate spots at some depth
+    is not refused as ``multiple`` (`microdepth.quality.assess_frame`).
+    None when no frame shows a robot.
+    """
+    from microdepth.io import to_gray
+    from microdepth.quality import assess_frame
+
+    idx = np.asarray(indices, np.int64)
+    if idx.size > max_frames:
+        idx = idx[np.linspace(0, idx.size - 1, max_frames).round().astype(np.int64)]
+    spans = []
+    for i in idx:
+        span = assess_frame(to_gray(index.load(int(i)))).span_px
+        if span is not None:
+            spans.append(span)
+    if not spans:
+        return None
+    return float(1.1 * np.percentile(spans, 99))
+
+
+def _nll(pred: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> float:
+    """Mean Gaussian NLL of held-out depths, um units, constant included."""
+    var = np.maximum(sigma, 1e-12) ** 2
+    return float(np.mean(0.5 * np.log(2 * np.pi * var) + (pred - true) ** 2 / (2 * var)))
+
+
+def _held_out_metrics(pred: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> dict[str, Any]:
+    from microdepth.evaluate import regression_metrics, uncertainty_metrics
+
+    return {**regression_metrics(pred, true), **uncertainty_metrics(pred, sigma, true)}
+
+
 def train(config: TrainConfig) -> RunResult:
     """Train a model as ``config`` says; resume the run in ``config.out`` if there is one.
+
+    With ``config.ensemble = K > 1``, K members are trained one after the
+    other into ``<out>/member<k>`` (each resumable on its own) and written
+    as one ensemble checkpoint ``<out>/model.safetensors``.
 
     Returns
     -------
     RunResult
-        Paths, best epoch and validation MSE, history and test metrics.
+        Paths, best epoch and validation MSE, history and test metrics
+        (with sigma calibration and sign errors; see
+        `microdepth.evaluate.uncertainty_metrics`).
 
     Raises
     ------
@@ -428,17 +622,26 @@ def train(config: TrainConfig) -> RunResult:
     InputError
         A dataset with fewer training frames than one batch, or an unreadable one.
     """
-    from torch.utils.data import DataLoader, DistributedSampler
-    from tqdm import tqdm
-
-    from microdepth.data import split_indices, training_subset
-    from microdepth.evaluate import regression_metrics
-    from microdepth.io import read_dataset
-
     cfg = config
     cfg.validate()
     want_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
     dist = _init_distributed("cuda" if want_cuda else "cpu")
+    try:
+        if cfg.ensemble > 1:
+            return _train_ensemble(cfg, dist)
+        return _train_one(cfg, dist)
+    finally:
+        if dist.owns_group and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+
+def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
+    from torch.utils.data import DataLoader, DistributedSampler
+    from tqdm import tqdm
+
+    from microdepth.data import split_indices, training_subset
+    from microdepth.io import read_dataset
+
     device = _device(cfg, dist)
     if cfg.batch_size % dist.world:
         raise ConfigError(
@@ -448,6 +651,8 @@ def train(config: TrainConfig) -> RunResult:
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
     progress = cfg.progress and dist.main
+    gaussian = cfg.head == "gaussian"
+    init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
 
     data_path = _dataset_path(cfg, dist)
     index = read_dataset(data_path)
@@ -460,10 +665,17 @@ def train(config: TrainConfig) -> RunResult:
             f"(of {len(index.depth_um)} in all), fewer than one batch of {cfg.batch_size}; "
             "add frames or lower --batch-size"
         )
+    train_depths = np.asarray(index.depth_um, np.float64)[train_idx]
 
-    torch.manual_seed(cfg.seed)
+    torch.manual_seed(init_seed)
     model = _make_model(cfg)
-    meta = {**_model_meta(model, cfg), "data": str(data_path), "split": split.to_dict()}
+    meta = {
+        **_model_meta(model, cfg),
+        "data": str(data_path),
+        "split": split.to_dict(),
+        "depth_range_um": [float(train_depths.min()), float(train_depths.max())],
+        "robot_span_px": robot_span_px(index, train_idx),
+    }
     train_ds = frame_dataset(index, train_idx, meta)
     val_ds = frame_dataset(index, val_idx, meta) if val_idx else None
     model.to(device)
@@ -483,12 +695,15 @@ def train(config: TrainConfig) -> RunResult:
             print(f"resuming {run_dir} after epoch {start_epoch}/{cfg.epochs}", file=sys.stderr)
     else:
         _fit_physics(model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress)
-        # Start the output at the mean training depth rather than 0 um, so the
-        # first epochs are not spent learning the offset.
+        # Start the output at the mean training depth rather than 0 um (and a
+        # Gaussian head's variance at the depths' variance), so the first
+        # epochs are not spent learning the offset.
         head = model.head
         if isinstance(head, nn.Linear) and head.bias is not None:
             with torch.no_grad():
-                head.bias.fill_(float(np.mean(index.depth_um[train_idx])))
+                head.bias[0] = float(np.mean(train_depths))
+                if gaussian:
+                    head.bias[1] = math.log(max(float(np.var(train_depths)), 1e-6))
     resumed_from = start_epoch
 
     net: nn.Module = model
@@ -501,7 +716,7 @@ def train(config: TrainConfig) -> RunResult:
     # A one-process run uses the same sampler (one replica) so that N processes
     # see, batch for batch, the frames one process would.
     sampler: DistributedSampler[Any] = DistributedSampler(
-        train_ds, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=cfg.seed
+        train_ds, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=init_seed
     )
     loader = DataLoader(
         train_ds,
@@ -513,6 +728,7 @@ def train(config: TrainConfig) -> RunResult:
     use_amp = cfg.amp and device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=use_amp)
     loss_fn = nn.MSELoss()
+    selection = "val_nll" if gaussian else "val_mse"
     record = {
         "config": cfg.to_dict(),
         "data": str(data_path),
@@ -521,6 +737,8 @@ def train(config: TrainConfig) -> RunResult:
         "n_train": len(train_idx),
         "n_val": len(val_idx),
         "n_test": len(test_idx),
+        "depth_range_um": meta["depth_range_um"],
+        "selection": selection,
         "device": str(device),
         "world_size": dist.world,
         "versions": _versions(),
@@ -532,7 +750,7 @@ def train(config: TrainConfig) -> RunResult:
             t0 = time.perf_counter()
             sampler.set_epoch(epoch)
             net.train()
-            total, count = 0.0, 0
+            total, total_mse, count = 0.0, 0.0, 0
             bar = tqdm(
                 loader, desc=f"epoch {epoch + 1}/{cfg.epochs}", disable=not progress, leave=False
             )
@@ -541,34 +759,43 @@ def train(config: TrainConfig) -> RunResult:
                 depth = depth.to(device, dtype=torch.float32, non_blocking=True)
                 optimizer.zero_grad(set_to_none=True)
                 with _autocast(device, use_amp):
-                    pred = net(images)
-                loss = loss_fn(pred.float(), depth)
+                    out = net(images, return_log_var=True) if gaussian else net(images)
+                if gaussian:
+                    pred, log_var = out[0].float(), out[1].float()
+                    loss = gaussian_nll(pred, log_var, depth)
+                else:
+                    pred = out.float()
+                    loss = loss_fn(pred, depth)
                 scaler.scale(loss).backward()
                 scaler.step(optimizer)
                 scaler.update()
                 total += float(loss.detach()) * len(depth)
+                total_mse += float(torch.mean((pred.detach() - depth) ** 2)) * len(depth)
                 count += len(depth)
                 bar.set_postfix(loss=f"{total / count:.4g}")
-            train_mse = total / max(count, 1)
+            train_mse = total_mse / max(count, 1)
+            entry = {"epoch": epoch + 1, "train_mse": train_mse}
+            if gaussian:
+                entry["train_nll"] = total / max(count, 1)
             if val_ds is not None:
-                pv, tv = predict_arrays(
+                pv, sv, tv = predict_distribution(
                     model, val_ds, batch_size=cfg.batch_size, device=device, amp=use_amp
                 )
-                val_mse = float(np.mean((pv - tv) ** 2))
+                entry["val_mse"] = float(np.mean((pv - tv) ** 2))
+                if gaussian:
+                    entry["val_nll"] = _nll(pv, sv, tv)
             else:  # no validation split: select on the training loss
-                val_mse = train_mse
-            entry = {
-                "epoch": epoch + 1,
-                "train_mse": train_mse,
-                "val_mse": val_mse,
-                "seconds": time.perf_counter() - t0,
-            }
+                entry["val_mse"] = train_mse
+                if gaussian:
+                    entry["val_nll"] = entry["train_nll"]
+            entry["seconds"] = time.perf_counter() - t0
             history.append(entry)
-            improved = val_mse < best_val
+            score = entry[selection]
+            improved = score < best_val
             if improved:
-                best_val, best_epoch = val_mse, epoch + 1
+                best_val, best_epoch = score, epoch + 1
             if dist.main:
-                metrics = {"best_epoch": best_epoch, "best_val_mse": best_val, "history": history}
+                metrics = _selection_metrics(history, best_epoch, selection)
                 if improved:
                     ckpt.write_checkpoint(
                         best_path,
@@ -591,9 +818,10 @@ def train(config: TrainConfig) -> RunResult:
                 )
                 _write_json(run_dir / RUN_FILE, {**record, **metrics, "finished": False})
                 if progress:
+                    extra = f", val NLL {entry['val_nll']:.4g}" if gaussian else ""
                     tqdm.write(
                         f"epoch {epoch + 1}/{cfg.epochs}: train MSE {train_mse:.4g}, "
-                        f"val MSE {val_mse:.4g}{' (best)' if improved else ''}",
+                        f"val MSE {entry['val_mse']:.4g}{extra}{' (best)' if improved else ''}",
                         file=sys.stderr,
                     )
             dist.barrier()
@@ -606,39 +834,171 @@ def train(config: TrainConfig) -> RunResult:
             )
         raise
 
-    # The test split, on the best model.
+    # Calibrate the sigma on the validation split and test the best model.
     dist.barrier()
-    best_model, _ = ckpt.load_model(best_path)
+    best_model, best_meta = ckpt.load_model(best_path)
     best_model.to(device)
+    held_idx, held_name = (val_idx, "val") if val_idx else (train_idx, "train")
+    pv, sv, tv = predict_distribution(
+        best_model,
+        frame_dataset(index, held_idx, meta),
+        batch_size=cfg.batch_size,
+        device=device,
+    )
+    uncertainty = fit_uncertainty(best_model, pv, sv, tv, split=held_name)
+    best_meta = {**best_meta, "uncertainty": uncertainty}
     test_metrics: dict[str, Any] = {}
     if test_idx:
-        pt, tt = predict_arrays(
+        pt, st, tt = predict_distribution(
             best_model,
             frame_dataset(index, test_idx, meta),
             batch_size=cfg.batch_size,
             device=device,
         )
-        test_metrics = regression_metrics(pt, tt)
+        test_metrics = _held_out_metrics(pt, calibrated_sigma(st, best_meta), tt)
+    metrics = _selection_metrics(history, best_epoch, selection)
     if dist.main:
+        tensors, _ = ckpt.read_checkpoint(best_path)
+        ckpt.write_checkpoint(best_path, tensors, best_meta)
         _write_json(
             run_dir / RUN_FILE,
             {
                 **record,
-                "best_epoch": best_epoch,
-                "best_val_mse": best_val,
-                "history": history,
+                **metrics,
+                "uncertainty": uncertainty,
                 "test_metrics": test_metrics,
                 "finished": True,
             },
         )
-    if dist.owns_group:
-        torch.distributed.destroy_process_group()
+    dist.barrier()
     return RunResult(
         run_dir=run_dir,
         checkpoint=best_path,
         best_epoch=best_epoch,
-        best_val_mse=best_val,
+        best_val_mse=float(metrics["best_val_mse"]),
         history=history,
         test_metrics=test_metrics,
         resumed_from_epoch=resumed_from,
+    )
+
+
+def _selection_metrics(
+    history: list[dict[str, float]], best_epoch: int, selection: str
+) -> dict[str, Any]:
+    best = history[best_epoch - 1] if best_epoch else {}
+    out: dict[str, Any] = {
+        "best_epoch": best_epoch,
+        "best_val_mse": float(best.get("val_mse", math.inf)),
+        "selection": selection,
+        "history": history,
+    }
+    if "val_nll" in best:
+        out["best_val_nll"] = float(best["val_nll"])
+    return out
+
+
+def _train_ensemble(cfg: TrainConfig, dist: _Dist) -> RunResult:
+    """K members with seeds ``s, s + 1, ...`` on one split, written as one checkpoint."""
+    from microdepth.data import Split
+    from microdepth.io import read_dataset
+    from microdepth.models import DeepEnsemble
+
+    run_dir = Path(cfg.out)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    data_path = _dataset_path(cfg, dist)
+    base_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
+    results: list[RunResult] = []
+    for k in range(cfg.ensemble):
+        member = dataclasses.replace(
+            cfg,
+            out=str(run_dir / f"member{k}"),
+            data=str(data_path),
+            ensemble=1,
+            init_seed=base_seed + k,
+        )
+        if cfg.progress and dist.main:
+            print(f"ensemble member {k + 1}/{cfg.ensemble}: {member.out}", file=sys.stderr)
+        results.append(_train_one(member, dist))
+
+    device = _device(cfg, dist)
+    loaded = [ckpt.load_model(r.checkpoint) for r in results]
+    ensemble = DeepEnsemble([m for m, _ in loaded]).to(device)
+    first_meta = loaded[0][1]
+    index = read_dataset(data_path)
+    split = Split.from_dict(first_meta["split"], n=len(index))
+    val_idx, test_idx = _indices(split.val), _indices(split.test)
+    held_idx, held_name = (val_idx, "val") if val_idx else (_indices(split.train), "train")
+    pv, sv, tv = predict_distribution(
+        ensemble,
+        frame_dataset(index, held_idx, first_meta),
+        batch_size=cfg.batch_size,
+        device=device,
+    )
+    uncertainty = fit_uncertainty(ensemble, pv, sv, tv, split=held_name)
+    members_info = [
+        {
+            "run_dir": str(r.run_dir),
+            "init_seed": base_seed + k,
+            "best_epoch": r.best_epoch,
+            "best_val_mse": r.best_val_mse,
+        }
+        for k, r in enumerate(results)
+    ]
+    metrics = {
+        "best_val_mse": float(np.mean((pv - tv) ** 2)) if held_name == "val" else math.nan,
+        "best_epoch": results[0].best_epoch,
+        "selection": (first_meta.get("metrics") or {}).get("selection", "val_mse"),
+        "members": members_info,
+    }
+    meta = {
+        **{k: v for k, v in first_meta.items() if k not in ("metrics", "epoch")},
+        "model": model_spec(ensemble),
+        "uncertainty": uncertainty,
+        "metrics": metrics,
+        "config": cfg.to_dict(),
+    }
+    test_metrics: dict[str, Any] = {}
+    if test_idx:
+        pt, st, tt = predict_distribution(
+            ensemble,
+            frame_dataset(index, test_idx, first_meta),
+            batch_size=cfg.batch_size,
+            device=device,
+        )
+        test_metrics = _held_out_metrics(pt, calibrated_sigma(st, meta), tt)
+    best_path = run_dir / ckpt.MODEL_FILE
+    if dist.main:
+        ckpt.write_checkpoint(best_path, ckpt.model_tensors(ensemble), meta)
+        _write_json(
+            run_dir / RUN_FILE,
+            {
+                "config": cfg.to_dict(),
+                "data": str(data_path),
+                "n_frames": len(index),
+                "split": split.to_dict(),
+                "n_train": len(_indices(split.train)),
+                "n_val": len(val_idx),
+                "n_test": len(test_idx),
+                "depth_range_um": first_meta.get("depth_range_um"),
+                "ensemble": cfg.ensemble,
+                "members": members_info,
+                "best_val_mse": metrics["best_val_mse"],
+                "uncertainty": uncertainty,
+                "test_metrics": test_metrics,
+                "versions": _versions(),
+                "device": str(device),
+                "world_size": dist.world,
+                "finished": True,
+            },
+        )
+    dist.barrier()
+    return RunResult(
+        run_dir=run_dir,
+        checkpoint=best_path,
+        best_epoch=results[0].best_epoch,
+        best_val_mse=float(metrics["best_val_mse"]),
+        history=[],
+        test_metrics=test_metrics,
+        resumed_from_epoch=min(r.resumed_from_epoch for r in results),
+        members=results,
     )

@@ -14,7 +14,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Evaluate a checkpoint on its run's test split (default) or on all of --data: "
             "MSE (um^2), RMSE, MAE (um), R^2, errors by depth band, predicted-vs-true and "
-            "residual-vs-depth plots; --cost adds params, GFLOPs, throughput and latency."
+            "residual-vs-depth plots; the calibration of sigma (share of true depths inside "
+            "the 68 % and 95 % intervals, their mean widths) and the sign error rate overall "
+            "and near focus (|z| < 1 um); --cost adds params, GFLOPs, throughput and latency."
         ),
     )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
@@ -32,6 +34,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def _fmt(x: float) -> str:
     return "-" if isinstance(x, float) and math.isnan(x) else f"{x:.4g}"
+
+
+def _pct(x: float) -> str:
+    return "-" if isinstance(x, float) and math.isnan(x) else f"{100 * x:.1f} %"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -57,6 +63,28 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  MAE {_fmt(m['mae'])} um  "
         f"R^2 {_fmt(m['r2'])}  bias {_fmt(m['bias'])} um  n={m['n']}"
+    )
+    u = res.uncertainty
+    src = res.sigma_source
+    scale, split = src.get("scale", 1.0), src.get("split", "val")
+    how = {
+        "residual": "validation RMSE, one value for every frame",
+        "model": f"the model's own, x {scale:.3g} fitted on the {split} split",
+    }.get(str(src.get("kind")), str(src.get("kind")))
+    print(f"sigma: {how} (head {src.get('head')}, {src.get('ensemble')} member(s))")
+    if u.get("n_sigma"):
+        print(
+            f"calibration: {_pct(u['coverage_68'])} of true depths inside the 68 % interval "
+            f"(mean width {_fmt(u['mean_width_68_um'])} um), {_pct(u['coverage_95'])} inside the "
+            f"95 % interval (mean width {_fmt(u['mean_width_95_um'])} um); z RMS "
+            f"{_fmt(u['z_rms'])}, NLL {_fmt(u['nll'])}"
+        )
+    else:
+        print("calibration: no sigma for these frames")
+    print(
+        f"sign error: {_pct(u['sign_error_rate'])} of {u['n_signed']} frames overall, "
+        f"{_pct(u['sign_error_rate_near_focus'])} of {u['n_near_focus']} near focus "
+        f"(|z| < {u['near_focus_um']:g} um)"
     )
     print("depth band (um)        n        MSE        MAE       bias")
     for b in res.bands:

@@ -22,6 +22,8 @@ _FLAGS = {
     "split": "split",
     "fraction": "fraction",
     "seed": "seed",
+    "head": "head",
+    "ensemble": "ensemble",
     "device": "device",
     "amp": "amp",
     "num_workers": "num_workers",
@@ -41,6 +43,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Train a depth regressor (paper defaults: Adam, lr 1e-3, 20 epochs, MSE, batch 16, "
             "best model on the validation split). Without --data, frames are simulated first. "
+            "--head gaussian or --ensemble K give every prediction a sigma of its own, "
+            "calibrated on the validation split. "
             "Running the same command again resumes after the last finished epoch. For "
             "several GPUs or processes: torchrun --nproc-per-node N -m microdepth train ..."
         ),
@@ -59,6 +63,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--split", choices=("random", "blocked"), help="default random")
     p.add_argument("--fraction", type=float, help="share of the training split used (default 1)")
     p.add_argument("--seed", type=int, help="default 42")
+    p.add_argument(
+        "--head",
+        choices=("point", "gaussian"),
+        help="point (default: depth, MSE) or gaussian (depth and log-variance, Gaussian NLL)",
+    )
+    p.add_argument(
+        "--ensemble",
+        type=int,
+        metavar="K",
+        help="train K members (seeds S, S+1, ...) stored as one checkpoint; sigma from their "
+        "spread (and their own variances with --head gaussian)",
+    )
     p.add_argument("--device", choices=("auto", "cpu", "cuda"))
     p.add_argument("--amp", action="store_const", const=True, help="mixed precision on CUDA")
     p.add_argument("--num-workers", type=int, help="DataLoader workers (default 0)")
@@ -93,6 +109,7 @@ def run(args: argparse.Namespace) -> int:
     result = train(cfg)
     summary = {
         "run_dir": str(result.run_dir),
+        "ensemble": [str(m.run_dir) for m in result.members],
         "checkpoint": str(result.checkpoint),
         "best_epoch": result.best_epoch,
         "best_val_mse": result.best_val_mse,
@@ -106,5 +123,10 @@ def run(args: argparse.Namespace) -> int:
         if test:
             line += f"; test MSE {test['mse']:.4g} um^2, R^2 {test['r2']:.4f} (n={test['n']})"
         print(line)
+        if test and test.get("n_sigma"):
+            print(
+                f"test calibration: {100 * test['coverage_68']:.1f} % inside the 68 % interval, "
+                f"{100 * test['coverage_95']:.1f} % inside the 95 % interval"
+            )
         print(f"checkpoint: {result.checkpoint}", file=sys.stderr)
     return 0
