@@ -1,8 +1,28 @@
-"""Prediction: depth of raw frames from a checkpoint, CSV output, ONNX export.
+"""Prediction: depth, sigma and status of raw frames from a checkpoint, CSV output, ONNX export.
 
 `DepthEstimator` runs exactly the path of training: the preprocessing the
 checkpoint records (`microdepth.preprocess.preprocess_frame` with its ROI and
 output size, or a plain resize), then the model, physics branch included.
+Every prediction carries
+
+``depth_um``
+    the model's depth;
+``sigma_um``
+    its standard deviation, as the checkpoint's ``uncertainty`` record
+    says (`microdepth.train.calibrated_sigma`): a Gaussian head's or an
+    ensemble's own sigma calibrated on the validation split, or a point
+    model's validation RMSE;
+``status``
+    ``ok``, or why the depth should not steer a robot
+    (`microdepth.quality`): ``no_robot``, ``multiple``, ``cut_by_edge``
+    (judged on the raw frame before the model runs) or ``out_of_range``
+    (the depth's 1-sigma interval leaves the training depth range stored in
+    the checkpoint). The depth and sigma are reported either way, for
+    inspection; a controller reads them only when the status is ``ok``.
+
+`DepthEstimator.track` runs a constant-velocity Kalman filter
+(`microdepth.tracking`) over a sequence of frames, refused frames only
+predicting.
 
 `predict_files` reads frame files, folders and TIFF stacks, keeps every good
 row when some files are bad and lists the bad ones. `export_onnx` writes the
@@ -17,12 +37,13 @@ backbone and the fused head inside the graph.
 from __future__ import annotations
 
 import csv
+import math
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
 
 import cv2
 import numpy as np
@@ -30,59 +51,180 @@ import torch
 from torch import nn
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import FrameError, InputError, MicrodepthError
-from microdepth.models import DepthRegressor
+from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
+from microdepth.models import DeepEnsemble, DepthRegressor
 
-__all__ = ["DepthEstimator", "FramePrediction", "PredictionTable", "export_onnx", "predict_files"]
+__all__ = [
+    "BatchPrediction",
+    "DepthEstimator",
+    "FramePrediction",
+    "PredictionTable",
+    "export_onnx",
+    "predict_files",
+]
 
 CSV_COLUMNS = (
     "file",
     "frame",
     "depth_um",
+    "sigma_um",
+    "status",
     "robot_found",
     "box_row0",
     "box_col0",
     "box_row1",
     "box_col1",
 )
+#: Columns `predict_files` adds with ``track=True``.
+TRACK_COLUMNS = ("time_s", "filtered_depth_um", "filtered_sigma_um")
+
+_NAN = float("nan")
 
 
 @dataclass
 class FramePrediction:
-    """Depth of one frame and where the robot was found.
+    """Depth of one frame, its uncertainty and status, and where the robot was found.
 
     ``box`` is the robot's box (row0, col0, row1, col1) in the raw frame's
     pixels: the physics branch's localisation on the network image, mapped
-    back through the ROI crop and resize.
+    back through the ROI crop and resize. ``float(p)`` and ``np.asarray(p)``
+    give ``depth_um``, so code written for plain depths keeps working.
+
+    Attributes
+    ----------
+    depth_um, sigma_um : float
+        Depth and its standard deviation, um (NaN for a frame that could not
+        be used at all, status ``error``).
+    status : str
+        ``ok`` or the reason for refusal (`microdepth.quality.STATUSES`).
+    detail : str
+        One line saying why, for logs.
+    filtered_depth_um, filtered_sigma_um, time_s : float
+        Set by `DepthEstimator.track` (NaN otherwise).
     """
 
     depth_um: float
     box: tuple[int, int, int, int]
     found: bool
     roi: tuple[int, int, int, int]
+    sigma_um: float = _NAN
+    status: str = "ok"
+    detail: str = ""
+    filtered_depth_um: float = _NAN
+    filtered_sigma_um: float = _NAN
+    time_s: float = _NAN
+
+    @property
+    def ok(self) -> bool:
+        """Whether the depth may steer a robot (status ``ok``)."""
+        return self.status == "ok"
+
+    def __float__(self) -> float:
+        return float(self.depth_um)
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
+        return np.asarray(self.depth_um, dtype=dtype or np.float64)
+
+
+class BatchPrediction(Sequence[FramePrediction]):
+    """The `FramePrediction` of each frame of a batch, with the fields as arrays.
+
+    ``np.asarray(batch)`` is the ``(B,)`` depth array, so a batch can be
+    compared and stored like the plain depths of earlier versions.
+    """
+
+    def __init__(self, frames: Sequence[FramePrediction]) -> None:
+        self.frames = list(frames)
+
+    @property
+    def depth_um(self) -> np.ndarray:
+        """(B,) float64 depths, um."""
+        return np.asarray([p.depth_um for p in self.frames], np.float64)
+
+    @property
+    def sigma_um(self) -> np.ndarray:
+        """(B,) float64 standard deviations, um."""
+        return np.asarray([p.sigma_um for p in self.frames], np.float64)
+
+    @property
+    def status(self) -> list[str]:
+        """Status of each frame."""
+        return [p.status for p in self.frames]
+
+    @property
+    def ok(self) -> np.ndarray:
+        """(B,) bool: status ``ok``."""
+        return np.asarray([p.ok for p in self.frames], bool)
+
+    def __len__(self) -> int:
+        return len(self.frames)
+
+    @overload
+    def __getitem__(self, k: int) -> FramePrediction: ...
+    @overload
+    def __getitem__(self, k: slice) -> BatchPrediction: ...
+    def __getitem__(self, k: int | slice) -> FramePrediction | BatchPrediction:
+        if isinstance(k, slice):
+            return BatchPrediction(self.frames[k])
+        return self.frames[k]
+
+    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
+        return np.asarray(self.depth_um, dtype=dtype or np.float64)
+
+    def __repr__(self) -> str:
+        return f"BatchPrediction(depth_um={self.depth_um!r}, status={self.status!r})"
+
+
+@dataclass
+class _Prepared:
+    """A frame made ready for the model, with the verdict on the raw frame."""
+
+    image: np.ndarray
+    roi: tuple[int, int, int, int]
+    status: str = "ok"
+    detail: str = ""
 
 
 class DepthEstimator:
-    """A trained model with its preprocessing: raw frames in, depths in um out.
+    """A trained model with its preprocessing: raw frames in; depth, sigma and status out.
 
     Parameters
     ----------
     model : DepthRegressor
     meta : dict
-        The checkpoint metadata (its ``preprocess`` record is used).
+        The checkpoint metadata (``preprocess``, ``uncertainty``,
+        ``depth_range_um`` and ``robot_span_px`` are used when present).
     device : str
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
+    check_frames : bool
+        Judge each raw frame with `microdepth.quality.assess_frame` (about
+        3 ms per 256x256 frame on one CPU core); False reports every frame
+        ``ok`` unless its depth is out of range.
+    range_sigmas : float
+        A depth is ``out_of_range`` when ``depth -+ range_sigmas * sigma``
+        leaves the training depth range.
 
     Examples
     --------
     >>> est = DepthEstimator.from_checkpoint("runs/robot1")  # doctest: +SKIP
-    >>> est.predict(frame)  # (H, W) frame, any dtype  # doctest: +SKIP
-    3.27
+    >>> p = est.predict(frame)  # (H, W) frame, any dtype  # doctest: +SKIP
+    >>> p.depth_um, p.sigma_um, p.status  # doctest: +SKIP
+    (3.27, 0.21, 'ok')
     """
 
-    def __init__(self, model: nn.Module, meta: dict[str, Any], device: str = "auto") -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        meta: dict[str, Any],
+        device: str = "auto",
+        *,
+        check_frames: bool = True,
+        range_sigmas: float = 1.0,
+    ) -> None:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
+        if not (math.isfinite(range_sigmas) and range_sigmas >= 0):
+            raise ConfigError(f"range_sigmas must be a number >= 0, got {range_sigmas!r}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self.meta = meta
@@ -90,12 +232,25 @@ class DepthEstimator:
         self.image_size = int(pre.get("image_size", getattr(model, "image_size", 224)))
         self.roi_size = int(pre.get("roi_size", 256))
         self.preprocess = bool(pre.get("enabled", True))
+        self.check_frames = bool(check_frames)
+        self.range_sigmas = float(range_sigmas)
+        rng = meta.get("depth_range_um")
+        self.depth_range_um: tuple[float, float] | None = (
+            (float(rng[0]), float(rng[1])) if rng is not None and rng[0] < rng[1] else None
+        )
+        span = meta.get("robot_span_px")
+        self.robot_span_px: float | None = None if span is None else float(span)
 
     @classmethod
-    def from_checkpoint(cls, path: str | os.PathLike[str], device: str = "auto") -> DepthEstimator:
-        """Load a run folder or ``.safetensors`` checkpoint (no code is executed)."""
+    def from_checkpoint(
+        cls, path: str | os.PathLike[str], device: str = "auto", **options: Any
+    ) -> DepthEstimator:
+        """Load a run folder or ``.safetensors`` checkpoint (no code is executed).
+
+        ``options`` go to the constructor (``check_frames``, ``range_sigmas``).
+        """
         model, meta = ckpt.load_model(path)
-        return cls(model, meta, device=device)
+        return cls(model, meta, device=device, **options)
 
     def prepare(
         self, frame: np.ndarray, *, source: object = "frame"
@@ -127,41 +282,211 @@ class DepthEstimator:
             )
         if not np.all(np.isfinite(image)):
             raise FrameError(source, "prepared image holds NaN or Inf pixels")
-        return np.clip(image, 0.0, 1.0).astype(np.float32), roi  # type: ignore[return-value]
+        r0, c0, r1, c1 = roi
+        return np.clip(image, 0.0, 1.0).astype(np.float32), (r0, c0, r1, c1)
 
-    def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def assess(self, frame: np.ndarray, *, source: object = "frame") -> tuple[str, str]:
+        """Status and reason of a raw frame before the model (`microdepth.quality.assess_frame`)."""
+        from microdepth.io import to_gray
+        from microdepth.quality import assess_frame
+
+        q = assess_frame(
+            to_gray(np.asarray(frame), source=source),
+            robot_span_px=self.robot_span_px,
+            source=source,
+        )
+        return q.status, q.message
+
+    def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
+        image, roi = self.prepare(frame, source=source)
+        status, detail = self.assess(frame, source=source) if self.check_frames else ("ok", "")
+        return _Prepared(image, roi, status, detail)
+
+    def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
         from microdepth.physics import locate_robots
+        from microdepth.train import calibrated_sigma
 
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None].to(self.device)
         boxes, found = locate_robots(x[:, 0])
+        model: Any = self.model
         with torch.inference_mode():
-            depth = self.model(x, boxes.to(self.device))
-        return depth.float().cpu().numpy().astype(np.float64), boxes.numpy(), found.numpy()
+            if isinstance(model, DepthRegressor):
+                depth, sigma = model.predict_with_sigma(x, boxes.to(self.device))
+            else:
+                depth = model(x, boxes.to(self.device))
+                sigma = torch.full_like(depth, _NAN)
+        raw = sigma.float().cpu().numpy().astype(np.float64)
+        return (
+            depth.float().cpu().numpy().astype(np.float64),
+            calibrated_sigma(raw, self.meta),
+            boxes.numpy(),
+            found.numpy(),
+        )
 
-    def predict(self, frame: np.ndarray) -> float:
-        """Depth in um of one raw frame ``(H, W)`` or ``(H, W, C)``, any dtype."""
-        return float(self.predict_batch([frame])[0])
+    def _finish(
+        self,
+        prepared: Sequence[_Prepared],
+        depth: np.ndarray,
+        sigma: np.ndarray,
+        boxes: np.ndarray,
+        found: np.ndarray,
+    ) -> list[FramePrediction]:
+        from microdepth.quality import out_of_range_status
 
-    def predict_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> np.ndarray:
-        """Depths in um, ``(B,)`` float64, of raw frames (a list, or a ``(B, H, W)`` array)."""
-        return np.asarray([p.depth_um for p in self.predict_detailed(frames)], np.float64)
+        out = []
+        for p, d, s, box, ok in zip(prepared, depth, sigma, boxes, found, strict=True):
+            status, detail = p.status, p.detail
+            if status == "ok" and self.depth_range_um is not None:
+                if out_of_range_status(d, s, self.depth_range_um, k=self.range_sigmas) != "ok":
+                    lo, hi = self.depth_range_um
+                    status = "out_of_range"
+                    detail = (
+                        f"{d:.3f} +- {self.range_sigmas:g} x {s:.3f} um leaves the trained "
+                        f"range {lo:.3f} .. {hi:.3f} um"
+                    )
+            out.append(
+                FramePrediction(
+                    float(d),
+                    self._to_frame(box, p.roi),
+                    bool(ok),
+                    p.roi,
+                    sigma_um=float(s),
+                    status=status,
+                    detail=detail,
+                )
+            )
+        return out
 
-    def predict_detailed(self, frames: Sequence[np.ndarray] | np.ndarray) -> list[FramePrediction]:
-        """Like `predict_batch`, with the robot box in frame coordinates."""
+    def predict(self, frame: np.ndarray) -> FramePrediction:
+        """Depth, sigma and status of one raw frame ``(H, W)`` or ``(H, W, C)``, any dtype.
+
+        ``float(est.predict(frame))`` is the depth in um.
+        """
+        return self.predict_batch([frame])[0]
+
+    def predict_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> BatchPrediction:
+        """Predictions of raw frames (a list, or a ``(B, H, W)`` array).
+
+        ``np.asarray(result)`` is the ``(B,)`` float64 depth array;
+        ``result.sigma_um`` and ``result.status`` hold the rest.
+
+        Raises
+        ------
+        FrameError
+            For a frame that cannot be used at all (wrong shape, constant).
+        """
         if isinstance(frames, np.ndarray) and frames.ndim == 2:
             raise InputError(
                 "predict_batch takes a sequence of frames or a (B, H, W) array; "
                 "use predict() for one (H, W) frame"
             )
         if len(frames) == 0:
-            return []
-        prepared = [self.prepare(f, source=f"frame {i}") for i, f in enumerate(frames)]
-        images = np.stack([p[0] for p in prepared])
-        depth, boxes, found = self._run(images)
-        out = []
-        for (_, roi), d, box, ok in zip(prepared, depth, boxes, found, strict=True):
-            out.append(FramePrediction(float(d), self._to_frame(box, roi), bool(ok), roi))
-        return out
+            return BatchPrediction([])
+        prepared = [self._prepare(f, f"frame {i}") for i, f in enumerate(frames)]
+        images = np.stack([p.image for p in prepared])
+        return BatchPrediction(self._finish(prepared, *self._run(images)))
+
+    def predict_detailed(self, frames: Sequence[np.ndarray] | np.ndarray) -> list[FramePrediction]:
+        """`predict_batch` as a list of `FramePrediction`."""
+        return list(self.predict_batch(frames))
+
+    def track(
+        self,
+        frames: Iterable[np.ndarray],
+        times: Sequence[float] | np.ndarray | None = None,
+        *,
+        process_noise: float = 10.0,
+        batch_size: int = 32,
+        **kalman: Any,
+    ) -> list[FramePrediction]:
+        """Predict a sequence of frames and filter the depths over time.
+
+        A constant-velocity Kalman filter (`microdepth.tracking.filter_series`)
+        takes each ``ok`` frame's depth and sigma; a refused frame (any
+        other status, or a frame that cannot be used at all, reported with
+        status ``error``) only predicts. The filter is causal: each filtered
+        depth uses the frames up to its own.
+
+        Parameters
+        ----------
+        frames : iterable of (H, W) or (H, W, C) arrays
+            In recording order (a list, a ``(N, H, W)`` array, a generator).
+        times : (N,) array, optional
+            Frame times in seconds, non-decreasing; default ``0, 1, 2, ...``
+            (or ``frame_interval_s`` apart when given in ``kalman``).
+        process_noise : float
+            Acceleration noise density of the filter, um^2/s^3
+            (`microdepth.tracking.DepthKalman`).
+        batch_size : int
+            Frames run through the model at once.
+        **kalman
+            Further `microdepth.tracking.DepthKalman` options (``gate``, ...).
+
+        Returns
+        -------
+        list of FramePrediction
+            One per frame, with the raw ``depth_um`` / ``sigma_um`` and the
+            filtered ``filtered_depth_um`` / ``filtered_sigma_um`` and ``time_s``.
+        """
+        from microdepth.tracking import filter_series
+
+        if batch_size < 1:
+            raise ConfigError(f"batch_size must be at least 1, got {batch_size!r}")
+        preds: list[FramePrediction] = []
+        pending: list[_Prepared | FramePrediction] = []
+
+        def flush() -> None:
+            ready = [p for p in pending if isinstance(p, _Prepared)]
+            done: Iterator[FramePrediction] = iter(())
+            if ready:
+                images = np.stack([p.image for p in ready])
+                done = iter(self._finish(ready, *self._run(images)))
+            for p in pending:
+                preds.append(next(done) if isinstance(p, _Prepared) else p)
+            pending.clear()
+
+        for i, frame in enumerate(frames):
+            try:
+                pending.append(self._prepare(frame, f"frame {i}"))
+            except MicrodepthError as exc:
+                problem = getattr(exc, "problem", None) or str(exc)
+                nan_box = (0, 0, 0, 0)
+                pending.append(
+                    FramePrediction(_NAN, nan_box, False, nan_box, status="error", detail=problem)
+                )
+            if len(pending) >= batch_size:
+                flush()
+        flush()
+        if not preds:
+            return preds
+        depth = np.asarray([p.depth_um if p.ok else _NAN for p in preds], np.float64)
+        sigma = np.asarray([p.sigma_um for p in preds], np.float64)
+        if times is None:
+            step = float(kalman.get("frame_interval_s", 1.0))
+            t = step * np.arange(len(preds), dtype=np.float64)
+        else:
+            t = np.asarray(times, np.float64)
+            if t.shape != (len(preds),):
+                raise InputError(
+                    f"times has shape {t.shape}, expected ({len(preds)},), one per frame"
+                )
+        kalman.setdefault("measurement_sigma_um", self._fallback_sigma())
+        fd, fs = filter_series(depth, sigma, t, process_noise=process_noise, **kalman)
+        for p, d, s, ti in zip(preds, fd, fs, t, strict=True):
+            p.filtered_depth_um, p.filtered_sigma_um, p.time_s = float(d), float(s), float(ti)
+        return preds
+
+    def _fallback_sigma(self) -> float | None:
+        """The validation RMSE, for measurements whose sigma is unknown."""
+        rec = self.meta.get("uncertainty") or {}
+        value = rec.get("residual_um")
+        if value is None:
+            mse = (self.meta.get("metrics") or {}).get("best_val_mse")
+            value = math.sqrt(float(mse)) if mse is not None and float(mse) >= 0 else None
+        if value is None or not math.isfinite(float(value)) or float(value) <= 0:
+            return None
+        return float(value)
 
     def _to_frame(
         self, box: np.ndarray, roi: tuple[int, int, int, int]
@@ -182,13 +507,14 @@ class PredictionTable:
 
     rows: list[dict[str, Any]] = field(default_factory=list)
     failed: list[tuple[str, str]] = field(default_factory=list)
+    columns: tuple[str, ...] = CSV_COLUMNS
 
     def write_csv(self, path: str | os.PathLike[str]) -> Path:
         p = Path(path)
         p.parent.mkdir(parents=True, exist_ok=True)
         tmp = p.with_name(f".{p.name}.tmp")
         with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=CSV_COLUMNS)
+            writer = csv.DictWriter(fh, fieldnames=self.columns)
             writer.writeheader()
             writer.writerows(self.rows)
         os.replace(tmp, p)
@@ -205,69 +531,114 @@ def _frames_of(path: Path) -> Iterator[tuple[int, np.ndarray]]:
     yield 0, read_frame(path)
 
 
+def _num(value: float) -> str:
+    return f"{value:.6f}" if math.isfinite(value) else "nan"
+
+
 def predict_files(
     estimator: DepthEstimator,
     inputs: Sequence[str | os.PathLike[str]],
     *,
     batch_size: int = 32,
     progress: bool = False,
+    track: bool = False,
+    fps: float = 1.0,
+    process_noise: float = 10.0,
 ) -> PredictionTable:
     """Predict every frame of the given files, folders and TIFF stacks.
 
     A file that cannot be read or preprocessed is recorded in ``failed`` with
-    its problem and the others go on.
+    its problem and the others go on. With ``track`` the frames, in the
+    order given, are one recording at ``fps`` frames per second, filtered by
+    `DepthEstimator.track`'s Kalman filter (``time_s``,
+    ``filtered_depth_um``, ``filtered_sigma_um`` columns; a failed file is a
+    gap in time).
     """
     from tqdm import tqdm
 
     from microdepth.io import list_frames
 
+    if not (math.isfinite(fps) and fps > 0):
+        raise ConfigError(f"fps must be a positive number of frames per second, got {fps!r}")
     files = list_frames(inputs)
     if not files:
         raise InputError(f"no frame files found in {[str(p) for p in inputs]}")
-    table = PredictionTable()
-    pending: list[tuple[str, int, np.ndarray, tuple[int, int, int, int]]] = []
+    table = PredictionTable(columns=CSV_COLUMNS + (TRACK_COLUMNS if track else ()))
+    pending: list[tuple[str, int, _Prepared]] = []
+    preds: list[FramePrediction] = []
+    positions: list[int] = []
+    position = 0
 
     def flush() -> None:
         if not pending:
             return
-        images = np.stack([p[2] for p in pending])
-        depth, boxes, found = estimator._run(images)
-        for (name, idx, _, roi), d, box, ok in zip(pending, depth, boxes, found, strict=True):
-            r0, c0, r1, c1 = estimator._to_frame(box, roi)
+        prepared = [p[2] for p in pending]
+        results = estimator._finish(
+            prepared, *estimator._run(np.stack([p.image for p in prepared]))
+        )
+        for (name, idx, _), pred in zip(pending, results, strict=True):
+            r0, c0, r1, c1 = pred.box
             table.rows.append(
                 {
                     "file": name,
                     "frame": idx,
-                    "depth_um": f"{d:.6f}",
-                    "robot_found": int(ok),
+                    "depth_um": _num(pred.depth_um),
+                    "sigma_um": _num(pred.sigma_um),
+                    "status": pred.status,
+                    "robot_found": int(pred.found),
                     "box_row0": r0,
                     "box_col0": c0,
                     "box_row1": r1,
                     "box_col1": c1,
                 }
             )
+            preds.append(pred)
         pending.clear()
 
     for path in tqdm(files, desc="predict", unit="file", disable=not progress):
         try:
             for idx, frame in _frames_of(Path(path)):
-                image, roi = estimator.prepare(frame, source=f"{path} frame {idx}")
-                pending.append((str(path), idx, image, roi))
+                prepared = estimator._prepare(frame, f"{path} frame {idx}")
+                pending.append((str(path), idx, prepared))
+                positions.append(position)
+                position += 1
                 if len(pending) >= batch_size:
                     flush()
         except MicrodepthError as exc:
             table.failed.append((str(path), str(exc)))
+            position += 1
     flush()
+    if track and preds:
+        from microdepth.tracking import filter_series
+
+        t = np.asarray(positions, np.float64) / fps
+        depth = np.asarray([p.depth_um if p.ok else _NAN for p in preds], np.float64)
+        sigma = np.asarray([p.sigma_um for p in preds], np.float64)
+        fd, fs = filter_series(
+            depth,
+            sigma,
+            t,
+            process_noise=process_noise,
+            measurement_sigma_um=estimator._fallback_sigma(),
+        )
+        for row, ti, d, s in zip(table.rows, t, fd, fs, strict=True):
+            row.update(time_s=f"{ti:.6f}", filtered_depth_um=_num(d), filtered_sigma_um=_num(s))
     return table
 
 
 class _OnnxGraph(nn.Module):
-    """The export form of a model: the frame size fixed, robot boxes as an input."""
+    """The export form of a model: the frame size fixed, robot boxes as an input.
 
-    def __init__(self, model: DepthRegressor) -> None:
+    Outputs the depth and, for a Gaussian head or an ensemble, the sigma
+    times ``sigma_scale`` (the checkpoint's calibration).
+    """
+
+    def __init__(self, model: DepthRegressor, sigma_scale: float = 1.0) -> None:
         super().__init__()
         self.model = model
         self.image_size = int(model.image_size)
+        self.sigma_scale = float(sigma_scale)
+        self.with_sigma = model.head_type == "gaussian" or isinstance(model, DeepEnsemble)
 
     def _physics(self, physics: Any, images: torch.Tensor, boxes: torch.Tensor) -> Any:
         from microdepth.focus import focus_features
@@ -279,19 +650,40 @@ class _OnnxGraph(nn.Module):
         part = grid_partition(physics.spec, (size, size), boxes, device=images.device)
         return physics.normalise(focus_features(images, part))
 
-    def forward(self, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+    def _features(self, m: Any, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
         from microdepth.models import PhysicsFusionRegressor, PhysicsOnlyRegressor
 
-        m: Any = self.model
         if isinstance(m, PhysicsFusionRegressor):
             deep = m.backbone.forward_features(images)
-            feats = torch.cat([deep, self._physics(m.physics, images, boxes).to(deep.dtype)], 1)
-        elif isinstance(m, PhysicsOnlyRegressor):
-            feats = m.mlp(self._physics(m.physics, images, boxes))
+            return torch.cat([deep, self._physics(m.physics, images, boxes).to(deep.dtype)], 1)
+        if isinstance(m, PhysicsOnlyRegressor):
+            out: torch.Tensor = m.mlp(self._physics(m.physics, images, boxes))
+            return out
+        feats: torch.Tensor = m.forward_features(images)
+        return feats
+
+    def _member(
+        self, m: Any, images: torch.Tensor, boxes: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        feats = self._features(m, images, boxes)
+        if m.head_type == "gaussian":
+            mean, log_var = m.forward_head_dist(feats)
+            return mean, torch.exp(log_var)
+        depth: torch.Tensor = m.forward_head(feats)
+        return depth, torch.zeros_like(depth)
+
+    def forward(self, images: torch.Tensor, boxes: torch.Tensor) -> Any:
+        m: Any = self.model
+        if isinstance(m, DeepEnsemble):
+            outs = [self._member(member, images, boxes) for member in m.members]
+            means = torch.stack([o[0] for o in outs])
+            mean = means.mean(0)
+            var = torch.stack([o[1] for o in outs]).mean(0) + ((means - mean) ** 2).mean(0)
         else:
-            feats = m.forward_features(images)
-        out: torch.Tensor = m.forward_head(feats)
-        return out
+            mean, var = self._member(m, images, boxes)
+        if not self.with_sigma:
+            return mean
+        return mean, self.sigma_scale * torch.sqrt(var)
 
 
 def export_onnx(
@@ -306,19 +698,32 @@ def export_onnx(
     and, for physics models, ``boxes`` ``(B, 4)`` int64 robot boxes (row0,
     col0, row1, col1) on those images from `microdepth.physics.locate_robots`
     (the OpenCV localisation is not exportable; models without a physics
-    branch have no ``boxes`` input); output ``depth_um`` ``(B,)``. The batch
-    is dynamic, the frame size fixed at the model's ``image_size``.
+    branch have no ``boxes`` input); output ``depth_um`` ``(B,)`` and, for a
+    Gaussian head or an ensemble, ``sigma_um`` ``(B,)`` (calibrated as the
+    checkpoint's ``uncertainty`` record says; a point model's constant
+    sigma is the record's ``residual_um``). The batch is dynamic, the frame
+    size fixed at the model's ``image_size``. The frame checks of
+    `microdepth.quality` are not part of the graph.
     """
-    model: Any = checkpoint if isinstance(checkpoint, nn.Module) else ckpt.load_model(checkpoint)[0]
+    scale = 1.0
+    if isinstance(checkpoint, nn.Module):
+        model: Any = checkpoint
+    else:
+        model, meta = ckpt.load_model(checkpoint)
+        rec = meta.get("uncertainty") or {}
+        if rec.get("kind") == "model":
+            scale = float(rec.get("scale", 1.0))
     model = model.cpu().float().eval()
     size = int(model.image_size)
-    graph = _OnnxGraph(model).eval()
+    graph = _OnnxGraph(model, sigma_scale=scale).eval()
     images = torch.rand(2, 1, size, size, generator=torch.Generator().manual_seed(0))
     boxes = torch.tensor([[size // 4, size // 4, 3 * size // 4, 3 * size // 4]] * 2)
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     import warnings
 
+    outputs = ["depth_um", "sigma_um"] if graph.with_sigma else ["depth_um"]
+    axes = {"images": {0: "batch"}, "boxes": {0: "batch"}} | {o: {0: "batch"} for o in outputs}
     _register_onnx_symbolics(opset)
     with warnings.catch_warnings(), _traceable_focus_maps():
         warnings.simplefilter("ignore")  # tracer warnings about constant sizes
@@ -327,8 +732,8 @@ def export_onnx(
             (images, boxes),
             str(out),
             input_names=["images", "boxes"],
-            output_names=["depth_um"],
-            dynamic_axes={"images": {0: "batch"}, "boxes": {0: "batch"}, "depth_um": {0: "batch"}},
+            output_names=outputs,
+            dynamic_axes=axes,
             opset_version=opset,
             dynamo=False,
         )

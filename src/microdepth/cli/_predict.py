@@ -12,9 +12,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="predict depths of frames, folders or TIFF stacks into a CSV",
         description=(
             "Predict the depth of every frame (files, folders of frames, multi-page TIFF "
-            "stacks) with a checkpoint; write file, frame index, depth_um and the robot box "
-            "in frame pixels to a CSV. Bad files are listed at the end and make the exit "
-            "status non-zero; good rows are kept. --onnx PATH also exports the model."
+            "stacks) with a checkpoint; write file, frame index, depth_um, sigma_um, status "
+            "(ok, no_robot, multiple, cut_by_edge, out_of_range) and the robot box in frame "
+            "pixels to a CSV. --track filters the depths over the frames in the order given "
+            "(a constant-velocity Kalman filter). Bad files are listed at the end and make "
+            "the exit status non-zero; good rows are kept. --onnx PATH also exports the model."
         ),
     )
     p.add_argument("inputs", nargs="*", metavar="FRAME_OR_DIR_OR_TIFF")
@@ -23,6 +25,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
     p.add_argument("--onnx", help="also export the model to this .onnx file")
+    p.add_argument(
+        "--track",
+        action="store_true",
+        help="Kalman-filter the depths over the frames, in the order given (adds time_s, "
+        "filtered_depth_um, filtered_sigma_um)",
+    )
+    p.add_argument("--fps", type=float, default=1.0, help="frame rate for --track (default 1)")
+    p.add_argument(
+        "--process-noise",
+        type=float,
+        default=10.0,
+        help="--track: acceleration noise density q in um^2/s^3 (default 10; larger follows "
+        "fast moves more closely, smaller smooths more)",
+    )
+    p.add_argument(
+        "--no-checks",
+        action="store_true",
+        help="skip the frame checks (no_robot, multiple, cut_by_edge); out_of_range stays",
+    )
     p.add_argument("--no-progress", action="store_true")
     p.set_defaults(func=run)
 
@@ -31,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
     import csv
 
     from microdepth._errors import ConfigError
-    from microdepth.predict import CSV_COLUMNS, DepthEstimator, export_onnx, predict_files
+    from microdepth.predict import DepthEstimator, export_onnx, predict_files
 
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
@@ -40,17 +61,28 @@ def run(args: argparse.Namespace) -> int:
         print(f"exported {path}", file=sys.stderr)
         if not args.inputs:
             return 0
-    estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
+    estimator = DepthEstimator.from_checkpoint(
+        args.checkpoint, device=args.device, check_frames=not args.no_checks
+    )
     table = predict_files(
-        estimator, args.inputs, batch_size=args.batch_size, progress=not args.no_progress
+        estimator,
+        args.inputs,
+        batch_size=args.batch_size,
+        progress=not args.no_progress,
+        track=args.track,
+        fps=args.fps,
+        process_noise=args.process_noise,
     )
     if args.out:
         table.write_csv(args.out)
         print(f"{len(table.rows)} frame(s) -> {args.out}", file=sys.stderr)
     else:
-        writer = csv.DictWriter(sys.stdout, fieldnames=CSV_COLUMNS)
+        writer = csv.DictWriter(sys.stdout, fieldnames=table.columns)
         writer.writeheader()
         writer.writerows(table.rows)
+    refused = sum(r["status"] != "ok" for r in table.rows)
+    if refused:
+        print(f"{refused} frame(s) with a status other than ok", file=sys.stderr)
     if table.failed:
         print(f"{len(table.failed)} file(s) failed:", file=sys.stderr)
         for name, problem in table.failed:
