@@ -11,10 +11,12 @@ import pytest
 import tifffile
 import torch
 
+import _simulated
 from microdepth import DepthEstimator
 from microdepth._errors import FrameError, InputError
 from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
+from microdepth.predict import CSV_COLUMNS, FramePrediction
 from microdepth.train import train
 from test_models import run_cli
 from test_train import make_blur_dataset, tiny_config
@@ -106,3 +108,100 @@ def test_onnx_matches_torch(name: str, tmp_path: Path) -> None:
         torch_depth = model(images, boxes).numpy()
     assert onnx_depth.shape == (5,)
     np.testing.assert_allclose(onnx_depth, torch_depth, rtol=1e-4, atol=1e-4)
+
+
+# ---------------------------------------------------------------------------
+# uncertainty, status and tracking on a simulated robot
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return _simulated.trained_run(tmp_path_factory.getbasetemp())
+
+
+def moving_robot(n: int = 80, fps: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Times, true depths and frames of the small dumbbell swinging 1.25 um about 2.75 um."""
+    t = np.arange(n) / fps
+    truth = 2.75 + 1.25 * np.sin(2 * np.pi * t / 8.0)
+    return t, truth, _simulated.frames(truth, seed=21)
+
+
+def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path) -> None:
+    est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
+    t, truth, frames = moving_robot()
+    frames = list(frames)
+    frames[30] = _simulated.empty(seed=5)  # the robot lost for a frame
+    frames[50] = np.zeros((96, 96, 5), np.uint8)  # a frame no camera of ours makes
+    # q from the motion: a ~ 1.25 (2 pi / 8)^2 ~ 0.8 um/s^2 changing over ~1.3 s
+    out = est.track(iter(frames), t, process_noise=1.0)
+    assert len(out) == len(frames)
+    assert out[30].status == "no_robot" and out[50].status == "error"
+    assert np.isnan(out[50].depth_um) and "not one frame" in out[50].detail
+    ok = np.array([p.ok for p in out])
+    assert ok.sum() >= 70
+    raw = np.array([p.depth_um for p in out])
+    filtered = np.array([p.filtered_depth_um for p in out])
+    fsigma = np.array([p.filtered_sigma_um for p in out])
+    assert np.isfinite(filtered).all() and np.isfinite(fsigma).all()
+    np.testing.assert_allclose([p.time_s for p in out], t)
+    # a refused frame only predicts: the filter is less sure there
+    assert fsigma[30] > fsigma[29] and fsigma[50] > fsigma[49]
+    settled = np.arange(len(t)) >= 10  # after the first second
+    raw_rmse = float(np.sqrt(np.mean((raw[ok & settled] - truth[ok & settled]) ** 2)))
+    filt_rmse = float(np.sqrt(np.mean((filtered[settled] - truth[settled]) ** 2)))
+    print(f"moving robot: raw RMSE {raw_rmse:.3f} um, filtered {filt_rmse:.3f} um")
+    assert raw_rmse < 0.5
+    assert filt_rmse < 0.85 * raw_rmse, (raw_rmse, filt_rmse)
+    # the filter equals tracking.filter_series on the ok frames' depths and sigmas
+    from microdepth.tracking import filter_series
+
+    depth = np.where(ok, raw, np.nan)
+    sigma = np.array([p.sigma_um for p in out])
+    ref_d, ref_s = filter_series(
+        depth, sigma, t, process_noise=1.0, measurement_sigma_um=est._fallback_sigma()
+    )
+    np.testing.assert_allclose(filtered, ref_d, rtol=1e-12)
+    np.testing.assert_allclose(fsigma, ref_s, rtol=1e-12)
+
+
+def test_predict_cli_track(sim_run: Path, tmp_path: Path) -> None:
+    t, _, frames = moving_robot(n=24)
+    tifffile.imwrite(tmp_path / "moving.tif", frames, photometric="minisblack")
+    out = tmp_path / "track.csv"
+    argv = ["predict", "--checkpoint", str(sim_run), str(tmp_path / "moving.tif")]
+    argv += ["--out", str(out), "--no-progress", "--track", "--fps", "10", "--process-noise", "1"]
+    assert run_cli("_predict", argv) == 0
+    rows = list(csv.DictReader(out.open()))
+    assert len(rows) == 24
+    assert {"time_s", "filtered_depth_um", "filtered_sigma_um", "sigma_um", "status"} <= set(
+        rows[0]
+    )
+    np.testing.assert_allclose([float(r["time_s"]) for r in rows], t, atol=1e-6)
+    est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
+    tracked = est.track(frames, t, process_noise=1.0)
+    np.testing.assert_allclose(
+        [float(r["filtered_depth_um"]) for r in rows],
+        [p.filtered_depth_um for p in tracked],
+        atol=1e-5,
+    )
+    # without --track the columns are the plain ones
+    plain = tmp_path / "plain.csv"
+    argv = ["predict", "--checkpoint", str(sim_run), str(tmp_path / "moving.tif")]
+    assert run_cli("_predict", [*argv, "--out", str(plain), "--no-progress"]) == 0
+    assert tuple(next(csv.reader(plain.open()))) == CSV_COLUMNS
+
+
+def test_prediction_result_fields(sim_run: Path) -> None:
+    est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
+    frames = _simulated.frames([2.0, 3.5], seed=22)
+    batch = est.predict_batch(frames)
+    one = est.predict(frames[0])
+    assert isinstance(one, FramePrediction) and one.ok and one.status == "ok"
+    assert float(one) == one.depth_um == pytest.approx(batch.depth_um[0])
+    assert one.sigma_um == pytest.approx(batch.sigma_um[0]) and one.sigma_um > 0
+    assert (
+        np.asarray(batch).shape == (2,)
+        and len(batch) == 2
+        and batch[1].depth_um == batch.depth_um[1]
+    )
+    assert batch.ok.all() and batch[:1].status == ["ok"]
+    assert [p.depth_um for p in est.predict_detailed(frames)] == list(batch.depth_um)
