@@ -174,7 +174,7 @@ def _measure(estimator: Any, frame: Frame) -> tuple[float, float, str, str]:
     status = getattr(pred, "status", None)
     if status is None:
         status = "ok" if getattr(pred, "found", True) else "no_robot"
-    return depth, sigma, str(status), ""
+    return depth, sigma, str(status), str(getattr(pred, "detail", "") or "")
 
 
 def open_live_source(
