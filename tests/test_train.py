@@ -237,3 +237,44 @@ def test_ddp_two_processes_equal_one(tmp_path: Path) -> None:
     wb = _weights(tmp_path / "two" / "last.safetensors")
     for key in wa:
         torch.testing.assert_close(wa[key], wb[key], rtol=1e-3, atol=1e-5)
+
+
+def test_bad_input_on_the_command_line(
+    blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from test_models import run_cli
+
+    common = ["--data", str(blur_data), "--image-size", "32", "--no-preprocess", "--epochs", "1"]
+    common += ["--no-progress"]
+    # an unknown model: non-zero exit, the valid names listed
+    argv = ["train", *common, "--model", "resnet51", "--out", str(tmp_path / "a")]
+    assert run_cli("_train", argv) == 2
+    assert "unknown model 'resnet51'" in capsys.readouterr().out
+    # fewer training frames than one batch
+    argv = ["train", *common, "--model", "cnn", "--batch-size", "100", "--out", str(tmp_path / "b")]
+    assert run_cli("_train", argv) == 2
+    assert "fewer than one batch of 100" in capsys.readouterr().out
+    # weights of another architecture under a checkpoint's name
+    from microdepth.models import create_model
+
+    path = tmp_path / "other" / "model.safetensors"
+    meta = {"model": {"name": "cnn", "kwargs": {"image_size": 32}}}
+    ckpt.write_checkpoint(path, ckpt.model_tensors(create_model("resnet18", image_size=32)), meta)
+    frame = str(sorted(blur_data.glob("*.png"))[0])
+    assert run_cli("_predict", ["predict", "--checkpoint", str(path.parent), frame]) == 2
+    assert "do not fit the architecture" in capsys.readouterr().out
+
+
+@pytest.mark.gpu
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_mixed_precision_on_cuda(blur_data: Path, tmp_path: Path) -> None:
+    from microdepth.evaluate import evaluate
+
+    for head in ("point", "gaussian"):
+        cfg = tiny_config(blur_data, tmp_path / head, model="physics-resnet18", image_size=48)
+        cfg.device, cfg.amp, cfg.epochs, cfg.head = "cuda", True, 4, head
+        result = train(cfg)
+        assert result.test_metrics["r2"] > 0.5, result.test_metrics
+        res = evaluate(tmp_path / head, device="cuda", plots=False, cost=True, cost_batch_size=16)
+        assert res.cost is not None and res.cost["device"].startswith("cuda")
+        assert res.uncertainty["n_sigma"] == res.metrics["n"]
