@@ -6,6 +6,7 @@ import warnings
 
 import numpy as np
 import pytest
+import scipy.signal
 
 from microdepth._errors import FrameError
 from microdepth.preprocess import (
@@ -42,6 +43,20 @@ def test_wiener_lowers_noise_keeps_mean_and_edges() -> None:
     assert flat_out.mean() == pytest.approx(0.3, abs=2e-3)
     # the step stays a step: contrast across it is kept
     assert out[:, 52:].mean() - out[:, :44].mean() == pytest.approx(0.4, abs=5e-3)
+
+
+@pytest.mark.parametrize("shape", [(61, 90), (256, 256), (488, 678)])
+@pytest.mark.parametrize("size", [3, 4, 5, 7])
+def test_wiener_equals_scipy_on_the_reflected_frame(shape: tuple[int, int], size: int) -> None:
+    # The filter is scipy.signal.wiener applied to the frame with its borders
+    # reflected, whichever way the local moments are summed.
+    rng = np.random.default_rng(size)
+    frame = (0.5 + 0.1 * rng.standard_normal(shape)).astype(np.float32)
+    frame[shape[0] // 3 : shape[0] // 2, shape[1] // 4 : shape[1] // 2] += 0.3
+    r = size // 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        expected = scipy.signal.wiener(np.pad(frame.astype(np.float64), r, mode="reflect"), size)
+    np.testing.assert_allclose(wiener(frame, size), expected[r:-r, r:-r], rtol=0, atol=1e-6)
 
 
 def test_wiener_constant_and_flat_regions_give_no_nan() -> None:
