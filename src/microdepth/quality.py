@@ -32,10 +32,11 @@ around the robot (the lamp's smooth unevenness would otherwise rise above
 the noise level and join them), and an opening cuts the thin bridges their
 outer fringes make far from focus.
 
-Limits, measured on simulated frames: two robots whose gap is about a
-robot's width are told apart from 8 um below to 8 um above focus (a gap of
-0.7 widths: from 4 um below); closer, or farther from focus, their halos
-merge and the pair reads as one robot. A robot whose centre stays in the
+Limits, measured on simulated springs (1 um steps over -8..8 um): two
+robots with a gap of 1.4 robot widths between them are told apart at every
+depth; with 1.2 widths from -7 to +6 um; with 0.7 to 0.8 widths from about
+-4 to +6 um. Closer, or farther from focus, their halos merge and the pair
+reads as one robot. A robot whose centre stays in the
 middle third of the frame while a small part of it leaves the frame reads
 as whole. Out of focus some robots show as separate bright spots (the balls
 of a dumbbell), which read as ``multiple`` unless ``robot_span_px`` (the
