@@ -241,7 +241,12 @@ def test_evaluate_reports_calibration_and_sign(
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("coverage_68", "coverage_95", "mean_width_68_um", "mean_width_95_um"):
         assert 0 <= out[key] < 100
-    assert out["sign_error_rate"] == 0.0  # every depth of this set is > 0 and so is every estimate
+    # depths 0..10 um: only estimates of frames next to 0 um can have the wrong sign
+    run = json.loads((gaussian_run / "run.json").read_text())
+    labels = (Path(run["data"]) / "labels.txt").read_text().split("\n")
+    true = np.array([float(labels[i].split()[2]) for i in run["split"]["test"]])
+    assert out["n_signed"] == out["n"] and out["n_near_focus"] == int(np.sum(true < 1.0))
+    assert 0.0 <= out["sign_error_rate"] <= out["n_near_focus"] / out["n"]
     assert out["sigma_source"]["kind"] == "model" and out["sigma_source"]["head"] == "gaussian"
     assert run_cli("_evaluate", argv) == 0
     text = capsys.readouterr().out
