@@ -100,9 +100,14 @@ def _wiener_same(im: np.ndarray, k: int) -> np.ndarray:
     mean local variance over the whole array), same replacement by the local
     mean where the local variance is below the noise.
     """
-    box = {"ddepth": cv2.CV_64F, "ksize": (k, k), "borderType": cv2.BORDER_CONSTANT}
-    mean = cv2.boxFilter(im, normalize=True, **box)
-    var = cv2.boxFilter(np.square(im), normalize=True, **box)
+
+    def local_mean(a: np.ndarray) -> np.ndarray:
+        return np.asarray(
+            cv2.boxFilter(a, cv2.CV_64F, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+        )
+
+    mean = local_mean(im)
+    var = local_mean(np.square(im))
     var -= np.square(mean)
     noise = var.mean()
     gain = np.divide(noise, var)
