@@ -278,3 +278,34 @@ def test_mixed_precision_on_cuda(blur_data: Path, tmp_path: Path) -> None:
         res = evaluate(tmp_path / head, device="cuda", plots=False, cost=True, cost_batch_size=16)
         assert res.cost is not None and res.cost["device"].startswith("cuda")
         assert res.uncertainty["n_sigma"] == res.metrics["n"]
+
+
+def test_tiff_stack_needs_and_takes_a_z_step(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    import tifffile
+
+    from test_models import run_cli
+
+    folder = tmp_path / "frames"
+    make_blur_dataset(folder, n=40, size=32, seed=3)
+    names = sorted(p for p in folder.glob("*.png"))
+    stack = np.stack([cv2.imread(str(p), cv2.IMREAD_GRAYSCALE) for p in names])
+    tif = tmp_path / "stack.tif"
+    tifffile.imwrite(tif, stack)  # no z metadata
+    base = ["--model", "cnn", "--image-size", "32", "--epochs", "1", "--batch-size", "8"]
+    base += ["--no-preprocess", "--device", "cpu", "--no-progress", "--json"]
+    out = tmp_path / "run"
+    assert run_cli("_train", ["train", "--data", str(tif), "--out", str(out), *base]) == 2
+    assert "--z-step" in capsys.readouterr().out  # run_cli prints the error line there
+    argv = ["train", "--data", str(tif), "--z-step", "0.25", "--out", str(out), *base]
+    assert run_cli("_train", argv) == 0
+    capsys.readouterr()
+    _, meta = ckpt.read_checkpoint(out / "model.safetensors")
+    assert meta["z_step_um"] == 0.25
+    # depths 0, 0.25, ... 9.75 um: the run's own test split, re-read with its step
+    assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(out), "--json"]) == 0
+    result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert result["n"] > 0
+    assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(out), "--data", str(tif)]) == 2
+    assert "--z-step" in capsys.readouterr().out  # run_cli prints the error line there

@@ -405,6 +405,7 @@ def evaluate(
     cost: bool = False,
     cost_batch_size: int = 128,
     progress: bool = False,
+    z_step_um: float | None = None,
 ) -> EvalResult:
     """Evaluate a checkpoint on its run's test split, or on every frame of ``data``.
 
@@ -420,6 +421,9 @@ def evaluate(
     cost : bool
         Also measure params, GFLOPs, throughput (batch ``cost_batch_size``)
         and latency on ``device``.
+    z_step_um : float, optional
+        z step of a TIFF z-stack ``data`` whose metadata gives none (the
+        run's own dataset is read with the step it was trained with).
 
     Returns
     -------
@@ -435,7 +439,7 @@ def evaluate(
         device = "cuda" if torch.cuda.is_available() else "cpu"
     dev = torch.device(device)
     if data is not None:
-        index = read_dataset(data)
+        index = read_dataset(data, z_step_um=z_step_um)
         indices: Any = np.arange(len(index))
         source = f"{data} (all {len(index)} frames)"
     else:
@@ -443,7 +447,7 @@ def evaluate(
             raise ConfigError(
                 f"{path}: the checkpoint records no dataset and split; pass --data DIR"
             )
-        index = read_dataset(meta["data"])
+        index = read_dataset(meta["data"], z_step_um=meta.get("z_step_um"))
         split = Split.from_dict(meta["split"], n=len(index))
         indices = split.test
         source = f"{meta['data']} (test split, {len(indices)} frames)"

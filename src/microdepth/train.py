@@ -86,6 +86,8 @@ class TrainConfig:
     data : str or None
         Dataset path for `microdepth.io.read_dataset`; None simulates
         ``simulate_n`` frames of ``simulate_robot`` into ``<out>/simulated``.
+    z_step_um : float or None
+        z step of a TIFF z-stack whose metadata gives none (`read_dataset`).
     model, grid, weights
         `create_model` name; physics grid (``"adaptive"`` or ``"uniform:N"``,
         used by physics models only); ``"none"``, ``"imagenet"`` (local
@@ -111,6 +113,7 @@ class TrainConfig:
 
     out: str = "runs/train"
     data: str | None = None
+    z_step_um: float | None = None
     model: str = "physics-resnet50"
     grid: str = "adaptive"
     weights: str = "none"
@@ -494,6 +497,7 @@ def _model_meta(model: DepthRegressor, cfg: TrainConfig) -> dict[str, Any]:
 # Options whose change makes an existing run a different experiment.
 _RESUME_KEYS = (
     "data",
+    "z_step_um",
     "model",
     "grid",
     "image_size",
@@ -655,7 +659,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
     init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
 
     data_path = _dataset_path(cfg, dist)
-    index = read_dataset(data_path)
+    index = read_dataset(data_path, z_step_um=cfg.z_step_um)
     split = split_indices(index, method=cfg.split, fractions=cfg.fractions, seed=cfg.seed)
     train_idx = _indices(training_subset(split, cfg.fraction, seed=cfg.seed))
     val_idx, test_idx = _indices(split.val), _indices(split.test)
@@ -672,6 +676,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
     meta = {
         **_model_meta(model, cfg),
         "data": str(data_path),
+        "z_step_um": cfg.z_step_um,
         "split": split.to_dict(),
         "depth_range_um": [float(train_depths.min()), float(train_depths.max())],
         "robot_span_px": robot_span_px(index, train_idx),
@@ -924,7 +929,7 @@ def _train_ensemble(cfg: TrainConfig, dist: _Dist) -> RunResult:
     loaded = [ckpt.load_model(r.checkpoint) for r in results]
     ensemble = DeepEnsemble([m for m, _ in loaded]).to(device)
     first_meta = loaded[0][1]
-    index = read_dataset(data_path)
+    index = read_dataset(data_path, z_step_um=cfg.z_step_um)
     split = Split.from_dict(first_meta["split"], n=len(index))
     val_idx, test_idx = _indices(split.val), _indices(split.test)
     held_idx, held_name = (val_idx, "val") if val_idx else (_indices(split.train), "train")

@@ -21,6 +21,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
     p.add_argument("--data", help="dataset to evaluate on, all frames (default: run's test split)")
+    p.add_argument(
+        "--z-step", type=float, help="z step (um) of a TIFF z-stack whose metadata gives none"
+    )
     p.add_argument("--out", help="folder for plots and evaluation.json (default <run>/eval)")
     p.add_argument("--batch-size", type=int, default=64)
     p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
@@ -54,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
         cost=args.cost,
         cost_batch_size=args.cost_batch_size,
         progress=not args.json,
+        z_step_um=args.z_step,
     )
     if args.json:
         print(json.dumps(res.to_dict()))

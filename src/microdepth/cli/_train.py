@@ -10,6 +10,7 @@ from typing import Any
 # option name on the command line -> TrainConfig field
 _FLAGS = {
     "data": "data",
+    "z_step": "z_step_um",
     "model": "model",
     "grid": "grid",
     "weights": "weights",
@@ -50,6 +51,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--data", help="dataset: OTMR folder, CSV manifest or TIFF stack")
+    p.add_argument(
+        "--z-step", type=float, help="z step (um) of a TIFF z-stack whose metadata gives none"
+    )
     p.add_argument("--model", help="model name (microdepth models); default physics-resnet50")
     p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
