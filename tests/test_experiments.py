@@ -250,6 +250,28 @@ def test_invocations_are_logged(smoke: ReproduceResult) -> None:
     assert 0 < first["seconds"] and first["cpu_seconds"] > 0
 
 
+def test_command_line_options_reach_the_config() -> None:
+    from microdepth.cli import build_parser
+    from microdepth.cli._reproduce import _command_line, config_from_args
+
+    argv = [
+        "reproduce", "--preset", "quick", "--epochs", "20", "--robots", "cross4",
+        "--methods", "resnet18", "physics-resnet18", "--splits", "blocked",
+        "--studies", "table", "datasize", "--seeds", "3", "4", "--jobs", "1",
+    ]  # fmt: skip
+    args = build_parser().parse_args(argv)
+    cfg = config_from_args(args)
+    assert cfg.epochs == 20 and cfg.robots == ("cross4",) and cfg.jobs == 1
+    assert cfg.methods == ("resnet18", "physics-resnet18")
+    assert cfg.splits == cfg.datasize_splits == ("blocked",)
+    assert cfg.ablation_grids == () and cfg.datasize_methods == ("physics-resnet50", "resnet50")
+    assert cfg.seeds == cfg.datasize_seeds == (3, 4)
+    assert cfg.image_size == 48  # the preset's, not overridden
+    # the command quoted in the report parses back to the same config
+    again = build_parser().parse_args(_command_line(args).split()[1:])
+    assert config_from_args(again) == cfg
+
+
 def _config_of(result: ReproduceResult) -> ReproduceConfig:
     cfg = ReproduceConfig(**json.loads((result.out_dir / "config.json").read_text()))
     return _from_json(cfg)

@@ -268,7 +268,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "ablation_seeds": (0, 1, 2),
         "datasize_seeds": (0, 1, 2),
         "cost_batch_size": 32,
-        "cost_repeats": 3,
+        "cost_repeats": 7,
         "keep_checkpoints": False,
     },
     # The README's demo: one robot, three methods, a few minutes on 2 cores.
@@ -738,7 +738,7 @@ def _cost(
     device = (
         cfg.device if cfg.device != "auto" else ("cuda" if torch.cuda.is_available() else "cpu")
     )
-    key_extra = f"{cfg.image_size}px-b{cfg.cost_batch_size}-{device}-frames"
+    key_extra = f"{cfg.image_size}px-b{cfg.cost_batch_size}-r{cfg.cost_repeats}-{device}-frames"
     frames: np.ndarray | None = None
     for method in methods:
         key = f"{method}@{key_extra}"
@@ -1356,7 +1356,7 @@ def _figures(
 def _overlay_frames(
     cfg: ReproduceConfig, datasets: dict[str, Path]
 ) -> list[tuple[str, np.ndarray]]:
-    """Two real frames and one frame per robot near focus and one defocused, preprocessed."""
+    """Two real frames, robot 1 near focus and defocused, the others near focus; preprocessed."""
     from microdepth.io import read_dataset, read_frame
     from microdepth.preprocess import preprocess_frame
 
@@ -1364,10 +1364,11 @@ def _overlay_frames(
     real = real_frame_paths()
     for p in (real[0], real[-1]):
         frames.append((f"real {p.stem}", preprocess_frame(read_frame(p), source=p).image))
-    for robot, path in datasets.items():
+    for k, (robot, path) in enumerate(datasets.items()):
         index = read_dataset(path)
         z = index.depth_um
-        for target in (0.0, float(z.max()) * 0.6):
+        # robot 1 near focus and defocused, the others near focus (keeps the figure small)
+        for target in (0.0, float(z.max()) * 0.6) if k == 0 else (0.0,):
             i = int(np.argmin(np.abs(z - target)))
             img = preprocess_frame(index.load(i), source=index.frame_name(i)).image
             frames.append((f"{robot} z={z[i]:.1f} um", img))

@@ -177,7 +177,7 @@ def plot_grid_comparison(
     plt = _pyplot()
     n_rows, n_cols = len(frames), len(grids)
     fig, axes = plt.subplots(
-        n_rows, n_cols, figsize=(2.0 * n_cols, 2.0 * n_rows + 0.3), dpi=90, squeeze=False
+        n_rows, n_cols, figsize=(2.0 * n_cols, 2.0 * n_rows + 0.3), dpi=80, squeeze=False
     )
     for i, (label, frame) in enumerate(frames):
         h, w = frame.shape

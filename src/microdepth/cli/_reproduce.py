@@ -8,6 +8,8 @@ from typing import Any
 
 from microdepth.experiments import PRESETS, ReproduceConfig, reproduce
 
+STUDIES = ("table", "ablation", "datasize")
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -33,6 +35,19 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", help="output folder (default runs/reproduce-<preset>)")
     p.add_argument("--seeds", type=int, nargs="+", help="seeds of every study (override)")
+    p.add_argument("--methods", nargs="+", metavar="MODEL", help="Table I rows (override)")
+    p.add_argument(
+        "--robots", nargs="+", metavar="ROBOT", help="robots to simulate, robot 1 first (override)"
+    )
+    p.add_argument(
+        "--splits", nargs="+", choices=("random", "blocked"), help="splits of every study"
+    )
+    p.add_argument(
+        "--studies",
+        nargs="+",
+        choices=STUDIES,
+        help="which studies to run (default all: table ablation datasize)",
+    )
     p.add_argument("--epochs", type=int, help="epochs of every run (override)")
     p.add_argument("--image-size", type=int, help="network input side (override)")
     p.add_argument("--frames", type=int, help="simulated frames per robot (override)")
@@ -56,14 +71,17 @@ def _command_line(args: argparse.Namespace) -> str:
         value = getattr(args, flag)
         if value is not None:
             parts += [f"--{flag.replace('_', '-')}", str(value)]
-    if args.seeds:
-        parts += ["--seeds", *map(str, args.seeds)]
+    for flag in ("seeds", "methods", "robots", "splits", "studies"):
+        values = getattr(args, flag)
+        if values:
+            parts += [f"--{flag}", *map(str, values)]
     if args.no_progress:
         parts.append("--no-progress")
     return " ".join(shlex.quote(p) for p in parts)
 
 
-def run(args: argparse.Namespace) -> int:
+def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
+    """The `ReproduceConfig` the parsed options ask for: the preset, then the overrides."""
     overrides: dict[str, Any] = {}
     if args.data:
         overrides["data"] = tuple(args.data)
@@ -72,6 +90,20 @@ def run(args: argparse.Namespace) -> int:
     if args.seeds:
         seeds = tuple(args.seeds)
         overrides.update(seeds=seeds, ablation_seeds=seeds, datasize_seeds=seeds, method_seeds={})
+    if args.methods:
+        overrides["methods"] = tuple(args.methods)
+    if args.robots:
+        overrides["robots"] = tuple(args.robots)
+    if args.splits:
+        splits = tuple(args.splits)
+        overrides.update(splits=splits, ablation_splits=splits, datasize_splits=splits)
+    if args.studies:
+        if "table" not in args.studies:
+            overrides["methods"] = ()
+        if "ablation" not in args.studies:
+            overrides["ablation_grids"] = ()
+        if "datasize" not in args.studies:
+            overrides["datasize_methods"] = ()
     if args.epochs is not None:
         overrides["epochs"] = args.epochs
     if args.image_size is not None:
@@ -86,9 +118,11 @@ def run(args: argparse.Namespace) -> int:
         overrides["threads"] = args.threads
     if args.no_progress:
         overrides["progress"] = False
-    cfg = ReproduceConfig.preset_config(args.preset, **overrides)
-    command = _command_line(args)
-    result = reproduce(cfg, command=command)
+    return ReproduceConfig.preset_config(args.preset, **overrides)
+
+
+def run(args: argparse.Namespace) -> int:
+    result = reproduce(config_from_args(args), command=_command_line(args))
     print(
         f"{len(result.runs)} runs ({result.trained} trained, {result.skipped} already done) "
         f"in {result.seconds / 60:.1f} min"
