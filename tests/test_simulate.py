@@ -29,8 +29,6 @@ from microdepth.simulate import (
 )
 from microdepth.simulate._sample import occupancy_slices
 
-REAL_DIR = Path(__file__).parents[2] / "shared" / "data" / "otmr_frames"
-
 
 @pytest.fixture(autouse=True)
 def _two_threads():
@@ -277,9 +275,10 @@ CALIBRATION_FACTORS = {
 
 
 def test_statistics_match_real_frames():
-    paths = sorted(REAL_DIR.glob("*.jpg"))
-    if not paths:
-        pytest.skip(f"real frames not found in {REAL_DIR}")
+    from microdepth.samples import real_frame_paths
+
+    paths = sorted(real_frame_paths())  # the six OTMR frames shipped with the package
+    assert len(paths) == 6
     real = [_frame_stats(cv2.imread(str(p))[..., 0]) for p in paths]
     scan = render_scan("spring", [-4.0, -3.0, -2.0, 2.0, 3.0, 4.0], seed=1, size=256)
     sim = [_frame_stats(img) for img in scan.images]
