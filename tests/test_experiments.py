@@ -166,6 +166,12 @@ class TestReproduce:
         n_train = {float(r["fraction"]): int(r["n_train"]) for r in ds}
         assert n_train[0.5] == pytest.approx(n_train[1.0] / 2, abs=1)
         assert {c["split"] for c in smoke.claims} <= {"random", "blocked"}
+        # the grid claim, seed by seed, from the saved runs
+        runs = [r for r in read_csv(smoke.out_dir / "runs.csv") if "ablation" in r["studies"]]
+        mse = {r["grid"]: float(r["mse"]) for r in runs if r["split"] == "random"}
+        claim = next(c for c in smoke.claims if c["claim"].startswith("adaptive grid"))
+        assert claim["seeds"] == f"{int(mse['adaptive'] < mse['uniform:2'])} of 1"
+        assert claim["holds"] == (mse["adaptive"] < mse["uniform:2"])
 
     def test_rerun_skips_finished_runs(self, smoke: ReproduceResult) -> None:
         again = reproduce(_config_of(smoke))

@@ -451,9 +451,19 @@ def _resolve_weights(cfg: ReproduceConfig, method: str) -> str:
 # ----------------------------------------------------------------------------
 #: TrainConfig fields that must match for a finished run to be reused.
 RUN_IDENTITY = (
-    "model", "grid", "weights", "epochs", "batch_size", "lr", "image_size", "split",
-    "fractions", "fraction", "seed", "data",
-)  # fmt: skip
+    "model",
+    "grid",
+    "weights",
+    "epochs",
+    "batch_size",
+    "lr",
+    "image_size",
+    "split",
+    "fractions",
+    "fraction",
+    "seed",
+    "data",
+)
 
 
 def _train_config(spec: RunSpec, cfg: ReproduceConfig, data: Path, run_dir: Path) -> Any:
@@ -1175,14 +1185,30 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
         out / "runs.csv", run_cols, ([r[c] for c in run_cols] for r in records)
     )
     pred_rows = (
-        [r["robot"], r["run"], r["method"], r["grid"], r["split"], r["fraction"], r["seed"],
-         int(i), str(f), int(s), float(t), float(p)]
+        [
+            r["robot"],
+            r["run"],
+            r["method"],
+            r["grid"],
+            r["split"],
+            r["fraction"],
+            r["seed"],
+            int(i),
+            str(f),
+            int(s),
+            float(t),
+            float(p),
+        ]
         for r in records
         for i, f, s, t, p in zip(
-            r["_pred"]["index"], r["_pred"]["file"], r["_pred"]["scan"], r["_pred"]["true_um"],
-            r["_pred"]["predicted_um"], strict=True,
+            r["_pred"]["index"],
+            r["_pred"]["file"],
+            r["_pred"]["scan"],
+            r["_pred"]["true_um"],
+            r["_pred"]["predicted_um"],
+            strict=True,
         )
-    )  # fmt: skip
+    )
     files["predictions"] = write_csv(
         out / "predictions.csv",
         ["robot", "run", "method", "grid", "split", "fraction", "seed", *PREDICTION_COLUMNS],
@@ -1234,7 +1260,7 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     )
 
     # -- claims and report
-    result.claims = _claims(cfg, robots, table, ablation, datasize)
+    result.claims = _claims(cfg, robots, table, ablation, datasize, records)
     result.seconds = time.perf_counter() - t0
     result.invocations = _log_invocation(out, result, command)
     result.report = _write_report(
@@ -1378,14 +1404,31 @@ def _overlay_frames(
 # ----------------------------------------------------------------------------
 # claims
 # ----------------------------------------------------------------------------
+def _per_seed(records: Sequence[dict[str, Any]], **match: Any) -> dict[int, float]:
+    """Seed -> test MSE of the runs whose fields equal ``match``."""
+    return {
+        int(r["seed"]): float(r["mse"]) for r in records if all(r[k] == v for k, v in match.items())
+    }
+
+
+def _count(pairs: Sequence[bool]) -> str:
+    return f"{sum(pairs)} of {len(pairs)}" if pairs else "-"
+
+
 def _claims(
     cfg: ReproduceConfig,
     robots: Sequence[str],
     table: Sequence[dict[str, Any]],
     ablation: Sequence[dict[str, Any]],
     datasize: Sequence[dict[str, Any]],
+    records: Sequence[dict[str, Any]],
 ) -> list[dict[str, Any]]:
-    """The paper's three headline claims, checked on robot 1 for each split."""
+    """The paper's three headline claims, checked on robot 1 for each split.
+
+    ``holds`` compares the means over the seeds; ``seeds`` counts the seeds
+    for which the claim holds run against run (a seed fixes the split, so the
+    two runs compared are scored on the same test frames).
+    """
     claims: list[dict[str, Any]] = []
     r1 = robots[0]
     t = {(r["robot"], r["split"], r["method"]): r for r in table}
@@ -1393,6 +1436,10 @@ def _claims(
         fused, base = t.get((r1, split, "physics-resnet50")), t.get((r1, split, "resnet50"))
         if fused and base:
             red = 1 - fused["mse_mean"] / base["mse_mean"]
+            f_s = _per_seed(records, robot=r1, split=split, method="physics-resnet50",
+                            grid="adaptive", fraction=1.0)  # fmt: skip
+            b_s = _per_seed(records, robot=r1, split=split, method="resnet50", fraction=1.0)
+            both = sorted(set(f_s) & set(b_s))
             claims.append(
                 {
                     "claim": "fused model lowers MSE by more than 60 % vs ResNet50 on robot 1",
@@ -1404,6 +1451,8 @@ def _claims(
                     ),
                     "holds": bool(red > 0.6),
                     "direction": bool(red > 0),
+                    "seeds": _count([f_s[k] < 0.4 * b_s[k] for k in both]),
+                    "seeds_lower": _count([f_s[k] < b_s[k] for k in both]),
                 }
             )
         abl = [r for r in ablation if r["split"] == split]
@@ -1411,6 +1460,17 @@ def _claims(
         uni = [r for r in abl if r["grid"].startswith("uniform")]
         if ad and uni:
             best = min(uni, key=lambda r: r["mse_mean"])
+            by_grid = {
+                g: _per_seed(
+                    records, robot=r1, split=split, method=cfg.ablation_model, grid=g, fraction=1.0
+                )
+                for g in {r["grid"] for r in abl}
+            }
+            seeds = sorted(set.intersection(*(set(v) for v in by_grid.values())))
+            wins = [
+                all(by_grid["adaptive"][k] < v[k] for g, v in by_grid.items() if g != "adaptive")
+                for k in seeds
+            ]
             claims.append(
                 {
                     "claim": "adaptive grid beats every uniform grid",
@@ -1422,12 +1482,19 @@ def _claims(
                     ),
                     "holds": bool(ad[0]["mse_mean"] < best["mse_mean"]),
                     "direction": bool(ad[0]["mse_mean"] < best["mse_mean"]),
+                    "seeds": _count(wins),
+                    "seeds_lower": _count(wins),
                 }
             )
         d = {(r["method"], r["fraction"]): r for r in datasize if r["split"] == split}
         fmin = min((f for _, f in d), default=None)
         if fmin is not None and ("physics-resnet50", fmin) in d and ("resnet50", 1.0) in d:
             a, b = d[("physics-resnet50", fmin)], d[("resnet50", 1.0)]
+            a_s = _per_seed(records, robot=r1, split=split, method="physics-resnet50",
+                            grid="adaptive", fraction=fmin)  # fmt: skip
+            b_s = _per_seed(records, robot=r1, split=split, method="resnet50", fraction=1.0)
+            both = sorted(set(a_s) & set(b_s))
+            wins = [a_s[k] < b_s[k] for k in both]
             claims.append(
                 {
                     "claim": (
@@ -1439,6 +1506,8 @@ def _claims(
                     "observed": f"{a['mse_mean']:.3g} vs {b['mse_mean']:.3g} um^2",
                     "holds": bool(a["mse_mean"] < b["mse_mean"]),
                     "direction": bool(a["mse_mean"] < b["mse_mean"]),
+                    "seeds": _count(wins),
+                    "seeds_lower": _count(wins),
                 }
             )
     return claims
@@ -1623,11 +1692,29 @@ def _write_report(
         ]
     if result.claims:
         lines += ["## The paper's claims, checked", ""]
+        lines += [
+            "`holds` compares the means over the seeds; `seeds` counts the seeds for which it "
+            "holds run against run (the same seed gives both runs the same test frames); for "
+            "the first claim the count of seeds where the fused model is lower at all is in "
+            "brackets.",
+            "",
+        ]
         rows = [
-            [c["claim"], c["split"], c["paper"], c["observed"], "yes" if c["holds"] else "no"]
+            [
+                c["claim"],
+                c["split"],
+                c["paper"],
+                c["observed"],
+                "yes" if c["holds"] else "no",
+                c["seeds"]
+                + (f" ({c['seeds_lower']} lower)" if c["seeds_lower"] != c["seeds"] else ""),
+            ]
             for c in result.claims
         ]
-        lines += [markdown_table(["claim", "split", "paper", "here", "holds"], rows), ""]
+        lines += [
+            markdown_table(["claim", "split", "paper", "here", "holds", "seeds"], rows),
+            "",
+        ]
 
     lines += [
         "## What the focus measures know about depth",
@@ -1717,22 +1804,23 @@ def _write_report(
 
 
 def _invocations_note(invocations: Sequence[dict[str, Any]]) -> str:
-    if len(invocations) <= 1:
-        if not invocations:
-            return ""
-        p = invocations[0]
-        return (
-            f" (CPU time {p.get('cpu_seconds', float('nan')) / 60:.1f} min; 15-min load "
-            f"average {p['load_average_15min']:.1f} on {os.cpu_count()} cores at the end)"
+    """This invocation's CPU time and load; earlier invocations that trained runs."""
+    if not invocations:
+        return ""
+    now = invocations[-1]
+    text = (
+        f" (CPU time {now.get('cpu_seconds', float('nan')) / 60:.1f} min; 15-min load "
+        f"average {now['load_average_15min']:.1f} on {os.cpu_count()} cores at the end)"
+    )
+    earlier = [p for p in invocations[:-1] if p["trained"]]
+    if earlier:
+        text += "; earlier invocations that trained runs: " + ", ".join(
+            f"{p['finished']}: {p['trained']} run(s) in {p['seconds'] / 60:.1f} min "
+            f"(CPU {p.get('cpu_seconds', float('nan')) / 60:.0f} min, load "
+            f"{p['load_average_15min']:.1f})"
+            for p in earlier
         )
-    parts = [
-        f"{p['seconds'] / 60:.1f} min training {p['trained']} run(s) "
-        f"(load {p['load_average_15min']:.1f}, CPU {p.get('cpu_seconds', float('nan')) / 60:.0f}"
-        " min)"
-        for p in invocations
-    ]
-    total = sum(p["seconds"] for p in invocations) / 60
-    return f", {total:.1f} min over all {len(invocations)} invocations: " + ", ".join(parts)
+    return text
 
 
 def _cost_device(cost: dict[str, dict[str, Any]]) -> str:

@@ -129,6 +129,6 @@ def run(args: argparse.Namespace) -> int:
     )
     for c in result.claims:
         verdict = "holds" if c["holds"] else "does not hold"
-        print(f"{c['split']:>7}: {c['claim']}: {c['observed']} -> {verdict}")
+        print(f"{c['split']:>7}: {c['claim']}: {c['observed']} -> {verdict} (seeds: {c['seeds']})")
     print(f"report: {result.report}")
     return 0
