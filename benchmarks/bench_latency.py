@@ -44,6 +44,7 @@ import torch
 import torchvision
 
 import microdepth
+from microdepth.evaluate import cpu_name
 from microdepth.io import read_image, to_gray
 from microdepth.models import create_model
 from microdepth.physics import locate_robots
@@ -168,17 +169,9 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
 
 
 def machine() -> dict[str, object]:
-    model = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
         "platform": platform.platform(),
-        "cpu": model,
+        "cpu": cpu_name(),
         "logical_cpus": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,

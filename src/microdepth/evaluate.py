@@ -331,7 +331,7 @@ def measure_cost(
             model(single)
             _sync(dev)
             lat.append(time.perf_counter() - t0)
-    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else _cpu_name()
+    name = torch.cuda.get_device_name(dev) if dev.type == "cuda" else cpu_name()
     return {
         "params": params,
         "params_m": params / 1e6,
@@ -349,7 +349,8 @@ def measure_cost(
     }
 
 
-def _cpu_name() -> str:
+def cpu_name() -> str:
+    """The processor's model name (``/proc/cpuinfo``), else what `platform` knows."""
     import platform
 
     try:

@@ -672,16 +672,6 @@ def _run_record(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
 # ----------------------------------------------------------------------------
 # cost
 # ----------------------------------------------------------------------------
-def _cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or "cpu"
-
-
 def _cost_frames(cfg: ReproduceConfig, data: Path) -> np.ndarray:
     """``cost_batch_size`` preprocessed frames of a robot, (B, 1, S, S), for timing."""
     from microdepth.data import FrameDataset
@@ -739,6 +729,7 @@ def _cost(
     """
     import torch
 
+    from microdepth.evaluate import cpu_name
     from microdepth.models import count_macs, count_parameters, create_model
 
     cache_path = out / "cost.json"
@@ -776,7 +767,7 @@ def _cost(
             "device_name": (
                 torch.cuda.get_device_name(torch.device(device))
                 if device.startswith("cuda")
-                else _cpu_name()
+                else cpu_name()
             ),
             "threads": torch.get_num_threads(),
             "load_average": os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan"),
