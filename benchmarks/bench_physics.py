@@ -31,6 +31,7 @@ import torch
 
 import microdepth
 from microdepth import focus
+from microdepth.evaluate import cpu_name
 from microdepth.focus import as_float_frames, focus_features, focus_maps
 from microdepth.grids import adaptive_cells, expand_box, grid_partition
 from microdepth.io import read_frame
@@ -117,17 +118,9 @@ def pin_one_core() -> str:
 
 
 def machine() -> dict[str, object]:
-    model = platform.processor()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
     return {
         "platform": platform.platform(),
-        "cpu": model,
+        "cpu": cpu_name(),
         "logical_cpus": os.cpu_count(),
         "python": platform.python_version(),
         "torch": torch.__version__,
@@ -157,8 +150,10 @@ def main() -> None:
 
     load_before = os.getloadavg()[0]
     t_branch = timed(lambda: extract_features(frames, "adaptive"), args.repeats, "branch")
+    n_single = min(32, args.batch)
     t_single = (
-        timed(lambda: [extract_features(frames[k : k + 1]) for k in range(32)], args.repeats) / 32
+        timed(lambda: [extract_features(frames[k : k + 1]) for k in range(n_single)], args.repeats)
+        / n_single
     )
     loop_frames = frames[: args.loop_frames]
     t_loop = timed(lambda: paper_loop(loop_frames), max(3, args.repeats // 2), "loop") / len(

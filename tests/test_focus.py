@@ -204,3 +204,11 @@ def test_cuda_matches_cpu(real_224: np.ndarray) -> None:
     gpu = extract_features(torch.from_numpy(real_224).cuda(), "adaptive")
     assert gpu.device.type == "cuda"
     torch.testing.assert_close(gpu.cpu(), cpu, rtol=1e-4, atol=1e-3)
+
+
+def test_empty_batch_gives_empty_features() -> None:
+    from microdepth.physics import extract_features
+
+    empty = np.zeros((0, 64, 64), np.uint8)
+    assert extract_features(empty, "uniform:2").shape == (0, 4, 6)
+    assert extract_features(empty).shape == (0, 52, 6)

@@ -303,13 +303,13 @@ def _focus_features(
     )
     per_block = torch.cat(
         (
-            sums.reshape(b, n_sums, -1),
-            (heights[:, :, None] * widths[:, None, :]).reshape(b, 1, -1),
-            (heights[:, :, None] * defined[:, None, :]).reshape(b, 1, -1),
+            sums.reshape(b, n_sums, n_rb * n_cb),
+            (heights[:, :, None] * widths[:, None, :]).reshape(b, 1, n_rb * n_cb),
+            (heights[:, :, None] * defined[:, None, :]).reshape(b, 1, n_rb * n_cb),
         ),
         dim=1,
     )  # (B, n_sums + 2, R*C)
-    flat_cells = (block_cell.reshape(b, -1) + frame_ids * slots).reshape(-1)  # (B*R*C,)
+    flat_cells = (block_cell.reshape(b, n_rb * n_cb) + frame_ids * slots).reshape(-1)  # (B*R*C,)
     per_cell = per_block.new_zeros((b * slots, n_sums + 2))
     per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, n_sums + 2))
     per_cell = per_cell.view(b, slots, n_sums + 2)[:, :n_cells]
