@@ -150,6 +150,9 @@ def main() -> None:
 
     load_before = os.getloadavg()[0]
     t_branch = timed(lambda: extract_features(frames, "adaptive"), args.repeats, "branch")
+    t_branch_torch = timed(
+        lambda: extract_features(frames, "adaptive", engine="torch"), args.repeats
+    )
     n_single = min(32, args.batch)
     t_single = (
         timed(lambda: [extract_features(frames[k : k + 1]) for k in range(n_single)], args.repeats)
@@ -166,7 +169,8 @@ def main() -> None:
     t_part = timed(lambda: grid_partition("adaptive", (224, 224), boxes), args.repeats)
     ch = focus.CPU_CHUNK
     t_maps = timed(lambda: [focus_maps(x[k : k + ch]) for k in range(0, len(x), ch)], args.repeats)
-    t_feat = timed(lambda: focus_features(frames, part), args.repeats)
+    t_feat = timed(lambda: focus_features(frames, part, engine="fused"), args.repeats)
+    t_feat_torch = timed(lambda: focus_features(frames, part, engine="torch"), args.repeats)
 
     fps_branch = args.batch / t_branch
     fps_loop = 1.0 / t_loop
@@ -177,7 +181,9 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "opencv_threads": cv2.getNumThreads(),
         "affinity": pinning,
+        "engine": "fused" if focus._fused.AVAILABLE else "torch",
         "branch_fps": round(fps_branch, 1),
+        "branch_torch_engine_fps": round(args.batch / t_branch_torch, 1),
         "branch_single_frame_ms": round(t_single * 1e3, 3),
         "per_cell_loop_fps": round(fps_loop, 1),
         "ratio": round(fps_branch / fps_loop, 2),
@@ -195,8 +201,9 @@ def main() -> None:
         "breakdown_us_per_frame": {
             "localise": round(t_loc / args.batch * 1e6, 1),
             "partition": round(t_part / args.batch * 1e6, 1),
-            "focus_maps": round(t_maps / args.batch * 1e6, 1),
-            "focus_maps_and_pooling": round(t_feat / args.batch * 1e6, 1),
+            "pooled_features_fused": round(t_feat / args.batch * 1e6, 1),
+            "torch_focus_maps": round(t_maps / args.batch * 1e6, 1),
+            "torch_maps_and_pooling": round(t_feat_torch / args.batch * 1e6, 1),
         },
         "machine": machine(),
     }
@@ -207,7 +214,8 @@ def main() -> None:
     print(
         f"\nphysics branch {fps_branch:,.0f} frames/s vs per-cell OpenCV loop "
         f"{fps_loop:,.0f} frames/s = {fps_branch / fps_loop:.1f}x  (one core, "
-        f"torch threads {torch.get_num_threads()}, batch {args.batch})"
+        f"torch threads {torch.get_num_threads()}, batch {args.batch}); "
+        f"with the torch engine {args.batch / t_branch_torch:,.0f} frames/s"
     )
 
 

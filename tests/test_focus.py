@@ -40,36 +40,44 @@ def assert_close_rel(actual: np.ndarray, expected: np.ndarray, rtol: float = RTO
     assert rel.max() <= rtol, f"worst at {worst}: {actual[worst]} vs {expected[worst]}"
 
 
+@pytest.fixture(params=["torch", "fused"])
+def engine(request: pytest.FixtureRequest) -> str:
+    """Each implementation of the focus measures."""
+    return str(request.param)
+
+
 class TestReference:
     @pytest.mark.parametrize("n", [1, 2, 4, 6, 8])
-    def test_uniform_grids_match_opencv_per_cell(self, real_224: np.ndarray, n: int) -> None:
-        got = extract_features(real_224, f"uniform:{n}").numpy()
+    def test_uniform_grids_match_opencv_per_cell(
+        self, real_224: np.ndarray, n: int, engine: str
+    ) -> None:
+        got = extract_features(real_224, f"uniform:{n}", engine=engine).numpy()
         ref = np.stack(
             [reference_features(f.astype(np.float64), uniform_cells(f.shape, n)) for f in real_224]
         )
         assert got.shape == (6, n * n, 6)
         assert_close_rel(got, ref)
 
-    def test_adaptive_grid_matches_opencv_per_cell(self, real_224: np.ndarray) -> None:
-        got = extract_features(real_224, "adaptive").numpy()
+    def test_adaptive_grid_matches_opencv_per_cell(self, real_224: np.ndarray, engine: str) -> None:
+        got = extract_features(real_224, "adaptive", engine=engine).numpy()
         for k, frame in enumerate(real_224):
             grid = adaptive_grid(frame)
             ref = reference_features(frame.astype(np.float64), grid.cells)
             assert_close_rel(got[k], ref)
 
-    def test_random_frames_odd_sizes(self) -> None:
+    def test_random_frames_odd_sizes(self, engine: str) -> None:
         rng = np.random.default_rng(7)
         frames = rng.integers(0, 256, (3, 61, 90), dtype=np.uint8)
         cells = np.array([[0, 0, 61, 90], [5, 7, 20, 33], [40, 80, 61, 90], [10, 88, 30, 90]])
         part = partition_from_cells(np.broadcast_to(cells, (3, 4, 4)), (61, 90))
-        got = focus_features(frames, part).numpy()
+        got = focus_features(frames, part, engine=engine).numpy()
         for k in range(3):
             assert_close_rel(got[k], reference_features(frames[k].astype(np.float64), cells))
 
-    def test_float_and_uint8_input_agree(self, real_224: np.ndarray) -> None:
-        as_u8 = extract_features(real_224, "uniform:4")
+    def test_float_and_uint8_input_agree(self, real_224: np.ndarray, engine: str) -> None:
+        as_u8 = extract_features(real_224, "uniform:4", engine=engine)
         as_float = extract_features(
-            torch.from_numpy(real_224).float()[:, None] / 255.0, "uniform:4"
+            torch.from_numpy(real_224).float()[:, None] / 255.0, "uniform:4", engine=engine
         )
         torch.testing.assert_close(as_float, as_u8, rtol=1e-4, atol=1e-4)
 
@@ -82,11 +90,13 @@ class TestReference:
 class TestPhysicalProperties:
     @pytest.mark.parametrize("value", [0, 37, 255])
     @pytest.mark.parametrize("grid", ["uniform:1", "uniform:4", "adaptive"])
-    def test_constant_frame_gives_zero_for_every_measure(self, value: int, grid: str) -> None:
+    def test_constant_frame_gives_zero_for_every_measure(
+        self, value: int, grid: str, engine: str
+    ) -> None:
         frames = np.full((2, 64, 80), value, np.uint8)
-        assert torch.count_nonzero(extract_features(frames, grid)) == 0
+        assert torch.count_nonzero(extract_features(frames, grid, engine=engine)) == 0
         as_float = torch.full((2, 1, 64, 80), value / 255.0)
-        assert torch.count_nonzero(extract_features(as_float, grid)) == 0
+        assert torch.count_nonzero(extract_features(as_float, grid, engine=engine)) == 0
 
     def test_every_measure_falls_as_a_sharp_pattern_is_blurred(self) -> None:
         # A pattern of many random gray levels: blurring narrows its histogram
@@ -195,6 +205,59 @@ class TestInput:
     def test_partition_is_a_named_tuple(self) -> None:
         part = grid_partition("uniform:2", (16, 16), batch=1)
         assert isinstance(part, Partition) and part.num_cells == 4
+
+
+class TestFusedKernel:
+    """The compiled one-pass CPU kernel against the torch implementation."""
+
+    @pytest.mark.parametrize("grid", ["uniform:1", "uniform:3", "uniform:8", "adaptive"])
+    def test_real_frames_equal_torch(self, real_224: np.ndarray, grid: str) -> None:
+        for frames in (real_224, torch.from_numpy(real_224).float()[:, None] / 255.0):
+            torch.testing.assert_close(
+                extract_features(frames, grid, engine="fused"),
+                extract_features(frames, grid, engine="torch"),
+                rtol=2e-5,
+                atol=1e-4,
+            )
+
+    def test_partitions_with_empty_segments_and_unpooled_pixels(self) -> None:
+        # Edges that repeat (empty row and column segments), a block in no
+        # cell, cells touching the last two columns (no Brenner there) and
+        # the frame's first and last rows.
+        rng = np.random.default_rng(3)
+        frames = rng.integers(0, 256, (5, 37, 29), dtype=np.uint8)
+        cells = np.array([[0, 0, 10, 29], [10, 27, 37, 29], [12, 3, 12, 9], [20, 0, 37, 14]])
+        part = partition_from_cells(cells, (37, 29))
+        part = Partition(*(t.expand(5, *t.shape[1:]) for t in part[:3]), part.num_cells)
+        fused = focus_features(frames, part, engine="fused")
+        torch.testing.assert_close(fused, focus_features(frames, part, engine="torch"))
+        assert torch.count_nonzero(fused[:, 2]) == 0  # an empty cell
+        assert torch.count_nonzero(fused[:, 1, 3]) == 0  # only the last two columns
+        noisy = torch.rand(5, 37, 29, generator=torch.Generator().manual_seed(0))
+        torch.testing.assert_close(
+            focus_features(noisy, part, engine="fused"),
+            focus_features(noisy, part, engine="torch"),
+            rtol=2e-5,
+            atol=1e-4,
+        )
+
+    def test_threads_split_the_batch_without_changing_it(self, real_224: np.ndarray) -> None:
+        frames = np.concatenate([real_224] * 3)
+        threads = torch.get_num_threads()
+        try:
+            torch.set_num_threads(1)
+            one = extract_features(frames, engine="fused")
+            torch.set_num_threads(3)
+            three = extract_features(frames, engine="fused")
+        finally:
+            torch.set_num_threads(threads)
+        assert torch.equal(one, three)
+
+    def test_engine_names_and_small_frames_are_checked(self) -> None:
+        with pytest.raises(ValueError, match="engine"):
+            focus_features(np.zeros((1, 16, 16), np.uint8), engine="cuda")
+        with pytest.raises(ValueError, match="more than 5 pixels"):
+            focus_features(np.zeros((1, 5, 16), np.uint8), engine="fused")
 
 
 @pytest.mark.gpu

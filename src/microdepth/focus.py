@@ -39,6 +39,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from microdepth import _fused
+
 #: Metric names in feature order (the last axis of every feature tensor).
 METRICS = ("entropy", "log", "tenengrad", "brenner", "gray_variance", "max_gradient")
 NUM_METRICS = len(METRICS)
@@ -91,6 +93,16 @@ def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
     Accepts (B, H, W) or (B, 1, H, W) uint8 (scaled by 1/255) or float (taken
     as [0, 1]) arrays or tensors.
     """
+    t = _check_frames(frames)
+    if t.dtype == torch.uint8:
+        return t.to(torch.float32).mul_(1.0 / 255.0)
+    if not t.is_floating_point():
+        raise TypeError(f"frames: expected uint8 or float, got {t.dtype}")
+    return t.to(torch.float32)
+
+
+def _check_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+    """(B, H, W) view of (B, H, W) or (B, 1, H, W) frames, shape checked, dtype kept."""
     t = torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
     if not isinstance(t, torch.Tensor):
         raise TypeError(f"frames: expected a torch.Tensor or numpy.ndarray, got {type(frames)}")
@@ -106,11 +118,7 @@ def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
         )
     if t.shape[-2] < 2 or t.shape[-1] < 3:
         raise ValueError(f"frames: need frames of at least 2x3 pixels, got {tuple(t.shape[-2:])}")
-    if t.dtype == torch.uint8:
-        return t.to(torch.float32).mul_(1.0 / 255.0)
-    if not t.is_floating_point():
-        raise TypeError(f"frames: expected uint8 or float, got {t.dtype}")
-    return t.to(torch.float32)
+    return t
 
 
 def focus_maps(frames: torch.Tensor) -> FocusMaps:
@@ -207,12 +215,18 @@ def _col_sums(per_row: torch.Tensor, col_edges: torch.Tensor) -> torch.Tensor:
     return at[..., 1:] - at[..., :-1]
 
 
+#: Implementations `focus_features` can run on.
+ENGINES = ("auto", "torch", "fused")
+
 #: Frames per chunk on the CPU: small enough that a chunk's maps stay in cache.
 CPU_CHUNK = 4
 
 
 def focus_features(
-    frames: torch.Tensor | np.ndarray, partition: Partition | None = None
+    frames: torch.Tensor | np.ndarray,
+    partition: Partition | None = None,
+    *,
+    engine: str = "auto",
 ) -> torch.Tensor:
     """The six focus measures pooled over the cells of a partition.
 
@@ -221,6 +235,11 @@ def focus_features(
     frames : (B, H, W) or (B, 1, H, W) uint8 or float-in-[0, 1] tensor or array
     partition : Partition, optional
         Cells to pool over; the whole frame (one cell) when omitted.
+    engine : {"auto", "torch", "fused"}
+        ``"torch"`` runs the batched torch code on the frames' device;
+        ``"fused"`` the one-pass compiled CPU kernel (`microdepth._fused`);
+        ``"auto"`` takes the kernel for CPU input when numba is installed,
+        torch otherwise. Both give the same features (to float rounding).
 
     Returns
     -------
@@ -240,13 +259,23 @@ def focus_features(
     )
     if raw.ndim == 4:
         raw = raw[:, 0] if raw.shape[1] == 1 else raw
-    x = as_float_frames(raw)
+    if engine not in ENGINES:
+        raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
+    fused = engine == "fused" or (
+        engine == "auto" and raw.device.type == "cpu" and _fused.AVAILABLE
+    )
+    if fused and raw.device.type != "cpu":
+        raise ValueError(f"engine='fused' runs on the CPU; frames are on {raw.device}")
+    levels = raw if raw.dtype == torch.uint8 else None
+    # uint8 frames go to the kernel as they are; everything else as float32 in [0, 1]
+    x = _check_frames(raw) if fused and levels is not None else as_float_frames(raw)
     b, h, w = x.shape
     if partition is None:
         partition = whole_frame_partition(b, h, w, x.device)
     if partition.row_edges.shape[0] != b or partition.block_cell.shape[0] != b:
         raise ValueError(f"partition: built for {partition.row_edges.shape[0]} frames, got {b}")
-    levels = raw if raw.dtype == torch.uint8 else None
+    if fused:
+        return _fused_features(x, partition)
     chunk = b if x.device.type != "cpu" else CPU_CHUNK
     if b <= chunk:
         return _focus_features(x, levels, partition)
@@ -337,16 +366,13 @@ def _focus_features(
     block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
     hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
     hist = hist.view(b, slots, 256)[:, :n_cells]
-    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
-    entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
+    entropy, level_variance = _histogram_measures(hist)
 
     if levels is None:
         mean_i = per_cell[..., 3] / safe
         variance = (per_cell[..., 4] / safe - mean_i * mean_i).clamp(min=0.0)
     else:  # exact moments of the 8-bit values, on the [0, 1] scale
-        v = torch.arange(256, dtype=torch.float64, device=dev) / _SCALE
-        mean_i = prob @ v
-        variance = (prob @ (v * v) - mean_i * mean_i).clamp(min=0.0)
+        variance = level_variance / (_SCALE * _SCALE)
 
     scale2 = _SCALE * _SCALE
     features = torch.stack(
@@ -357,6 +383,53 @@ def _focus_features(
             s_bren / count_b.clamp(min=1.0) * scale2,
             variance * scale2,
             cell_max.to(torch.float64) * _SCALE,
+        ),
+        dim=-1,
+    )
+    return features.masked_fill((count == 0)[..., None], 0.0).to(torch.float32)
+
+
+def _histogram_measures(hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Entropy (bits) and variance of the levels (DN^2) from (..., 256) float64 histograms."""
+    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+    entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
+    v = torch.arange(256, dtype=torch.float64, device=hist.device)
+    mean = prob @ v
+    return entropy, (prob @ (v * v) - mean * mean).clamp(min=0.0)
+
+
+def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:
+    """`focus_features` through the compiled one-pass CPU kernel."""
+    h, w = x.shape[1:]
+    if h <= _PAD or w <= _PAD:
+        raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
+    stats, sq_max = _fused.pooled_statistics(
+        x.detach().contiguous().numpy(),
+        np.asarray(gaussian_taps(), np.float64),
+        partition.row_edges.cpu().numpy(),
+        partition.col_edges.cpu().numpy(),
+        partition.block_cell.cpu().numpy(),
+        partition.num_cells,
+        threads=torch.get_num_threads(),
+    )
+    st = torch.from_numpy(stats)
+    count, count_b = st[..., 3], st[..., 4]
+    safe = count.clamp(min=1.0)
+    if x.dtype == torch.uint8:  # exact moments of the 8-bit levels
+        mean_i = st[..., 8] / safe
+        variance = (st[..., 9] / safe - mean_i * mean_i).clamp(min=0.0)
+    else:  # moments of the float values, centred on the first pixel
+        mean_i = st[..., 5] / safe
+        variance = (st[..., 6] / safe - mean_i * mean_i).clamp(min=0.0) * (_SCALE * _SCALE)
+    entropy = st[..., 7].clamp(min=0.0)
+    features = torch.stack(
+        (
+            entropy,
+            st[..., 0] / safe,
+            st[..., 1] / safe,
+            st[..., 2] / count_b.clamp(min=1.0),
+            variance,
+            torch.from_numpy(sq_max).sqrt(),
         ),
         dim=-1,
     )

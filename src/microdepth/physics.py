@@ -66,6 +66,7 @@ def extract_features(
     grid: str | GridSpec = "adaptive",
     *,
     boxes: np.ndarray | torch.Tensor | None = None,
+    engine: str = "auto",
 ) -> torch.Tensor:
     """Raw focus features of a batch of frames on a grid.
 
@@ -78,6 +79,8 @@ def extract_features(
         ``"uniform:N"``; ``"uniform:1"`` gives the six whole-frame measures.
     boxes : (B, 4), optional
         Robot boxes for the adaptive grid, if already known (skips localisation).
+    engine : {"auto", "torch", "fused"}
+        Implementation of the focus measures (see `microdepth.focus.focus_features`).
 
     Returns
     -------
@@ -100,7 +103,7 @@ def extract_features(
     if spec.kind == "adaptive" and boxes is None:
         boxes, _ = locate_robots(raw.reshape(x.shape) if raw.dtype == torch.uint8 else x)
     part = grid_partition(spec, (h, w), boxes, batch=b, device=x.device)
-    return focus_features(raw, part)
+    return focus_features(raw, part, engine=engine)
 
 
 class PhysicsBranch(nn.Module):

@@ -1,0 +1,323 @@
+"""One-pass CPU kernel for the pooled focus measures (compiled with numba).
+
+`microdepth.focus` owns the definitions and the torch implementation; this
+kernel computes the same per-cell statistics on the CPU in one pass over each
+frame, without the full-frame intermediate maps that eager torch writes and
+reads back about forty times. Per frame it builds the reflect-101 padded
+frame, the separable Gaussian (rows, then columns, as in the torch code),
+and then, row by row, accumulates per column the |LoG|, Tenengrad, Brenner
+and the largest squared gradient over the current row segment, flushing them
+into the cells when the segment ends; each pixel also goes into its cell's
+256-bin histogram, from which the entropy and the level moments come when
+the frame is done. Everything is on the 0..255 intensity scale.
+
+Compiled once per input dtype (uint8, float32) on first use and cached on
+disk by numba. The kernel releases the GIL, so `pooled_statistics` spreads
+chunks of a batch over ``torch.get_num_threads()`` threads.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
+
+import numpy as np
+
+try:  # numba is a dependency; its absence falls back to the torch path
+    import numba
+except ImportError:  # pragma: no cover - exercised only without numba
+    numba = None  # type: ignore[assignment]
+
+#: Whether the compiled kernel can be used in this process.
+AVAILABLE = numba is not None and os.environ.get("MICRODEPTH_NO_FUSED", "") == ""
+
+PAD = 5  # Gaussian radius (4) plus the Laplacian / Sobel ring
+#: Statistics per cell, in this order, on the 0..255 scale. ``sum`` and
+#: ``sum_sq`` are of float input centred on its first pixel (zero for uint8);
+#: ``level_sum`` and ``level_sum_sq`` of the 8-bit levels.
+STATS = (
+    "log_sum",
+    "tenengrad_sum",
+    "brenner_sum",
+    "pixels",
+    "brenner_pixels",
+    "sum",
+    "sum_sq",
+    "entropy",
+    "level_sum",
+    "level_sum_sq",
+)
+
+_N_LOG_N: dict[int, np.ndarray] = {}
+
+
+def n_log2_n(n_max: int) -> np.ndarray:
+    """Table of ``n * log2(n)`` for n = 0..n_max (0 for n = 0), kept per size."""
+    table = _N_LOG_N.get(n_max)
+    if table is None:
+        n = np.arange(n_max + 1, dtype=np.float64)
+        table = n * np.log2(np.maximum(n, 1.0))
+        _N_LOG_N.clear()  # one frame size at a time in practice
+        _N_LOG_N[n_max] = table
+    return table
+
+
+def _jit(fn: Any) -> Any:
+    if numba is None:  # pragma: no cover
+        return fn
+    return numba.njit(
+        cache=True,
+        nogil=True,
+        boundscheck=False,
+        error_model="numpy",
+        fastmath={"reassoc", "contract", "nsz", "nnan", "ninf", "arcp"},
+    )(fn)
+
+
+@_jit
+def _reflect(i: int, n: int) -> int:
+    if i < 0:
+        return -i
+    if i >= n:
+        return 2 * n - 2 - i
+    return i
+
+
+@_jit
+def _pool_kernel(
+    frames: np.ndarray,
+    is_u8: bool,
+    taps: np.ndarray,
+    row_edges: np.ndarray,
+    col_edges: np.ndarray,
+    block_cell: np.ndarray,
+    stats: np.ndarray,
+    sq_max: np.ndarray,
+    n_log_n: np.ndarray,
+) -> None:
+    """Accumulate per-cell statistics of (B, H, W) uint8 (``is_u8``) or float-in-[0, 1] frames.
+
+    stats (B, slots, len(STATS)) float64 and sq_max (B, slots) float32
+    (largest Gx^2 + Gy^2) must be zero on entry; ``slots`` is the number of
+    cells plus one for blocks that belong to no cell. ``n_log_n`` is
+    `n_log2_n` of at least H * W: the entropy of a cell of N pixels whose
+    levels occur n_k times is log2 N - sum(n_k log2 n_k) / N.
+    """
+    n_frames, h, w = frames.shape
+    scale = np.float32(1.0) if is_u8 else np.float32(255.0)
+    hp, wp = h + 2 * PAD, w + 2 * PAD
+    pad = np.empty((hp, wp), np.float32)
+    vert = np.empty((h + 2, wp), np.float32)
+    smooth = np.empty((h + 2, w + 2), np.float32)
+    a_log = np.zeros(w, np.float32)
+    a_ten = np.zeros(w, np.float32)
+    a_bren = np.zeros(w, np.float32)
+    a_max = np.zeros(w, np.float32)
+    sq = np.empty(w, np.float32)
+    offset = np.empty(w, np.int64)
+    t0 = np.float32(taps[4])
+    t1 = np.float32(taps[5])
+    t2 = np.float32(taps[6])
+    t3 = np.float32(taps[7])
+    t4 = np.float32(taps[8])
+    n_cb = block_cell.shape[2]
+    slots = stats.shape[1]
+    hist = np.zeros((slots, 256), np.int32)
+    hist_flat = hist.reshape(-1)
+    for b in range(n_frames):
+        f = frames[b]
+        for i in range(hp):
+            src = _reflect(i - PAD, h)
+            for j in range(PAD):
+                pad[i, j] = np.float32(f[src, PAD - j]) * scale
+                pad[i, w + PAD + j] = np.float32(f[src, w - 2 - j]) * scale
+            for j in range(w):
+                pad[i, j + PAD] = np.float32(f[src, j]) * scale
+        # Separable Gaussian, rows then columns; keeps a one-pixel ring, which
+        # equals reflect-101 padding of the smoothed frame (symmetric kernel).
+        for i in range(h + 2):
+            for j in range(wp):
+                vert[i, j] = (
+                    t0 * pad[i + 4, j]
+                    + t1 * (pad[i + 3, j] + pad[i + 5, j])
+                    + t2 * (pad[i + 2, j] + pad[i + 6, j])
+                    + t3 * (pad[i + 1, j] + pad[i + 7, j])
+                    + t4 * (pad[i, j] + pad[i + 8, j])
+                )
+        for i in range(h + 2):
+            for j in range(w + 2):
+                smooth[i, j] = (
+                    t0 * vert[i, j + 4]
+                    + t1 * (vert[i, j + 3] + vert[i, j + 5])
+                    + t2 * (vert[i, j + 2] + vert[i, j + 6])
+                    + t3 * (vert[i, j + 1] + vert[i, j + 7])
+                    + t4 * (vert[i, j] + vert[i, j + 8])
+                )
+        x0 = np.float64(f[0, 0])
+        seg = 0
+        while row_edges[b, seg + 1] <= 0:  # skip empty leading row segments
+            seg += 1
+        seg_start = 0
+        seg_end = row_edges[b, seg + 1]
+        for r in range(h):
+            if r == seg_start:  # column -> histogram offset of its cell in this row segment
+                j = 0
+                for c in range(w):
+                    while c >= col_edges[b, j + 1]:
+                        j += 1
+                    offset[c] = block_cell[b, seg, j] * 256
+            pr = r + PAD
+            for c in range(w):
+                a_log[c] += abs(
+                    smooth[r, c + 1]
+                    + smooth[r + 2, c + 1]
+                    + smooth[r + 1, c]
+                    + smooth[r + 1, c + 2]
+                    - np.float32(4.0) * smooth[r + 1, c + 1]
+                )
+            for c in range(w):
+                q = c + PAD - 1
+                gx = (
+                    (pad[pr - 1, q + 2] - pad[pr - 1, q])
+                    + np.float32(2.0) * (pad[pr, q + 2] - pad[pr, q])
+                    + (pad[pr + 1, q + 2] - pad[pr + 1, q])
+                )
+                gy = (
+                    pad[pr + 1, q] + np.float32(2.0) * pad[pr + 1, q + 1] + pad[pr + 1, q + 2]
+                ) - (pad[pr - 1, q] + np.float32(2.0) * pad[pr - 1, q + 1] + pad[pr - 1, q + 2])
+                sq[c] = gx * gx + gy * gy
+            for c in range(w):
+                a_ten[c] += sq[c]
+                a_max[c] = sq[c] if sq[c] > a_max[c] else a_max[c]
+            for c in range(w):
+                d = pad[pr, c + PAD + 2] - pad[pr, c + PAD]
+                a_bren[c] += d * d
+            if is_u8:
+                for c in range(w):
+                    hist_flat[offset[c] + np.int64(f[r, c])] += 1
+            else:
+                for c in range(w):
+                    v = min(max(np.rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
+                    hist_flat[offset[c] + np.int64(v)] += 1
+                for jj in range(n_cb):
+                    cell = block_cell[b, seg, jj]
+                    s1 = 0.0
+                    s2 = 0.0
+                    for c in range(col_edges[b, jj], col_edges[b, jj + 1]):
+                        dv = np.float64(f[r, c]) - x0
+                        s1 += dv
+                        s2 += dv * dv
+                    stats[b, cell, 5] += s1
+                    stats[b, cell, 6] += s2
+            if r + 1 < seg_end:
+                continue
+            rows = seg_end - seg_start
+            for jj in range(n_cb):  # flush the row segment into the cells of its blocks
+                cell = block_cell[b, seg, jj]
+                c0 = col_edges[b, jj]
+                c1 = col_edges[b, jj + 1]
+                cb = max(c0, min(c1, w - 2))
+                s_log = 0.0
+                s_ten = 0.0
+                s_bren = 0.0
+                m = np.float32(0.0)
+                for c in range(c0, c1):
+                    s_log += a_log[c]
+                    s_ten += a_ten[c]
+                    m = a_max[c] if a_max[c] > m else m
+                for c in range(c0, cb):
+                    s_bren += a_bren[c]
+                stats[b, cell, 0] += s_log
+                stats[b, cell, 1] += s_ten
+                stats[b, cell, 2] += s_bren
+                stats[b, cell, 3] += rows * (c1 - c0)
+                stats[b, cell, 4] += rows * (cb - c0)
+                if m > sq_max[b, cell]:
+                    sq_max[b, cell] = m
+            for c in range(w):
+                a_log[c] = 0.0
+                a_ten[c] = 0.0
+                a_bren[c] = 0.0
+                a_max[c] = 0.0
+            # the next non-empty row segment (equal edges make empty ones)
+            while seg + 1 < row_edges.shape[1] - 1 and row_edges[b, seg + 1] <= r + 1:
+                seg += 1
+            seg_start = r + 1
+            seg_end = row_edges[b, seg + 1]
+        for cell in range(slots):  # entropy and level moments, then a clean histogram
+            n_all = 0
+            n_bins = 0
+            s_nlogn = 0.0
+            s_k = 0.0
+            s_kk = 0.0
+            for k in range(256):
+                n = hist[cell, k]
+                if n:
+                    n_all += n
+                    n_bins += 1
+                    s_nlogn += n_log_n[n]
+                    s_k += np.float64(n) * k
+                    s_kk += np.float64(n) * (k * k)
+                    hist[cell, k] = 0
+            if n_bins > 1:  # one level alone has exactly zero entropy
+                stats[b, cell, 7] = np.log2(np.float64(n_all)) - s_nlogn / n_all
+            if n_all:
+                stats[b, cell, 8] = s_k
+                stats[b, cell, 9] = s_kk
+
+
+def pooled_statistics(
+    frames: np.ndarray,
+    taps: np.ndarray,
+    row_edges: np.ndarray,
+    col_edges: np.ndarray,
+    block_cell: np.ndarray,
+    num_cells: int,
+    threads: int = 1,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Per-cell statistics of a batch, computed by the compiled kernel.
+
+    Parameters
+    ----------
+    frames : (B, H, W) uint8, or float32 in [0, 1]
+    taps : (9,) float64 Gaussian taps
+    row_edges, col_edges, block_cell : int64 arrays of a `microdepth.focus.Partition`
+    num_cells : int
+    threads : int
+        Chunks of the batch run on this many threads.
+
+    Returns
+    -------
+    stats : (B, num_cells, len(STATS)) float64, columns as in `STATS`
+    sq_max : (B, num_cells) float64, largest Gx^2 + Gy^2 per cell
+    """
+    if not AVAILABLE:
+        raise RuntimeError("the fused focus kernel needs numba")
+    b = frames.shape[0]
+    slots = num_cells + 1
+    stats = np.zeros((b, slots, len(STATS)), np.float64)
+    sq_max = np.zeros((b, slots), np.float32)
+    table = n_log2_n(int(frames.shape[1]) * int(frames.shape[2]))
+    args = [np.ascontiguousarray(a, np.int64) for a in (row_edges, col_edges, block_cell)]
+    frames = np.ascontiguousarray(frames)
+    is_u8 = frames.dtype == np.uint8
+    if not is_u8 and frames.dtype != np.float32:
+        raise TypeError(f"frames: expected uint8 or float32, got {frames.dtype}")
+    taps = np.ascontiguousarray(taps, np.float64)
+    threads = max(1, min(threads, b))
+    if threads == 1:
+        _pool_kernel(frames, is_u8, taps, *args, stats, sq_max, table)
+    else:
+        step = math.ceil(b / threads)
+
+        def run(start: int) -> None:
+            sl = slice(start, start + step)
+            _pool_kernel(
+                frames[sl], is_u8, taps, *(a[sl] for a in args), stats[sl], sq_max[sl], table
+            )
+
+        with ThreadPoolExecutor(threads) as pool:
+            list(pool.map(run, range(0, b, step)))
+    return stats[:, :num_cells], sq_max[:, :num_cells].astype(np.float64)
