@@ -181,7 +181,7 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "opencv_threads": cv2.getNumThreads(),
         "affinity": pinning,
-        "engine": "fused" if focus._fused.AVAILABLE else "torch",
+        "engine": "fused" if focus._kernels.AVAILABLE else "torch",
         "branch_fps": round(fps_branch, 1),
         "branch_torch_engine_fps": round(args.batch / t_branch_torch, 1),
         "branch_single_frame_ms": round(t_single * 1e3, 3),

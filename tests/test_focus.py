@@ -253,6 +253,16 @@ class TestFusedKernel:
             torch.set_num_threads(threads)
         assert torch.equal(one, three)
 
+    def test_auto_falls_back_to_torch_without_the_kernel(
+        self, real_224: np.ndarray, monkeypatch: pytest.MonkeyPatch
+    ) -> None:
+        from microdepth import _kernels
+
+        monkeypatch.setattr(_kernels, "AVAILABLE", False)
+        assert torch.equal(extract_features(real_224), extract_features(real_224, engine="torch"))
+        with pytest.raises(RuntimeError, match="numba"):
+            extract_features(real_224, engine="fused")
+
     def test_engine_names_and_small_frames_are_checked(self) -> None:
         with pytest.raises(ValueError, match="engine"):
             focus_features(np.zeros((1, 16, 16), np.uint8), engine="cuda")

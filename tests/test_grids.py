@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 
 from microdepth._errors import ConfigError
 from microdepth.grids import (
@@ -202,3 +203,21 @@ class TestGrids:
     def test_gridspec_names(self) -> None:
         assert GridSpec("adaptive").name == "adaptive"
         assert GridSpec("uniform", n=4).name == "uniform:4"
+
+
+def test_compiled_adaptive_partition_equals_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    from microdepth import _kernels
+    from microdepth.grids import grid_partition
+
+    if not _kernels.AVAILABLE:
+        pytest.skip("needs numba")
+    rng = np.random.default_rng(4)
+    r0, c0 = rng.integers(0, 150, (2, 40))
+    boxes = np.stack((r0, c0, r0 + rng.integers(1, 74, 40), c0 + rng.integers(1, 74, 40)), 1)
+    boxes[0] = (0, 0, 224, 224)  # the whole-frame fallback
+    boxes[1] = (56, 56, 112, 112)  # box edges on coarse edges
+    compiled = grid_partition("adaptive:5x3", (224, 224), boxes)
+    monkeypatch.setattr(_kernels, "AVAILABLE", False)
+    plain = grid_partition("adaptive:5x3", (224, 224), boxes)
+    for a, b in zip(compiled[:3], plain[:3], strict=True):
+        assert torch.equal(a, b)

@@ -4,23 +4,31 @@ from __future__ import annotations
 
 import warnings
 
+import cv2
 import numpy as np
 import pytest
 import scipy.signal
 
+from microdepth import _kernels
 from microdepth._errors import FrameError
+from microdepth.io import read_frame
 from microdepth.preprocess import (
+    _gaussian_taps,
+    _ring,
     background_plane,
     canny_edges,
     centroid,
     crop_roi,
+    deviation_front_end_opencv,
     deviation_threshold,
     grayscale,
     noise_level,
     preprocess_frame,
     resize,
+    to_uint8,
     wiener,
 )
+from microdepth.samples import real_frame_paths
 from test_grids import synthetic_robot
 
 
@@ -84,6 +92,43 @@ def test_noise_level_measures_pixel_noise() -> None:
     rng = np.random.default_rng(2)
     frame = np.clip(100 + rng.normal(0, 3.0, (200, 200)), 0, 255).astype(np.uint8)
     assert noise_level(frame) == pytest.approx(3.0, rel=0.15)
+
+
+@pytest.mark.parametrize("sigma", [0.3, 0.375, 0.5, 0.75, 1.0, 1.5, 2.2])
+def test_gaussian_taps_reproduce_opencv_8_bit_blur(sigma: float) -> None:
+    rng = np.random.default_rng(5)
+    frame = rng.integers(0, 256, (41, 57), dtype=np.uint8)
+    taps = _gaussian_taps(sigma).astype(np.int64)
+    assert taps.sum() == 256 and len(taps) % 2 == 1
+    r = len(taps) // 2
+    p = cv2.copyMakeBorder(frame, r, r, r, r, cv2.BORDER_REFLECT_101).astype(np.int64)
+    rows = sum(taps[k] * p[:, k : k + 57] for k in range(len(taps)))
+    both = sum(taps[k] * rows[k : k + 41] for k in range(len(taps)))
+    expected = cv2.GaussianBlur(frame, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
+    np.testing.assert_array_equal(np.clip((both + 32768) >> 16, 0, 255), expected)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
+@pytest.mark.parametrize("sigma", [0.375, 0.75, 1.5])
+def test_compiled_threshold_front_end_equals_opencv_steps(sigma: float) -> None:
+    rng = np.random.default_rng(9)
+    frames = [to_uint8(grayscale(read_frame(p))) for p in real_frame_paths()]
+    frames += [
+        rng.integers(0, 256, (37, 90), dtype=np.uint8),
+        synthetic_robot((96, 128), (40, 70), 12),
+    ]
+    for frame in frames:
+        frame = to_uint8(frame)
+        dev, background, noise = _kernels.deviation_front_end(
+            frame, _gaussian_taps(sigma), _ring(frame.shape)
+        )
+        ref_dev, ref_background, ref_noise = deviation_front_end_opencv(frame, sigma)
+        assert noise == ref_noise
+        assert background == pytest.approx(ref_background, abs=1e-4)
+        # the plane is the same float32 sum, up to a fused multiply-add: a
+        # deviation may round the other way where it sits on .5 DN
+        diff = np.abs(dev.astype(int) - ref_dev)
+        assert diff.max() <= 1 and np.count_nonzero(diff) <= max(1, diff.size // 10_000)
 
 
 def test_threshold_centroid_on_a_known_robot() -> None:

@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from microdepth import _fused
+from microdepth import _kernels
 
 #: Metric names in feature order (the last axis of every feature tensor).
 METRICS = ("entropy", "log", "tenengrad", "brenner", "gray_variance", "max_gradient")
@@ -93,7 +93,7 @@ def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
     Accepts (B, H, W) or (B, 1, H, W) uint8 (scaled by 1/255) or float (taken
     as [0, 1]) arrays or tensors.
     """
-    t = _check_frames(frames)
+    t = check_frames(frames)
     if t.dtype == torch.uint8:
         return t.to(torch.float32).mul_(1.0 / 255.0)
     if not t.is_floating_point():
@@ -101,7 +101,7 @@ def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
     return t.to(torch.float32)
 
 
-def _check_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
+def check_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
     """(B, H, W) view of (B, H, W) or (B, 1, H, W) frames, shape checked, dtype kept."""
     t = torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
     if not isinstance(t, torch.Tensor):
@@ -237,7 +237,7 @@ def focus_features(
         Cells to pool over; the whole frame (one cell) when omitted.
     engine : {"auto", "torch", "fused"}
         ``"torch"`` runs the batched torch code on the frames' device;
-        ``"fused"`` the one-pass compiled CPU kernel (`microdepth._fused`);
+        ``"fused"`` the one-pass compiled CPU kernel (`microdepth._kernels`);
         ``"auto"`` takes the kernel for CPU input when numba is installed,
         torch otherwise. Both give the same features (to float rounding).
 
@@ -262,13 +262,13 @@ def focus_features(
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
     fused = engine == "fused" or (
-        engine == "auto" and raw.device.type == "cpu" and _fused.AVAILABLE
+        engine == "auto" and raw.device.type == "cpu" and _kernels.AVAILABLE
     )
     if fused and raw.device.type != "cpu":
         raise ValueError(f"engine='fused' runs on the CPU; frames are on {raw.device}")
     levels = raw if raw.dtype == torch.uint8 else None
     # uint8 frames go to the kernel as they are; everything else as float32 in [0, 1]
-    x = _check_frames(raw) if fused and levels is not None else as_float_frames(raw)
+    x = check_frames(raw) if fused and levels is not None else as_float_frames(raw)
     b, h, w = x.shape
     if partition is None:
         partition = whole_frame_partition(b, h, w, x.device)
@@ -403,7 +403,7 @@ def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:
     h, w = x.shape[1:]
     if h <= _PAD or w <= _PAD:
         raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
-    stats, sq_max = _fused.pooled_statistics(
+    stats, sq_max = _kernels.pooled_statistics(
         x.detach().contiguous().numpy(),
         np.asarray(gaussian_taps(), np.float64),
         partition.row_edges.cpu().numpy(),
@@ -412,25 +412,25 @@ def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:
         partition.num_cells,
         threads=torch.get_num_threads(),
     )
-    st = torch.from_numpy(stats)
-    count, count_b = st[..., 3], st[..., 4]
-    safe = count.clamp(min=1.0)
+    # Small (B, cells) arrays: NumPy costs less per operation than torch here.
+    count, count_b = stats[..., 3], stats[..., 4]
+    safe = np.maximum(count, 1.0)
     if x.dtype == torch.uint8:  # exact moments of the 8-bit levels
-        mean_i = st[..., 8] / safe
-        variance = (st[..., 9] / safe - mean_i * mean_i).clamp(min=0.0)
+        mean_i = stats[..., 8] / safe
+        variance = np.maximum(stats[..., 9] / safe - mean_i * mean_i, 0.0)
     else:  # moments of the float values, centred on the first pixel
-        mean_i = st[..., 5] / safe
-        variance = (st[..., 6] / safe - mean_i * mean_i).clamp(min=0.0) * (_SCALE * _SCALE)
-    entropy = st[..., 7].clamp(min=0.0)
-    features = torch.stack(
+        mean_i = stats[..., 5] / safe
+        variance = np.maximum(stats[..., 6] / safe - mean_i * mean_i, 0.0) * (_SCALE * _SCALE)
+    features = np.stack(
         (
-            entropy,
-            st[..., 0] / safe,
-            st[..., 1] / safe,
-            st[..., 2] / count_b.clamp(min=1.0),
+            np.maximum(stats[..., 7], 0.0),
+            stats[..., 0] / safe,
+            stats[..., 1] / safe,
+            stats[..., 2] / np.maximum(count_b, 1.0),
             variance,
-            torch.from_numpy(sq_max).sqrt(),
+            np.sqrt(sq_max),
         ),
-        dim=-1,
+        axis=-1,
     )
-    return features.masked_fill((count == 0)[..., None], 0.0).to(torch.float32)
+    features[count == 0] = 0.0
+    return torch.from_numpy(features.astype(np.float32))

@@ -27,6 +27,7 @@ import cv2
 import numpy as np
 import torch
 
+from microdepth import _kernels
 from microdepth._errors import ConfigError
 from microdepth.focus import Partition
 from microdepth.preprocess import Threshold, deviation_threshold, to_uint8
@@ -277,14 +278,22 @@ def adaptive_grid(
 def _as_long(values: np.ndarray | torch.Tensor, device: torch.device | str) -> torch.Tensor:
     if isinstance(values, torch.Tensor):
         return values.to(device=device, dtype=torch.int64)
+    arr = np.asarray(values)
+    if arr.dtype == np.int64 and arr.flags.c_contiguous and str(device) == "cpu":
+        return torch.from_numpy(arr)  # no copy
     return torch.as_tensor(np.array(values, dtype=np.int64), device=device)
 
 
-def _split_t(start: torch.Tensor, stop: torch.Tensor, n: int) -> torch.Tensor:
-    """Torch twin of `_split` for a batch: (B,) starts and stops -> (B, n + 1) edges."""
-    k = torch.arange(n + 1, device=start.device, dtype=torch.float64) / n
-    span = (stop - start).to(torch.float64)
-    return torch.floor(start[:, None] + span[:, None] * k + 0.5).to(torch.int64)
+def _split_b(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
+    """Batched `_split`: (B,) starts and stops -> (B, n + 1) edges."""
+    k = np.arange(n + 1, dtype=np.float64) / n
+    span = (stop - start).astype(np.float64)
+    return np.floor(start[:, None] + span[:, None] * k + 0.5).astype(np.int64)
+
+
+def _segment_of(starts: np.ndarray, edges: np.ndarray) -> np.ndarray:
+    """(B, S) index of the segment of ``edges`` (B, E + 1) holding each start (B, S)."""
+    return (starts[:, :, None] >= edges[:, None, 1:-1]).sum(-1)
 
 
 def grid_partition(
@@ -308,7 +317,8 @@ def grid_partition(
     Returns
     -------
     Partition equivalent to ``partition_from_cells`` of the grid's cells,
-    built without comparing cells against each other.
+    built without comparing cells against each other (on small NumPy
+    arrays, then moved to ``device``).
     """
     spec = parse_grid(spec)
     h, w = shape
@@ -324,30 +334,42 @@ def grid_partition(
         return Partition(rows, cols, cell, n * n)
     if boxes is None:
         raise ValueError("grid_partition: the adaptive grid needs the robot boxes (B, 4)")
-    bx = _as_long(boxes, device)
+    bx = (
+        boxes.detach().cpu().numpy() if isinstance(boxes, torch.Tensor) else np.asarray(boxes)
+    ).astype(np.int64, copy=False)
     if bx.ndim != 2 or bx.shape[1] != 4:
         raise ValueError(f"boxes: expected (B, 4) robot boxes, got shape {tuple(bx.shape)}")
     b = bx.shape[0]
     fine, coarse = spec.fine, spec.coarse
-    f_rows = _split_t(bx[:, 0], bx[:, 2], fine)
-    f_cols = _split_t(bx[:, 1], bx[:, 3], fine)
-    c_rows = _as_long(_split(0, h, coarse), device).expand(b, coarse + 1)
-    c_cols = _as_long(_split(0, w, coarse), device).expand(b, coarse + 1)
-    rows = torch.sort(torch.cat((f_rows, c_rows), 1), dim=1).values
-    cols = torch.sort(torch.cat((f_cols, c_cols), 1), dim=1).values
-
-    def bins(starts: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
-        return (starts[:, :, None] >= edges[:, None, 1:-1]).sum(-1)
-
-    r_start, c_start = rows[:, :-1], cols[:, :-1]
+    if _kernels.AVAILABLE:
+        k_rows, k_cols, k_cell = _kernels.adaptive_partition(bx, (h, w), fine, coarse)
+        return Partition(
+            _as_long(k_rows, device),
+            _as_long(k_cols, device),
+            _as_long(k_cell, device),
+            spec.num_cells,
+        )
+    f_rows = _split_b(bx[:, 0], bx[:, 2], fine)
+    f_cols = _split_b(bx[:, 1], bx[:, 3], fine)
+    c_rows = np.broadcast_to(_split(0, h, coarse), (b, coarse + 1))
+    c_cols = np.broadcast_to(_split(0, w, coarse), (b, coarse + 1))
+    a_rows = np.sort(np.concatenate((f_rows, c_rows), 1), axis=1)
+    a_cols = np.sort(np.concatenate((f_cols, c_cols), 1), axis=1)
+    r_start, c_start = a_rows[:, :-1], a_cols[:, :-1]
     in_rows = (r_start >= bx[:, 0:1]) & (r_start < bx[:, 2:3])
     in_cols = (c_start >= bx[:, 1:2]) & (c_start < bx[:, 3:4])
-    fine_id = bins(r_start, f_rows)[:, :, None] * fine + bins(c_start, f_cols)[:, None, :]
-    coarse_id = (
-        fine * fine + bins(r_start, c_rows)[:, :, None] * coarse + bins(c_start, c_cols)[:, None, :]
+    fine_id = (
+        _segment_of(r_start, f_rows)[:, :, None] * fine + _segment_of(c_start, f_cols)[:, None, :]
     )
-    cell = torch.where(in_rows[:, :, None] & in_cols[:, None, :], fine_id, coarse_id)
-    return Partition(rows, cols, cell, spec.num_cells)
+    coarse_id = (
+        fine * fine
+        + _segment_of(r_start, c_rows)[:, :, None] * coarse
+        + _segment_of(c_start, c_cols)[:, None, :]
+    )
+    a_cell = np.where(in_rows[:, :, None] & in_cols[:, None, :], fine_id, coarse_id)
+    return Partition(
+        _as_long(a_rows, device), _as_long(a_cols, device), _as_long(a_cell, device), spec.num_cells
+    )
 
 
 def partition_from_cells(

@@ -19,7 +19,7 @@ import torch
 from torch import nn
 
 from microdepth._errors import FrameError, InputError
-from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, focus_features
+from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, check_frames, focus_features
 from microdepth.grids import GridSpec, grid_partition, localise, parse_grid
 from microdepth.io import read_frame
 from microdepth.preprocess import OUT_SIZE, ROI_SIZE, preprocess_frame, to_uint8
@@ -98,10 +98,10 @@ def extract_features(
     raw = (
         torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
     )
-    x = as_float_frames(raw)
+    x = check_frames(raw)  # (B, H, W), dtype kept: uint8 is never converted here
     b, h, w = x.shape
     if spec.kind == "adaptive" and boxes is None:
-        boxes, _ = locate_robots(raw.reshape(x.shape) if raw.dtype == torch.uint8 else x)
+        boxes, _ = locate_robots(x if x.dtype == torch.uint8 else as_float_frames(x))
     part = grid_partition(spec, (h, w), boxes, batch=b, device=x.device)
     return focus_features(raw, part, engine=engine)
 

@@ -18,6 +18,7 @@ import cv2
 import numpy as np
 import scipy.signal
 
+from microdepth import _kernels
 from microdepth._errors import FrameError
 from microdepth.io import to_gray
 
@@ -202,14 +203,49 @@ def deviation_threshold(
     Threshold
     """
     u8 = to_uint8(np.asarray(frame))
+    if _kernels.AVAILABLE:
+        dev, background, noise = _kernels.deviation_front_end(
+            u8, _gaussian_taps(blur_sigma), _ring(u8.shape)
+        )
+    else:
+        dev, background, noise = deviation_front_end_opencv(u8, blur_sigma)
+    level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
+    significant = bool(level >= max(min_level, min_contrast * noise))
+    return Threshold(mask, dev, float(level), background, noise, significant)
+
+
+def deviation_front_end_opencv(
+    u8: np.ndarray, blur_sigma: float
+) -> tuple[np.ndarray, float, float]:
+    """The per-pixel part of `deviation_threshold` with OpenCV calls, step by step.
+
+    Returns (deviation uint8, mean background level, noise level). The
+    compiled kernel (`microdepth._kernels.deviation_front_end`, used when
+    numba is installed) does the same in one pass, with OpenCV's fixed-point
+    blur reproduced exactly.
+    """
     blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
     plane = background_plane(blurred)
     dev = cv2.absdiff(blurred.astype(np.float32), plane)
     dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
-    noise = noise_level(u8)
-    level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
-    significant = bool(level >= max(min_level, min_contrast * noise))
-    return Threshold(mask, dev, float(level), float(plane.mean()), float(noise), significant)
+    return dev, float(plane.mean()), float(noise_level(u8))
+
+
+def _gaussian_taps(sigma: float) -> np.ndarray:
+    """Integer taps (in 1/256, summing to 256) of OpenCV's bit-exact 8-bit Gaussian blur.
+
+    Its kernel size rule for 8-bit images, the sampled Gaussian rounded to
+    1/256, the rounding error put on the centre tap.
+    """
+    ksize = round(sigma * 3 * 2 + 1) | 1
+    taps = np.round(cv2.getGaussianKernel(ksize, sigma).ravel() * 256.0).astype(np.int32)
+    taps[ksize // 2] += 256 - int(taps.sum())
+    return taps
+
+
+def _ring(shape: tuple[int, ...]) -> int:
+    """Width of the border strips `background_plane` fits the background to."""
+    return max(1, min(8, shape[0] // 4, shape[1] // 4))
 
 
 def canny_edges(mask: np.ndarray, low: float = 50.0, high: float = 150.0) -> np.ndarray:

@@ -1,4 +1,5 @@
-"""One-pass CPU kernel for the pooled focus measures (compiled with numba).
+"""Compiled CPU kernels (numba): the pooled focus measures in one pass, and the
+per-pixel front end of the robot threshold.
 
 `microdepth.focus` owns the definitions and the torch implementation; this
 kernel computes the same per-cell statistics on the CPU in one pass over each
@@ -11,9 +12,14 @@ into the cells when the segment ends; each pixel also goes into its cell's
 256-bin histogram, from which the entropy and the level moments come when
 the frame is done. Everything is on the 0..255 intensity scale.
 
-Compiled once per input dtype (uint8, float32) on first use and cached on
-disk by numba. The kernel releases the GIL, so `pooled_statistics` spreads
-chunks of a batch over ``torch.get_num_threads()`` threads.
+`deviation_front_end` is the per-pixel part of
+`microdepth.preprocess.deviation_threshold` (Gaussian blur, background plane
+from the border strips' medians, absolute deviation, noise residual) in one
+pass; the thresholds themselves stay with OpenCV.
+
+Compiled once per input dtype on first use and cached on disk by numba.
+The kernels release the GIL, so `pooled_statistics` spreads chunks of a
+batch over ``torch.get_num_threads()`` threads.
 """
 
 from __future__ import annotations
@@ -64,7 +70,11 @@ def n_log2_n(n_max: int) -> np.ndarray:
     return table
 
 
-def _jit(fn: Any) -> Any:
+def _jit(fn: Any = None, *, fast: bool = True) -> Any:
+    """numba.njit with this module's options; ``fast=False`` keeps IEEE float
+    semantics (no reassociation, no fused multiply-add) for bit-exact code."""
+    if fn is None:
+        return lambda f: _jit(f, fast=fast)
     if numba is None:  # pragma: no cover
         return fn
     return numba.njit(
@@ -72,7 +82,7 @@ def _jit(fn: Any) -> Any:
         nogil=True,
         boundscheck=False,
         error_model="numpy",
-        fastmath={"reassoc", "contract", "nsz", "nnan", "ninf", "arcp"},
+        fastmath={"reassoc", "contract", "nsz", "nnan", "ninf", "arcp"} if fast else False,
     )(fn)
 
 
@@ -199,13 +209,13 @@ def _pool_kernel(
                     hist_flat[offset[c] + np.int64(f[r, c])] += 1
             else:
                 for c in range(w):
-                    v = min(max(np.rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
+                    v = min(max(_rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
                     hist_flat[offset[c] + np.int64(v)] += 1
                 for jj in range(n_cb):
                     cell = block_cell[b, seg, jj]
                     s1 = 0.0
                     s2 = 0.0
-                    for c in range(col_edges[b, jj], col_edges[b, jj + 1]):
+                    for c in range(np.uint64(col_edges[b, jj]), np.uint64(col_edges[b, jj + 1])):
                         dv = np.float64(f[r, c]) - x0
                         s1 += dv
                         s2 += dv * dv
@@ -223,11 +233,12 @@ def _pool_kernel(
                 s_ten = 0.0
                 s_bren = 0.0
                 m = np.float32(0.0)
-                for c in range(c0, c1):
+                # unsigned indices: no negative-index wrap, so the sums vectorise
+                for c in range(np.uint64(c0), np.uint64(c1)):
                     s_log += a_log[c]
                     s_ten += a_ten[c]
                     m = a_max[c] if a_max[c] > m else m
-                for c in range(c0, cb):
+                for c in range(np.uint64(c0), np.uint64(cb)):
                     s_bren += a_bren[c]
                 stats[b, cell, 0] += s_log
                 stats[b, cell, 1] += s_ten
@@ -321,3 +332,240 @@ def pooled_statistics(
         with ThreadPoolExecutor(threads) as pool:
             list(pool.map(run, range(0, b, step)))
     return stats[:, :num_cells], sq_max[:, :num_cells].astype(np.float64)
+
+
+@_jit
+def _rint(x: float) -> float:
+    """Round half to even like np.rint, inlined (np.rint is a slow libm call in a loop)."""
+    f = np.floor(x)
+    d = x - f
+    if d > 0.5 or (d == 0.5 and np.floor(f * 0.5) * 2.0 != f):
+        f += 1.0
+    return f
+
+
+@_jit
+def _reflect_any(i: int, n: int) -> int:
+    """Reflect-101 index for any offset (repeated reflection for short axes)."""
+    if n == 1:
+        return 0
+    while i < 0 or i >= n:
+        i = -i if i < 0 else 2 * n - 2 - i
+    return i
+
+
+@_jit
+def _strip_median(hist: np.ndarray, n: int) -> float:
+    """np.median of n uint8 values from their 256-bin histogram."""
+    lo_rank = (n - 1) // 2
+    hi_rank = n // 2
+    seen = 0
+    lo = -1
+    for v in range(256):
+        seen += hist[v]
+        if lo < 0 and seen > lo_rank:
+            lo = v
+        if seen > hi_rank:
+            return 0.5 * (lo + v)
+    return float(lo)
+
+
+@_jit
+def _deviation_kernel(
+    frame: np.ndarray, taps: np.ndarray, ring: int, dev: np.ndarray, out: np.ndarray
+) -> None:
+    """Per-pixel front end of the deviation threshold of one (H, W) uint8 frame.
+
+    Writes the rounded |blur - background plane| to ``dev`` (uint8) and
+    ``out = (plane mean, noise level in DN)``.
+    """
+    h, w = frame.shape
+    r = taps.shape[0] // 2
+    pr = max(r, 1)
+    # reflect-101 padded copy (radius of the blur, at least 1 for the 3x3 box)
+    padded = np.empty((h + 2 * pr, w + 2 * pr), np.int32)
+    cols = np.empty(w + 2 * pr, np.int64)
+    for j in range(w + 2 * pr):
+        cols[j] = _reflect_any(j - pr, w)
+    for i in range(h + 2 * pr):
+        src = _reflect_any(i - pr, h)
+        for j in range(w + 2 * pr):
+            padded[i, j] = np.int32(frame[src, cols[j]])
+    # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns in
+    # integers, rounded once at the end.
+    horiz = np.zeros((h + 2 * pr, w), np.int32)
+    for i in range(h + 2 * pr):
+        for k in range(2 * r + 1):
+            t = taps[k]
+            off = np.uint64(pr - r + k)  # unsigned: no negative-index wrap, so it vectorises
+            for j in range(w):
+                horiz[i, j] += t * padded[i, np.uint64(j) + off]
+    acc = np.zeros((h, w), np.int32)
+    for i in range(h):
+        for k in range(2 * r + 1):
+            t = taps[k]
+            row = i + pr - r + k
+            for j in range(w):
+                acc[i, j] += t * horiz[row, j]
+    blur = np.empty((h, w), np.float32)
+    for i in range(h):
+        for j in range(w):
+            blur[i, j] = np.float32(min((acc[i, j] + 32768) >> 16, 255))
+    # Background plane through the medians of the four border strips.
+    hists = np.zeros((4, 256), np.int64)
+    for i in range(ring):
+        for j in range(w):
+            hists[0, np.int64(blur[i, j])] += 1
+            hists[1, np.int64(blur[h - ring + i, j])] += 1
+    for i in range(h):
+        for j in range(ring):
+            hists[2, np.int64(blur[i, j])] += 1
+            hists[3, np.int64(blur[i, w - ring + j])] += 1
+    top = _strip_median(hists[0], ring * w)
+    bottom = _strip_median(hists[1], ring * w)
+    left = _strip_median(hists[2], ring * h)
+    right = _strip_median(hists[3], ring * h)
+    row_slope = np.float32((bottom - top) / max(h - ring, 1))
+    col_slope = np.float32((right - left) / max(w - ring, 1))
+    level = np.float32(0.25 * (top + bottom + left + right))
+    half_h = np.float32((h - 1) / 2.0)
+    half_w = np.float32((w - 1) / 2.0)
+    col_term = np.empty(w, np.float32)
+    for j in range(w):
+        col_term[j] = (np.float32(j) - half_w) * col_slope
+    plane_sum = 0.0
+    for i in range(h):
+        row = level + (np.float32(i) - half_h) * row_slope
+        for j in range(w):
+            plane = row + col_term[j]
+            plane_sum += plane
+            dev[i, j] = np.uint8(min(_rint(abs(blur[i, j] - plane)), np.float32(255.0)))
+    out[0] = plane_sum / (h * w)
+    # Noise: median of |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
+    # with d = |9 I - box sum|, exactly (the rounding never ties).
+    noise_hist = np.zeros(256, np.int64)
+    box = np.empty(w, np.int32)
+    for i in range(h):
+        a = i + pr - 1
+        for j in range(w):
+            c = j + pr - 1
+            box[j] = (
+                padded[a, c]
+                + padded[a, c + 1]
+                + padded[a, c + 2]
+                + padded[a + 1, c]
+                + padded[a + 1, c + 1]
+                + padded[a + 1, c + 2]
+                + padded[a + 2, c]
+                + padded[a + 2, c + 1]
+                + padded[a + 2, c + 2]
+            )
+        for j in range(w):
+            d = abs(9 * padded[i + pr, j + pr] - box[j])
+            # (8 d + 9) / 18 is never an integer, so float division floors exactly
+            noise_hist[np.int64(min((8.0 * d + 9.0) / 18.0, 255.0))] += 1
+    half = 0.5 * h * w
+    seen = 0
+    q = 0
+    for v in range(256):
+        seen += noise_hist[v]
+        if seen >= half:
+            q = v
+            break
+    out[1] = 1.4826 * np.sqrt(9.0 / 8.0) * q / 4.0
+
+
+def deviation_front_end(
+    frame_u8: np.ndarray, taps: np.ndarray, ring: int
+) -> tuple[np.ndarray, float, float]:
+    """(deviation uint8, plane mean, noise DN) of one uint8 frame; see `_deviation_kernel`.
+
+    ``taps`` are the Gaussian's integer taps in 1/256 (summing to 256).
+    """
+    if not AVAILABLE:
+        raise RuntimeError("the compiled threshold front end needs numba")
+    frame = np.ascontiguousarray(frame_u8, np.uint8)
+    dev = np.empty(frame.shape, np.uint8)
+    out = np.zeros(2, np.float64)
+    _deviation_kernel(frame, np.ascontiguousarray(taps, np.int32), int(ring), dev, out)
+    return dev, float(out[0]), float(out[1])
+
+
+@_jit(fast=False)
+def _split_edges(start: int, stop: int, n: int, out: np.ndarray) -> None:
+    """n + 1 edges splitting [start, stop) as `microdepth.grids._split` does (IEEE float)."""
+    span = np.float64(stop - start)
+    for k in range(n + 1):
+        out[k] = np.int64(np.floor(start + span * (np.float64(k) / n) + 0.5))
+
+
+@_jit(fast=False)
+def _segment(x: int, edges: np.ndarray) -> int:
+    """Index of the segment of ``edges`` holding ``x`` (count of inner edges <= x)."""
+    s = 0
+    for k in range(1, edges.shape[0] - 1):
+        if x >= edges[k]:
+            s += 1
+    return s
+
+
+@_jit(fast=False)
+def _adaptive_partition_kernel(
+    boxes: np.ndarray,
+    h: int,
+    w: int,
+    fine: int,
+    coarse: int,
+    rows: np.ndarray,
+    cols: np.ndarray,
+    cell: np.ndarray,
+) -> None:
+    f_rows = np.empty(fine + 1, np.int64)
+    f_cols = np.empty(fine + 1, np.int64)
+    c_rows = np.empty(coarse + 1, np.int64)
+    c_cols = np.empty(coarse + 1, np.int64)
+    _split_edges(0, h, coarse, c_rows)
+    _split_edges(0, w, coarse, c_cols)
+    n_r = rows.shape[1] - 1
+    n_c = cols.shape[1] - 1
+    for b in range(boxes.shape[0]):
+        r0, c0, r1, c1 = boxes[b, 0], boxes[b, 1], boxes[b, 2], boxes[b, 3]
+        _split_edges(r0, r1, fine, f_rows)
+        _split_edges(c0, c1, fine, f_cols)
+        rows[b, : fine + 1] = f_rows
+        rows[b, fine + 1 :] = c_rows
+        rows[b] = np.sort(rows[b])
+        cols[b, : fine + 1] = f_cols
+        cols[b, fine + 1 :] = c_cols
+        cols[b] = np.sort(cols[b])
+        for i in range(n_r):
+            rs = rows[b, i]
+            in_r = r0 <= rs < r1
+            for j in range(n_c):
+                cs = cols[b, j]
+                if in_r and c0 <= cs < c1:
+                    cell[b, i, j] = _segment(rs, f_rows) * fine + _segment(cs, f_cols)
+                else:
+                    cell[b, i, j] = (
+                        fine * fine + _segment(rs, c_rows) * coarse + _segment(cs, c_cols)
+                    )
+
+
+def adaptive_partition(
+    boxes: np.ndarray, shape: tuple[int, int], fine: int, coarse: int
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Row edges, column edges and block cells of the adaptive grid for (B, 4) boxes.
+
+    The same arrays as `microdepth.grids.grid_partition` builds with NumPy,
+    without its per-call overhead (this runs for every frame of a control loop).
+    """
+    if not AVAILABLE:
+        raise RuntimeError("the compiled partition builder needs numba")
+    bx = np.ascontiguousarray(boxes, np.int64)
+    b = bx.shape[0]
+    n_edges = fine + coarse + 2
+    rows = np.empty((b, n_edges), np.int64)
+    cols = np.empty((b, n_edges), np.int64)
+    cell = np.empty((b, n_edges - 1, n_edges - 1), np.int64)
+    _adaptive_partition_kernel(bx, int(shape[0]), int(shape[1]), fine, coarse, rows, cols, cell)
+    return rows, cols, cell
