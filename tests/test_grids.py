@@ -207,7 +207,7 @@ class TestGrids:
 
 def test_compiled_adaptive_partition_equals_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
     from microdepth import _kernels
-    from microdepth.grids import grid_partition
+    from microdepth.grids import _adaptive_partition_torch, grid_partition
 
     if not _kernels.AVAILABLE:
         pytest.skip("needs numba")
@@ -217,7 +217,10 @@ def test_compiled_adaptive_partition_equals_numpy(monkeypatch: pytest.MonkeyPatc
     boxes[0] = (0, 0, 224, 224)  # the whole-frame fallback
     boxes[1] = (56, 56, 112, 112)  # box edges on coarse edges
     compiled = grid_partition("adaptive:5x3", (224, 224), boxes)
+    traced_form = _adaptive_partition_torch(
+        parse_grid("adaptive:5x3"), (224, 224), torch.from_numpy(boxes), "cpu"
+    )
     monkeypatch.setattr(_kernels, "AVAILABLE", False)
     plain = grid_partition("adaptive:5x3", (224, 224), boxes)
-    for a, b in zip(compiled[:3], plain[:3], strict=True):
-        assert torch.equal(a, b)
+    for a, b, c in zip(compiled[:3], plain[:3], traced_form[:3], strict=True):
+        assert torch.equal(a, b) and torch.equal(a, c)

@@ -372,12 +372,19 @@ def _strip_median(hist: np.ndarray, n: int) -> float:
 
 @_jit
 def _deviation_kernel(
-    frame: np.ndarray, taps: np.ndarray, ring: int, dev: np.ndarray, out: np.ndarray
+    frame: np.ndarray,
+    taps: np.ndarray,
+    ring: int,
+    dev: np.ndarray,
+    blurred: np.ndarray,
+    planes: np.ndarray,
+    out: np.ndarray,
 ) -> None:
     """Per-pixel front end of the deviation threshold of one (H, W) uint8 frame.
 
-    Writes the rounded |blur - background plane| to ``dev`` (uint8) and
-    ``out = (plane mean, noise level in DN)``.
+    Writes the blurred frame (uint8), the background plane (float32), the
+    rounded |blur - plane| to ``dev`` (uint8) and ``out = (plane mean, noise
+    level in DN)``.
     """
     h, w = frame.shape
     r = taps.shape[0] // 2
@@ -410,7 +417,9 @@ def _deviation_kernel(
     blur = np.empty((h, w), np.float32)
     for i in range(h):
         for j in range(w):
-            blur[i, j] = np.float32(min((acc[i, j] + 32768) >> 16, 255))
+            v = min((acc[i, j] + 32768) >> 16, 255)
+            blur[i, j] = np.float32(v)
+            blurred[i, j] = np.uint8(v)
     # Background plane through the medians of the four border strips.
     hists = np.zeros((4, 256), np.int64)
     for i in range(ring):
@@ -438,6 +447,7 @@ def _deviation_kernel(
         row = level + (np.float32(i) - half_h) * row_slope
         for j in range(w):
             plane = row + col_term[j]
+            planes[i, j] = plane
             plane_sum += plane
             dev[i, j] = np.uint8(min(_rint(abs(blur[i, j] - plane)), np.float32(255.0)))
     out[0] = plane_sum / (h * w)
@@ -477,8 +487,10 @@ def _deviation_kernel(
 
 def deviation_front_end(
     frame_u8: np.ndarray, taps: np.ndarray, ring: int
-) -> tuple[np.ndarray, float, float]:
-    """(deviation uint8, plane mean, noise DN) of one uint8 frame; see `_deviation_kernel`.
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+    """(deviation, blurred, plane, plane mean, noise DN) of one uint8 frame.
+
+    See `_deviation_kernel`.
 
     ``taps`` are the Gaussian's integer taps in 1/256 (summing to 256).
     """
@@ -486,9 +498,13 @@ def deviation_front_end(
         raise RuntimeError("the compiled threshold front end needs numba")
     frame = np.ascontiguousarray(frame_u8, np.uint8)
     dev = np.empty(frame.shape, np.uint8)
+    blurred = np.empty(frame.shape, np.uint8)
+    plane = np.empty(frame.shape, np.float32)
     out = np.zeros(2, np.float64)
-    _deviation_kernel(frame, np.ascontiguousarray(taps, np.int32), int(ring), dev, out)
-    return dev, float(out[0]), float(out[1])
+    _deviation_kernel(
+        frame, np.ascontiguousarray(taps, np.int32), int(ring), dev, blurred, plane, out
+    )
+    return dev, blurred, plane, float(out[0]), float(out[1])
 
 
 @_jit(fast=False)

@@ -239,7 +239,8 @@ def focus_features(
         ``"torch"`` runs the batched torch code on the frames' device;
         ``"fused"`` the one-pass compiled CPU kernel (`microdepth._kernels`);
         ``"auto"`` takes the kernel for CPU input when numba is installed,
-        torch otherwise. Both give the same features (to float rounding).
+        torch otherwise (and while a model is traced or exported to ONNX).
+        Both give the same features (to float rounding).
 
     Returns
     -------
@@ -262,7 +263,10 @@ def focus_features(
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
     fused = engine == "fused" or (
-        engine == "auto" and raw.device.type == "cpu" and _kernels.AVAILABLE
+        engine == "auto"
+        and raw.device.type == "cpu"
+        and _kernels.AVAILABLE
+        and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
     )
     if fused and raw.device.type != "cpu":
         raise ValueError(f"engine='fused' runs on the CPU; frames are on {raw.device}")

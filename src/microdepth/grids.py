@@ -284,6 +284,11 @@ def _as_long(values: np.ndarray | torch.Tensor, device: torch.device | str) -> t
     return torch.as_tensor(np.array(values, dtype=np.int64), device=device)
 
 
+def _tracing() -> bool:
+    """True while torch traces or exports a model (graphs need torch operations)."""
+    return bool(torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
+
+
 def _split_b(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
     """Batched `_split`: (B,) starts and stops -> (B, n + 1) edges."""
     k = np.arange(n + 1, dtype=np.float64) / n
@@ -334,6 +339,10 @@ def grid_partition(
         return Partition(rows, cols, cell, n * n)
     if boxes is None:
         raise ValueError("grid_partition: the adaptive grid needs the robot boxes (B, 4)")
+    if isinstance(boxes, torch.Tensor) and (
+        _tracing() or boxes.device.type != "cpu" or torch.device(device).type != "cpu"
+    ):
+        return _adaptive_partition_torch(spec, shape, boxes, device)
     bx = (
         boxes.detach().cpu().numpy() if isinstance(boxes, torch.Tensor) else np.asarray(boxes)
     ).astype(np.int64, copy=False)
@@ -370,6 +379,45 @@ def grid_partition(
     return Partition(
         _as_long(a_rows, device), _as_long(a_cols, device), _as_long(a_cell, device), spec.num_cells
     )
+
+
+def _split_t(start: torch.Tensor, stop: torch.Tensor, n: int) -> torch.Tensor:
+    """Torch twin of `_split` for a batch: (B,) starts and stops -> (B, n + 1) edges."""
+    k = torch.arange(n + 1, device=start.device, dtype=torch.float64) / n
+    span = (stop - start).to(torch.float64)
+    return torch.floor(start[:, None] + span[:, None] * k + 0.5).to(torch.int64)
+
+
+def _adaptive_partition_torch(
+    spec: GridSpec, shape: tuple[int, int], boxes: torch.Tensor, device: torch.device | str
+) -> Partition:
+    """The adaptive partition in torch operations, for traced and exported models
+    (the boxes stay an input of the graph) and for boxes on an accelerator."""
+    h, w = shape
+    bx = _as_long(boxes, device)
+    if bx.ndim != 2 or bx.shape[1] != 4:
+        raise ValueError(f"boxes: expected (B, 4) robot boxes, got shape {tuple(bx.shape)}")
+    b = bx.shape[0]
+    fine, coarse = spec.fine, spec.coarse
+    f_rows = _split_t(bx[:, 0], bx[:, 2], fine)
+    f_cols = _split_t(bx[:, 1], bx[:, 3], fine)
+    c_rows = _as_long(_split(0, h, coarse), device).expand(b, coarse + 1)
+    c_cols = _as_long(_split(0, w, coarse), device).expand(b, coarse + 1)
+    rows = torch.sort(torch.cat((f_rows, c_rows), 1), dim=1).values
+    cols = torch.sort(torch.cat((f_cols, c_cols), 1), dim=1).values
+
+    def bins(starts: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
+        return (starts[:, :, None] >= edges[:, None, 1:-1]).sum(-1)
+
+    r_start, c_start = rows[:, :-1], cols[:, :-1]
+    in_rows = (r_start >= bx[:, 0:1]) & (r_start < bx[:, 2:3])
+    in_cols = (c_start >= bx[:, 1:2]) & (c_start < bx[:, 3:4])
+    fine_id = bins(r_start, f_rows)[:, :, None] * fine + bins(c_start, f_cols)[:, None, :]
+    coarse_id = (
+        fine * fine + bins(r_start, c_rows)[:, :, None] * coarse + bins(c_start, c_cols)[:, None, :]
+    )
+    cell = torch.where(in_rows[:, :, None] & in_cols[:, None, :], fine_id, coarse_id)
+    return Partition(rows, cols, cell, spec.num_cells)
 
 
 def partition_from_cells(

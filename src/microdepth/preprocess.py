@@ -12,6 +12,7 @@ deviation from the background level rather than on raw intensity.
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -74,7 +75,9 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     ``scipy.signal.wiener`` and some thirty times faster on a camera frame);
     an even window goes through scipy.
     """
-    f = np.asarray(frame, np.float64)
+    f = np.asarray(frame)
+    if not np.issubdtype(f.dtype, np.floating):
+        f = f.astype(np.float64)
     if f.ndim != 2:
         raise ValueError(f"frame: expected a 2-D (H, W) array, got shape {f.shape}")
     if size < 1:
@@ -86,34 +89,83 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
     # border; reflect instead. Where the local variance is zero scipy divides
     # by it, then replaces the result by the local mean: the warning is noise.
-    padded = np.pad(f, r, mode="reflect") if r else f
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = _wiener_same(padded, k) if k % 2 else scipy.signal.wiener(padded, (k, k))
+        if k % 2:
+            out = _wiener_same(
+                _reflect_into(f, r, _workspace(f.shape, r)), k, _workspace(f.shape, r, 3)
+            )
+        else:
+            f = f.astype(np.float64, copy=False)
+            padded = np.pad(f, r, mode="reflect") if r else f
+            out = scipy.signal.wiener(padded, (k, k))
     if r:
         out = out[r:-r, r:-r]
-    return np.asarray(out, np.float32)
+    return np.array(out, np.float32)  # a copy: the workspace is reused
 
 
-def _wiener_same(im: np.ndarray, k: int) -> np.ndarray:
+#: Per-thread scratch arrays of the Wiener filter, kept for the last frame
+#: shape: a camera frame needs some 20 MB of temporaries, and fresh pages cost
+#: more than the arithmetic (the kernel zero-fills every new page).
+_SCRATCH = threading.local()
+
+
+def _workspace(shape: tuple[int, ...], r: int, n: int = 1) -> list[np.ndarray]:
+    """``n`` float64 arrays of the padded shape, reused between calls on this thread
+    (index 0 holds the padded frame; ``n=3`` asks for the three after it)."""
+    padded = (shape[0] + 2 * r, shape[1] + 2 * r)
+    cache = getattr(_SCRATCH, "arrays", None)
+    if cache is None or cache[0].shape != padded:
+        cache = [np.empty(padded, np.float64) for _ in range(4)]
+        _SCRATCH.arrays = cache
+    return cache[:1] if n == 1 else cache[1 : 1 + n]
+
+
+def _reflect_into(f: np.ndarray, r: int, work: list[np.ndarray]) -> np.ndarray:
+    """``np.pad(f, r, mode="reflect")`` written into the workspace's first array."""
+    h, w = f.shape
+    if r == 0:
+        np.copyto(work[0], f)
+        return work[0]
+    if r >= min(h, w):  # repeated reflection: leave it to NumPy
+        work[0][...] = np.pad(f, r, mode="reflect")
+        return work[0]
+    out = work[0]
+    out[r : r + h, r : r + w] = f
+    for i in range(1, r + 1):
+        out[r - i, r : r + w] = out[r + i, r : r + w]
+        out[r + h - 1 + i, r : r + w] = out[r + h - 1 - i, r : r + w]
+    for i in range(1, r + 1):
+        out[:, r - i] = out[:, r + i]
+        out[:, r + w - 1 + i] = out[:, r + w - 1 - i]
+    return out
+
+
+def _wiener_same(im: np.ndarray, k: int, work: list[np.ndarray] | None = None) -> np.ndarray:
     """``scipy.signal.wiener(im, (k, k))`` for odd ``k``, local sums by OpenCV box filters.
 
     Same windows (zero outside the array, centred), same noise estimate (the
     mean local variance over the whole array), same replacement by the local
-    mean where the local variance is below the noise.
+    mean where the local variance is below the noise. ``work``: three
+    scratch arrays of ``im``'s shape; ``im`` itself is overwritten with the
+    result when they are given.
     """
+    mean, var, tmp = work if work is not None else [np.empty_like(im) for _ in range(3)]
+    out = im if work is not None else im.copy()
 
-    def local_mean(a: np.ndarray) -> np.ndarray:
-        return np.asarray(
-            cv2.boxFilter(a, cv2.CV_64F, (k, k), normalize=True, borderType=cv2.BORDER_CONSTANT)
+    def local_mean(a: np.ndarray, dst: np.ndarray) -> None:
+        cv2.boxFilter(
+            a, cv2.CV_64F, (k, k), dst=dst, normalize=True, borderType=cv2.BORDER_CONSTANT
         )
 
-    mean = local_mean(im)
-    var = local_mean(np.square(im))
-    var -= np.square(mean)
+    local_mean(im, mean)
+    np.square(im, out=tmp)
+    local_mean(tmp, var)
+    np.square(mean, out=tmp)
+    var -= tmp
     noise = var.mean()
-    gain = np.divide(noise, var)
+    gain = np.divide(noise, var, out=tmp)
     np.subtract(1.0, gain, out=gain)
-    out = np.subtract(im, mean)
+    out -= mean
     out *= gain
     out += mean
     np.copyto(out, mean, where=var < noise)
@@ -180,6 +232,8 @@ class Threshold:
     background: float  # mean background level in DN
     noise: float  # robust pixel-noise level in DN
     significant: bool  # the threshold stands clear of the noise
+    blurred: np.ndarray  # (H, W) uint8, the frame after the Gaussian blur
+    plane: np.ndarray  # (H, W) float32, the background plane
 
 
 def deviation_threshold(
@@ -204,22 +258,23 @@ def deviation_threshold(
     """
     u8 = to_uint8(np.asarray(frame))
     if _kernels.AVAILABLE:
-        dev, background, noise = _kernels.deviation_front_end(
+        dev, blurred, plane, background, noise = _kernels.deviation_front_end(
             u8, _gaussian_taps(blur_sigma), _ring(u8.shape)
         )
     else:
-        dev, background, noise = deviation_front_end_opencv(u8, blur_sigma)
+        dev, blurred, plane, background, noise = deviation_front_end_opencv(u8, blur_sigma)
     level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     significant = bool(level >= max(min_level, min_contrast * noise))
-    return Threshold(mask, dev, float(level), background, noise, significant)
+    return Threshold(mask, dev, float(level), background, noise, significant, blurred, plane)
 
 
 def deviation_front_end_opencv(
     u8: np.ndarray, blur_sigma: float
-) -> tuple[np.ndarray, float, float]:
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
     """The per-pixel part of `deviation_threshold` with OpenCV calls, step by step.
 
-    Returns (deviation uint8, mean background level, noise level). The
+    Returns (deviation uint8, blurred uint8, background plane float32, mean
+    background level, noise level). The
     compiled kernel (`microdepth._kernels.deviation_front_end`, used when
     numba is installed) does the same in one pass, with OpenCV's fixed-point
     blur reproduced exactly.
@@ -228,7 +283,7 @@ def deviation_front_end_opencv(
     plane = background_plane(blurred)
     dev = cv2.absdiff(blurred.astype(np.float32), plane)
     dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
-    return dev, float(plane.mean()), float(noise_level(u8))
+    return dev, blurred, plane, float(plane.mean()), float(noise_level(u8))
 
 
 def _gaussian_taps(sigma: float) -> np.ndarray:

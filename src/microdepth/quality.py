@@ -58,7 +58,7 @@ import cv2
 import numpy as np
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.preprocess import background_plane, deviation_threshold, to_uint8
+from microdepth.preprocess import deviation_threshold, to_uint8
 
 __all__ = [
     "FRAME_STATUSES",
@@ -208,12 +208,28 @@ def _local_deviation(blurred: np.ndarray, strong: np.ndarray, plane: np.ndarray)
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * radius + 1, 2 * radius + 1))
     keep = 1.0 - cv2.dilate(strong.astype(np.uint8), disc).astype(np.float32)
     sigma = max(h, w) / 8.0
-    num = cv2.GaussianBlur(blurred * keep, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
-    den = cv2.GaussianBlur(keep, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
+    num = _wide_blur(blurred * keep, sigma)
+    den = _wide_blur(keep, sigma)
     plane_weight = 0.05  # the plane's say where few background pixels are near
     background = (num + plane_weight * plane) / (den + plane_weight)
     deviation: np.ndarray = np.abs(blurred - background)
     return deviation
+
+
+def _wide_blur(image: np.ndarray, sigma: float) -> np.ndarray:
+    """Gaussian blur of a float image over ``sigma`` px, on a grid ``sigma / 4`` apart.
+
+    The result is smooth on the scale of sigma, so it is computed on a frame
+    shrunk (area averaging) by that factor and brought back by bilinear
+    interpolation: several times cheaper than the full kernel of 8 sigma.
+    """
+    h, w = image.shape
+    q = max(1, int(sigma // 4))
+    if q == 1 or min(h, w) < 4 * q:
+        return np.asarray(cv2.GaussianBlur(image, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101))
+    small = cv2.resize(image, (w // q, h // q), interpolation=cv2.INTER_AREA)
+    small = cv2.GaussianBlur(small, (0, 0), sigma / q, borderType=cv2.BORDER_REFLECT_101)
+    return np.asarray(cv2.resize(small, (w, h), interpolation=cv2.INTER_LINEAR))
 
 
 def _regions(
@@ -237,9 +253,7 @@ def _regions(
     if not thr.significant:
         return [], thr.level, thr.noise, False, f
     strong = thr.mask > 0
-    blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
-    blurred = blurred.astype(np.float32)
-    deviation = _local_deviation(blurred, strong, background_plane(blurred))
+    deviation = _local_deviation(thr.blurred.astype(np.float32), strong, thr.plane)
     low = max(noise_multiple * thr.noise, min_level_dn)
     extent: np.ndarray = (deviation >= low).astype(np.uint8)
     if close_px > 1:
@@ -368,25 +382,23 @@ def assess_frame(
     )
 
     def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-        rows, cols = np.nonzero(mask)
-        return (
-            int(rows.min()) * f,
-            int(cols.min()) * f,
-            min(h, (int(rows.max()) + 1) * f),
-            min(w, (int(cols.max()) + 1) * f),
-        )
+        c0, r0, bw, bh = cv2.boundingRect(mask)  # of the non-zero pixels
+        return r0 * f, c0 * f, min(h, (r0 + bh) * f), min(w, (c0 + bw) * f)
 
     def region(mask: np.ndarray, core: np.ndarray) -> Region:
-        area = float(mask.sum()) * f * f
+        area = float(cv2.countNonZero(mask)) * f * f
         core_box = bbox(core)
         box = bbox(mask)
         margin = max(0, min(box[0], box[1], h - box[2], w - box[3]))
-        rows, cols = np.nonzero(core)
-        centre = ((float(rows.mean()) + 0.5) * f, (float(cols.mean()) + 0.5) * f)
+        m = cv2.moments(core, binaryImage=True)  # centroid of the strong pixels
+        centre = ((m["m01"] / m["m00"] + 0.5) * f, (m["m10"] / m["m00"] + 0.5) * f)
         return Region(box, area, area / (h * w), core_box, margin, centre)
 
+    masks = [(m.view(np.uint8), c.view(np.uint8)) for m, c in found]
     regions = tuple(
-        region(m, c) for m, c in found if float(m.sum()) * f * f >= min_area_fraction * h * w
+        region(m, c)
+        for m, c in masks
+        if float(cv2.countNonZero(m)) * f * f >= min_area_fraction * h * w
     )
     if not significant or not regions:
         why = (
