@@ -119,14 +119,14 @@ def test_compiled_threshold_front_end_equals_opencv_steps(sigma: float) -> None:
     ]
     for frame in frames:
         frame = to_uint8(frame)
-        dev, blurred, plane, background, noise = _kernels.deviation_front_end(
+        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
             frame, _gaussian_taps(sigma), _ring(frame.shape)
         )
-        ref_dev, ref_blurred, ref_plane, ref_background, ref_noise = deviation_front_end_opencv(
+        ref_dev, ref_blurred, ref_medians, ref_background, ref_noise = deviation_front_end_opencv(
             frame, sigma
         )
         np.testing.assert_array_equal(blurred, ref_blurred)
-        np.testing.assert_allclose(plane, ref_plane, atol=1e-4)
+        assert medians == ref_medians
         assert noise == ref_noise
         assert background == pytest.approx(ref_background, abs=1e-4)
         # the plane is the same float32 sum, up to a fused multiply-add: a

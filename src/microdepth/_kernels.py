@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -57,6 +58,22 @@ STATS = (
 )
 
 _N_LOG_N: dict[int, np.ndarray] = {}
+_SCRATCH = threading.local()
+
+
+def scratch(name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
+    """A per-thread array kept between calls (for one shape per name at a time).
+
+    Large fresh arrays come from newly mapped memory, and its first touch
+    (the kernel zero-fills each page) costs more here than the arithmetic.
+    """
+    arrays: dict[str, np.ndarray] | None = getattr(_SCRATCH, "arrays", None)
+    if arrays is None:
+        arrays = _SCRATCH.arrays = {}
+    a = arrays.get(name)
+    if a is None or a.shape != shape or a.dtype != dtype:
+        a = arrays[name] = np.empty(shape, dtype)
+    return a
 
 
 def n_log2_n(n_max: int) -> np.ndarray:
@@ -106,6 +123,9 @@ def _pool_kernel(
     stats: np.ndarray,
     sq_max: np.ndarray,
     n_log_n: np.ndarray,
+    pad: np.ndarray,
+    vert: np.ndarray,
+    smooth: np.ndarray,
 ) -> None:
     """Accumulate per-cell statistics of (B, H, W) uint8 (``is_u8``) or float-in-[0, 1] frames.
 
@@ -113,18 +133,20 @@ def _pool_kernel(
     (largest Gx^2 + Gy^2) must be zero on entry; ``slots`` is the number of
     cells plus one for blocks that belong to no cell. ``n_log_n`` is
     `n_log2_n` of at least H * W: the entropy of a cell of N pixels whose
-    levels occur n_k times is log2 N - sum(n_k log2 n_k) / N.
+    levels occur n_k times is log2 N - sum(n_k log2 n_k) / N. ``pad``
+    (H + 10, W + 10), ``vert`` (H + 2, W + 10) and ``smooth`` (H + 2, W + 2)
+    float32 are scratch.
     """
     n_frames, h, w = frames.shape
     scale = np.float32(1.0) if is_u8 else np.float32(255.0)
     hp, wp = h + 2 * PAD, w + 2 * PAD
-    pad = np.empty((hp, wp), np.float32)
-    vert = np.empty((h + 2, wp), np.float32)
-    smooth = np.empty((h + 2, w + 2), np.float32)
     a_log = np.zeros(w, np.float32)
     a_ten = np.zeros(w, np.float32)
     a_bren = np.zeros(w, np.float32)
     a_max = np.zeros(w, np.float32)
+    a_s1 = np.zeros(w, np.float64)  # float input only: centred sum and sum of squares
+    a_s2 = np.zeros(w, np.float64)
+    lv = np.empty(w, np.int32)
     sq = np.empty(w, np.float32)
     offset = np.empty(w, np.int64)
     t0 = np.float32(taps[4])
@@ -209,18 +231,14 @@ def _pool_kernel(
                     hist_flat[offset[c] + np.int64(f[r, c])] += 1
             else:
                 for c in range(w):
-                    v = min(max(_rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
-                    hist_flat[offset[c] + np.int64(v)] += 1
-                for jj in range(n_cb):
-                    cell = block_cell[b, seg, jj]
-                    s1 = 0.0
-                    s2 = 0.0
-                    for c in range(np.uint64(col_edges[b, jj]), np.uint64(col_edges[b, jj + 1])):
-                        dv = np.float64(f[r, c]) - x0
-                        s1 += dv
-                        s2 += dv * dv
-                    stats[b, cell, 5] += s1
-                    stats[b, cell, 6] += s2
+                    lv[c] = np.int32(
+                        min(max(_rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
+                    )
+                    dv = np.float64(f[r, c]) - x0
+                    a_s1[c] += dv
+                    a_s2[c] += dv * dv
+                for c in range(w):
+                    hist_flat[offset[c] + lv[c]] += 1
             if r + 1 < seg_end:
                 continue
             rows = seg_end - seg_start
@@ -240,6 +258,14 @@ def _pool_kernel(
                     m = a_max[c] if a_max[c] > m else m
                 for c in range(np.uint64(c0), np.uint64(cb)):
                     s_bren += a_bren[c]
+                if not is_u8:  # moments of the float values
+                    s1 = 0.0
+                    s2 = 0.0
+                    for c in range(np.uint64(c0), np.uint64(c1)):
+                        s1 += a_s1[c]
+                        s2 += a_s2[c]
+                    stats[b, cell, 5] += s1
+                    stats[b, cell, 6] += s2
                 stats[b, cell, 0] += s_log
                 stats[b, cell, 1] += s_ten
                 stats[b, cell, 2] += s_bren
@@ -251,6 +277,8 @@ def _pool_kernel(
                 a_log[c] = 0.0
                 a_ten[c] = 0.0
                 a_bren[c] = 0.0
+                a_s1[c] = 0.0
+                a_s2[c] = 0.0
                 a_max[c] = 0.0
             # the next non-empty row segment (equal edges make empty ones)
             while seg + 1 < row_edges.shape[1] - 1 and row_edges[b, seg + 1] <= r + 1:
@@ -318,15 +346,31 @@ def pooled_statistics(
         raise TypeError(f"frames: expected uint8 or float32, got {frames.dtype}")
     taps = np.ascontiguousarray(taps, np.float64)
     threads = max(1, min(threads, b))
+    h, w = frames.shape[1:]
+
+    def work() -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # this thread's scratch
+        return (
+            scratch("pool_pad", (h + 2 * PAD, w + 2 * PAD), np.float32),
+            scratch("pool_vert", (h + 2, w + 2 * PAD), np.float32),
+            scratch("pool_smooth", (h + 2, w + 2), np.float32),
+        )
+
     if threads == 1:
-        _pool_kernel(frames, is_u8, taps, *args, stats, sq_max, table)
+        _pool_kernel(frames, is_u8, taps, *args, stats, sq_max, table, *work())
     else:
         step = math.ceil(b / threads)
 
         def run(start: int) -> None:
             sl = slice(start, start + step)
             _pool_kernel(
-                frames[sl], is_u8, taps, *(a[sl] for a in args), stats[sl], sq_max[sl], table
+                frames[sl],
+                is_u8,
+                taps,
+                *(a[sl] for a in args),
+                stats[sl],
+                sq_max[sl],
+                table,
+                *work(),
             )
 
         with ThreadPoolExecutor(threads) as pool:
@@ -377,20 +421,24 @@ def _deviation_kernel(
     ring: int,
     dev: np.ndarray,
     blurred: np.ndarray,
-    planes: np.ndarray,
     out: np.ndarray,
+    padded: np.ndarray,
+    horiz: np.ndarray,
+    acc: np.ndarray,
+    blur: np.ndarray,
 ) -> None:
     """Per-pixel front end of the deviation threshold of one (H, W) uint8 frame.
 
-    Writes the blurred frame (uint8), the background plane (float32), the
-    rounded |blur - plane| to ``dev`` (uint8) and ``out = (plane mean, noise
-    level in DN)``.
+    Writes the blurred frame (uint8), the rounded |blur - background plane|
+    to ``dev`` (uint8) and ``out = (plane mean, noise level in DN, and the
+    medians of the top, bottom, left and right strips)``. ``padded`` (H + 2p,
+    W + 2p), ``horiz`` (H + 2p, W), ``acc`` (H, W) int32 and ``blur`` (H, W)
+    float32 are scratch, p = max(1, len(taps) // 2).
     """
     h, w = frame.shape
     r = taps.shape[0] // 2
     pr = max(r, 1)
     # reflect-101 padded copy (radius of the blur, at least 1 for the 3x3 box)
-    padded = np.empty((h + 2 * pr, w + 2 * pr), np.int32)
     cols = np.empty(w + 2 * pr, np.int64)
     for j in range(w + 2 * pr):
         cols[j] = _reflect_any(j - pr, w)
@@ -400,21 +448,20 @@ def _deviation_kernel(
             padded[i, j] = np.int32(frame[src, cols[j]])
     # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns in
     # integers, rounded once at the end.
-    horiz = np.zeros((h + 2 * pr, w), np.int32)
+    horiz[:] = 0
     for i in range(h + 2 * pr):
         for k in range(2 * r + 1):
             t = taps[k]
             off = np.uint64(pr - r + k)  # unsigned: no negative-index wrap, so it vectorises
             for j in range(w):
                 horiz[i, j] += t * padded[i, np.uint64(j) + off]
-    acc = np.zeros((h, w), np.int32)
+    acc[:] = 0
     for i in range(h):
         for k in range(2 * r + 1):
             t = taps[k]
             row = i + pr - r + k
             for j in range(w):
                 acc[i, j] += t * horiz[row, j]
-    blur = np.empty((h, w), np.float32)
     for i in range(h):
         for j in range(w):
             v = min((acc[i, j] + 32768) >> 16, 255)
@@ -447,10 +494,13 @@ def _deviation_kernel(
         row = level + (np.float32(i) - half_h) * row_slope
         for j in range(w):
             plane = row + col_term[j]
-            planes[i, j] = plane
             plane_sum += plane
             dev[i, j] = np.uint8(min(_rint(abs(blur[i, j] - plane)), np.float32(255.0)))
     out[0] = plane_sum / (h * w)
+    out[2] = top
+    out[3] = bottom
+    out[4] = left
+    out[5] = right
     # Noise: median of |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
     # with d = |9 I - box sum|, exactly (the rounding never ties).
     noise_hist = np.zeros(256, np.int64)
@@ -487,24 +537,34 @@ def _deviation_kernel(
 
 def deviation_front_end(
     frame_u8: np.ndarray, taps: np.ndarray, ring: int
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
-    """(deviation, blurred, plane, plane mean, noise DN) of one uint8 frame.
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float], float, float]:
+    """(deviation, blurred, strip medians, plane mean, noise DN) of one uint8 frame.
 
-    See `_deviation_kernel`.
-
-    ``taps`` are the Gaussian's integer taps in 1/256 (summing to 256).
+    ``taps`` are the Gaussian's integer taps in 1/256 (summing to 256). See
+    `_deviation_kernel`.
     """
     if not AVAILABLE:
         raise RuntimeError("the compiled threshold front end needs numba")
     frame = np.ascontiguousarray(frame_u8, np.uint8)
+    h, w = frame.shape
+    p = max(1, len(taps) // 2)
     dev = np.empty(frame.shape, np.uint8)
     blurred = np.empty(frame.shape, np.uint8)
-    plane = np.empty(frame.shape, np.float32)
-    out = np.zeros(2, np.float64)
+    out = np.zeros(6, np.float64)
     _deviation_kernel(
-        frame, np.ascontiguousarray(taps, np.int32), int(ring), dev, blurred, plane, out
+        frame,
+        np.ascontiguousarray(taps, np.int32),
+        int(ring),
+        dev,
+        blurred,
+        out,
+        scratch("dev_padded", (h + 2 * p, w + 2 * p), np.int32),
+        scratch("dev_horiz", (h + 2 * p, w), np.int32),
+        scratch("dev_acc", (h, w), np.int32),
+        scratch("dev_blur", (h, w), np.float32),
     )
-    return dev, blurred, plane, float(out[0]), float(out[1])
+    medians = (float(out[2]), float(out[3]), float(out[4]), float(out[5]))
+    return dev, blurred, medians, float(out[0]), float(out[1])
 
 
 @_jit(fast=False)

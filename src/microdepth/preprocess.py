@@ -33,6 +33,7 @@ __all__ = [
     "deviation_threshold",
     "grayscale",
     "noise_level",
+    "plane_through",
     "preprocess_frame",
     "resize",
     "to_uint8",
@@ -199,11 +200,21 @@ def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
     else:
         top, bottom = _median(f[:k]), _median(f[-k:])
         left, right = _median(f[:, :k]), _median(f[:, -k:])
+    return plane_through((h, w), k, (top, bottom, left, right))
+
+
+def plane_through(
+    shape: tuple[int, int], ring: int, medians: tuple[float, float, float, float]
+) -> np.ndarray:
+    """The (H, W) float32 plane of `background_plane` from its strips' medians
+    (top, bottom, left, right) and the strips' width ``ring``."""
+    h, w = shape
+    top, bottom, left, right = medians
     rows = (np.arange(h, dtype=np.float32) - (h - 1) / 2.0) * np.float32(
-        (bottom - top) / max(h - k, 1)
+        (bottom - top) / max(h - ring, 1)
     )
     cols = (np.arange(w, dtype=np.float32) - (w - 1) / 2.0) * np.float32(
-        (right - left) / max(w - k, 1)
+        (right - left) / max(w - ring, 1)
     )
     level = np.float32(0.25 * (top + bottom + left + right))
     return level + rows[:, None] + cols[None, :]
@@ -233,7 +244,13 @@ class Threshold:
     noise: float  # robust pixel-noise level in DN
     significant: bool  # the threshold stands clear of the noise
     blurred: np.ndarray  # (H, W) uint8, the frame after the Gaussian blur
-    plane: np.ndarray  # (H, W) float32, the background plane
+    strip_medians: tuple[float, float, float, float]  # of the plane's border strips
+
+    @property
+    def plane(self) -> np.ndarray:
+        """The (H, W) float32 background plane the deviation is taken from."""
+        shape = (int(self.blurred.shape[0]), int(self.blurred.shape[1]))
+        return plane_through(shape, _ring(shape), self.strip_medians)
 
 
 def deviation_threshold(
@@ -258,32 +275,39 @@ def deviation_threshold(
     """
     u8 = to_uint8(np.asarray(frame))
     if _kernels.AVAILABLE:
-        dev, blurred, plane, background, noise = _kernels.deviation_front_end(
+        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
             u8, _gaussian_taps(blur_sigma), _ring(u8.shape)
         )
     else:
-        dev, blurred, plane, background, noise = deviation_front_end_opencv(u8, blur_sigma)
+        dev, blurred, medians, background, noise = deviation_front_end_opencv(u8, blur_sigma)
     level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     significant = bool(level >= max(min_level, min_contrast * noise))
-    return Threshold(mask, dev, float(level), background, noise, significant, blurred, plane)
+    return Threshold(mask, dev, float(level), background, noise, significant, blurred, medians)
 
 
 def deviation_front_end_opencv(
     u8: np.ndarray, blur_sigma: float
-) -> tuple[np.ndarray, np.ndarray, np.ndarray, float, float]:
+) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float], float, float]:
     """The per-pixel part of `deviation_threshold` with OpenCV calls, step by step.
 
-    Returns (deviation uint8, blurred uint8, background plane float32, mean
-    background level, noise level). The
-    compiled kernel (`microdepth._kernels.deviation_front_end`, used when
-    numba is installed) does the same in one pass, with OpenCV's fixed-point
-    blur reproduced exactly.
+    Returns (deviation uint8, blurred uint8, the plane's strip medians, mean
+    background level, noise level). The compiled kernel
+    (`microdepth._kernels.deviation_front_end`, used when numba is installed)
+    does the same in one pass, with OpenCV's fixed-point blur reproduced
+    exactly.
     """
     blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
-    plane = background_plane(blurred)
+    k = _ring(blurred.shape)
+    medians = (
+        _median(blurred[:k]),
+        _median(blurred[-k:]),
+        _median(blurred[:, :k]),
+        _median(blurred[:, -k:]),
+    )
+    plane = plane_through((int(u8.shape[0]), int(u8.shape[1])), k, medians)
     dev = cv2.absdiff(blurred.astype(np.float32), plane)
     dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
-    return dev, blurred, plane, float(plane.mean()), float(noise_level(u8))
+    return dev, blurred, medians, float(plane.mean()), float(noise_level(u8))
 
 
 def _gaussian_taps(sigma: float) -> np.ndarray:
