@@ -121,3 +121,14 @@ def test_list_frames_and_stack(tmp_path: Path, gradient: np.ndarray) -> None:
     assert [p.name for p in listed] == ["a.png", "b.png", "c.txt"]
     with pytest.raises(FrameError, match="differ in size"):
         stack_frames([np.zeros((2, 2)), np.zeros((3, 3))])
+
+
+@pytest.mark.parametrize("dtype", [np.uint8, np.uint16])
+def test_to_gray_integer_scale_is_exact_for_every_level(dtype: type) -> None:
+    levels = np.arange(np.iinfo(dtype).max + 1, dtype=dtype)
+    frame = np.resize(levels, (16, max(16, len(levels) // 16)))
+    expected = (frame.astype(np.float64) / float(np.iinfo(dtype).max)).astype(np.float32)
+    got = to_gray(frame)
+    assert got.dtype == np.float32
+    np.testing.assert_array_equal(got, expected)
+    assert got.max() == 1.0 and got.min() == 0.0

@@ -439,8 +439,8 @@ def preprocess_frame(
         raise FrameError(
             source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
         )
-    clean = wiener(gray, wiener_size) if denoise else gray
-    clean = np.clip(clean, 0.0, 1.0)
+    clean = wiener(gray, wiener_size) if denoise else gray.copy()
+    np.clip(clean, 0.0, 1.0, out=clean)
     h, w = clean.shape
     thr = deviation_threshold(clean)
     centre = centroid(canny_edges(thr.mask)) if thr.significant else None

@@ -48,6 +48,11 @@ def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
         np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
     ):
         raise FrameError(source, f"unsupported pixel type {arr.dtype}; expected integer or float")
+    if arr.ndim == 2 and arr.dtype in (np.uint8, np.uint16) and min(arr.shape) >= 2:
+        # One float32 division: the same numbers as dividing in float64 and
+        # rounding (checked for every 8- and 16-bit value), without the
+        # float64 copies.
+        return np.divide(arr, np.float32(np.iinfo(arr.dtype).max), dtype=np.float32)
     if arr.ndim == 3 and arr.shape[2] in (3, 4):
         rgb = arr[..., :3].astype(np.float64)
         arr_gray = rgb @ np.array([0.299, 0.587, 0.114])
