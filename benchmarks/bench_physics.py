@@ -165,7 +165,7 @@ def main() -> None:
 
     boxes, _ = locate_robots(x)
     part = grid_partition("adaptive", (224, 224), boxes)
-    t_loc = timed(lambda: locate_robots(x), args.repeats)
+    t_loc = timed(lambda: locate_robots(torch.from_numpy(frames)), args.repeats)
     t_part = timed(lambda: grid_partition("adaptive", (224, 224), boxes), args.repeats)
     ch = focus.CPU_CHUNK
     t_maps = timed(lambda: [focus_maps(x[k : k + ch]) for k in range(0, len(x), ch)], args.repeats)

@@ -200,7 +200,9 @@ def _hysteresis(thr: Threshold, low_fraction: float) -> np.ndarray:
     keep = np.where(touched > 0, np.uint8(255), np.uint8(0))
     keep[0] = 0
     if n <= 256:
-        return cv2.LUT(labels.astype(np.uint8), np.pad(keep, (0, 256 - n)))
+        table = np.zeros(256, np.uint8)
+        table[:n] = keep
+        return cv2.LUT(labels.astype(np.uint8), table)
     return keep[labels]
 
 

@@ -12,6 +12,7 @@ deviation from the background level rather than on raw intensity.
 
 from __future__ import annotations
 
+import functools
 import threading
 from dataclasses import dataclass
 
@@ -310,6 +311,7 @@ def deviation_front_end_opencv(
     return dev, blurred, medians, float(plane.mean()), float(noise_level(u8))
 
 
+@functools.lru_cache(maxsize=16)
 def _gaussian_taps(sigma: float) -> np.ndarray:
     """Integer taps (in 1/256, summing to 256) of OpenCV's bit-exact 8-bit Gaussian blur.
 
@@ -319,6 +321,7 @@ def _gaussian_taps(sigma: float) -> np.ndarray:
     ksize = round(sigma * 3 * 2 + 1) | 1
     taps = np.round(cv2.getGaussianKernel(ksize, sigma).ravel() * 256.0).astype(np.int32)
     taps[ksize // 2] += 256 - int(taps.sum())
+    taps.flags.writeable = False  # shared between calls
     return taps
 
 
