@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from microdepth._errors import InputError
 from microdepth.evaluate import depth_bands, evaluate, measure_cost, regression_metrics
@@ -82,6 +83,30 @@ def test_cost_fields() -> None:
     assert cost["batch_size"] == 4 and cost["device"] == "cpu" and cost["threads"] >= 1
     assert cost["throughput_fps"] > 0 and cost["latency_ms"] > 0
     assert cost["params"] == 618049
+
+
+def test_cost_times_the_frames_it_is_given() -> None:
+    class Recorder(torch.nn.Module):
+        image_size = 8
+
+        def __init__(self) -> None:
+            super().__init__()
+            self.scale = torch.nn.Parameter(torch.ones(1))
+            self.seen: list[torch.Tensor] = []
+
+        def forward(self, x: torch.Tensor) -> torch.Tensor:
+            self.seen.append(x.clone())
+            return x.mean((1, 2, 3)) * self.scale
+
+    frames = torch.stack([torch.full((1, 8, 8), v) for v in (0.1, 0.5, 0.9)])
+    model = Recorder()
+    measure_cost(model, batch_size=7, warmup=1, repeats=1, latency_repeats=1, frames=frames)
+    batch = max(model.seen, key=len)
+    assert batch.shape == (7, 1, 8, 8)
+    expected = torch.tensor([0.1, 0.5, 0.9, 0.1, 0.5, 0.9, 0.1])
+    torch.testing.assert_close(batch[:, 0, 0, 0], expected)
+    with pytest.raises(InputError, match=r"\(N, 1, 8, 8\)"):
+        measure_cost(model, batch_size=2, frames=torch.zeros(2, 1, 4, 4))
 
 
 def test_evaluate_bad_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -287,15 +287,17 @@ def measure_cost(
     warmup: int = 2,
     repeats: int = 5,
     latency_repeats: int = 20,
+    frames: torch.Tensor | None = None,
 ) -> dict[str, Any]:
     """Size and speed of a model: params, GFLOPs, throughput and single-frame latency.
 
     Timing is FP32 in eval mode under ``torch.inference_mode``, after
     ``warmup`` untimed passes, with the device synchronised before each clock
     read; the median over ``repeats`` batches (and ``latency_repeats`` single
-    frames) is reported. Inputs are random frames in [0, 1], so the physics
-    branch's robot localisation works on noise; on real frames its cost is
-    similar (one OpenCV contour pass per frame).
+    frames) is reported. ``frames`` ((N, 1, S, S) in [0, 1], repeated to fill
+    a batch) are the images timed; without them, random frames in [0, 1],
+    on which the physics branch's localisation sees only noise (the cost of
+    its contour and component passes differs from a frame with a robot).
 
     Returns
     -------
@@ -311,8 +313,16 @@ def measure_cost(
     params = count_parameters(model)
     macs = count_macs(model, size)  # type: ignore[arg-type]
     model = model.to(dev).float().eval()
-    g = torch.Generator().manual_seed(0)
-    batch = torch.rand(batch_size, 1, size, size, generator=g).to(dev)
+    if frames is not None:
+        if frames.ndim != 4 or tuple(frames.shape[1:]) != (1, size, size) or len(frames) == 0:
+            raise InputError(
+                f"frames: expected (N, 1, {size}, {size}) images, got {tuple(frames.shape)}"
+            )
+        reps = -(-batch_size // len(frames))
+        batch = frames.float().repeat(reps, 1, 1, 1)[:batch_size].contiguous().to(dev)
+    else:
+        g = torch.Generator().manual_seed(0)
+        batch = torch.rand(batch_size, 1, size, size, generator=g).to(dev)
     single = batch[:1].clone()
     times: list[float] = []
     lat: list[float] = []
@@ -467,7 +477,8 @@ def evaluate(
     plot_paths = plot_predictions(pred, true, out, title=meta["model"]["name"]) if plots else []
     cost_info = None
     if cost:
-        cost_info = measure_cost(model, batch_size=cost_batch_size, device=dev)
+        timed = torch.stack([dataset[k][0] for k in range(min(len(dataset), cost_batch_size))])
+        cost_info = measure_cost(model, batch_size=cost_batch_size, device=dev, frames=timed)
     result = EvalResult(
         metrics=metrics,
         bands=bands,
