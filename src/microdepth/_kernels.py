@@ -504,12 +504,13 @@ def _deviation_kernel(
     # Noise: median of |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
     # with d = |9 I - box sum|, exactly (the rounding never ties).
     noise_hist = np.zeros(256, np.int64)
-    box = np.empty(w, np.int32)
+    quarter = np.empty(w, np.int64)
+    off = np.uint64(pr - 1)  # unsigned: no negative-index wrap, so the rows vectorise
     for i in range(h):
         a = i + pr - 1
         for j in range(w):
-            c = j + pr - 1
-            box[j] = (
+            c = np.uint64(j) + off
+            box = (
                 padded[a, c]
                 + padded[a, c + 1]
                 + padded[a, c + 2]
@@ -520,10 +521,10 @@ def _deviation_kernel(
                 + padded[a + 2, c + 1]
                 + padded[a + 2, c + 2]
             )
+            d = abs(9 * padded[a + 1, c + 1] - box)
+            quarter[j] = min((8 * d + 9) // 18, 255)  # never a tie: 8 d + 9 is odd
         for j in range(w):
-            d = abs(9 * padded[i + pr, j + pr] - box[j])
-            # (8 d + 9) / 18 is never an integer, so float division floors exactly
-            noise_hist[np.int64(min((8.0 * d + 9.0) / 18.0, 255.0))] += 1
+            noise_hist[quarter[j]] += 1
     half = 0.5 * h * w
     seen = 0
     q = 0
