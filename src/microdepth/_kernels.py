@@ -522,7 +522,9 @@ def _deviation_kernel(
                 + padded[a + 2, c + 2]
             )
             d = abs(9 * padded[a + 1, c + 1] - box)
-            quarter[j] = min((8 * d + 9) // 18, 255)  # never a tie: 8 d + 9 is odd
+            # floor((8 d + 9) / 18): never within 1/18 of an integer (8 d + 9 is
+            # odd), so a float product floors exactly, without an integer divide
+            quarter[j] = min(np.int64((8.0 * d + 9.0) * (1.0 / 18.0)), 255)
         for j in range(w):
             noise_hist[quarter[j]] += 1
     half = 0.5 * h * w
