@@ -524,7 +524,7 @@ def _deviation_kernel(
             d = abs(9 * padded[a + 1, c + 1] - box)
             # floor((8 d + 9) / 18): never within 1/18 of an integer (8 d + 9 is
             # odd), so a float product floors exactly, without an integer divide
-            quarter[j] = min(np.int64((8.0 * d + 9.0) * (1.0 / 18.0)), 255)
+            quarter[j] = np.int64(min((8.0 * d + 9.0) * (1.0 / 18.0), 255.0))
         for j in range(w):
             noise_hist[quarter[j]] += 1
     half = 0.5 * h * w

@@ -40,6 +40,7 @@ import csv
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -185,6 +186,17 @@ class _Prepared:
     detail: str = ""
 
 
+_SIDE: ThreadPoolExecutor | None = None
+
+
+def _side_thread() -> ThreadPoolExecutor:
+    """One worker thread, shared, for work that overlaps a frame's preparation."""
+    global _SIDE
+    if _SIDE is None:
+        _SIDE = ThreadPoolExecutor(1, thread_name_prefix="microdepth-check")
+    return _SIDE
+
+
 class DepthEstimator:
     """A trained model with its preprocessing: raw frames in; depth, sigma and status out.
 
@@ -298,8 +310,19 @@ class DepthEstimator:
         return q.status, q.message
 
     def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
-        image, roi = self.prepare(frame, source=source)
-        status, detail = self.assess(frame, source=source) if self.check_frames else ("ok", "")
+        if not self.check_frames:
+            image, roi = self.prepare(frame, source=source)
+            return _Prepared(image, roi, "ok", "")
+        # The check and the preparation read the same raw frame and share
+        # nothing: the check runs on a second thread meanwhile (their compiled
+        # and OpenCV parts release the GIL), which takes it off the latency.
+        check = _side_thread().submit(self.assess, frame, source=source)
+        try:
+            image, roi = self.prepare(frame, source=source)
+        except BaseException:
+            check.exception()  # let the check finish before the error goes up
+            raise
+        status, detail = check.result()  # the check's own error, if it failed
         return _Prepared(image, roi, status, detail)
 
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
