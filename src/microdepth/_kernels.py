@@ -307,6 +307,55 @@ def _pool_kernel(
                 stats[b, cell, 9] = s_kk
 
 
+@_jit(fast=False)
+def _finish_kernel(stats: np.ndarray, sq_max: np.ndarray, is_u8: bool, out: np.ndarray) -> None:
+    """The six features (B, cells, 6) float32 from the per-cell statistics."""
+    for b in range(out.shape[0]):
+        for cell in range(out.shape[1]):
+            st = stats[b, cell]
+            count = st[3]
+            if count == 0:
+                for m in range(6):
+                    out[b, cell, m] = 0.0
+                continue
+            if is_u8:  # exact moments of the 8-bit levels
+                mean = st[8] / count
+                variance = max(st[9] / count - mean * mean, 0.0)
+            else:  # moments of the float values, centred on the first pixel
+                mean = st[5] / count
+                variance = max(st[6] / count - mean * mean, 0.0) * (255.0 * 255.0)
+            out[b, cell, 0] = max(st[7], 0.0)
+            out[b, cell, 1] = st[0] / count
+            out[b, cell, 2] = st[1] / count
+            out[b, cell, 3] = st[2] / max(st[4], 1.0)
+            out[b, cell, 4] = variance
+            out[b, cell, 5] = np.sqrt(np.float64(sq_max[b, cell]))
+
+
+def pooled_features(
+    frames: np.ndarray,
+    taps: np.ndarray,
+    row_edges: np.ndarray,
+    col_edges: np.ndarray,
+    block_cell: np.ndarray,
+    num_cells: int,
+    threads: int = 1,
+) -> np.ndarray:
+    """(B, num_cells, 6) float32 focus features, in `microdepth.focus.METRICS` order.
+
+    `pooled_statistics` and then, per cell, the means, the variance, the
+    entropy and the largest gradient; a cell with no pixels gives zeros.
+    """
+    stats, sq_max = pooled_statistics(
+        frames, taps, row_edges, col_edges, block_cell, num_cells, threads
+    )
+    out = np.empty((stats.shape[0], num_cells, 6), np.float32)
+    _finish_kernel(
+        np.ascontiguousarray(stats), np.ascontiguousarray(sq_max), frames.dtype == np.uint8, out
+    )
+    return out
+
+
 def pooled_statistics(
     frames: np.ndarray,
     taps: np.ndarray,

@@ -402,39 +402,22 @@ def _histogram_measures(hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]
     return entropy, (prob @ (v * v) - mean * mean).clamp(min=0.0)
 
 
+_TAPS = np.asarray(gaussian_taps(), np.float64)
+_TAPS.flags.writeable = False
+
+
 def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:
     """`focus_features` through the compiled one-pass CPU kernel."""
     h, w = x.shape[1:]
     if h <= _PAD or w <= _PAD:
         raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
-    stats, sq_max = _kernels.pooled_statistics(
+    features = _kernels.pooled_features(
         x.detach().contiguous().numpy(),
-        np.asarray(gaussian_taps(), np.float64),
+        _TAPS,
         partition.row_edges.cpu().numpy(),
         partition.col_edges.cpu().numpy(),
         partition.block_cell.cpu().numpy(),
         partition.num_cells,
         threads=torch.get_num_threads(),
     )
-    # Small (B, cells) arrays: NumPy costs less per operation than torch here.
-    count, count_b = stats[..., 3], stats[..., 4]
-    safe = np.maximum(count, 1.0)
-    if x.dtype == torch.uint8:  # exact moments of the 8-bit levels
-        mean_i = stats[..., 8] / safe
-        variance = np.maximum(stats[..., 9] / safe - mean_i * mean_i, 0.0)
-    else:  # moments of the float values, centred on the first pixel
-        mean_i = stats[..., 5] / safe
-        variance = np.maximum(stats[..., 6] / safe - mean_i * mean_i, 0.0) * (_SCALE * _SCALE)
-    features = np.stack(
-        (
-            np.maximum(stats[..., 7], 0.0),
-            stats[..., 0] / safe,
-            stats[..., 1] / safe,
-            stats[..., 2] / np.maximum(count_b, 1.0),
-            variance,
-            np.sqrt(sq_max),
-        ),
-        axis=-1,
-    )
-    features[count == 0] = 0.0
-    return torch.from_numpy(features.astype(np.float32))
+    return torch.from_numpy(features)
