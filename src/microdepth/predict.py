@@ -533,15 +533,15 @@ class PredictionTable:
     columns: tuple[str, ...] = CSV_COLUMNS
 
     def write_csv(self, path: str | os.PathLike[str]) -> Path:
-        p = Path(path)
-        p.parent.mkdir(parents=True, exist_ok=True)
-        tmp = p.with_name(f".{p.name}.tmp")
-        with open(tmp, "w", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=self.columns)
-            writer.writeheader()
-            writer.writerows(self.rows)
-        os.replace(tmp, p)
-        return p
+        import io
+
+        from microdepth.io import atomic_write_text
+
+        buf = io.StringIO()
+        writer = csv.DictWriter(buf, fieldnames=self.columns)
+        writer.writeheader()
+        writer.writerows(self.rows)
+        return atomic_write_text(path, buf.getvalue())
 
 
 def _frames_of(path: Path) -> Iterator[tuple[int, np.ndarray]]:

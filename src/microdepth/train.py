@@ -530,9 +530,9 @@ def _check_resumable(last: Path, saved: dict[str, Any], cfg: TrainConfig) -> Non
 
 
 def _write_json(path: Path, record: dict[str, Any]) -> None:
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
-    os.replace(tmp, path)
+    from microdepth.io import atomic_write_text
+
+    atomic_write_text(path, json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
 
 
 # ----------------------------------------------------------------------------

@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from microdepth import __version__
 from microdepth._errors import ConfigError, InputError
+from microdepth.io import atomic_write_text
 from microdepth.simulate._camera import Camera
 from microdepth.simulate._optics import PRESETS, Optics
 from microdepth.simulate._render import MIN_SIZE, Microscope, Sample
@@ -218,9 +219,7 @@ def _prepare_dir(out: Path, overwrite: bool) -> None:
 
 
 def _write_atomic(path: Path, text: str) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def _spec_record(spec: ScanSpec) -> dict[str, object]:
