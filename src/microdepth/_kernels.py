@@ -18,7 +18,7 @@ from the border strips' medians, absolute deviation, noise residual) in one
 pass; the thresholds themselves stay with OpenCV.
 
 Compiled once per input dtype on first use and cached on disk by numba.
-The kernels release the GIL, so `pooled_statistics` spreads chunks of a
+The kernels release the GIL, so `pooled_features` spreads chunks of a
 batch over ``torch.get_num_threads()`` threads.
 """
 
@@ -104,11 +104,12 @@ def _jit(fn: Any = None, *, fast: bool = True) -> Any:
 
 
 @_jit
-def _reflect(i: int, n: int) -> int:
-    if i < 0:
-        return -i
-    if i >= n:
-        return 2 * n - 2 - i
+def _reflect_any(i: int, n: int) -> int:
+    """Reflect-101 index for any offset (repeated reflection for short axes)."""
+    if n == 1:
+        return 0
+    while i < 0 or i >= n:
+        i = -i if i < 0 else 2 * n - 2 - i
     return i
 
 
@@ -161,7 +162,7 @@ def _pool_kernel(
     for b in range(n_frames):
         f = frames[b]
         for i in range(hp):
-            src = _reflect(i - PAD, h)
+            src = _reflect_any(i - PAD, h)
             for j in range(PAD):
                 pad[i, j] = np.float32(f[src, PAD - j]) * scale
                 pad[i, w + PAD + j] = np.float32(f[src, w - 2 - j]) * scale
@@ -343,29 +344,9 @@ def pooled_features(
 ) -> np.ndarray:
     """(B, num_cells, 6) float32 focus features, in `microdepth.focus.METRICS` order.
 
-    `pooled_statistics` and then, per cell, the means, the variance, the
-    entropy and the largest gradient; a cell with no pixels gives zeros.
-    """
-    stats, sq_max = pooled_statistics(
-        frames, taps, row_edges, col_edges, block_cell, num_cells, threads
-    )
-    out = np.empty((stats.shape[0], num_cells, 6), np.float32)
-    _finish_kernel(
-        np.ascontiguousarray(stats), np.ascontiguousarray(sq_max), frames.dtype == np.uint8, out
-    )
-    return out
-
-
-def pooled_statistics(
-    frames: np.ndarray,
-    taps: np.ndarray,
-    row_edges: np.ndarray,
-    col_edges: np.ndarray,
-    block_cell: np.ndarray,
-    num_cells: int,
-    threads: int = 1,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Per-cell statistics of a batch, computed by the compiled kernel.
+    The per-cell statistics (`_pool_kernel`), then per cell the means, the
+    variance, the entropy and the largest gradient (`_finish_kernel`); a cell
+    with no pixels gives zeros.
 
     Parameters
     ----------
@@ -375,11 +356,6 @@ def pooled_statistics(
     num_cells : int
     threads : int
         Chunks of the batch run on this many threads.
-
-    Returns
-    -------
-    stats : (B, num_cells, len(STATS)) float64, columns as in `STATS`
-    sq_max : (B, num_cells) float64, largest Gx^2 + Gy^2 per cell
     """
     if not AVAILABLE:
         raise RuntimeError("the fused focus kernel needs numba")
@@ -397,34 +373,30 @@ def pooled_statistics(
     threads = max(1, min(threads, b))
     h, w = frames.shape[1:]
 
-    def work() -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # this thread's scratch
-        return (
+    def run(start: int, stop: int) -> None:  # frames [start, stop), this thread's scratch
+        sl = slice(start, stop)
+        _pool_kernel(
+            frames[sl],
+            is_u8,
+            taps,
+            *(a[sl] for a in args),
+            stats[sl],
+            sq_max[sl],
+            table,
             scratch("pool_pad", (h + 2 * PAD, w + 2 * PAD), np.float32),
             scratch("pool_vert", (h + 2, w + 2 * PAD), np.float32),
             scratch("pool_smooth", (h + 2, w + 2), np.float32),
         )
 
     if threads == 1:
-        _pool_kernel(frames, is_u8, taps, *args, stats, sq_max, table, *work())
+        run(0, b)
     else:
         step = math.ceil(b / threads)
-
-        def run(start: int) -> None:
-            sl = slice(start, start + step)
-            _pool_kernel(
-                frames[sl],
-                is_u8,
-                taps,
-                *(a[sl] for a in args),
-                stats[sl],
-                sq_max[sl],
-                table,
-                *work(),
-            )
-
         with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(run, range(0, b, step)))
-    return stats[:, :num_cells], sq_max[:, :num_cells].astype(np.float64)
+            list(pool.map(lambda start: run(start, start + step), range(0, b, step)))
+    out = np.empty((b, num_cells, 6), np.float32)
+    _finish_kernel(stats, sq_max, is_u8, out)
+    return out
 
 
 @_jit
@@ -435,16 +407,6 @@ def _rint(x: float) -> float:
     if d > 0.5 or (d == 0.5 and np.floor(f * 0.5) * 2.0 != f):
         f += 1.0
     return f
-
-
-@_jit
-def _reflect_any(i: int, n: int) -> int:
-    """Reflect-101 index for any offset (repeated reflection for short axes)."""
-    if n == 1:
-        return 0
-    while i < 0 or i >= n:
-        i = -i if i < 0 else 2 * n - 2 - i
-    return i
 
 
 @_jit
