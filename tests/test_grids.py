@@ -205,7 +205,7 @@ class TestGrids:
         assert GridSpec("uniform", n=4).name == "uniform:4"
 
 
-def test_compiled_adaptive_partition_equals_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compiled_adaptive_partition_equals_torch(monkeypatch: pytest.MonkeyPatch) -> None:
     from microdepth import _kernels
     from microdepth.grids import _adaptive_partition_torch, grid_partition
 
@@ -220,7 +220,7 @@ def test_compiled_adaptive_partition_equals_numpy(monkeypatch: pytest.MonkeyPatc
     traced_form = _adaptive_partition_torch(
         parse_grid("adaptive:5x3"), (224, 224), torch.from_numpy(boxes), "cpu"
     )
-    monkeypatch.setattr(_kernels, "AVAILABLE", False)
+    monkeypatch.setattr(_kernels, "AVAILABLE", False)  # without numba: the torch builder
     plain = grid_partition("adaptive:5x3", (224, 224), boxes)
     for a, b, c in zip(compiled[:3], plain[:3], traced_form[:3], strict=True):
         assert torch.equal(a, b) and torch.equal(a, c)

@@ -215,6 +215,11 @@ def _col_sums(per_row: torch.Tensor, col_edges: torch.Tensor) -> torch.Tensor:
     return at[..., 1:] - at[..., :-1]
 
 
+def tracing() -> bool:
+    """True while torch traces or exports a model (its graph needs torch operations)."""
+    return bool(torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
+
+
 #: Implementations `focus_features` can run on.
 ENGINES = ("auto", "torch", "fused")
 
@@ -263,10 +268,7 @@ def focus_features(
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
     fused = engine == "fused" or (
-        engine == "auto"
-        and raw.device.type == "cpu"
-        and _kernels.AVAILABLE
-        and not (torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
+        engine == "auto" and raw.device.type == "cpu" and _kernels.AVAILABLE and not tracing()
     )
     if fused and raw.device.type != "cpu":
         raise ValueError(f"engine='fused' runs on the CPU; frames are on {raw.device}")
@@ -370,13 +372,16 @@ def _focus_features(
     block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
     hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
     hist = hist.view(b, slots, 256)[:, :n_cells]
-    entropy, level_variance = _histogram_measures(hist)
+    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+    entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
 
     if levels is None:
         mean_i = per_cell[..., 3] / safe
         variance = (per_cell[..., 4] / safe - mean_i * mean_i).clamp(min=0.0)
     else:  # exact moments of the 8-bit values, on the [0, 1] scale
-        variance = level_variance / (_SCALE * _SCALE)
+        v = torch.arange(256, dtype=torch.float64, device=dev) / _SCALE
+        mean_i = prob @ v
+        variance = (prob @ (v * v) - mean_i * mean_i).clamp(min=0.0)
 
     scale2 = _SCALE * _SCALE
     features = torch.stack(
@@ -391,15 +396,6 @@ def _focus_features(
         dim=-1,
     )
     return features.masked_fill((count == 0)[..., None], 0.0).to(torch.float32)
-
-
-def _histogram_measures(hist: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """Entropy (bits) and variance of the levels (DN^2) from (..., 256) float64 histograms."""
-    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
-    entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
-    v = torch.arange(256, dtype=torch.float64, device=hist.device)
-    mean = prob @ v
-    return entropy, (prob @ (v * v) - mean * mean).clamp(min=0.0)
 
 
 _TAPS = np.asarray(gaussian_taps(), np.float64)

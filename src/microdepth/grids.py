@@ -29,7 +29,7 @@ import torch
 
 from microdepth import _kernels
 from microdepth._errors import ConfigError
-from microdepth.focus import Partition
+from microdepth.focus import Partition, tracing
 from microdepth.preprocess import Threshold, deviation_threshold, to_uint8
 
 __all__ = [
@@ -286,23 +286,6 @@ def _as_long(values: np.ndarray | torch.Tensor, device: torch.device | str) -> t
     return torch.as_tensor(np.array(values, dtype=np.int64), device=device)
 
 
-def _tracing() -> bool:
-    """True while torch traces or exports a model (graphs need torch operations)."""
-    return bool(torch.jit.is_tracing() or torch.onnx.is_in_onnx_export())
-
-
-def _split_b(start: np.ndarray, stop: np.ndarray, n: int) -> np.ndarray:
-    """Batched `_split`: (B,) starts and stops -> (B, n + 1) edges."""
-    k = np.arange(n + 1, dtype=np.float64) / n
-    span = (stop - start).astype(np.float64)
-    return np.floor(start[:, None] + span[:, None] * k + 0.5).astype(np.int64)
-
-
-def _segment_of(starts: np.ndarray, edges: np.ndarray) -> np.ndarray:
-    """(B, S) index of the segment of ``edges`` (B, E + 1) holding each start (B, S)."""
-    return (starts[:, :, None] >= edges[:, None, 1:-1]).sum(-1)
-
-
 def grid_partition(
     spec: GridSpec | str,
     shape: tuple[int, int],
@@ -324,8 +307,8 @@ def grid_partition(
     Returns
     -------
     Partition equivalent to ``partition_from_cells`` of the grid's cells,
-    built without comparing cells against each other (on small NumPy
-    arrays, then moved to ``device``).
+    built without comparing cells against each other (by the compiled
+    builder on the CPU, then moved to ``device``).
     """
     spec = parse_grid(spec)
     h, w = shape
@@ -341,8 +324,9 @@ def grid_partition(
         return Partition(rows, cols, cell, n * n)
     if boxes is None:
         raise ValueError("grid_partition: the adaptive grid needs the robot boxes (B, 4)")
-    if isinstance(boxes, torch.Tensor) and (
-        _tracing() or boxes.device.type != "cpu" or torch.device(device).type != "cpu"
+    if not _kernels.AVAILABLE or (
+        isinstance(boxes, torch.Tensor)
+        and (tracing() or boxes.device.type != "cpu" or torch.device(device).type != "cpu")
     ):
         return _adaptive_partition_torch(spec, shape, boxes, device)
     bx = (
@@ -350,36 +334,9 @@ def grid_partition(
     ).astype(np.int64, copy=False)
     if bx.ndim != 2 or bx.shape[1] != 4:
         raise ValueError(f"boxes: expected (B, 4) robot boxes, got shape {tuple(bx.shape)}")
-    b = bx.shape[0]
-    fine, coarse = spec.fine, spec.coarse
-    if _kernels.AVAILABLE:
-        k_rows, k_cols, k_cell = _kernels.adaptive_partition(bx, (h, w), fine, coarse)
-        return Partition(
-            _as_long(k_rows, device),
-            _as_long(k_cols, device),
-            _as_long(k_cell, device),
-            spec.num_cells,
-        )
-    f_rows = _split_b(bx[:, 0], bx[:, 2], fine)
-    f_cols = _split_b(bx[:, 1], bx[:, 3], fine)
-    c_rows = np.broadcast_to(_split(0, h, coarse), (b, coarse + 1))
-    c_cols = np.broadcast_to(_split(0, w, coarse), (b, coarse + 1))
-    a_rows = np.sort(np.concatenate((f_rows, c_rows), 1), axis=1)
-    a_cols = np.sort(np.concatenate((f_cols, c_cols), 1), axis=1)
-    r_start, c_start = a_rows[:, :-1], a_cols[:, :-1]
-    in_rows = (r_start >= bx[:, 0:1]) & (r_start < bx[:, 2:3])
-    in_cols = (c_start >= bx[:, 1:2]) & (c_start < bx[:, 3:4])
-    fine_id = (
-        _segment_of(r_start, f_rows)[:, :, None] * fine + _segment_of(c_start, f_cols)[:, None, :]
-    )
-    coarse_id = (
-        fine * fine
-        + _segment_of(r_start, c_rows)[:, :, None] * coarse
-        + _segment_of(c_start, c_cols)[:, None, :]
-    )
-    a_cell = np.where(in_rows[:, :, None] & in_cols[:, None, :], fine_id, coarse_id)
+    k_rows, k_cols, k_cell = _kernels.adaptive_partition(bx, (h, w), spec.fine, spec.coarse)
     return Partition(
-        _as_long(a_rows, device), _as_long(a_cols, device), _as_long(a_cell, device), spec.num_cells
+        _as_long(k_rows, device), _as_long(k_cols, device), _as_long(k_cell, device), spec.num_cells
     )
 
 
@@ -391,10 +348,14 @@ def _split_t(start: torch.Tensor, stop: torch.Tensor, n: int) -> torch.Tensor:
 
 
 def _adaptive_partition_torch(
-    spec: GridSpec, shape: tuple[int, int], boxes: torch.Tensor, device: torch.device | str
+    spec: GridSpec,
+    shape: tuple[int, int],
+    boxes: np.ndarray | torch.Tensor,
+    device: torch.device | str,
 ) -> Partition:
-    """The adaptive partition in torch operations, for traced and exported models
-    (the boxes stay an input of the graph) and for boxes on an accelerator."""
+    """The adaptive partition in torch operations: for traced and exported models
+    (the boxes stay an input of the graph), boxes on an accelerator, and
+    without numba."""
     h, w = shape
     bx = _as_long(boxes, device)
     if bx.ndim != 2 or bx.shape[1] != 4:
