@@ -13,7 +13,6 @@ deviation from the background level rather than on raw intensity.
 from __future__ import annotations
 
 import functools
-import threading
 from dataclasses import dataclass
 
 import cv2
@@ -93,45 +92,30 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     # by it, then replaces the result by the local mean: the warning is noise.
     with np.errstate(divide="ignore", invalid="ignore"):
         if k % 2:
-            out = _wiener_same(
-                _reflect_into(f, r, _workspace(f.shape, r)), k, _workspace(f.shape, r, 3)
-            )
+            out = _wiener_same(_reflect_into(f, r), k)
         else:
             f = f.astype(np.float64, copy=False)
             padded = np.pad(f, r, mode="reflect") if r else f
             out = scipy.signal.wiener(padded, (k, k))
     if r:
         out = out[r:-r, r:-r]
-    return np.array(out, np.float32)  # a copy: the workspace is reused
+    return np.array(out, np.float32)  # a copy: the scratch arrays are reused
 
 
-#: Per-thread scratch arrays of the Wiener filter, kept for the last frame
-#: shape: a camera frame needs some 20 MB of temporaries, and fresh pages cost
-#: more than the arithmetic (the kernel zero-fills every new page).
-_SCRATCH = threading.local()
+def _reflect_into(f: np.ndarray, r: int) -> np.ndarray:
+    """``np.pad(f, r, mode="reflect")`` in float64, written into a reused scratch array.
 
-
-def _workspace(shape: tuple[int, ...], r: int, n: int = 1) -> list[np.ndarray]:
-    """``n`` float64 arrays of the padded shape, reused between calls on this thread
-    (index 0 holds the padded frame; ``n=3`` asks for the three after it)."""
-    padded = (shape[0] + 2 * r, shape[1] + 2 * r)
-    cache = getattr(_SCRATCH, "arrays", None)
-    if cache is None or cache[0].shape != padded:
-        cache = [np.empty(padded, np.float64) for _ in range(4)]
-        _SCRATCH.arrays = cache
-    return cache[:1] if n == 1 else cache[1 : 1 + n]
-
-
-def _reflect_into(f: np.ndarray, r: int, work: list[np.ndarray]) -> np.ndarray:
-    """``np.pad(f, r, mode="reflect")`` written into the workspace's first array."""
+    A camera frame's Wiener filter needs some 20 MB of temporaries, and fresh
+    pages cost more than the arithmetic (`microdepth._kernels.scratch`).
+    """
     h, w = f.shape
+    out = _kernels.scratch("wiener_padded", (h + 2 * r, w + 2 * r), np.float64)
     if r == 0:
-        np.copyto(work[0], f)
-        return work[0]
+        np.copyto(out, f)
+        return out
     if r >= min(h, w):  # repeated reflection: leave it to NumPy
-        work[0][...] = np.pad(f, r, mode="reflect")
-        return work[0]
-    out = work[0]
+        out[...] = np.pad(f, r, mode="reflect")
+        return out
     out[r : r + h, r : r + w] = f
     for i in range(1, r + 1):
         out[r - i, r : r + w] = out[r + i, r : r + w]
@@ -142,17 +126,18 @@ def _reflect_into(f: np.ndarray, r: int, work: list[np.ndarray]) -> np.ndarray:
     return out
 
 
-def _wiener_same(im: np.ndarray, k: int, work: list[np.ndarray] | None = None) -> np.ndarray:
+def _wiener_same(im: np.ndarray, k: int) -> np.ndarray:
     """``scipy.signal.wiener(im, (k, k))`` for odd ``k``, local sums by OpenCV box filters.
 
     Same windows (zero outside the array, centred), same noise estimate (the
     mean local variance over the whole array), same replacement by the local
-    mean where the local variance is below the noise. ``work``: three
-    scratch arrays of ``im``'s shape; ``im`` itself is overwritten with the
-    result when they are given.
+    mean where the local variance is below the noise. ``im`` (float64) is
+    overwritten with the result; the local moments go to scratch arrays.
     """
-    mean, var, tmp = work if work is not None else [np.empty_like(im) for _ in range(3)]
-    out = im if work is not None else im.copy()
+    mean, var, tmp = (
+        _kernels.scratch(f"wiener_{name}", im.shape, np.float64) for name in ("mean", "var", "tmp")
+    )
+    out = im
 
     def local_mean(a: np.ndarray, dst: np.ndarray) -> None:
         cv2.boxFilter(
@@ -193,15 +178,18 @@ def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
     goes through the medians of the four border strips.
     """
     f = np.asarray(frame)
+    k = _ring(f.shape, ring)
+    return plane_through((int(f.shape[0]), int(f.shape[1])), k, _strip_medians(f, k))
+
+
+def _strip_medians(f: np.ndarray, k: int) -> tuple[float, float, float, float]:
+    """Medians of the top, bottom, left and right border strips ``k`` pixels wide."""
     h, w = f.shape
-    k = max(1, min(ring, h // 4, w // 4))
     if h == w:  # one call for the four strips
         strips = np.stack((f[:k].ravel(), f[-k:].ravel(), f[:, :k].T.ravel(), f[:, -k:].T.ravel()))
         top, bottom, left, right = (float(v) for v in np.median(strips, axis=1))
-    else:
-        top, bottom = _median(f[:k]), _median(f[-k:])
-        left, right = _median(f[:, :k]), _median(f[:, -k:])
-    return plane_through((h, w), k, (top, bottom, left, right))
+        return top, bottom, left, right
+    return _median(f[:k]), _median(f[-k:]), _median(f[:, :k]), _median(f[:, -k:])
 
 
 def plane_through(
@@ -299,12 +287,7 @@ def deviation_front_end_opencv(
     """
     blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
     k = _ring(blurred.shape)
-    medians = (
-        _median(blurred[:k]),
-        _median(blurred[-k:]),
-        _median(blurred[:, :k]),
-        _median(blurred[:, -k:]),
-    )
+    medians = _strip_medians(blurred, k)
     plane = plane_through((int(u8.shape[0]), int(u8.shape[1])), k, medians)
     dev = cv2.absdiff(blurred.astype(np.float32), plane)
     dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
@@ -325,9 +308,9 @@ def _gaussian_taps(sigma: float) -> np.ndarray:
     return taps
 
 
-def _ring(shape: tuple[int, ...]) -> int:
+def _ring(shape: tuple[int, ...], ring: int = 8) -> int:
     """Width of the border strips `background_plane` fits the background to."""
-    return max(1, min(8, shape[0] // 4, shape[1] // 4))
+    return max(1, min(ring, shape[0] // 4, shape[1] // 4))
 
 
 def canny_edges(mask: np.ndarray, low: float = 50.0, high: float = 150.0) -> np.ndarray:
