@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
 import warnings
 
 import cv2
@@ -25,6 +27,7 @@ from microdepth.preprocess import (
     noise_level,
     preprocess_frame,
     resize,
+    robot_centroid,
     to_uint8,
     wiener,
 )
@@ -53,11 +56,19 @@ def test_wiener_lowers_noise_keeps_mean_and_edges() -> None:
     assert out[:, 52:].mean() - out[:, :44].mean() == pytest.approx(0.4, abs=5e-3)
 
 
-@pytest.mark.parametrize("shape", [(61, 90), (256, 256), (488, 678)])
+@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "opencv"])
+@pytest.mark.parametrize("shape", [(61, 90), (256, 256), (488, 678), (3, 7)])
 @pytest.mark.parametrize("size", [3, 4, 5, 7])
-def test_wiener_equals_scipy_on_the_reflected_frame(shape: tuple[int, int], size: int) -> None:
+def test_wiener_equals_scipy_on_the_reflected_frame(
+    shape: tuple[int, int], size: int, compiled: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
     # The filter is scipy.signal.wiener applied to the frame with its borders
-    # reflected, whichever way the local moments are summed.
+    # reflected, whichever way the local moments are summed: the compiled
+    # kernel, or OpenCV box filters (without numba).
+    if compiled and not _kernels.AVAILABLE:
+        pytest.skip("needs numba")
+    monkeypatch.setattr(_kernels, "AVAILABLE", compiled)
+    size = min(size, *shape)
     rng = np.random.default_rng(size)
     frame = (0.5 + 0.1 * rng.standard_normal(shape)).astype(np.float32)
     frame[shape[0] // 3 : shape[0] // 2, shape[1] // 4 : shape[1] // 2] += 0.3
@@ -65,6 +76,28 @@ def test_wiener_equals_scipy_on_the_reflected_frame(shape: tuple[int, int], size
     with np.errstate(divide="ignore", invalid="ignore"):
         expected = scipy.signal.wiener(np.pad(frame.astype(np.float64), r, mode="reflect"), size)
     np.testing.assert_allclose(wiener(frame, size), expected[r:-r, r:-r], rtol=0, atol=1e-6)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
+@pytest.mark.parametrize("size", [3, 5, 7])
+def test_compiled_wiener_in_bands_clipped_and_8_bit(
+    size: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    # Bands of rows on threads change no bit; the clipped float and the 8-bit
+    # levels are np.clip and to_uint8 of the plain result; and the kernel
+    # gives the same numbers as the OpenCV path.
+    rng = np.random.default_rng(size)
+    frame = (0.5 + 0.3 * rng.standard_normal((203, 157))).astype(np.float32)  # spills over [0, 1]
+    plain, none = _kernels.wiener(frame, size)
+    assert none is None
+    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 1000)  # several bands even here
+    for threads in (2, 3, 7):
+        assert np.array_equal(_kernels.wiener(frame, size, threads)[0], plain)
+    clipped, levels = _kernels.wiener(frame, size, 3, clip=True, with_u8=True)
+    assert np.array_equal(clipped, np.clip(plain, 0.0, 1.0))
+    assert levels is not None and np.array_equal(levels, to_uint8(clipped))
+    monkeypatch.setattr(_kernels, "AVAILABLE", False)
+    np.testing.assert_allclose(wiener(frame, size), plain, rtol=0, atol=1e-7)
 
 
 def test_wiener_constant_and_flat_regions_give_no_nan() -> None:
@@ -133,6 +166,37 @@ def test_compiled_threshold_front_end_equals_opencv_steps(sigma: float) -> None:
         # deviation may round the other way where it sits on .5 DN
         diff = np.abs(dev.astype(int) - ref_dev)
         assert diff.max() <= 1 and np.count_nonzero(diff) <= max(1, diff.size // 10_000)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
+def test_compiled_threshold_front_end_in_bands(monkeypatch: pytest.MonkeyPatch) -> None:
+    frame = synthetic_robot((301, 420), (140, 250), 30)
+    taps, ring = _gaussian_taps(1.5), _ring(frame.shape)
+    whole = _kernels.deviation_front_end(frame, taps, ring)
+    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 1000)
+    for threads in (2, 5):
+        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
+            frame, taps, ring, threads
+        )
+        assert np.array_equal(dev, whole[0]) and np.array_equal(blurred, whole[1])
+        assert (medians, noise) == (whole[2], whole[4])
+        assert background == pytest.approx(whole[3], rel=1e-12)  # the plane's sum, in parts
+    with pytest.raises(ValueError, match="symmetric"):
+        _kernels.deviation_front_end(frame, np.array([1, 255], np.int32), ring)
+
+
+def test_robot_centroid_equals_the_edges_of_the_whole_frame() -> None:
+    # The centroid of the Canny edges, found on the mask's bounding box only,
+    # is that of the whole frame's edges: masks inside, at every border, at a
+    # corner, one pixel, none.
+    rng = np.random.default_rng(4)
+    shape = (120, 170)
+    boxes = [(30, 40, 70, 95), (0, 50, 40, 90), (80, 0, 120, 60), (0, 120, 50, 170), (5, 5, 6, 6)]
+    for r0, c0, r1, c1 in boxes:
+        mask = np.zeros(shape, np.uint8)
+        mask[r0:r1, c0:c1] = 255 * (rng.random((r1 - r0, c1 - c0)) < 0.7)
+        assert robot_centroid(mask) == pytest.approx(centroid(canny_edges(mask)), abs=1e-9)
+    assert robot_centroid(np.zeros(shape, np.uint8)) is None
 
 
 def test_threshold_centroid_on_a_known_robot() -> None:
@@ -205,3 +269,35 @@ class TestChain:
         frame = synthetic_robot((200, 240), (100, 120), 30)
         res = preprocess_frame(frame, roi_size=None, out_size=100)
         assert res.roi == (0, 0, 200, 240) and res.image.shape == (100, 100)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
+def test_preprocess_frame_same_with_and_without_the_kernels(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # The compiled Wiener filter (clipped, with its 8-bit levels) and the
+    # compiled threshold front end give the chain the numbers of the plain
+    # scipy/OpenCV steps: raw-sized frames (on two threads) and the real ROIs.
+    frames = [synthetic_robot((488, 678), (300, 420), 40)]
+    frames += [read_frame(p) for p in real_frame_paths()[:3]]
+    compiled = [preprocess_frame(f) for f in frames]
+    monkeypatch.setattr(_kernels, "AVAILABLE", False)
+    for frame, got in zip(frames, compiled, strict=True):
+        ref = preprocess_frame(frame)
+        np.testing.assert_array_equal(got.image, ref.image)
+        assert got.roi == ref.roi and got.found == ref.found
+        assert got.centroid == pytest.approx(ref.centroid, abs=1e-9)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE or not hasattr(os, "fork"), reason="numba, fork")
+def test_kernel_threads_work_in_a_forked_child(monkeypatch: pytest.MonkeyPatch) -> None:
+    # A data-loading worker forked after the parent used the kernels' threads
+    # gets threads of its own instead of waiting on the parent's, which do
+    # not exist in the child.
+    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 100)
+    frame = np.random.default_rng(0).random((60, 80)).astype(np.float32)
+    expected = _kernels.wiener(frame, 5, 2)[0]
+    ctx = multiprocessing.get_context("fork")
+    with ctx.Pool(1) as pool:
+        got = pool.apply_async(_kernels.wiener, (frame, 5, 2)).get(timeout=60)[0]
+    assert np.array_equal(got, expected)

@@ -76,6 +76,56 @@ def scratch(name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
     return a
 
 
+#: Pixels below which a frame is not split over threads: a band on another
+#: thread costs some tens of microseconds to start, and the two logical CPUs
+#: of a small machine may share one core's vector units.
+MIN_BAND_PIXELS = 1 << 17
+
+_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (creating process, pool)
+_POOL_LOCK = threading.Lock()
+_IN_POOL = threading.local()
+
+
+def _mark_worker() -> None:
+    _IN_POOL.yes = True
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The process's worker threads for the kernels (they release the GIL).
+
+    A forked child (a data-loading worker) gets its own: the parent's threads
+    do not exist there.
+    """
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None or _POOL[0] != os.getpid():
+            workers = max(1, (os.cpu_count() or 1) - 1)
+            pool = ThreadPoolExecutor(
+                workers, thread_name_prefix="microdepth-kernel", initializer=_mark_worker
+            )
+            _POOL = (os.getpid(), pool)
+        return _POOL[1]
+
+
+def band_edges(rows: int, cols: int, threads: int) -> list[int]:
+    """Edges of at most ``threads`` bands of ``rows`` rows, each of at least
+    `MIN_BAND_PIXELS` pixels (one band for a small frame)."""
+    n = max(1, min(int(threads), rows, rows * cols // MIN_BAND_PIXELS))
+    return [rows * k // n for k in range(n + 1)]
+
+
+def in_bands(fn: Any, edges: list[int]) -> list[Any]:
+    """``[fn(k, edges[k], edges[k + 1]) for each band k]``, the bands on worker
+    threads and the last on this one (serially inside a worker)."""
+    calls = [(k, edges[k], edges[k + 1]) for k in range(len(edges) - 1)]
+    if len(calls) == 1 or getattr(_IN_POOL, "yes", False):
+        return [fn(*c) for c in calls]
+    pool = _pool()
+    futures = [pool.submit(fn, *c) for c in calls[:-1]]
+    last = fn(*calls[-1])
+    return [f.result() for f in futures] + [last]
+
+
 def n_log2_n(n_max: int) -> np.ndarray:
     """Table of ``n * log2(n)`` for n = 0..n_max (0 for n = 0), kept per size."""
     table = _N_LOG_N.get(n_max)
@@ -111,6 +161,16 @@ def _reflect_any(i: int, n: int) -> int:
     while i < 0 or i >= n:
         i = -i if i < 0 else 2 * n - 2 - i
     return i
+
+
+@_jit
+def _rint(x: float) -> float:
+    """Round half to even like np.rint, inlined (np.rint is a slow libm call in a loop)."""
+    f = np.floor(x)
+    d = x - f
+    if d > 0.5 or (d == 0.5 and np.floor(f * 0.5) * 2.0 != f):
+        f += 1.0
+    return f
 
 
 @_jit
@@ -373,7 +433,7 @@ def pooled_features(
     threads = max(1, min(threads, b))
     h, w = frames.shape[1:]
 
-    def run(start: int, stop: int) -> None:  # frames [start, stop), this thread's scratch
+    def run(_: int, start: int, stop: int) -> None:  # frames [start, stop), this thread's scratch
         sl = slice(start, stop)
         _pool_kernel(
             frames[sl],
@@ -388,25 +448,108 @@ def pooled_features(
             scratch("pool_smooth", (h + 2, w + 2), np.float32),
         )
 
-    if threads == 1:
-        run(0, b)
-    else:
-        step = math.ceil(b / threads)
-        with ThreadPoolExecutor(threads) as pool:
-            list(pool.map(lambda start: run(start, start + step), range(0, b, step)))
+    in_bands(run, [b * k // threads for k in range(threads + 1)])
     out = np.empty((b, num_cells, 6), np.float32)
     _finish_kernel(stats, sq_max, is_u8, out)
     return out
 
 
 @_jit
-def _rint(x: float) -> float:
-    """Round half to even like np.rint, inlined (np.rint is a slow libm call in a loop)."""
-    f = np.floor(x)
-    d = x - f
-    if d > 0.5 or (d == 0.5 and np.floor(f * 0.5) * 2.0 != f):
-        f += 1.0
-    return f
+def _padded_row(frame: np.ndarray, i: int, pad: int, out: np.ndarray) -> None:
+    """Row ``i`` of the frame reflected (reflect-101) by ``pad`` on every side, as int32."""
+    h, w = frame.shape
+    row = frame[_reflect_any(i, h)]
+    for j in range(w):
+        out[pad + j] = np.int32(row[j])
+    for j in range(pad):
+        out[pad - 1 - j] = out[pad + _reflect_any(-1 - j, w)]
+        out[pad + w + j] = out[pad + _reflect_any(w + j, w)]
+
+
+@_jit
+def _blur_rows(
+    frame: np.ndarray,
+    taps: np.ndarray,
+    i0: int,
+    i1: int,
+    blurred: np.ndarray,
+    noise_hist: np.ndarray,
+    ring: np.ndarray,
+    near: np.ndarray,
+) -> None:
+    """Rows [i0, i1) of the 8-bit Gaussian blur of a (H, W) uint8 frame, and
+    their noise residuals' histogram.
+
+    Writes ``blurred[i0:i1]`` and adds to ``noise_hist`` (256 bins of
+    ``|I - 3x3 box mean|`` in quarter DN). Rows are visited once, in order,
+    with a rolling window of the rows in reach in small int32 scratch:
+    ``ring`` (len(taps) + 1, W + 2r) the padded row and the row-blurred rows,
+    ``near`` (3, W + 2) the padded rows around the current one. The taps
+    must be symmetric (a Gaussian's).
+    """
+    w = frame.shape[1]
+    m = taps.shape[0]
+    r = m // 2
+    prow = ring[m]
+    acc = np.empty(w, np.int32)
+
+    def row_blur(q: int) -> None:  # frame row q (reflected), blurred along the row
+        _padded_row(frame, q, r, prow)
+        out = ring[(q - i0 + r) % m]
+        t = taps[r]
+        centre = prow[r : r + w]
+        for j in range(w):
+            out[j] = t * centre[j]
+        for k in range(r):  # symmetric taps: one product per pair
+            t = taps[k]
+            a = prow[k : k + w]
+            b = prow[m - 1 - k : m - 1 - k + w]
+            for j in range(w):
+                out[j] += t * (a[j] + b[j])
+
+    for q in range(i0 - r, i0 + r):
+        row_blur(q)
+    _padded_row(frame, i0 - 1, 1, near[(i0 - 1 - i0 + 3) % 3])
+    _padded_row(frame, i0, 1, near[0])
+    quarter = np.empty(w, np.int64)
+    hist4 = np.zeros((4, 256), np.int64)
+    for i in range(i0, i1):
+        # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns
+        # in integers, rounded once at the end.
+        row_blur(i + r)
+        t = taps[r]
+        centre = ring[(i - i0 + r) % m]
+        for j in range(w):
+            acc[j] = t * centre[j]
+        for k in range(r):
+            t = taps[k]
+            a = ring[(i - i0 + k) % m]
+            b = ring[(i - i0 + m - 1 - k) % m]
+            for j in range(w):
+                acc[j] += t * (a[j] + b[j])
+        brow = blurred[i]
+        for j in range(w):
+            brow[j] = np.uint8(min((acc[j] + 32768) >> 16, 255))
+        # Noise: |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
+        # with d = |9 I - box sum|, exactly (the rounding never ties).
+        _padded_row(frame, i + 1, 1, near[(i + 1 - i0) % 3])
+        up = near[(i - 1 - i0 + 3) % 3]
+        mid = near[(i - i0) % 3]
+        down = near[(i + 1 - i0) % 3]
+        for j in range(w):
+            box = (
+                up[j] + up[j + 1] + up[j + 2]
+                + mid[j] + mid[j + 1] + mid[j + 2]
+                + down[j] + down[j + 1] + down[j + 2]
+            )  # fmt: skip
+            d = abs(9 * mid[j + 1] - box)
+            # floor((8 d + 9) / 18): never within 1/18 of an integer (8 d + 9 is
+            # odd), so a float product floors exactly, without an integer divide
+            quarter[j] = np.int64(min((8.0 * d + 9.0) * (1.0 / 18.0), 255.0))
+        for j in range(w):  # four histograms: no wait on the same bin's last count
+            hist4[j & 3, quarter[j]] += 1
+    for v in range(256):
+        noise_hist[v] += hist4[0, v] + hist4[1, v] + hist4[2, v] + hist4[3, v]
 
 
 @_jit
@@ -426,72 +569,33 @@ def _strip_median(hist: np.ndarray, n: int) -> float:
 
 
 @_jit
-def _deviation_kernel(
-    frame: np.ndarray,
-    taps: np.ndarray,
-    ring: int,
-    dev: np.ndarray,
-    blurred: np.ndarray,
-    out: np.ndarray,
-    padded: np.ndarray,
-    horiz: np.ndarray,
-    acc: np.ndarray,
-    blur: np.ndarray,
-) -> None:
-    """Per-pixel front end of the deviation threshold of one (H, W) uint8 frame.
-
-    Writes the blurred frame (uint8), the rounded |blur - background plane|
-    to ``dev`` (uint8) and ``out = (plane mean, noise level in DN, and the
-    medians of the top, bottom, left and right strips)``. ``padded`` (H + 2p,
-    W + 2p), ``horiz`` (H + 2p, W), ``acc`` (H, W) int32 and ``blur`` (H, W)
-    float32 are scratch, p = max(1, len(taps) // 2).
-    """
-    h, w = frame.shape
-    r = taps.shape[0] // 2
-    pr = max(r, 1)
-    # reflect-101 padded copy (radius of the blur, at least 1 for the 3x3 box)
-    cols = np.empty(w + 2 * pr, np.int64)
-    for j in range(w + 2 * pr):
-        cols[j] = _reflect_any(j - pr, w)
-    for i in range(h + 2 * pr):
-        src = _reflect_any(i - pr, h)
-        for j in range(w + 2 * pr):
-            padded[i, j] = np.int32(frame[src, cols[j]])
-    # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns in
-    # integers, rounded once at the end.
-    horiz[:] = 0
-    for i in range(h + 2 * pr):
-        for k in range(2 * r + 1):
-            t = taps[k]
-            off = np.uint64(pr - r + k)  # unsigned: no negative-index wrap, so it vectorises
-            for j in range(w):
-                horiz[i, j] += t * padded[i, np.uint64(j) + off]
-    acc[:] = 0
-    for i in range(h):
-        for k in range(2 * r + 1):
-            t = taps[k]
-            row = i + pr - r + k
-            for j in range(w):
-                acc[i, j] += t * horiz[row, j]
-    for i in range(h):
-        for j in range(w):
-            v = min((acc[i, j] + 32768) >> 16, 255)
-            blur[i, j] = np.float32(v)
-            blurred[i, j] = np.uint8(v)
-    # Background plane through the medians of the four border strips.
+def _strip_medians(blurred: np.ndarray, ring: int, out: np.ndarray) -> None:
+    """Medians of the top, bottom, left and right border strips, ``ring`` wide, into out[2:6]."""
+    h, w = blurred.shape
     hists = np.zeros((4, 256), np.int64)
     for i in range(ring):
         for j in range(w):
-            hists[0, np.int64(blur[i, j])] += 1
-            hists[1, np.int64(blur[h - ring + i, j])] += 1
+            hists[0, blurred[i, j]] += 1
+            hists[1, blurred[h - ring + i, j]] += 1
     for i in range(h):
         for j in range(ring):
-            hists[2, np.int64(blur[i, j])] += 1
-            hists[3, np.int64(blur[i, w - ring + j])] += 1
-    top = _strip_median(hists[0], ring * w)
-    bottom = _strip_median(hists[1], ring * w)
-    left = _strip_median(hists[2], ring * h)
-    right = _strip_median(hists[3], ring * h)
+            hists[2, blurred[i, j]] += 1
+            hists[3, blurred[i, w - ring + j]] += 1
+    out[2] = _strip_median(hists[0], ring * w)
+    out[3] = _strip_median(hists[1], ring * w)
+    out[4] = _strip_median(hists[2], ring * h)
+    out[5] = _strip_median(hists[3], ring * h)
+
+
+@_jit
+def _deviation_rows(
+    blurred: np.ndarray, ring: int, medians: np.ndarray, i0: int, i1: int, dev: np.ndarray
+) -> float:
+    """Rows [i0, i1) of the rounded |blurred - background plane| (uint8, saturated);
+    returns the sum of the plane over these rows. ``medians`` are the border
+    strips' (top, bottom, left, right)."""
+    h, w = blurred.shape
+    top, bottom, left, right = medians[0], medians[1], medians[2], medians[3]
     row_slope = np.float32((bottom - top) / max(h - ring, 1))
     col_slope = np.float32((right - left) / max(w - ring, 1))
     level = np.float32(0.25 * (top + bottom + left + right))
@@ -501,84 +605,328 @@ def _deviation_kernel(
     for j in range(w):
         col_term[j] = (np.float32(j) - half_w) * col_slope
     plane_sum = 0.0
-    for i in range(h):
+    for i in range(i0, i1):
         row = level + (np.float32(i) - half_h) * row_slope
+        brow = blurred[i]
+        drow = dev[i]
         for j in range(w):
             plane = row + col_term[j]
             plane_sum += plane
-            dev[i, j] = np.uint8(min(_rint(abs(blur[i, j] - plane)), np.float32(255.0)))
-    out[0] = plane_sum / (h * w)
-    out[2] = top
-    out[3] = bottom
-    out[4] = left
-    out[5] = right
-    # Noise: median of |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
-    # with d = |9 I - box sum|, exactly (the rounding never ties).
-    noise_hist = np.zeros(256, np.int64)
-    quarter = np.empty(w, np.int64)
-    off = np.uint64(pr - 1)  # unsigned: no negative-index wrap, so the rows vectorise
-    for i in range(h):
-        a = i + pr - 1
-        for j in range(w):
-            c = np.uint64(j) + off
-            box = (
-                padded[a, c]
-                + padded[a, c + 1]
-                + padded[a, c + 2]
-                + padded[a + 1, c]
-                + padded[a + 1, c + 1]
-                + padded[a + 1, c + 2]
-                + padded[a + 2, c]
-                + padded[a + 2, c + 1]
-                + padded[a + 2, c + 2]
-            )
-            d = abs(9 * padded[a + 1, c + 1] - box)
-            # floor((8 d + 9) / 18): never within 1/18 of an integer (8 d + 9 is
-            # odd), so a float product floors exactly, without an integer divide
-            quarter[j] = np.int64(min((8.0 * d + 9.0) * (1.0 / 18.0), 255.0))
-        for j in range(w):
-            noise_hist[quarter[j]] += 1
-    half = 0.5 * h * w
+            y = abs(np.float32(brow[j]) - plane)
+            # round half to even (np.rint, OpenCV's cvRound), without branches
+            f = np.floor(y)
+            d = y - f
+            up = (d > np.float32(0.5)) | ((d == np.float32(0.5)) & ((np.int32(f) & 1) == 1))
+            drow[j] = np.uint8(min(f + np.float32(up), np.float32(255.0)))
+    return plane_sum
+
+
+@_jit
+def _noise_dn(hist: np.ndarray, n: int) -> float:
+    """Noise level in DN from the histogram of ``n`` quarter-DN residuals: 1.4826
+    sqrt(9/8) / 4 times their median (the lowest level holding half of them)."""
     seen = 0
-    q = 0
     for v in range(256):
-        seen += noise_hist[v]
-        if seen >= half:
-            q = v
-            break
-    out[1] = 1.4826 * np.sqrt(9.0 / 8.0) * q / 4.0
+        seen += hist[v]
+        if seen >= 0.5 * n:
+            return 1.4826 * np.sqrt(9.0 / 8.0) * v / 4.0
+    return 1.4826 * np.sqrt(9.0 / 8.0) * 255 / 4.0
+
+
+@_jit
+def _front_end_whole(
+    frame: np.ndarray,
+    taps: np.ndarray,
+    ring: int,
+    dev: np.ndarray,
+    blurred: np.ndarray,
+    out: np.ndarray,
+    ring_rows: np.ndarray,
+    near: np.ndarray,
+) -> None:
+    """`deviation_front_end` in one call, one thread: out = (plane mean, noise, medians)."""
+    h, w = frame.shape
+    hist = np.zeros(256, np.int64)
+    _blur_rows(frame, taps, 0, h, blurred, hist, ring_rows, near)
+    _strip_medians(blurred, ring, out)
+    out[0] = _deviation_rows(blurred, ring, out[2:6], 0, h, dev) / (h * w)
+    out[1] = _noise_dn(hist, h * w)
 
 
 def deviation_front_end(
-    frame_u8: np.ndarray, taps: np.ndarray, ring: int
+    frame_u8: np.ndarray, taps: np.ndarray, ring: int, threads: int = 1
 ) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float], float, float]:
     """(deviation, blurred, strip medians, plane mean, noise DN) of one uint8 frame.
 
-    ``taps`` are the Gaussian's integer taps in 1/256 (summing to 256). See
-    `_deviation_kernel`.
+    The per-pixel part of `microdepth.preprocess.deviation_threshold`: the
+    Gaussian blur with ``taps``, its integer taps in 1/256 (summing to 256),
+    OpenCV's fixed-point 8-bit blur reproduced exactly (`_blur_rows`); the
+    background plane through the medians of the border strips ``ring``
+    pixels wide (`_strip_medians`); the rounded absolute deviation from it
+    (`_deviation_rows`); the noise level (`_noise_dn`) from the residuals
+    after a 3x3 box mean. Large frames are split in bands of rows over
+    ``threads`` threads (`in_bands`); the results do not depend on the split.
     """
     if not AVAILABLE:
         raise RuntimeError("the compiled threshold front end needs numba")
     frame = np.ascontiguousarray(frame_u8, np.uint8)
+    taps = np.ascontiguousarray(taps, np.int32)
+    if len(taps) % 2 != 1 or not np.array_equal(taps, taps[::-1]):
+        raise ValueError(f"taps: expected an odd, symmetric kernel, got {taps.tolist()}")
     h, w = frame.shape
-    p = max(1, len(taps) // 2)
-    dev = np.empty(frame.shape, np.uint8)
-    blurred = np.empty(frame.shape, np.uint8)
+    r = len(taps) // 2
+    ring = int(ring)
+    dev = np.empty((h, w), np.uint8)
+    blurred = np.empty((h, w), np.uint8)
     out = np.zeros(6, np.float64)
-    _deviation_kernel(
-        frame,
-        np.ascontiguousarray(taps, np.int32),
-        int(ring),
-        dev,
-        blurred,
-        out,
-        scratch("dev_padded", (h + 2 * p, w + 2 * p), np.int32),
-        scratch("dev_horiz", (h + 2 * p, w), np.int32),
-        scratch("dev_acc", (h, w), np.int32),
-        scratch("dev_blur", (h, w), np.float32),
-    )
-    medians = (float(out[2]), float(out[3]), float(out[4]), float(out[5]))
-    return dev, blurred, medians, float(out[0]), float(out[1])
+
+    def rows() -> tuple[np.ndarray, np.ndarray]:  # this thread's rolling rows
+        return (
+            scratch("dev_ring", (len(taps) + 1, w + 2 * r), np.int32),
+            scratch("dev_near", (3, w + 2), np.int32),
+        )
+
+    bands = band_edges(h, w, threads)
+    if len(bands) == 2:
+        _front_end_whole(frame, taps, ring, dev, blurred, out, *rows())
+    else:
+        hists = np.zeros((len(bands) - 1, 256), np.int64)
+        in_bands(
+            lambda k, i0, i1: _blur_rows(frame, taps, i0, i1, blurred, hists[k], *rows()), bands
+        )
+        _strip_medians(blurred, ring, out)
+        medians = out[2:6].copy()
+        sums = in_bands(
+            lambda k, i0, i1: _deviation_rows(blurred, ring, medians, i0, i1, dev), bands
+        )
+        out[0] = math.fsum(sums) / (h * w)
+        out[1] = _noise_dn(hists.sum(axis=0), h * w)
+    medians_out = (float(out[2]), float(out[3]), float(out[4]), float(out[5]))
+    return dev, blurred, medians_out, float(out[0]), float(out[1])
+
+
+@_jit
+def _window_sums(
+    frame: np.ndarray,
+    k: int,
+    p: int,
+    vs: np.ndarray,
+    vs2: np.ndarray,
+    hs: np.ndarray,
+    hs2: np.ndarray,
+) -> None:
+    """Sums of x and x^2 over the k x k windows of row ``p`` of the frame
+    reflected by r = k // 2 (zeros beyond it), for its W + 2r columns, into
+    ``hs`` and ``hs2``; ``vs``, ``vs2`` (W + 4r, zero at both ends) hold the
+    column sums."""
+    h, w = frame.shape
+    r = k // 2
+    wp = w + 2 * r
+    a = vs[2 * r : 2 * r + w]
+    a2 = vs2[2 * r : 2 * r + w]
+    if k == 5 and 2 <= p < h + 2:  # the default window, all five rows inside: one pass
+        r0 = frame[_reflect_any(p - 4, h)]
+        r1 = frame[_reflect_any(p - 3, h)]
+        r2 = frame[_reflect_any(p - 2, h)]
+        r3 = frame[_reflect_any(p - 1, h)]
+        r4 = frame[_reflect_any(p, h)]
+        for j in range(w):
+            x0 = np.float64(r0[j])
+            x1 = np.float64(r1[j])
+            x2 = np.float64(r2[j])
+            x3 = np.float64(r3[j])
+            x4 = np.float64(r4[j])
+            a[j] = x0 + x1 + x2 + x3 + x4
+            a2[j] = x0 * x0 + x1 * x1 + x2 * x2 + x3 * x3 + x4 * x4
+    else:
+        a[:] = 0.0
+        a2[:] = 0.0
+        for q in range(max(p - r, 0), min(p + r + 1, h + 2 * r)):
+            row = frame[_reflect_any(q - r, h)]
+            for j in range(w):
+                x = np.float64(row[j])
+                a[j] += x
+                a2[j] += x * x
+    for c in range(r):  # the reflected columns
+        s = 2 * r + _reflect_any(c - r, w)
+        vs[r + c] = vs[s]
+        vs2[r + c] = vs2[s]
+        s = 2 * r + _reflect_any(w + c, w)
+        vs[2 * r + w + c] = vs[s]
+        vs2[2 * r + w + c] = vs2[s]
+    if k == 5:
+        for c in range(wp):
+            hs[c] = vs[c] + vs[c + 1] + vs[c + 2] + vs[c + 3] + vs[c + 4]
+            hs2[c] = vs2[c] + vs2[c + 1] + vs2[c + 2] + vs2[c + 3] + vs2[c + 4]
+        return
+    hs[:] = 0.0
+    hs2[:] = 0.0
+    for t in range(k):
+        b = vs[t : t + wp]
+        b2 = vs2[t : t + wp]
+        for c in range(wp):
+            hs[c] += b[c]
+            hs2[c] += b2[c]
+
+
+@_jit
+def _wiener_variance_sum(
+    frame: np.ndarray,
+    k: int,
+    p0: int,
+    p1: int,
+    vs: np.ndarray,
+    vs2: np.ndarray,
+    hs: np.ndarray,
+    hs2: np.ndarray,
+) -> float:
+    """Sum of the local variances over rows [p0, p1) of the reflected frame (every column)."""
+    inv = 1.0 / (k * k)
+    total = 0.0
+    vs[:] = 0.0
+    vs2[:] = 0.0
+    for p in range(p0, p1):
+        _window_sums(frame, k, p, vs, vs2, hs, hs2)
+        for c in range(hs.shape[0]):
+            m = hs[c] * inv
+            total += hs2[c] * inv - m * m
+    return total
+
+
+@_jit
+def _wiener_rows(
+    frame: np.ndarray,
+    k: int,
+    noise: float,
+    i0: int,
+    i1: int,
+    clip: bool,
+    out: np.ndarray,
+    out_u8: np.ndarray,
+    vs: np.ndarray,
+    vs2: np.ndarray,
+    hs: np.ndarray,
+    hs2: np.ndarray,
+    gain: np.ndarray,
+) -> None:
+    """Rows [i0, i1) of the Wiener estimate: the local mean where the local
+    variance is below ``noise``, else mean + (1 - noise / var) (x - mean).
+
+    ``clip`` clips the float32 result to [0, 1]; a (H, W) ``out_u8`` also
+    gets it as rounded 8-bit levels (`microdepth.preprocess.to_uint8`), a
+    (0, 0) one nothing.
+    """
+    w = frame.shape[1]
+    r = k // 2
+    inv = 1.0 / (k * k)
+    with_u8 = out_u8.shape[0] > 0
+    vs[:] = 0.0
+    vs2[:] = 0.0
+    for i in range(i0, i1):
+        _window_sums(frame, k, i + r, vs, vs2, hs, hs2)
+        m = hs[r : r + w]
+        m2 = hs2[r : r + w]
+        row = frame[i]
+        orow = out[i]
+        for j in range(w):  # the gain: 0 where the variance is below the noise
+            mean = m[j] * inv
+            var = m2[j] * inv - mean * mean
+            gain[j] = 0.0 if var < noise else 1.0 - noise / var
+        for j in range(w):
+            mean = m[j] * inv
+            v = np.float32((np.float64(row[j]) - mean) * gain[j] + mean)
+            if clip:
+                v = min(max(v, np.float32(0.0)), np.float32(1.0))
+            orow[j] = v
+        if with_u8:
+            urow = out_u8[i]
+            for j in range(w):
+                y = orow[j] * np.float32(255.0)
+                f = np.floor(y)  # round half to even, as np.rint
+                d = y - f
+                up = (d > np.float32(0.5)) | ((d == np.float32(0.5)) & ((np.int32(f) & 1) == 1))
+                urow[j] = np.uint8(min(max(f + np.float32(up), np.float32(0.0)), np.float32(255.0)))
+
+
+@_jit
+def _wiener_whole(
+    frame: np.ndarray,
+    k: int,
+    clip: bool,
+    out: np.ndarray,
+    out_u8: np.ndarray,
+    vs: np.ndarray,
+    vs2: np.ndarray,
+    hs: np.ndarray,
+    hs2: np.ndarray,
+    gain: np.ndarray,
+) -> None:
+    """`wiener` in one call, one thread."""
+    h, w = frame.shape
+    r = k // 2
+    total = _wiener_variance_sum(frame, k, 0, h + 2 * r, vs, vs2, hs, hs2)
+    noise = total / ((h + 2 * r) * (w + 2 * r))
+    _wiener_rows(frame, k, noise, 0, h, clip, out, out_u8, vs, vs2, hs, hs2, gain)
+
+
+def wiener(
+    frame: np.ndarray, k: int, threads: int = 1, *, clip: bool = False, with_u8: bool = False
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """Adaptive Wiener filter of a (H, W) float frame, odd window ``k``: (float32, uint8 or None).
+
+    ``scipy.signal.wiener(np.pad(frame, k // 2, mode="reflect"), k)`` cropped
+    back to (H, W): the same windows, the same noise power (the mean local
+    variance over the whole reflected frame) and the same replacement by the
+    local mean where the variance is below it. Two passes over the frame's
+    rows, each summing the windows afresh: the variance sum
+    (`_wiener_variance_sum`), then the estimate (`_wiener_rows`), which
+    ``clip`` clips to [0, 1] and ``with_u8`` also returns as 8-bit levels.
+    Bands of rows run on ``threads`` threads (`in_bands`).
+    """
+    if not AVAILABLE:
+        raise RuntimeError("the compiled Wiener filter needs numba")
+    if k % 2 != 1:
+        raise ValueError(f"k: expected an odd window, got {k}")
+    f = np.ascontiguousarray(frame)
+    if f.dtype not in (np.float32, np.float64):
+        f = f.astype(np.float64)
+    h, w = f.shape
+    r = k // 2
+
+    def buffers() -> tuple[np.ndarray, ...]:  # this thread's rows of window sums
+        return tuple(
+            scratch(f"wiener_{name}", (w + 4 * r if name[0] == "v" else w + 2 * r,), np.float64)
+            for name in ("vs", "vs2", "hs", "hs2")
+        )
+
+    out = np.empty((h, w), np.float32)
+    out_u8 = np.empty((h, w) if with_u8 else (0, 0), np.uint8)
+    gain = scratch("wiener_gain", (w,), np.float64)
+    bands = band_edges(h, w, threads)
+    if len(bands) == 2:
+        _wiener_whole(f, k, clip, out, out_u8, *buffers(), gain)
+    else:
+        sums = in_bands(
+            lambda _, p0, p1: _wiener_variance_sum(f, k, p0, p1, *buffers()),
+            band_edges(h + 2 * r, w, threads),
+        )
+        noise = math.fsum(sums) / ((h + 2 * r) * (w + 2 * r))
+        in_bands(
+            lambda _, i0, i1: _wiener_rows(
+                f,
+                k,
+                noise,
+                i0,
+                i1,
+                clip,
+                out,
+                out_u8,
+                *buffers(),
+                scratch("wiener_gain", (w,), np.float64),
+            ),
+            bands,
+        )
+    return out, (out_u8 if with_u8 else None)
 
 
 @_jit(fast=False)

@@ -36,6 +36,7 @@ __all__ = [
     "plane_through",
     "preprocess_frame",
     "resize",
+    "robot_centroid",
     "to_uint8",
     "wiener",
 ]
@@ -90,6 +91,8 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
     # border; reflect instead. Where the local variance is zero scipy divides
     # by it, then replaces the result by the local mean: the warning is noise.
+    if k % 2 and _kernels.AVAILABLE:
+        return _kernels.wiener(f, k, threads=cv2.getNumThreads())[0]
     with np.errstate(divide="ignore", invalid="ignore"):
         if k % 2:
             out = _wiener_same(_reflect_into(f, r), k)
@@ -265,7 +268,7 @@ def deviation_threshold(
     u8 = to_uint8(np.asarray(frame))
     if _kernels.AVAILABLE:
         dev, blurred, medians, background, noise = _kernels.deviation_front_end(
-            u8, _gaussian_taps(blur_sigma), _ring(u8.shape)
+            u8, _gaussian_taps(blur_sigma), _ring(u8.shape), threads=cv2.getNumThreads()
         )
     else:
         dev, blurred, medians, background, noise = deviation_front_end_opencv(u8, blur_sigma)
@@ -316,6 +319,22 @@ def _ring(shape: tuple[int, ...], ring: int = 8) -> int:
 def canny_edges(mask: np.ndarray, low: float = 50.0, high: float = 150.0) -> np.ndarray:
     """Canny edges (OpenCV) of a binary uint8 mask: (H, W) uint8, 255 on edges."""
     return cv2.Canny(np.ascontiguousarray(mask, np.uint8), low, high)
+
+
+def robot_centroid(mask: np.ndarray) -> tuple[float, float] | None:
+    """``centroid(canny_edges(mask))``, computed on the mask's bounding box only.
+
+    The box, widened by 3 pixels and clipped to the frame, holds every edge:
+    outside the mask the gradient is zero. On a camera frame the robot covers
+    a few percent of the pixels.
+    """
+    m = np.ascontiguousarray(mask, np.uint8)
+    x, y, bw, bh = cv2.boundingRect(m)
+    if bw == 0 or bh == 0:
+        return None
+    r0, c0 = max(y - 3, 0), max(x - 3, 0)
+    found = centroid(canny_edges(m[r0 : y + bh + 3, c0 : x + bw + 3]))
+    return None if found is None else (found[0] + r0, found[1] + c0)
 
 
 def centroid(edges: np.ndarray) -> tuple[float, float] | None:
@@ -425,11 +444,16 @@ def preprocess_frame(
         raise FrameError(
             source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
         )
-    clean = wiener(gray, wiener_size) if denoise else gray.copy()
-    np.clip(clean, 0.0, 1.0, out=clean)
+    levels = None  # the clean frame's 8-bit levels, where the compiled filter gives them
+    k = min(wiener_size, *gray.shape)
+    if denoise and k % 2 and _kernels.AVAILABLE:  # `wiener`, clipped, in one pass
+        clean, levels = _kernels.wiener(gray, k, cv2.getNumThreads(), clip=True, with_u8=True)
+    else:
+        clean = wiener(gray, wiener_size) if denoise else gray.copy()
+        np.clip(clean, 0.0, 1.0, out=clean)
     h, w = clean.shape
-    thr = deviation_threshold(clean)
-    centre = centroid(canny_edges(thr.mask)) if thr.significant else None
+    thr = deviation_threshold(clean if levels is None else levels)
+    centre = robot_centroid(thr.mask) if thr.significant else None
     found = centre is not None
     if centre is None:
         centre = ((h - 1) / 2.0, (w - 1) / 2.0)
