@@ -511,7 +511,8 @@ def _blur_rows(
         row_blur(q)
     _padded_row(frame, i0 - 1, 1, near[(i0 - 1 - i0 + 3) % 3])
     _padded_row(frame, i0, 1, near[0])
-    quarter = np.empty(w, np.int64)
+    quarter = np.empty(w, np.int32)
+    columns = np.empty(w + 2, np.int32)
     hist4 = np.zeros((4, 256), np.int64)
     for i in range(i0, i1):
         # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns
@@ -536,16 +537,15 @@ def _blur_rows(
         up = near[(i - 1 - i0 + 3) % 3]
         mid = near[(i - i0) % 3]
         down = near[(i + 1 - i0) % 3]
+        for j in range(w + 2):
+            columns[j] = up[j] + mid[j] + down[j]
         for j in range(w):
-            box = (
-                up[j] + up[j + 1] + up[j + 2]
-                + mid[j] + mid[j + 1] + mid[j + 2]
-                + down[j] + down[j + 1] + down[j + 2]
-            )  # fmt: skip
+            box = columns[j] + columns[j + 1] + columns[j + 2]
             d = abs(9 * mid[j + 1] - box)
-            # floor((8 d + 9) / 18): never within 1/18 of an integer (8 d + 9 is
-            # odd), so a float product floors exactly, without an integer divide
-            quarter[j] = np.int64(min((8.0 * d + 9.0) * (1.0 / 18.0), 255.0))
+            # floor((8 d + 9) / 18) as (8 d + 9) * 3641 >> 16: 3641 / 2^16
+            # exceeds 1/18 by less than 1.6e-6, too little to reach the next
+            # integer for 8 d + 9 <= 18369 (whose fractions are at most 17/18)
+            quarter[j] = min(((8 * d + 9) * 3641) >> 16, 255)
         for j in range(w):  # four histograms: no wait on the same bin's last count
             hist4[j & 3, quarter[j]] += 1
     for v in range(256):
@@ -673,6 +673,10 @@ def deviation_front_end(
     taps = np.ascontiguousarray(taps, np.int32)
     if len(taps) % 2 != 1 or not np.array_equal(taps, taps[::-1]):
         raise ValueError(f"taps: expected an odd, symmetric kernel, got {taps.tolist()}")
+    nonzero = np.flatnonzero(taps)
+    if len(nonzero) == 0:
+        raise ValueError("taps: expected a kernel with a nonzero tap")
+    taps = taps[nonzero[0] : len(taps) - nonzero[0]]  # zero end taps add nothing
     h, w = frame.shape
     r = len(taps) // 2
     ring = int(ring)
