@@ -28,6 +28,8 @@ from microdepth.preprocess import (
     preprocess_frame,
     resize,
     robot_centroid,
+    scale_box,
+    shrink,
     to_uint8,
     wiener,
 )
@@ -41,6 +43,28 @@ def test_grayscale_rgb_and_16_bit() -> None:
     assert grayscale(rgb) == pytest.approx(np.full((4, 5), 0.587), abs=1e-6)
     g16 = np.full((4, 5), 65535, np.uint16)
     assert grayscale(g16).max() == 1.0
+
+
+def test_to_uint8_rounds_half_to_even_and_clips() -> None:
+    # The OpenCV call for 2-D frames against the NumPy definition: random
+    # values beyond [0, 1], every level, every half level and its neighbours.
+    rng = np.random.default_rng(0)
+    halves = (np.arange(256, dtype=np.float32) + np.float32(0.5)) / np.float32(255)
+    values = np.concatenate(
+        [
+            rng.uniform(-0.2, 1.2, 200_000).astype(np.float32),
+            np.arange(256, dtype=np.float32) / np.float32(255),
+            halves,
+            np.nextafter(halves, np.float32(0)),
+            np.nextafter(halves, np.float32(2)),
+        ]
+    )
+    expected = np.clip(np.rint(values * np.float32(255)), 0, 255).astype(np.uint8)
+    frame = values.reshape(-1, 8)
+    assert np.array_equal(to_uint8(frame).ravel(), expected)
+    assert np.array_equal(to_uint8(frame.astype(np.float64)).ravel(), expected)
+    assert np.array_equal(to_uint8(values), expected)  # 1-D: the NumPy steps
+    assert to_uint8(np.array([[0.5]], np.float32))[0, 0] == 128  # 127.5 rounds to even
 
 
 def test_wiener_lowers_noise_keeps_mean_and_edges() -> None:
@@ -301,3 +325,16 @@ def test_kernel_threads_work_in_a_forked_child(monkeypatch: pytest.MonkeyPatch) 
     with ctx.Pool(1) as pool:
         got = pool.apply_async(_kernels.wiener, (frame, 5, 2)).get(timeout=60)[0]
     assert np.array_equal(got, expected)
+
+
+def test_shrink_is_the_block_mean_and_scale_box_reaches_the_border() -> None:
+    rng = np.random.default_rng(6)
+    frame = rng.integers(0, 256, (488, 678), dtype=np.uint8)
+    small = shrink(frame, 5)
+    assert small.shape == (97, 135) and small.dtype == np.uint8
+    blocks = frame[:485, :675].reshape(97, 5, 135, 5).mean(axis=(1, 3))
+    assert np.abs(small - blocks).max() <= 0.5 + 1e-9  # the rounded block mean
+    assert shrink(frame, 1) is frame and shrink(frame[:3], 8).shape == (1, 226)
+    # a box reaching the shrunk frame's last row / column reaches the frame's
+    assert scale_box((10, 20, 97, 135), 5, small.shape, frame.shape) == (50, 100, 488, 678)
+    assert scale_box((10, 20, 40, 60), 5, small.shape, frame.shape) == (50, 100, 200, 300)

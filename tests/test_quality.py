@@ -111,6 +111,21 @@ def test_robot_cut_by_the_edge() -> None:
     assert [assess_frame(f).status for f in inside.images] == ["ok"] * len(DEPTHS)
 
 
+def test_robot_cut_by_the_edge_of_a_camera_frame() -> None:
+    # 488 x 678 is shrunk by 5, which leaves out the last 3 rows and columns:
+    # a robot cut by the right border still reaches it.
+    cut = render_scan("spring", DEPTHS, seed=5, size=256, pose=Pose(offset_um=(0.0, 6.0)))
+    for k, roi in enumerate(cut.images):
+        frame = expose(np.ones((488, 678), np.float32), seed=20 + k)
+        frame[116:372, -256:] = roi
+        q = assess_frame(frame)
+        assert q.status == "cut_by_edge" and q.margin_px == 0, q.message
+        assert q.robots[0].box[3] == 678
+        frame = expose(np.ones((488, 678), np.float32), seed=20 + k)
+        frame[116:372, -340:-84] = roi  # the same robot, 84 px in from the border
+        assert assess_frame(frame).status == "ok"
+
+
 def test_two_robots_one_of_them_cut_is_multiple(pairs: np.ndarray) -> None:
     crop = pairs[2][:, 40:-60]  # the right robot's outer ring leaves the frame
     assert assess_frame(crop).status == "multiple"

@@ -24,6 +24,7 @@ batch over ``torch.get_num_threads()`` threads.
 
 from __future__ import annotations
 
+import functools
 import math
 import os
 import threading
@@ -633,6 +634,21 @@ def _noise_dn(hist: np.ndarray, n: int) -> float:
     return 1.4826 * np.sqrt(9.0 / 8.0) * 255 / 4.0
 
 
+@functools.lru_cache(maxsize=16)
+def _blur_taps(data: bytes, dtype: str) -> np.ndarray:
+    """The integer taps of `deviation_front_end` checked (odd, symmetric,
+    nonzero) and without their zero end taps, which add nothing."""
+    taps = np.frombuffer(data, dtype).astype(np.int32)
+    if len(taps) % 2 != 1 or not np.array_equal(taps, taps[::-1]):
+        raise ValueError(f"taps: expected an odd, symmetric kernel, got {taps.tolist()}")
+    nonzero = np.flatnonzero(taps)
+    if len(nonzero) == 0:
+        raise ValueError("taps: expected a kernel with a nonzero tap")
+    out = taps[nonzero[0] : len(taps) - nonzero[0]].copy()
+    out.flags.writeable = False  # shared between calls
+    return out
+
+
 @_jit
 def _front_end_whole(
     frame: np.ndarray,
@@ -670,13 +686,7 @@ def deviation_front_end(
     if not AVAILABLE:
         raise RuntimeError("the compiled threshold front end needs numba")
     frame = np.ascontiguousarray(frame_u8, np.uint8)
-    taps = np.ascontiguousarray(taps, np.int32)
-    if len(taps) % 2 != 1 or not np.array_equal(taps, taps[::-1]):
-        raise ValueError(f"taps: expected an odd, symmetric kernel, got {taps.tolist()}")
-    nonzero = np.flatnonzero(taps)
-    if len(nonzero) == 0:
-        raise ValueError("taps: expected a kernel with a nonzero tap")
-    taps = taps[nonzero[0] : len(taps) - nonzero[0]]  # zero end taps add nothing
+    taps = _blur_taps(np.asarray(taps).tobytes(), np.asarray(taps).dtype.str)
     h, w = frame.shape
     r = len(taps) // 2
     ring = int(ring)

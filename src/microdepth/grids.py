@@ -30,7 +30,7 @@ import torch
 from microdepth import _kernels
 from microdepth._errors import ConfigError
 from microdepth.focus import Partition, tracing
-from microdepth.preprocess import Threshold, deviation_threshold, to_uint8
+from microdepth.preprocess import Threshold, deviation_threshold, scale_box, shrink, to_uint8
 
 __all__ = [
     "AdaptiveGrid",
@@ -165,7 +165,7 @@ def localise(
     # averages the noise down (and is several times faster).
     f = max(1, round(max(h, w) / working_size))
     if f > 1:
-        u8 = cv2.resize(u8, (w // f, h // f), interpolation=cv2.INTER_AREA)
+        u8 = shrink(u8, f)
         blur_sigma, close_px = blur_sigma / f, max(1, round(close_px / f) | 1)
     thr = deviation_threshold(u8, blur_sigma=blur_sigma)
     if not thr.significant:
@@ -183,7 +183,7 @@ def localise(
     if cv2.contourArea(largest) < min_area_fraction * mask.size:
         return Localisation(whole, False, None, thr.level)
     c0, r0, bw, bh = cv2.boundingRect(largest)
-    contour_box = (r0 * f, c0 * f, min(h, (r0 + bh) * f), min(w, (c0 + bw) * f))
+    contour_box = scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))
     return Localisation(expand_box(contour_box, expand, (h, w)), True, contour_box, thr.level)
 
 

@@ -51,7 +51,11 @@ def locate_robots(
     found : (B,) bool
     """
     arr = frames.detach().cpu()
-    u8 = arr.numpy() if arr.dtype == torch.uint8 else to_uint8(arr.to(torch.float32).numpy())
+    if arr.dtype == torch.uint8:
+        u8 = arr.numpy()
+    else:  # as one 2-D array, which to_uint8 converts in one OpenCV call
+        flat = arr.to(torch.float32).reshape(-1, arr.shape[-1]).numpy()
+        u8 = to_uint8(flat).reshape(arr.shape)
     boxes = np.empty((len(u8), 4), np.int64)
     found = np.empty(len(u8), bool)
     for i, frame in enumerate(u8):  # OpenCV contours work one image at a time

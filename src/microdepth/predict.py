@@ -302,11 +302,10 @@ class DepthEstimator:
         from microdepth.io import to_gray
         from microdepth.quality import assess_frame
 
-        q = assess_frame(
-            to_gray(np.asarray(frame), source=source),
-            robot_span_px=self.robot_span_px,
-            source=source,
-        )
+        arr = np.asarray(frame)
+        # 8-bit gray frames go as they are: the check works on 8-bit levels
+        gray = arr if arr.ndim == 2 and arr.dtype == np.uint8 else to_gray(arr, source=source)
+        q = assess_frame(gray, robot_span_px=self.robot_span_px, source=source)
         return q.status, q.message
 
     def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:

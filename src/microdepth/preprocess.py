@@ -37,6 +37,8 @@ __all__ = [
     "preprocess_frame",
     "resize",
     "robot_centroid",
+    "scale_box",
+    "shrink",
     "to_uint8",
     "wiener",
 ]
@@ -52,10 +54,18 @@ def grayscale(image: np.ndarray, *, source: object = "array") -> np.ndarray:
 
 
 def to_uint8(frame: np.ndarray) -> np.ndarray:
-    """A float frame in [0, 1] to uint8 (rounded, clipped); uint8 passes through."""
+    """A float frame in [0, 1] to uint8 (rounded half to even, clipped); uint8 passes through.
+
+    The product with 255 is taken in float32. A 2-D frame goes through one
+    OpenCV call (the same numbers as the NumPy steps, which serve other
+    shapes).
+    """
     if frame.dtype == np.uint8:
         return frame
-    return np.clip(np.rint(np.asarray(frame, np.float32) * 255.0), 0, 255).astype(np.uint8)
+    f = np.asarray(frame, np.float32)
+    if f.ndim == 2 and f.size:
+        return cv2.multiply(f, 255.0, dtype=cv2.CV_8U)
+    return np.clip(np.rint(f * 255.0), 0, 255).astype(np.uint8)
 
 
 def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
@@ -377,6 +387,42 @@ def crop_roi(
     if r1 > r0 and c1 > c0:
         roi[r0 - row0 : r1 - row0, c0 - col0 : c1 - col0] = frame[r0:r1, c0:c1]
     return roi, (row0, col0, row1, col1)
+
+
+def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
+    """Shrink by an integer ``factor``: the mean of each ``factor`` x ``factor`` block.
+
+    The last ``H % factor`` rows and ``W % factor`` columns, which fill no
+    block, are left out: OpenCV's area averaging is exact (and several times
+    faster) when the factor divides the size.
+    """
+    h, w = frame.shape[:2]
+    factor = min(factor, h, w)
+    if factor <= 1:
+        return frame
+    block = frame[: h - h % factor, : w - w % factor]
+    return np.asarray(
+        cv2.resize(block, (w // factor, h // factor), interpolation=cv2.INTER_AREA), frame.dtype
+    )
+
+
+def scale_box(
+    box: tuple[int, int, int, int],
+    factor: int,
+    small: tuple[int, ...],
+    shape: tuple[int, int],
+) -> tuple[int, int, int, int]:
+    """A (row0, col0, row1, col1) box on a frame `shrink` made back to the frame.
+
+    ``small`` is the shrunk frame's shape, ``shape`` the frame's. A box
+    reaching the shrunk frame's last row (column) reaches the frame's: the
+    rows and columns `shrink` left out lie beyond it.
+    """
+    r0, c0, r1, c1 = box
+    h, w = shape
+    row1 = h if r1 >= small[0] else min(h, r1 * factor)
+    col1 = w if c1 >= small[1] else min(w, c1 * factor)
+    return r0 * factor, c0 * factor, row1, col1
 
 
 def resize(frame: np.ndarray, size: int = OUT_SIZE) -> np.ndarray:

@@ -58,7 +58,7 @@ import cv2
 import numpy as np
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.preprocess import deviation_threshold, to_uint8
+from microdepth.preprocess import deviation_threshold, scale_box, shrink, to_uint8
 
 __all__ = [
     "FRAME_STATUSES",
@@ -247,7 +247,7 @@ def _regions(
     h, w = u8.shape
     f = max(1, round(max(h, w) / working_size))
     if f > 1:
-        u8 = np.asarray(cv2.resize(u8, (w // f, h // f), interpolation=cv2.INTER_AREA), np.uint8)
+        u8 = shrink(u8, f)
         blur_sigma, close_px = blur_sigma / f, max(1, round(close_px / f) | 1)
     thr = deviation_threshold(u8, blur_sigma=blur_sigma)
     if not thr.significant:
@@ -383,7 +383,7 @@ def assess_frame(
 
     def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
         c0, r0, bw, bh = cv2.boundingRect(mask)  # of the non-zero pixels
-        return r0 * f, c0 * f, min(h, (r0 + bh) * f), min(w, (c0 + bw) * f)
+        return scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))
 
     def region(mask: np.ndarray, core: np.ndarray) -> Region:
         area = float(cv2.countNonZero(mask)) * f * f
