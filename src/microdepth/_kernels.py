@@ -554,6 +554,15 @@ def _blur_rows(
 
 
 @_jit
+def _round_half_even(y: Any) -> Any:
+    """np.rint of a float32 (OpenCV's cvRound), without branches, so loops vectorise."""
+    f = np.floor(y)
+    d = y - f
+    up = (d > np.float32(0.5)) | ((d == np.float32(0.5)) & ((np.int32(f) & 1) == 1))
+    return f + np.float32(up)
+
+
+@_jit
 def _strip_median(hist: np.ndarray, n: int) -> float:
     """np.median of n uint8 values from their 256-bin histogram."""
     lo_rank = (n - 1) // 2
@@ -613,12 +622,8 @@ def _deviation_rows(
         for j in range(w):
             plane = row + col_term[j]
             plane_sum += plane
-            y = abs(np.float32(brow[j]) - plane)
-            # round half to even (np.rint, OpenCV's cvRound), without branches
-            f = np.floor(y)
-            d = y - f
-            up = (d > np.float32(0.5)) | ((d == np.float32(0.5)) & ((np.int32(f) & 1) == 1))
-            drow[j] = np.uint8(min(f + np.float32(up), np.float32(255.0)))
+            y = _round_half_even(abs(np.float32(brow[j]) - plane))
+            drow[j] = np.uint8(min(y, np.float32(255.0)))
     return plane_sum
 
 
@@ -855,32 +860,8 @@ def _wiener_rows(
         if with_u8:
             urow = out_u8[i]
             for j in range(w):
-                y = orow[j] * np.float32(255.0)
-                f = np.floor(y)  # round half to even, as np.rint
-                d = y - f
-                up = (d > np.float32(0.5)) | ((d == np.float32(0.5)) & ((np.int32(f) & 1) == 1))
-                urow[j] = np.uint8(min(max(f + np.float32(up), np.float32(0.0)), np.float32(255.0)))
-
-
-@_jit
-def _wiener_whole(
-    frame: np.ndarray,
-    k: int,
-    clip: bool,
-    out: np.ndarray,
-    out_u8: np.ndarray,
-    vs: np.ndarray,
-    vs2: np.ndarray,
-    hs: np.ndarray,
-    hs2: np.ndarray,
-    gain: np.ndarray,
-) -> None:
-    """`wiener` in one call, one thread."""
-    h, w = frame.shape
-    r = k // 2
-    total = _wiener_variance_sum(frame, k, 0, h + 2 * r, vs, vs2, hs, hs2)
-    noise = total / ((h + 2 * r) * (w + 2 * r))
-    _wiener_rows(frame, k, noise, 0, h, clip, out, out_u8, vs, vs2, hs, hs2, gain)
+                y = _round_half_even(orow[j] * np.float32(255.0))
+                urow[j] = np.uint8(min(max(y, np.float32(0.0)), np.float32(255.0)))
 
 
 def wiener(
@@ -915,31 +896,26 @@ def wiener(
 
     out = np.empty((h, w), np.float32)
     out_u8 = np.empty((h, w) if with_u8 else (0, 0), np.uint8)
-    gain = scratch("wiener_gain", (w,), np.float64)
-    bands = band_edges(h, w, threads)
-    if len(bands) == 2:
-        _wiener_whole(f, k, clip, out, out_u8, *buffers(), gain)
-    else:
-        sums = in_bands(
-            lambda _, p0, p1: _wiener_variance_sum(f, k, p0, p1, *buffers()),
-            band_edges(h + 2 * r, w, threads),
-        )
-        noise = math.fsum(sums) / ((h + 2 * r) * (w + 2 * r))
-        in_bands(
-            lambda _, i0, i1: _wiener_rows(
-                f,
-                k,
-                noise,
-                i0,
-                i1,
-                clip,
-                out,
-                out_u8,
-                *buffers(),
-                scratch("wiener_gain", (w,), np.float64),
-            ),
-            bands,
-        )
+    sums = in_bands(
+        lambda _, p0, p1: _wiener_variance_sum(f, k, p0, p1, *buffers()),
+        band_edges(h + 2 * r, w, threads),
+    )
+    noise = math.fsum(sums) / ((h + 2 * r) * (w + 2 * r))
+    in_bands(
+        lambda _, i0, i1: _wiener_rows(
+            f,
+            k,
+            noise,
+            i0,
+            i1,
+            clip,
+            out,
+            out_u8,
+            *buffers(),
+            scratch("wiener_gain", (w,), np.float64),
+        ),
+        band_edges(h, w, threads),
+    )
     return out, (out_u8 if with_u8 else None)
 
 
