@@ -100,6 +100,11 @@ def test_wiener_equals_scipy_on_the_reflected_frame(
     with np.errstate(divide="ignore", invalid="ignore"):
         expected = scipy.signal.wiener(np.pad(frame.astype(np.float64), r, mode="reflect"), size)
     np.testing.assert_allclose(wiener(frame, size), expected[r:-r, r:-r], rtol=0, atol=1e-6)
+    if shape == (61, 90):  # float64 and integer frames too
+        for other in (frame.astype(np.float64), np.round(frame * 1000).astype(np.int32)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                ref = scipy.signal.wiener(np.pad(other.astype(np.float64), r, mode="reflect"), size)
+            np.testing.assert_allclose(wiener(other, size), ref[r:-r, r:-r], rtol=1e-6, atol=1e-6)
 
 
 @pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
