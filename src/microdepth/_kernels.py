@@ -165,16 +165,6 @@ def _reflect_any(i: int, n: int) -> int:
 
 
 @_jit
-def _rint(x: float) -> float:
-    """Round half to even like np.rint, inlined (np.rint is a slow libm call in a loop)."""
-    f = np.floor(x)
-    d = x - f
-    if d > 0.5 or (d == 0.5 and np.floor(f * 0.5) * 2.0 != f):
-        f += 1.0
-    return f
-
-
-@_jit
 def _pool_kernel(
     frames: np.ndarray,
     is_u8: bool,
@@ -294,7 +284,10 @@ def _pool_kernel(
             else:
                 for c in range(w):
                     lv[c] = np.int32(
-                        min(max(_rint(pad[pr, c + PAD]), np.float32(0.0)), np.float32(255.0))
+                        min(
+                            max(_round_half_even(pad[pr, c + PAD]), np.float32(0.0)),
+                            np.float32(255.0),
+                        )
                     )
                     dv = np.float64(f[r, c]) - x0
                     a_s1[c] += dv
