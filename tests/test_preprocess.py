@@ -343,3 +343,10 @@ def test_shrink_is_the_block_mean_and_scale_box_reaches_the_border() -> None:
     # a box reaching the shrunk frame's last row / column reaches the frame's
     assert scale_box((10, 20, 97, 135), 5, small.shape, frame.shape) == (50, 100, 488, 678)
     assert scale_box((10, 20, 40, 60), 5, small.shape, frame.shape) == (50, 100, 200, 300)
+
+
+def test_preprocess_frame_refuses_a_window_below_one() -> None:
+    frame = np.random.default_rng(1).integers(0, 256, (64, 64), dtype=np.uint8)
+    for size in (0, -1, -4):
+        with pytest.raises(ValueError, match="window side >= 1"):
+            preprocess_frame(frame, wiener_size=size)

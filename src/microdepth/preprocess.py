@@ -82,27 +82,41 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     Borders are reflected (scipy itself zero-pads). The noise power is the
     mean of the local variances. A frame with no
     local variance anywhere (constant) is returned unchanged instead of
-    dividing zero by zero. For an odd window the local moments come from
-    OpenCV box filters (`_wiener_same`, the same numbers as
-    ``scipy.signal.wiener`` and some thirty times faster on a camera frame);
-    an even window goes through scipy.
+    dividing zero by zero. An odd window goes through the compiled filter
+    (`microdepth._kernels.wiener`), or without numba through OpenCV box
+    filters (`_wiener_same`), both the same numbers as
+    ``scipy.signal.wiener``; an even window goes through scipy.
     """
     f = np.asarray(frame)
     if not np.issubdtype(f.dtype, np.floating):
         f = f.astype(np.float64)
     if f.ndim != 2:
         raise ValueError(f"frame: expected a 2-D (H, W) array, got shape {f.shape}")
+    if float(f.max() - f.min()) == 0.0:
+        _check_window(size)
+        return f.astype(np.float32)
+    return _wiener(f, size)[0]
+
+
+def _check_window(size: int) -> None:
     if size < 1:
         raise ValueError(f"size: expected a window side >= 1, got {size}")
-    if float(f.max() - f.min()) == 0.0:
-        return f.astype(np.float32)
+
+
+def _wiener(
+    f: np.ndarray, size: int, *, clip: bool = False
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """`wiener` of a 2-D float frame that is not constant (the callers check):
+    (float32 result, clipped to [0, 1] with ``clip``; its 8-bit levels where
+    the compiled filter gives them in the same pass, else None)."""
+    _check_window(size)
     k = min(size, f.shape[0], f.shape[1])
     r = k // 2
+    if k % 2 and _kernels.AVAILABLE:
+        return _kernels.wiener(f, k, cv2.getNumThreads(), clip=clip, with_u8=clip)
     # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
     # border; reflect instead. Where the local variance is zero scipy divides
     # by it, then replaces the result by the local mean: the warning is noise.
-    if k % 2 and _kernels.AVAILABLE:
-        return _kernels.wiener(f, k, threads=cv2.getNumThreads())[0]
     with np.errstate(divide="ignore", invalid="ignore"):
         if k % 2:
             out = _wiener_same(_reflect_into(f, r), k)
@@ -112,7 +126,10 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
             out = scipy.signal.wiener(padded, (k, k))
     if r:
         out = out[r:-r, r:-r]
-    return np.array(out, np.float32)  # a copy: the scratch arrays are reused
+    clean = np.array(out, np.float32)  # a copy: the scratch arrays are reused
+    if clip:
+        np.clip(clean, 0.0, 1.0, out=clean)
+    return clean, None
 
 
 def _reflect_into(f: np.ndarray, r: int) -> np.ndarray:
@@ -490,13 +507,10 @@ def preprocess_frame(
         raise FrameError(
             source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
         )
-    levels = None  # the clean frame's 8-bit levels, where the compiled filter gives them
-    k = min(wiener_size, *gray.shape)
-    if denoise and k % 2 and _kernels.AVAILABLE:  # `wiener`, clipped, in one pass
-        clean, levels = _kernels.wiener(gray, k, cv2.getNumThreads(), clip=True, with_u8=True)
+    if denoise:  # `wiener`, clipped, with the 8-bit levels where it gives them
+        clean, levels = _wiener(gray, wiener_size, clip=True)
     else:
-        clean = wiener(gray, wiener_size) if denoise else gray.copy()
-        np.clip(clean, 0.0, 1.0, out=clean)
+        clean, levels = np.clip(gray, 0.0, 1.0), None
     h, w = clean.shape
     thr = deviation_threshold(clean if levels is None else levels)
     centre = robot_centroid(thr.mask) if thr.significant else None
