@@ -28,6 +28,7 @@ import functools
 import math
 import os
 import threading
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from typing import Any
 
@@ -82,7 +83,7 @@ def scratch(name: str, shape: tuple[int, ...], dtype: Any) -> np.ndarray:
 #: of a small machine may share one core's vector units.
 MIN_BAND_PIXELS = 1 << 17
 
-_POOL: tuple[int, ThreadPoolExecutor] | None = None  # (creating process, pool)
+_POOLS: dict[str, tuple[int, ThreadPoolExecutor]] = {}  # name -> (creating process, pool)
 _POOL_LOCK = threading.Lock()
 _IN_POOL = threading.local()
 
@@ -91,21 +92,27 @@ def _mark_worker() -> None:
     _IN_POOL.yes = True
 
 
-def _pool() -> ThreadPoolExecutor:
-    """The process's worker threads for the kernels (they release the GIL).
+def thread_pool(
+    name: str, workers: int, initializer: Callable[[], None] | None = None
+) -> ThreadPoolExecutor:
+    """The process's pool of ``workers`` threads called ``name``, made on first use.
 
     A forked child (a data-loading worker) gets its own: the parent's threads
     do not exist there.
     """
-    global _POOL
     with _POOL_LOCK:
-        if _POOL is None or _POOL[0] != os.getpid():
-            workers = max(1, (os.cpu_count() or 1) - 1)
+        held = _POOLS.get(name)
+        if held is None or held[0] != os.getpid():
             pool = ThreadPoolExecutor(
-                workers, thread_name_prefix="microdepth-kernel", initializer=_mark_worker
+                workers, thread_name_prefix=f"microdepth-{name}", initializer=initializer
             )
-            _POOL = (os.getpid(), pool)
-        return _POOL[1]
+            held = _POOLS[name] = (os.getpid(), pool)
+        return held[1]
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The worker threads for the kernels' bands (the kernels release the GIL)."""
+    return thread_pool("kernel", max(1, (os.cpu_count() or 1) - 1), _mark_worker)
 
 
 def band_edges(rows: int, cols: int, threads: int) -> list[int]:

@@ -53,6 +53,7 @@ from torch import nn
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
+from microdepth._kernels import thread_pool
 from microdepth.models import DeepEnsemble, DepthRegressor
 
 __all__ = [
@@ -186,15 +187,9 @@ class _Prepared:
     detail: str = ""
 
 
-_SIDE: ThreadPoolExecutor | None = None
-
-
 def _side_thread() -> ThreadPoolExecutor:
     """One worker thread, shared, for work that overlaps a frame's preparation."""
-    global _SIDE
-    if _SIDE is None:
-        _SIDE = ThreadPoolExecutor(1, thread_name_prefix="microdepth-check")
-    return _SIDE
+    return thread_pool("check", 1)
 
 
 class DepthEstimator:
