@@ -14,12 +14,15 @@ the frame is done. Everything is on the 0..255 intensity scale.
 
 `deviation_front_end` is the per-pixel part of
 `microdepth.preprocess.deviation_threshold` (Gaussian blur, background plane
-from the border strips' medians, absolute deviation, noise residual) in one
-pass; the thresholds themselves stay with OpenCV.
+from the border strips' medians, absolute deviation, noise residual) over
+rolling rows; the thresholds themselves stay with OpenCV. `wiener` is the
+adaptive Wiener filter of `microdepth.preprocess.wiener` in two passes over
+rolling rows of window sums.
 
 Compiled once per input dtype on first use and cached on disk by numba.
 The kernels release the GIL, so `pooled_features` spreads chunks of a
-batch over ``torch.get_num_threads()`` threads.
+batch over ``torch.get_num_threads()`` threads, and the preprocessing
+kernels split a large frame into bands of rows (`band_edges`, `in_bands`).
 """
 
 from __future__ import annotations

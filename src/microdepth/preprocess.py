@@ -312,8 +312,8 @@ def deviation_front_end_opencv(
     Returns (deviation uint8, blurred uint8, the plane's strip medians, mean
     background level, noise level). The compiled kernel
     (`microdepth._kernels.deviation_front_end`, used when numba is installed)
-    does the same in one pass, with OpenCV's fixed-point blur reproduced
-    exactly.
+    does the same over rolling rows, with OpenCV's fixed-point blur
+    reproduced exactly.
     """
     blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
     k = _ring(blurred.shape)

@@ -385,8 +385,7 @@ def assess_frame(
         c0, r0, bw, bh = cv2.boundingRect(mask)  # of the non-zero pixels
         return scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))
 
-    def region(mask: np.ndarray, core: np.ndarray) -> Region:
-        area = float(cv2.countNonZero(mask)) * f * f
+    def region(mask: np.ndarray, core: np.ndarray, area: float) -> Region:
         core_box = bbox(core)
         box = bbox(mask)
         margin = max(0, min(box[0], box[1], h - box[2], w - box[3]))
@@ -395,10 +394,11 @@ def assess_frame(
         return Region(box, area, area / (h * w), core_box, margin, centre)
 
     masks = [(m.view(np.uint8), c.view(np.uint8)) for m, c in found]
+    areas = [float(cv2.countNonZero(m)) * f * f for m, _ in masks]  # frame pixels
     regions = tuple(
-        region(m, c)
-        for m, c in masks
-        if float(cv2.countNonZero(m)) * f * f >= min_area_fraction * h * w
+        region(m, c, area)
+        for (m, c), area in zip(masks, areas, strict=True)
+        if area >= min_area_fraction * h * w
     )
     if not significant or not regions:
         why = (
