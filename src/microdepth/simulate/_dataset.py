@@ -218,10 +218,6 @@ def _prepare_dir(out: Path, overwrite: bool) -> None:
             p.unlink()
 
 
-def _write_atomic(path: Path, text: str) -> None:
-    atomic_write_text(path, text)
-
-
 def _spec_record(spec: ScanSpec) -> dict[str, object]:
     pose = spec.sample.pose
     return {
@@ -348,7 +344,7 @@ def simulate_dataset(
     finally:
         bar.close()
     labels_path = out / "labels.txt"
-    _write_atomic(labels_path, "\n".join(labels) + "\n")
+    atomic_write_text(labels_path, "\n".join(labels) + "\n")
     meta = {
         "generator": "microdepth.simulate",
         "version": __version__,
@@ -369,6 +365,6 @@ def simulate_dataset(
         "scans": scans,
     }
     meta_path = out / "simulation.json"
-    _write_atomic(meta_path, json.dumps(meta, indent=1, sort_keys=False) + "\n")
+    atomic_write_text(meta_path, json.dumps(meta, indent=1, sort_keys=False) + "\n")
     (out / _MARKER).unlink()
     return DatasetSummary(out, n, n_scans, labels_path, meta_path)
