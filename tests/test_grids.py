@@ -224,3 +224,37 @@ def test_compiled_adaptive_partition_equals_torch(monkeypatch: pytest.MonkeyPatc
     plain = grid_partition("adaptive:5x3", (224, 224), boxes)
     for a, b, c in zip(compiled[:3], plain[:3], traced_form[:3], strict=True):
         assert torch.equal(a, b) and torch.equal(a, c)
+
+
+def test_compiled_region_growing_equals_component_labelling() -> None:
+    # The hysteresis of `localise`: runs joined by union-find against OpenCV's
+    # labelled components, on the real frames' deviations at several low
+    # levels, noise, a checkerboard (the most runs and diagonal joins) and
+    # frames of one row or column.
+    from microdepth import _kernels
+    from microdepth.grids import hysteresis_opencv
+    from microdepth.preprocess import deviation_threshold, shrink, to_uint8
+
+    if not _kernels.AVAILABLE:
+        pytest.skip("needs numba")
+    rng = np.random.default_rng(11)
+    cases = []
+    for p in real_frame_paths():
+        thr = deviation_threshold(shrink(to_uint8(read_frame(p)), 2), blur_sigma=0.75)
+        cases += [(thr.deviation, thr.mask, low) for low in (2, 6, int(thr.level) + 1)]
+    for shape in [(60, 80), (1, 9), (9, 1), (1, 1)]:
+        dev = rng.integers(0, 40, shape, dtype=np.uint8)
+        strong = np.where(rng.random(shape) < 0.05, 255, 0).astype(np.uint8)
+        cases += [(dev, strong, low) for low in (1, 20, 41)]
+    board = (np.indices((50, 61)).sum(0) % 2 * 200).astype(np.uint8)
+    seed_one = np.zeros_like(board)
+    seed_one[25, 30] = 255  # on a square of level 200
+    cases += [(board, board, 100), (board, seed_one, 100), (board, seed_one, 201)]
+    grown = 0
+    for dev, strong, low in cases:
+        got = _kernels.grow_mask(dev, strong, low)
+        np.testing.assert_array_equal(got, hysteresis_opencv(dev, strong, low))
+        grown += int(np.count_nonzero(got) > np.count_nonzero(strong & (dev >= low)))
+    assert grown >= 6  # the regions did grow beyond their seeds in many cases
+    # one diagonal seed reaches the whole checkerboard's squares of its colour
+    assert np.count_nonzero(_kernels.grow_mask(board, seed_one, 100)) == np.count_nonzero(board)

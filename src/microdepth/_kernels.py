@@ -1000,3 +1000,108 @@ def adaptive_partition(
     cell = np.empty((b, n_edges - 1, n_edges - 1), np.int64)
     _adaptive_partition_kernel(bx, int(shape[0]), int(shape[1]), fine, coarse, rows, cols, cell)
     return rows, cols, cell
+
+
+@_jit
+def _root(parent: np.ndarray, a: int) -> int:
+    """Root of ``a`` in the union-find forest ``parent``, halving the path on the way."""
+    while parent[a] != a:
+        parent[a] = parent[parent[a]]
+        a = parent[a]
+    return a
+
+
+@_jit
+def _grow_kernel(
+    deviation: np.ndarray,
+    strong: np.ndarray,
+    low: int,
+    out: np.ndarray,
+    runs: np.ndarray,
+    parent: np.ndarray,
+    seeded: np.ndarray,
+) -> None:
+    """Runs of ``deviation >= low`` per row, joined into 8-connected regions by
+    union-find with the overlapping runs of the row above; the regions holding
+    a strong pixel are written to ``out``. ``runs`` (R, 3) holds (row, start,
+    stop) and ``parent``, ``seeded`` (R,) the forest, R at least the most runs
+    a frame can have."""
+    h, w = deviation.shape
+    n = 0
+    above0 = 0  # the row above's runs: [above0, above1)
+    above1 = 0
+    for i in range(h):
+        d = deviation[i]
+        s = strong[i]
+        first = n
+        j = 0
+        while j < w:
+            if d[j] < low:
+                j += 1
+                continue
+            start = j
+            has = False
+            while j < w and d[j] >= low:
+                has = has or s[j] != 0
+                j += 1
+            runs[n, 0] = i
+            runs[n, 1] = start
+            runs[n, 2] = j
+            parent[n] = n
+            seeded[n] = has
+            # runs above touching [start - 1, j] (8-neighbours); the roots are
+            # kept at the lower index, which carries the region's seed flag
+            k = above0
+            while k < above1 and runs[k, 2] < start:
+                k += 1
+            while k < above1 and runs[k, 1] <= j:
+                a = _root(parent, n)
+                b = _root(parent, k)
+                if a != b:
+                    lo, hi = min(a, b), max(a, b)
+                    parent[hi] = lo
+                    seeded[lo] = seeded[lo] or seeded[hi]
+                k += 1
+            n += 1
+        above0 = first
+        above1 = n
+    out[:] = 0
+    for k in range(n):
+        if seeded[_root(parent, k)]:
+            row = out[runs[k, 0]]
+            for j in range(runs[k, 1], runs[k, 2]):
+                row[j] = 255
+
+
+def grow_mask(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray:
+    """Hysteresis: the 8-connected regions of ``deviation >= low`` that hold a strong pixel.
+
+    ``deviation`` and ``strong`` (non-zero on the strong pixels) are (H, W)
+    uint8; returns a (H, W) uint8 mask, 255 on the regions. A strong pixel
+    below ``low`` belongs to no region. The same mask as labelling the
+    components of ``deviation >= low`` and keeping those a strong pixel
+    falls in (`microdepth.grids`' OpenCV path), without labelling pixels:
+    the regions are built from runs of pixels along the rows.
+    """
+    if not AVAILABLE:
+        raise RuntimeError("the compiled region growing needs numba")
+    dev = np.ascontiguousarray(deviation, np.uint8)
+    seeds = np.ascontiguousarray(strong, np.uint8)
+    if dev.ndim != 2 or seeds.shape != dev.shape:
+        raise ValueError(
+            f"deviation, strong: expected two (H, W) arrays of one shape, "
+            f"got {dev.shape} and {seeds.shape}"
+        )
+    h, w = dev.shape
+    most = h * ((w + 1) // 2) + 1  # runs are separated by at least one pixel
+    out = np.empty((h, w), np.uint8)
+    _grow_kernel(
+        dev,
+        seeds,
+        int(low),
+        out,
+        scratch("grow_runs", (most, 3), np.int32),
+        scratch("grow_parent", (most,), np.int32),
+        scratch("grow_seeded", (most,), np.bool_),
+    )
+    return out

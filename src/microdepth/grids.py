@@ -192,11 +192,20 @@ def _hysteresis(thr: Threshold, low_fraction: float) -> np.ndarray:
     if low_fraction >= 1.0:
         return thr.mask
     low = max(low_fraction * thr.level, 3.0 * thr.noise, 2.0)
-    # deviation >= low, on integer DN: OpenCV's 8-bit threshold is a strict '>'.
-    _, weak = cv2.threshold(thr.deviation, math.ceil(low) - 1, 255, cv2.THRESH_BINARY)
+    if _kernels.AVAILABLE:  # deviation >= low, on integer DN
+        return _kernels.grow_mask(thr.deviation, thr.mask, math.ceil(low))
+    return hysteresis_opencv(thr.deviation, thr.mask, math.ceil(low))
+
+
+def hysteresis_opencv(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray:
+    """The 8-connected regions of ``deviation >= low`` holding a pixel of ``strong``,
+    by OpenCV's component labelling (the compiled `microdepth._kernels.grow_mask`
+    gives the same mask without labels)."""
+    # OpenCV's 8-bit threshold is a strict '>'.
+    _, weak = cv2.threshold(deviation, low - 1, 255, cv2.THRESH_BINARY)
     n, labels = cv2.connectedComponents(weak, connectivity=8, ltype=cv2.CV_16U)
     # Components of the weak mask that hold a pixel of the strong one.
-    touched = cv2.calcHist([labels], [0], thr.mask, [n], [0, n]).ravel()
+    touched = cv2.calcHist([labels], [0], strong, [n], [0, n]).ravel()
     keep = np.where(touched > 0, np.uint8(255), np.uint8(0))
     keep[0] = 0
     if n <= 256:
