@@ -17,7 +17,9 @@ the frame is done. Everything is on the 0..255 intensity scale.
 from the border strips' medians, absolute deviation, noise residual) over
 rolling rows; the thresholds themselves stay with OpenCV. `wiener` is the
 adaptive Wiener filter of `microdepth.preprocess.wiener` in two passes over
-rolling rows of window sums.
+rolling rows of window sums. `grow_mask` is the hysteresis of
+`microdepth.grids.localise`: runs of pixels along the rows, joined into
+8-connected regions by union-find.
 
 Compiled once per input dtype on first use and cached on disk by numba.
 The kernels release the GIL, so `pooled_features` spreads chunks of a
