@@ -480,28 +480,25 @@ def _blur_rows(
     i1: int,
     blurred: np.ndarray,
     noise_hist: np.ndarray,
-    ring: np.ndarray,
-    near: np.ndarray,
+    hrows: np.ndarray,
+    prow: np.ndarray,
 ) -> None:
     """Rows [i0, i1) of the 8-bit Gaussian blur of a (H, W) uint8 frame, and
     their noise residuals' histogram.
 
     Writes ``blurred[i0:i1]`` and adds to ``noise_hist`` (256 bins of
-    ``|I - 3x3 box mean|`` in quarter DN). Rows are visited once, in order,
-    with a rolling window of the rows in reach in small int32 scratch:
-    ``ring`` (len(taps) + 1, W + 2r) the padded row and the row-blurred rows,
-    ``near`` (3, W + 2) the padded rows around the current one. The taps
-    must be symmetric (a Gaussian's).
+    ``|I - 3x3 box mean|`` in quarter DN). First the frame rows in reach,
+    reflected, are blurred along the rows into ``hrows`` (i1 - i0 + 2r, W)
+    int32, each through ``prow`` (W + 2r) int32, the row padded; then each
+    output row is blurred along the columns of ``hrows``. The taps must be
+    symmetric (a Gaussian's).
     """
-    w = frame.shape[1]
+    h, w = frame.shape
     m = taps.shape[0]
     r = m // 2
-    prow = ring[m]
-    acc = np.empty(w, np.int32)
-
-    def row_blur(q: int) -> None:  # frame row q (reflected), blurred along the row
-        _padded_row(frame, q, r, prow)
-        out = ring[(q - i0 + r) % m]
+    for q in range(i1 - i0 + 2 * r):  # row blur of frame rows i0 - r .. i1 + r - 1
+        _padded_row(frame, i0 - r + q, r, prow)
+        out = hrows[q]
         t = taps[r]
         centre = prow[r : r + w]
         for j in range(w):
@@ -512,26 +509,22 @@ def _blur_rows(
             b = prow[m - 1 - k : m - 1 - k + w]
             for j in range(w):
                 out[j] += t * (a[j] + b[j])
-
-    for q in range(i0 - r, i0 + r):
-        row_blur(q)
-    _padded_row(frame, i0 - 1, 1, near[(i0 - 1 - i0 + 3) % 3])
-    _padded_row(frame, i0, 1, near[0])
-    quarter = np.empty(w, np.int32)
+    acc = np.empty(w, np.int32)
     columns = np.empty(w + 2, np.int32)
+    quarter = np.empty(w, np.int32)
     hist4 = np.zeros((4, 256), np.int64)
     for i in range(i0, i1):
         # OpenCV's bit-exact 8-bit Gaussian: taps in 1/256, rows then columns
         # in integers, rounded once at the end.
-        row_blur(i + r)
+        q = i - i0 + r
         t = taps[r]
-        centre = ring[(i - i0 + r) % m]
+        centre = hrows[q]
         for j in range(w):
             acc[j] = t * centre[j]
         for k in range(r):
             t = taps[k]
-            a = ring[(i - i0 + k) % m]
-            b = ring[(i - i0 + m - 1 - k) % m]
+            a = hrows[q - r + k]
+            b = hrows[q + r - k]
             for j in range(w):
                 acc[j] += t * (a[j] + b[j])
         brow = blurred[i]
@@ -539,15 +532,18 @@ def _blur_rows(
             brow[j] = np.uint8(min((acc[j] + 32768) >> 16, 255))
         # Noise: |I - 3x3 box mean| in quarter DN, i.e. floor(4 d / 9 + 1/2)
         # with d = |9 I - box sum|, exactly (the rounding never ties).
-        _padded_row(frame, i + 1, 1, near[(i + 1 - i0) % 3])
-        up = near[(i - 1 - i0 + 3) % 3]
-        mid = near[(i - i0) % 3]
-        down = near[(i + 1 - i0) % 3]
-        for j in range(w + 2):
-            columns[j] = up[j] + mid[j] + down[j]
+        up = frame[_reflect_any(i - 1, h)]
+        mid = frame[i]
+        down = frame[_reflect_any(i + 1, h)]
+        inner = columns[1 : w + 1]
         for j in range(w):
-            box = columns[j] + columns[j + 1] + columns[j + 2]
-            d = abs(9 * mid[j + 1] - box)
+            inner[j] = np.int32(up[j]) + np.int32(mid[j]) + np.int32(down[j])
+        columns[0] = columns[1 + _reflect_any(-1, w)]
+        columns[w + 1] = columns[1 + _reflect_any(w, w)]
+        left = columns[0:w]
+        right = columns[2 : w + 2]
+        for j in range(w):
+            d = abs(9 * np.int32(mid[j]) - (left[j] + inner[j] + right[j]))
             # floor((8 d + 9) / 18) as (8 d + 9) * 3641 >> 16: 3641 / 2^16
             # exceeds 1/18 by less than 1.6e-6, too little to reach the next
             # integer for 8 d + 9 <= 18369 (whose fractions are at most 17/18)
@@ -667,13 +663,13 @@ def _front_end_whole(
     dev: np.ndarray,
     blurred: np.ndarray,
     out: np.ndarray,
-    ring_rows: np.ndarray,
-    near: np.ndarray,
+    hrows: np.ndarray,
+    prow: np.ndarray,
 ) -> None:
     """`deviation_front_end` in one call, one thread: out = (plane mean, noise, medians)."""
     h, w = frame.shape
     hist = np.zeros(256, np.int64)
-    _blur_rows(frame, taps, 0, h, blurred, hist, ring_rows, near)
+    _blur_rows(frame, taps, 0, h, blurred, hist, hrows, prow)
     _strip_medians(blurred, ring, out)
     out[0] = _deviation_rows(blurred, ring, out[2:6], 0, h, dev) / (h * w)
     out[1] = _noise_dn(hist, h * w)
@@ -704,19 +700,20 @@ def deviation_front_end(
     blurred = np.empty((h, w), np.uint8)
     out = np.zeros(6, np.float64)
 
-    def rows() -> tuple[np.ndarray, np.ndarray]:  # this thread's rolling rows
+    def rows(i0: int, i1: int) -> tuple[np.ndarray, np.ndarray]:  # this thread's scratch
         return (
-            scratch("dev_ring", (len(taps) + 1, w + 2 * r), np.int32),
-            scratch("dev_near", (3, w + 2), np.int32),
+            scratch("dev_rows", (i1 - i0 + 2 * r, w), np.int32),
+            scratch("dev_padded", (w + 2 * r,), np.int32),
         )
 
     bands = band_edges(h, w, threads)
     if len(bands) == 2:
-        _front_end_whole(frame, taps, ring, dev, blurred, out, *rows())
+        _front_end_whole(frame, taps, ring, dev, blurred, out, *rows(0, h))
     else:
         hists = np.zeros((len(bands) - 1, 256), np.int64)
         in_bands(
-            lambda k, i0, i1: _blur_rows(frame, taps, i0, i1, blurred, hists[k], *rows()), bands
+            lambda k, i0, i1: _blur_rows(frame, taps, i0, i1, blurred, hists[k], *rows(i0, i1)),
+            bands,
         )
         _strip_medians(blurred, ring, out)
         medians = out[2:6].copy()
