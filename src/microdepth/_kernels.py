@@ -150,11 +150,13 @@ def n_log2_n(n_max: int) -> np.ndarray:
     return table
 
 
-def _jit(fn: Any = None, *, fast: bool = True) -> Any:
+def _jit(fn: Any = None, *, fast: bool = True, inline: bool = False) -> Any:
     """numba.njit with this module's options; ``fast=False`` keeps IEEE float
-    semantics (no reassociation, no fused multiply-add) for bit-exact code."""
+    semantics (no reassociation, no fused multiply-add) for bit-exact code;
+    ``inline`` puts a small function's body into its callers (numba's IR
+    inlining), so that loops calling it can vectorise."""
     if fn is None:
-        return lambda f: _jit(f, fast=fast)
+        return lambda f: _jit(f, fast=fast, inline=inline)
     if numba is None:  # pragma: no cover
         return fn
     return numba.njit(
@@ -162,6 +164,7 @@ def _jit(fn: Any = None, *, fast: bool = True) -> Any:
         nogil=True,
         boundscheck=False,
         error_model="numpy",
+        inline="always" if inline else "never",
         fastmath={"reassoc", "contract", "nsz", "nnan", "ninf", "arcp"} if fast else False,
     )(fn)
 
@@ -554,7 +557,7 @@ def _blur_rows(
         noise_hist[v] += hist4[0, v] + hist4[1, v] + hist4[2, v] + hist4[3, v]
 
 
-@_jit
+@_jit(inline=True)
 def _round_half_even(y: Any) -> Any:
     """np.rint of a float32 (OpenCV's cvRound), without branches, so loops vectorise."""
     f = np.floor(y)
@@ -615,15 +618,20 @@ def _deviation_rows(
     col_term = np.empty(w, np.float32)
     for j in range(w):
         col_term[j] = (np.float32(j) - half_w) * col_slope
+    plane = np.empty(w, np.float32)
     plane_sum = 0.0
     for i in range(i0, i1):
         row = level + (np.float32(i) - half_h) * row_slope
+        for j in range(w):
+            plane[j] = row + col_term[j]
+        row_sum = 0.0
+        for j in range(w):
+            row_sum += plane[j]
+        plane_sum += row_sum
         brow = blurred[i]
         drow = dev[i]
         for j in range(w):
-            plane = row + col_term[j]
-            plane_sum += plane
-            y = _round_half_even(abs(np.float32(brow[j]) - plane))
+            y = _round_half_even(abs(np.float32(brow[j]) - plane[j]))
             drow[j] = np.uint8(min(y, np.float32(255.0)))
     return plane_sum
 
