@@ -18,8 +18,10 @@ Per stage (timed separately on the same frames): ``preprocess``
 ``physics`` (grid and focus features with normalisation, given the boxes),
 ``backbone`` (ResNet18 features), ``model`` (the whole network, given the
 boxes), ``filter`` (one Kalman update); ``wiener`` is the part of
-``preprocess`` spent in the Wiener filter, ``rest`` what the end-to-end time
-holds beyond preprocess + localise + model + filter.
+``preprocess`` spent in the Wiener filter (on the window around the robot
+that a camera frame is cut to first, `microdepth.preprocess.robot_window`),
+``rest`` what the end-to-end time holds beyond preprocess + localise +
+model + filter.
 Medians of ``--repeats`` timed calls after ``--warmup``; wall-clock and the
 process's CPU time (all threads) are reported, with the load average, the
 machine and versions. Results go to ``benchmarks/results/latency.json``.
@@ -49,7 +51,7 @@ from microdepth.io import read_image, to_gray
 from microdepth.models import create_model
 from microdepth.physics import locate_robots
 from microdepth.predict import DepthEstimator
-from microdepth.preprocess import grayscale, wiener
+from microdepth.preprocess import grayscale, preprocess_frame, wiener
 from microdepth.samples import real_frame_paths
 from microdepth.tracking import DepthKalman
 
@@ -116,6 +118,9 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
     for kind, frame in frames.items():
         image, _ = est.prepare(frame)
         gray = grayscale(frame)
+        window = preprocess_frame(frame, roi_size=256, out_size=size).window
+        if window is not None:  # the Wiener filter runs on the window only
+            gray = gray[window[0] : window[2], window[1] : window[3]]
         x = torch.from_numpy(image)[None, None]
         boxes, found = locate_robots(x[:, 0])
 
@@ -156,6 +161,7 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
         wall["rest"] = round(wall["end_to_end"] - sum(wall[k] for k in parts), 3)
         result[kind] = {
             "frame_shape": list(frame.shape),
+            "window": None if window is None else list(window),
             "robot_found": bool(found[0]),
             "ms": wall,
             "cpu_ms": cpu,

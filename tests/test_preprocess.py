@@ -28,6 +28,7 @@ from microdepth.preprocess import (
     preprocess_frame,
     resize,
     robot_centroid,
+    robot_window,
     scale_box,
     shrink,
     to_uint8,
@@ -298,6 +299,57 @@ class TestChain:
         frame = synthetic_robot((200, 240), (100, 120), 30)
         res = preprocess_frame(frame, roi_size=None, out_size=100)
         assert res.roi == (0, 0, 200, 240) and res.image.shape == (100, 100)
+        assert res.window is None
+
+    def test_camera_frame_goes_through_a_window_around_the_robot(self) -> None:
+        # Each real ROI pasted into 488x678 camera frames (centre, corners,
+        # near the top, near the left edge): the chain runs on a 288 px window
+        # holding the ROI (or meeting the frame's border where the ROI leaves
+        # it), and the ROI lands within 5 px of where the stored ROI's own
+        # preprocessing puts it, half as far off in all as the whole-frame
+        # chain, which thresholds against a larger, emptier background: the
+        # window keeps camera frames closer to 256 px training frames.
+        rng = np.random.default_rng(0)
+        window_off, whole_off = [], []
+        for path in real_frame_paths():
+            roi = to_uint8(read_frame(path))
+            ref = preprocess_frame(roi)
+            assert ref.window is None  # a 256 px frame is never cut
+            background = float(np.median(roi[:8]))
+            for r0, c0 in ((97, 251), (0, 0), (232, 422), (10, 300), (200, 30)):
+                frame = background + rng.normal(0.0, 2.0, (488, 678))
+                frame[r0 : r0 + 256, c0 : c0 + 256] = roi
+                frame = np.clip(frame, 0, 255).astype(np.uint8)
+                res = preprocess_frame(frame)
+                whole = preprocess_frame(frame, window_margin=None)
+                assert res.found and whole.window is None and res.window is not None
+                w0, v0, w1, v1 = res.window
+                assert (w1 - w0, v1 - v0) == (288, 288)
+                assert 0 <= w0 and 0 <= v0 and w1 <= 488 and v1 <= 678
+                b = res.roi
+                assert (b[0] >= w0 or w0 == 0) and (b[1] >= v0 or v0 == 0)
+                assert (b[2] <= w1 or w1 == 488) and (b[3] <= v1 or v1 == 678)
+                for got, offs in ((res, window_off), (whole, whole_off)):
+                    offs.append(
+                        max(abs(got.roi[0] - r0 - ref.roi[0]), abs(got.roi[1] - c0 - ref.roi[1]))
+                    )
+        assert max(window_off) <= 5  # measured: 5 at most, 50 px over the 30 frames
+        assert sum(window_off) < 0.75 * sum(whole_off)  # measured: 101 px
+
+    def test_window_needs_a_large_frame_and_a_robot(self) -> None:
+        rng = np.random.default_rng(5)
+        empty = np.clip(rng.normal(80, 1.5, (488, 678)), 0, 255).astype(np.uint8)
+        res = preprocess_frame(empty)
+        assert res.window is None and not res.found and res.centroid == (243.5, 338.5)
+        assert robot_window(empty.astype(np.float32) / 255, 288) is None
+        # a frame under twice the window's pixels goes through whole
+        frame = synthetic_robot((300, 400), (150, 200), 30)
+        assert robot_window(frame.astype(np.float32) / 255, 288) is None
+        got, whole = preprocess_frame(frame), preprocess_frame(frame, window_margin=None)
+        np.testing.assert_array_equal(got.image, whole.image)
+        assert got.roi == whole.roi and got.window is None
+        with pytest.raises(ValueError, match="window_margin"):
+            preprocess_frame(frame, window_margin=-1)
 
 
 @pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
@@ -309,13 +361,16 @@ def test_preprocess_frame_same_with_and_without_the_kernels(
     # scipy/OpenCV steps: raw-sized frames (on two threads) and the real ROIs.
     frames = [synthetic_robot((488, 678), (300, 420), 40)]
     frames += [read_frame(p) for p in real_frame_paths()[:3]]
-    compiled = [preprocess_frame(f) for f in frames]
+    margins = (None, 16)  # the whole camera frame (in bands of rows) and its window
+    compiled = [[preprocess_frame(f, window_margin=m) for m in margins] for f in frames]
     monkeypatch.setattr(_kernels, "AVAILABLE", False)
-    for frame, got in zip(frames, compiled, strict=True):
-        ref = preprocess_frame(frame)
-        np.testing.assert_array_equal(got.image, ref.image)
-        assert got.roi == ref.roi and got.found == ref.found
-        assert got.centroid == pytest.approx(ref.centroid, abs=1e-9)
+    for frame, results in zip(frames, compiled, strict=True):
+        for margin, got in zip(margins, results, strict=True):
+            ref = preprocess_frame(frame, window_margin=margin)
+            np.testing.assert_array_equal(got.image, ref.image)
+            assert got.roi == ref.roi and got.found == ref.found and got.window == ref.window
+            assert got.centroid == pytest.approx(ref.centroid, abs=1e-9)
+    assert compiled[0][1].window is not None  # the camera frame did go through a window
 
 
 @pytest.mark.skipif(not _kernels.AVAILABLE or not hasattr(os, "fork"), reason="numba, fork")
@@ -343,6 +398,30 @@ def test_shrink_is_the_block_mean_and_scale_box_reaches_the_border() -> None:
     # a box reaching the shrunk frame's last row / column reaches the frame's
     assert scale_box((10, 20, 97, 135), 5, small.shape, frame.shape) == (50, 100, 488, 678)
     assert scale_box((10, 20, 40, 60), 5, small.shape, frame.shape) == (50, 100, 200, 300)
+
+
+@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
+def test_compiled_shrink_equals_opencv_area_resize() -> None:
+    # Bit for bit OpenCV's integer-factor area resize, ties (even block
+    # sides) rounded half to even as OpenCV does.
+    rng = np.random.default_rng(8)
+    for factor in range(3, 9):
+        for shape in [(factor * 13 + factor - 1, factor * 7 + 1), (factor, factor), (488, 678)]:
+            frame = rng.integers(0, 256, shape, dtype=np.uint8)
+            h, w = shape
+            ref = cv2.resize(
+                frame[: h - h % factor, : w - w % factor],
+                (w // factor, h // factor),
+                interpolation=cv2.INTER_AREA,
+            )
+            np.testing.assert_array_equal(_kernels.shrink_u8(frame, factor), ref)
+    ties = np.zeros((4, 4), np.uint8)
+    ties[:2] = 1  # block mean 0.5 -> 0; with 3 of 16 more, 11/16 -> 1
+    assert _kernels.shrink_u8(ties, 4)[0, 0] == 0
+    ties[2, :3] = 1
+    assert _kernels.shrink_u8(ties, 4)[0, 0] == 1
+    with pytest.raises(ValueError, match="factor"):
+        _kernels.shrink_u8(ties, 2)
 
 
 def test_preprocess_frame_refuses_a_window_below_one() -> None:

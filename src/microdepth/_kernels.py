@@ -1112,3 +1112,42 @@ def grow_mask(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray
         scratch("grow_seeded", (most,), np.bool_),
     )
     return out
+
+
+@_jit(fast=False)
+def _shrink_u8_kernel(frame: np.ndarray, f: int, out: np.ndarray) -> None:
+    hs, ws = out.shape
+    n = np.float64(f * f)
+    sums = np.empty(ws * f, np.int32)  # column sums over the block's rows
+    block = np.empty(ws, np.int32)
+    for i in range(hs):
+        first = frame[i * f]
+        for x in range(ws * f):
+            sums[x] = np.int32(first[x])
+        for y in range(i * f + 1, i * f + f):
+            row = frame[y]
+            for x in range(ws * f):
+                sums[x] += np.int32(row[x])
+        block[:] = 0
+        for t in range(f):
+            for j in range(ws):
+                block[j] += sums[j * f + t]
+        orow = out[i]
+        for j in range(ws):  # a correctly rounded quotient: exact halves stay exact
+            orow[j] = np.uint8(np.rint(np.float64(block[j]) / n))
+
+
+def shrink_u8(frame: np.ndarray, factor: int) -> np.ndarray:
+    """OpenCV's area resize of a (H, W) uint8 frame by an integer ``factor`` >= 3,
+    bit for bit: each ``factor`` x ``factor`` block's mean rounded half to even;
+    the rows and columns that fill no block are left out. (For 2, OpenCV's own
+    2x2 path, which rounds half up, is the faster.)"""
+    if not AVAILABLE:
+        raise RuntimeError("the compiled shrink needs numba")
+    src = np.ascontiguousarray(frame, np.uint8)
+    h, w = src.shape
+    if not 3 <= factor <= min(h, w):
+        raise ValueError(f"factor: expected 3 .. {min(h, w)} for a {h}x{w} frame, got {factor}")
+    out = np.empty((h // factor, w // factor), np.uint8)
+    _shrink_u8_kernel(src, int(factor), out)
+    return out

@@ -3,7 +3,10 @@
 grayscale -> pixel-wise adaptive Wiener filter -> automatic threshold on the
 deviation from the background -> Canny edges -> robot centroid -> square ROI
 centred on the robot (padded with the background level, never wrapped) ->
-resize to the network's input size.
+resize to the network's input size. A frame much larger than the ROI (a
+full camera frame) is first cut to a window a little larger than the ROI
+around the robot, found on a shrunk copy (`robot_window`), and the chain
+runs on the window.
 
 A transparent robot is both brighter and darker than the background (bright
 focal spots, dark halos), so every threshold here is taken on the absolute
@@ -37,6 +40,7 @@ __all__ = [
     "preprocess_frame",
     "resize",
     "robot_centroid",
+    "robot_window",
     "scale_box",
     "shrink",
     "to_uint8",
@@ -46,6 +50,8 @@ __all__ = [
 #: ROI side of the OTMR protocol and the network's input side.
 ROI_SIZE = 256
 OUT_SIZE = 224
+#: Background kept around the ROI, on each side, in the window a large frame is cut to first.
+WINDOW_MARGIN = 16
 
 
 def grayscale(image: np.ndarray, *, source: object = "array") -> np.ndarray:
@@ -417,6 +423,8 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     factor = min(factor, h, w)
     if factor <= 1:
         return frame
+    if factor >= 3 and _kernels.AVAILABLE and frame.dtype == np.uint8 and frame.ndim == 2:
+        return _kernels.shrink_u8(frame, factor)  # the same numbers, 3x faster
     block = frame[: h - h % factor, : w - w % factor]
     return np.asarray(
         cv2.resize(block, (w // factor, h // factor), interpolation=cv2.INTER_AREA), frame.dtype
@@ -458,12 +466,16 @@ class PreprocessResult:
     centroid : (row, col) of the robot in the input frame (frame centre if not found)
     roi : (row0, col0, row1, col1) of the ROI in input-frame coordinates
     found : whether a robot stood out of the background
+    window : (row0, col0, row1, col1) of the window a large frame was cut to
+        before denoising (see `robot_window`), None when the whole frame went
+        through the chain
     """
 
     image: np.ndarray
     centroid: tuple[float, float]
     roi: tuple[int, int, int, int]
     found: bool
+    window: tuple[int, int, int, int] | None = None
 
 
 def preprocess_frame(
@@ -473,6 +485,7 @@ def preprocess_frame(
     out_size: int = OUT_SIZE,
     wiener_size: int = 5,
     denoise: bool = True,
+    window_margin: int | None = WINDOW_MARGIN,
     source: object = "frame",
 ) -> PreprocessResult:
     """Run the whole preprocessing chain on one frame.
@@ -490,6 +503,17 @@ def preprocess_frame(
         Window of the Wiener filter.
     denoise : bool
         Apply the Wiener filter (the output image is the denoised frame).
+    window_margin : int or None
+        A frame of more than twice the pixels of a ``roi_size + 2 *
+        window_margin`` square (a 488x678 camera frame, not a 256x256 ROI)
+        is first cut to such a window around the robot, found on a shrunk
+        copy (`robot_window`), and the chain runs on the window: the Wiener
+        filter then estimates its noise power over about the ROI, as it does
+        on a stored ROI, and the full-resolution work covers a quarter of a
+        camera frame. A ROI that would reach past the window where the frame
+        goes on moves the window once onto the robot found; with no robot
+        found in the window the whole frame is used. None: always the whole
+        frame.
     source : str
         Name used in error messages.
 
@@ -507,6 +531,31 @@ def preprocess_frame(
         raise FrameError(
             source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
         )
+    if window_margin is not None and window_margin < 0:
+        raise ValueError(f"window_margin: expected >= 0 pixels or None, got {window_margin}")
+    if roi_size is not None and window_margin is not None:
+        side = roi_size + 2 * window_margin
+        raw = np.asarray(frame)  # 8-bit gray frames are looked at as they are
+        window = robot_window(raw if raw.ndim == 2 and raw.dtype == np.uint8 else gray, side)
+        for _ in range(2):  # the window found, then once more on the robot's centroid
+            if window is None:
+                break
+            r0, c0, r1, c1 = window
+            part = _chain(gray[r0:r1, c0:c1], roi_size, out_size, wiener_size, denoise)
+            if not part.found:
+                break
+            centre = (part.centroid[0] + r0, part.centroid[1] + c0)
+            roi = (part.roi[0] + r0, part.roi[1] + c0, part.roi[2] + r0, part.roi[3] + c0)
+            if _within(roi, window, gray.shape):
+                return PreprocessResult(part.image, centre, roi, True, window)
+            window = _window_at(centre, side, gray.shape)
+    return _chain(gray, roi_size, out_size, wiener_size, denoise)
+
+
+def _chain(
+    gray: np.ndarray, roi_size: int | None, out_size: int, wiener_size: int, denoise: bool
+) -> PreprocessResult:
+    """Wiener, threshold, Canny, centroid, ROI and resize of one gray frame."""
     if denoise:  # `wiener`, clipped, with the 8-bit levels where it gives them
         clean, levels = _wiener(gray, wiener_size, clip=True)
     else:
@@ -523,3 +572,55 @@ def preprocess_frame(
         roi, box = crop_roi(clean, centre, roi_size, fill=thr.background / 255.0)
     image = np.ascontiguousarray(resize(roi, out_size), np.float32)
     return PreprocessResult(image, (float(centre[0]), float(centre[1])), box, found)
+
+
+def robot_window(
+    gray: np.ndarray, side: int, *, working_size: int = 128
+) -> tuple[int, int, int, int] | None:
+    """A ``side`` x ``side`` window of a large (H, W) frame, float in [0, 1] or
+    uint8, around the robot: (row0, col0, row1, col1).
+
+    The robot is the centroid of the pixels above the Otsu level of
+    `deviation_threshold` on the frame shrunk to about ``working_size``
+    (the same rough look `microdepth.grids.localise` takes: the window
+    only has to hold the ROI, which the chain then finds on the window
+    itself); the window is centred on it and moved inside the frame
+    (clipped where the frame is narrower). None when the frame holds less
+    than twice the window's pixels (the whole frame costs little more) or
+    nothing stands out.
+    """
+    h, w = gray.shape[:2]
+    if h * w < 2 * side * side:
+        return None
+    f = max(1, round(max(h, w) / working_size))
+    thr = deviation_threshold(shrink(to_uint8(gray), f), blur_sigma=1.5 / f)
+    strong = thr.mask > 0
+    n = int(np.count_nonzero(strong))
+    if not thr.significant or n == 0:
+        return None
+    # pixel (i, j) of the shrunk frame covers frame rows i f .. (i + 1) f - 1
+    row = (np.count_nonzero(strong, axis=1) @ np.arange(strong.shape[0])) / n
+    col = (np.count_nonzero(strong, axis=0) @ np.arange(strong.shape[1])) / n
+    return _window_at(((row + 0.5) * f - 0.5, (col + 0.5) * f - 0.5), side, (h, w))
+
+
+def _window_at(
+    centre: tuple[float, float], side: int, shape: tuple[int, ...]
+) -> tuple[int, int, int, int]:
+    h, w = shape[:2]
+    r0 = min(max(round(centre[0] - side / 2.0), 0), max(h - side, 0))
+    c0 = min(max(round(centre[1] - side / 2.0), 0), max(w - side, 0))
+    return r0, c0, min(r0 + side, h), min(c0 + side, w)
+
+
+def _within(
+    roi: tuple[int, int, int, int], window: tuple[int, int, int, int], shape: tuple[int, ...]
+) -> bool:
+    """Whether the ROI leaves the window only where the window meets the frame's border."""
+    h, w = shape[:2]
+    return (
+        (roi[0] >= window[0] or window[0] == 0)
+        and (roi[1] >= window[1] or window[1] == 0)
+        and (roi[2] <= window[2] or window[2] == h)
+        and (roi[3] <= window[3] or window[3] == w)
+    )
