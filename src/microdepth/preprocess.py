@@ -526,22 +526,26 @@ def preprocess_frame(
     FrameError
         For a frame that cannot be used (see `grayscale`) or is constant.
     """
-    gray = grayscale(frame, source=source)
-    if float(gray.max() - gray.min()) == 0.0:
-        raise FrameError(
-            source, f"image is constant (every pixel = {gray.flat[0]:.4g}); nothing to see"
-        )
+    raw = np.asarray(frame)
+    # 8-bit gray frames are scaled to [0, 1] (`grayscale`) only where the chain runs
+    eight_bit = raw.ndim == 2 and raw.dtype == np.uint8 and min(raw.shape) >= 2
+    gray = raw if eight_bit else grayscale(frame, source=source)
+    if gray.max() == gray.min():
+        value = gray.flat[0] / np.float32(255.0) if eight_bit else gray.flat[0]
+        raise FrameError(source, f"image is constant (every pixel = {value:.4g}); nothing to see")
     if window_margin is not None and window_margin < 0:
         raise ValueError(f"window_margin: expected >= 0 pixels or None, got {window_margin}")
     if roi_size is not None and window_margin is not None:
         side = roi_size + 2 * window_margin
-        raw = np.asarray(frame)  # 8-bit gray frames are looked at as they are
-        window = robot_window(raw if raw.ndim == 2 and raw.dtype == np.uint8 else gray, side)
+        window = robot_window(gray, side)
         for _ in range(2):  # the window found, then once more on the robot's centroid
             if window is None:
                 break
             r0, c0, r1, c1 = window
-            part = _chain(gray[r0:r1, c0:c1], roi_size, out_size, wiener_size, denoise)
+            cut = gray[r0:r1, c0:c1]
+            part = _chain(
+                grayscale(cut) if eight_bit else cut, roi_size, out_size, wiener_size, denoise
+            )
             if not part.found:
                 break
             centre = (part.centroid[0] + r0, part.centroid[1] + c0)
@@ -549,7 +553,7 @@ def preprocess_frame(
             if _within(roi, window, gray.shape):
                 return PreprocessResult(part.image, centre, roi, True, window)
             window = _window_at(centre, side, gray.shape)
-    return _chain(gray, roi_size, out_size, wiener_size, denoise)
+    return _chain(grayscale(gray) if eight_bit else gray, roi_size, out_size, wiener_size, denoise)
 
 
 def _chain(
