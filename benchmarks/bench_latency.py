@@ -23,7 +23,9 @@ that a camera frame is cut to first, `microdepth.preprocess.robot_window`),
 ``rest`` what the end-to-end time holds beyond preprocess + localise +
 model + filter.
 Medians of ``--repeats`` timed calls after ``--warmup``; wall-clock and the
-process's CPU time (all threads) are reported, with the load average, the
+process's CPU time (all threads) are reported, and the median and quartiles
+of the round-by-round ratio of the end-to-end time to the bare network's
+(the two run one after the other in each round), with the load average, the
 machine and versions. Results go to ``benchmarks/results/latency.json``.
 
     python benchmarks/bench_latency.py [--sizes 224 112] [--repeats 50] [--threads 2]
@@ -88,6 +90,12 @@ class Clock:
 
     def median_ms(self, name: str, cpu: bool = False) -> float:
         return statistics.median((self.cpu if cpu else self.wall)[name]) * 1e3
+
+    def paired_ratios(self, name: str, base: str) -> list[float]:
+        """Quartiles of ``name / base`` call by call: the two run one after the
+        other in each round, so each ratio sees one machine speed."""
+        ratios = [a / b for a, b in zip(self.wall[name], self.wall[base], strict=True)]
+        return [round(q, 3) for q in statistics.quantiles(ratios, n=4)]
 
     def reset(self) -> None:
         self.wall.clear()
@@ -166,6 +174,8 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
             "ms": wall,
             "cpu_ms": cpu,
             "ratio": round(wall["end_to_end"] / wall["bare_resnet18"], 3),
+            # the median of the round-by-round ratios, with its quartiles
+            "ratio_paired_quartiles": clock.paired_ratios("end_to_end", "bare_resnet18"),
             "ratio_cpu": round(cpu["end_to_end"] / cpu["bare_resnet18"], 3),
             "added_ms": round(wall["end_to_end"] - wall["bare_resnet18"], 3),
             # the same network twice: how far apart two equal timings land here
@@ -231,8 +241,10 @@ def main() -> None:
             ms = r["ms"]
             print(
                 f"{res['image_size']}px {kind}: end-to-end {ms['end_to_end']:.1f} ms vs bare "
-                f"resnet18 {ms['bare_resnet18']:.1f} ms = {r['ratio']:.2f}x (CPU time "
-                f"{r['ratio_cpu']:.2f}x); preprocess {ms['preprocess']:.1f} (Wiener "
+                f"resnet18 {ms['bare_resnet18']:.1f} ms = {r['ratio']:.2f}x (round by round "
+                f"{r['ratio_paired_quartiles'][1]:.2f}x, quartiles "
+                f"{r['ratio_paired_quartiles'][0]:.2f}-{r['ratio_paired_quartiles'][2]:.2f}; "
+                f"CPU time {r['ratio_cpu']:.2f}x); preprocess {ms['preprocess']:.1f} (Wiener "
                 f"{ms['wiener']:.1f}), localise "
                 f"{ms['localise']:.1f}, physics {ms['physics']:.1f}, backbone "
                 f"{ms['backbone']:.1f}, filter {ms['filter'] * 1e3:.0f} us"
