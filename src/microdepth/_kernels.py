@@ -14,8 +14,8 @@ the frame is done. Everything is on the 0..255 intensity scale.
 
 `deviation_front_end` is the per-pixel part of
 `microdepth.preprocess.deviation_threshold` (Gaussian blur, background plane
-from the border strips' medians, absolute deviation, noise residual) over
-rolling rows; the thresholds themselves stay with OpenCV. `wiener` is the
+from the border strips' medians, absolute deviation, noise residual), row
+by row; the thresholds themselves stay with OpenCV. `wiener` is the
 adaptive Wiener filter of `microdepth.preprocess.wiener` in two passes over
 rolling rows of window sums. `grow_mask` is the hysteresis of
 `microdepth.grids.localise`: runs of pixels along the rows, joined into

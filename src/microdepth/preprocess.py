@@ -318,8 +318,8 @@ def deviation_front_end_opencv(
     Returns (deviation uint8, blurred uint8, the plane's strip medians, mean
     background level, noise level). The compiled kernel
     (`microdepth._kernels.deviation_front_end`, used when numba is installed)
-    does the same over rolling rows, with OpenCV's fixed-point blur
-    reproduced exactly.
+    does the same row by row, with OpenCV's fixed-point blur reproduced
+    exactly.
     """
     blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
     k = _ring(blurred.shape)
@@ -504,7 +504,7 @@ def preprocess_frame(
     denoise : bool
         Apply the Wiener filter (the output image is the denoised frame).
     window_margin : int or None
-        A frame of more than twice the pixels of a ``roi_size + 2 *
+        A frame of at least twice the pixels of a ``roi_size + 2 *
         window_margin`` square (a 488x678 camera frame, not a 256x256 ROI)
         is first cut to such a window around the robot, found on a shrunk
         copy (`robot_window`), and the chain runs on the window: the Wiener
