@@ -30,7 +30,7 @@ import torch
 from microdepth import _kernels
 from microdepth._errors import ConfigError
 from microdepth.focus import Partition, tracing
-from microdepth.preprocess import Threshold, deviation_threshold, scale_box, shrink, to_uint8
+from microdepth.preprocess import Threshold, scale_box, working_threshold
 
 __all__ = [
     "AdaptiveGrid",
@@ -160,14 +160,11 @@ def localise(
         raise ValueError(f"frame: expected one (H, W) frame, got shape {arr.shape}")
     h, w = arr.shape
     whole = (0, 0, h, w)
-    u8 = to_uint8(arr)
     # The box needs no pixel precision: work at about 128 px, which also
     # averages the noise down (and is several times faster).
-    f = max(1, round(max(h, w) / working_size))
+    thr, f = working_threshold(arr, working_size, blur_sigma=blur_sigma)
     if f > 1:
-        u8 = shrink(u8, f)
-        blur_sigma, close_px = blur_sigma / f, max(1, round(close_px / f) | 1)
-    thr = deviation_threshold(u8, blur_sigma=blur_sigma)
+        close_px = max(1, round(close_px / f) | 1)
     if not thr.significant:
         return Localisation(whole, False, None, thr.level)
     mask = _hysteresis(thr, low_fraction)

@@ -45,6 +45,7 @@ __all__ = [
     "shrink",
     "to_uint8",
     "wiener",
+    "working_threshold",
 ]
 
 #: ROI side of the OTMR protocol and the network's input side.
@@ -349,6 +350,25 @@ def _ring(shape: tuple[int, ...], ring: int = 8) -> int:
     return max(1, min(ring, shape[0] // 4, shape[1] // 4))
 
 
+def working_threshold(
+    frame: np.ndarray, working_size: int = 128, *, blur_sigma: float = 1.5
+) -> tuple[Threshold, int]:
+    """`deviation_threshold` of a frame shrunk to about ``working_size`` along its longer side.
+
+    The rough look at where the robot is that `microdepth.grids.localise`,
+    `microdepth.quality.assess_frame` and `robot_window` take: `shrink` by the
+    integer factor f nearest ``max(H, W) / working_size`` (which also averages
+    the noise down), then the threshold with the blur ``blur_sigma`` (frame
+    pixels) scaled by 1 / f. Returns the threshold (at the shrunk size) and f.
+    """
+    u8 = to_uint8(np.asarray(frame))
+    h, w = u8.shape[:2]
+    f = max(1, round(max(h, w) / working_size))
+    if f > 1:
+        u8, blur_sigma = shrink(u8, f), blur_sigma / f
+    return deviation_threshold(u8, blur_sigma=blur_sigma), f
+
+
 def canny_edges(mask: np.ndarray, low: float = 50.0, high: float = 150.0) -> np.ndarray:
     """Canny edges (OpenCV) of a binary uint8 mask: (H, W) uint8, 255 on edges."""
     return cv2.Canny(np.ascontiguousarray(mask, np.uint8), low, high)
@@ -585,8 +605,8 @@ def robot_window(
     uint8, around the robot: (row0, col0, row1, col1).
 
     The robot is the centroid of the pixels above the Otsu level of
-    `deviation_threshold` on the frame shrunk to about ``working_size``
-    (the same rough look `microdepth.grids.localise` takes: the window
+    `working_threshold` (the rough look `microdepth.grids.localise` also
+    takes: the window
     only has to hold the ROI, which the chain then finds on the window
     itself); the window is centred on it and moved inside the frame
     (clipped where the frame is narrower). None when the frame holds less
@@ -596,15 +616,12 @@ def robot_window(
     h, w = gray.shape[:2]
     if h * w < 2 * side * side:
         return None
-    f = max(1, round(max(h, w) / working_size))
-    thr = deviation_threshold(shrink(to_uint8(gray), f), blur_sigma=1.5 / f)
-    strong = thr.mask > 0
-    n = int(np.count_nonzero(strong))
-    if not thr.significant or n == 0:
+    thr, f = working_threshold(gray, working_size)
+    found = centroid(thr.mask) if thr.significant else None
+    if found is None:
         return None
     # pixel (i, j) of the shrunk frame covers frame rows i f .. (i + 1) f - 1
-    row = (np.count_nonzero(strong, axis=1) @ np.arange(strong.shape[0])) / n
-    col = (np.count_nonzero(strong, axis=0) @ np.arange(strong.shape[1])) / n
+    row, col = found
     return _window_at(((row + 0.5) * f - 0.5, (col + 0.5) * f - 0.5), side, (h, w))
 
 

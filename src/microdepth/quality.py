@@ -58,7 +58,7 @@ import cv2
 import numpy as np
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.preprocess import deviation_threshold, scale_box, shrink, to_uint8
+from microdepth.preprocess import scale_box, working_threshold
 
 __all__ = [
     "FRAME_STATUSES",
@@ -243,13 +243,9 @@ def _regions(
     working_size: int,
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, float, bool, int]:
     """Region masks and their strong (Otsu) parts at working size, largest first."""
-    u8: np.ndarray = to_uint8(frame)
-    h, w = u8.shape
-    f = max(1, round(max(h, w) / working_size))
+    thr, f = working_threshold(frame, working_size, blur_sigma=blur_sigma)
     if f > 1:
-        u8 = shrink(u8, f)
-        blur_sigma, close_px = blur_sigma / f, max(1, round(close_px / f) | 1)
-    thr = deviation_threshold(u8, blur_sigma=blur_sigma)
+        close_px = max(1, round(close_px / f) | 1)
     if not thr.significant:
         return [], thr.level, thr.noise, False, f
     strong = thr.mask > 0
@@ -265,7 +261,7 @@ def _regions(
         extent = np.asarray(cv2.morphologyEx(padded, cv2.MORPH_CLOSE, kernel)[r:-r, r:-r])
     # Opening cuts the thin bridges that overlapping outer fringes of two
     # robots make far from focus; one robot's halo is broad and stays whole.
-    neck = max(3, round(neck_fraction * max(u8.shape)) | 1)
+    neck = max(3, round(neck_fraction * max(thr.mask.shape)) | 1)
     disc = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (neck, neck))
     extent = np.asarray(cv2.morphologyEx(extent, cv2.MORPH_OPEN, disc))
     # Keep only the low-level regions that hold a pixel above the Otsu level:
