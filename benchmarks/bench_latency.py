@@ -8,6 +8,13 @@ branch; the ResNet18 backbone; the fused head) and then the Kalman filter
 ``resnet18()`` on a ``(1, 3, S, S)`` tensor, timed in the same run and
 interleaved with the pipeline, so both see the same machine load.
 
+The estimator predicts with the model's inference form (batch norms folded
+into the convolutions, the faster memory layout timed at start-up;
+`microdepth.models.inference_form`). So that what the stages add can be
+told apart from what the folding saves, a second reference runs the bare
+ResNet18 through the same two changes (torch.fx's conv-BN fusion and the
+layout the estimator chose): ``bare_resnet18_inference``.
+
 Raw frames: the camera's full 488x678 (rows x cols) uint8 frame, made from a
 shipped real 256x256 ROI placed on a background with camera-like noise, and
 the 256x256 ROI itself. Models are randomly initialised (the time does not
@@ -17,7 +24,8 @@ Per stage (timed separately on the same frames): ``preprocess``
 (`DepthEstimator.prepare`), ``localise`` (`microdepth.physics.locate_robots`),
 ``physics`` (grid and focus features with normalisation, given the boxes),
 ``backbone`` (ResNet18 features), ``model`` (the whole network, given the
-boxes), ``filter`` (one Kalman update); ``wiener`` is the part of
+boxes; these three in the inference form the estimator runs), ``filter``
+(one Kalman update); ``wiener`` is the part of
 ``preprocess`` spent in the Wiener filter (on the window around the robot
 that a camera frame is cut to first, `microdepth.preprocess.robot_window`),
 ``rest`` what the end-to-end time holds beyond preprocess + localise +
@@ -34,6 +42,7 @@ machine and versions. Results go to ``benchmarks/results/latency.json``.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import os
 import platform
@@ -46,6 +55,7 @@ import cv2
 import numpy as np
 import torch
 import torchvision
+from torch.fx.experimental.optimization import fuse
 
 import microdepth
 from microdepth.evaluate import cpu_name
@@ -107,7 +117,14 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
     model = create_model("physics-resnet18", image_size=size).eval()
     meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": size}}
     est = DepthEstimator(model, meta, device="cpu")
+    net = est.inference_model
     bare = torchvision.models.resnet18().eval()
+    # the same ResNet18 with the estimator's two inference changes
+    bare_folded = fuse(copy.deepcopy(bare)).to(
+        memory_format=torch.channels_last
+        if est.layout == "channels_last"
+        else torch.contiguous_format
+    )
     bare_input = torch.rand(1, 3, size, size, generator=torch.Generator().manual_seed(0))
     kalman = DepthKalman(process_noise=10.0, measurement_sigma_um=0.3)
     clock = Clock()
@@ -122,7 +139,11 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
         with torch.inference_mode():
             return bare(bare_input)
 
-    result: dict[str, object] = {"image_size": size}
+    def bare_inference() -> torch.Tensor:
+        with torch.inference_mode():
+            return bare_folded(bare_input)
+
+    result: dict[str, object] = {"image_size": size, "layout": est.layout}
     for kind, frame in frames.items():
         image, _ = est.prepare(frame)
         gray = grayscale(frame)
@@ -134,19 +155,20 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
 
         def physics(x: torch.Tensor = x, boxes: torch.Tensor = boxes) -> torch.Tensor:
             with torch.inference_mode():
-                return model.physics(x, boxes)
+                return net.physics(x, boxes)
 
         def backbone(x: torch.Tensor = x) -> torch.Tensor:
             with torch.inference_mode():
-                return model.backbone.forward_features(x)
+                return net.backbone.forward_features(x)
 
         def model_only(x: torch.Tensor = x, boxes: torch.Tensor = boxes) -> torch.Tensor:
             with torch.inference_mode():
-                return model(x, boxes)
+                return net(x, boxes)
 
         stages: dict[str, Callable[[], object]] = {
             "end_to_end": lambda frame=frame: end_to_end(frame),
             "bare_resnet18": bare_resnet,
+            "bare_resnet18_inference": bare_inference,
             "preprocess": lambda frame=frame: est.prepare(frame),
             "wiener": lambda gray=gray: wiener(gray),
             "localise": lambda x=x: locate_robots(x[:, 0]),
@@ -177,9 +199,19 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
             # the median of the round-by-round ratios, with its quartiles
             "ratio_paired_quartiles": clock.paired_ratios("end_to_end", "bare_resnet18"),
             "ratio_cpu": round(cpu["end_to_end"] / cpu["bare_resnet18"], 3),
+            # against the bare network with the same folding and layout: what the stages add
+            "ratio_inference": round(wall["end_to_end"] / wall["bare_resnet18_inference"], 3),
+            "ratio_inference_paired_quartiles": clock.paired_ratios(
+                "end_to_end", "bare_resnet18_inference"
+            ),
+            "inference_over_bare": round(
+                wall["bare_resnet18_inference"] / wall["bare_resnet18"], 3
+            ),
             "added_ms": round(wall["end_to_end"] - wall["bare_resnet18"], 3),
             # the same network twice: how far apart two equal timings land here
-            "backbone_over_bare": round(wall["backbone"] / wall["bare_resnet18"], 3),
+            "backbone_over_bare_inference": round(
+                wall["backbone"] / wall["bare_resnet18_inference"], 3
+            ),
         }
     return result
 
@@ -244,7 +276,11 @@ def main() -> None:
                 f"resnet18 {ms['bare_resnet18']:.1f} ms = {r['ratio']:.2f}x (round by round "
                 f"{r['ratio_paired_quartiles'][1]:.2f}x, quartiles "
                 f"{r['ratio_paired_quartiles'][0]:.2f}-{r['ratio_paired_quartiles'][2]:.2f}; "
-                f"CPU time {r['ratio_cpu']:.2f}x); preprocess {ms['preprocess']:.1f} (Wiener "
+                f"CPU time {r['ratio_cpu']:.2f}x); against the same ResNet18 folded, "
+                f"{res['layout']} ({ms['bare_resnet18_inference']:.1f} ms): "
+                f"{r['ratio_inference']:.2f}x (round by round "
+                f"{r['ratio_inference_paired_quartiles'][1]:.2f}x); preprocess "
+                f"{ms['preprocess']:.1f} (Wiener "
                 f"{ms['wiener']:.1f}), localise "
                 f"{ms['localise']:.1f}, physics {ms['physics']:.1f}, backbone "
                 f"{ms['backbone']:.1f}, filter {ms['filter'] * 1e3:.0f} us"

@@ -234,3 +234,82 @@ def test_checkpoint_metadata_is_plain_json(tmp_path: Path) -> None:
     with safe_open(str(path), framework="pt") as fh:
         meta = json.loads(fh.metadata()["microdepth"])
     assert meta["format"] == "microdepth-checkpoint"
+
+
+# ---------------------------------------------------------------------------
+# the inference form
+# ---------------------------------------------------------------------------
+def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    """Give every batch norm running statistics and an affine map away from the identity,
+    as training leaves them, so that folding them has something to fold."""
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
+            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
+            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
+    return model.eval()
+
+
+@pytest.mark.parametrize(
+    ("name", "layout"),
+    [
+        ("physics-resnet18", "contiguous"),
+        ("physics-resnet18", "channels_last"),
+        ("resnet18", "auto"),
+        ("cnn", "channels_last"),
+    ],
+)
+def test_inference_form_gives_the_models_depths(name: str, layout: str) -> None:
+    from microdepth.models import inference_form
+
+    if "physics" in name and not HAVE_PHYSICS:
+        pytest.skip("microdepth.physics not available")
+    torch.manual_seed(0)
+    model = _trained_like(create_model(name, image_size=64))
+    before = {k: v.clone() for k, v in model.state_dict().items()}
+    n_norms = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
+    form = inference_form(model, layout)
+    images = _frames(3, 64, seed=1)
+    boxes = torch.tensor([[8, 10, 40, 44], [0, 0, 64, 64], [20, 16, 52, 60]])
+    with torch.inference_mode():
+        want, got = model(images, boxes), form(images, boxes)
+    # the same function: the unfolded model is the reference, to float32 rounding
+    torch.testing.assert_close(got, want, rtol=2e-5, atol=2e-5)
+    assert float(want.std()) > 1e-3  # the frames give different depths
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in form.modules())
+    assert form.inference_layout in ("contiguous", "channels_last")
+    if layout != "auto":
+        assert form.inference_layout == layout
+    convs = [m for m in form.modules() if isinstance(m, torch.nn.Conv2d)]
+    fmt = (
+        torch.channels_last if form.inference_layout == "channels_last" else torch.contiguous_format
+    )
+    assert convs and all(c.weight.is_contiguous(memory_format=fmt) for c in convs)
+    assert not any(p.requires_grad for p in form.parameters())
+    # the model itself is untouched: its norms and weights as they were
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == n_norms
+    assert (n_norms > 0) == ("resnet" in name)
+    after = model.state_dict()
+    assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+def test_inference_form_of_an_ensemble_and_a_bad_layout() -> None:
+    from microdepth.models import DeepEnsemble, inference_form
+
+    torch.manual_seed(0)
+    members = [_trained_like(create_model("resnet18", image_size=48), seed=s) for s in (0, 1)]
+    for m in members:
+        m.set_head("gaussian")
+    ens = DeepEnsemble(members).eval()
+    form = inference_form(ens, "contiguous")
+    images = _frames(2, 48, seed=2)
+    with torch.inference_mode():
+        (d0, s0), (d1, s1) = ens.predict_with_sigma(images), form.predict_with_sigma(images)
+    torch.testing.assert_close(d1, d0, rtol=2e-5, atol=2e-5)
+    torch.testing.assert_close(s1, s0, rtol=2e-5, atol=2e-5)
+    assert float((d0 - d1).abs().max()) < 1e-4 < float(s0.min())
+    with pytest.raises(ConfigError, match="layout must be one of"):
+        inference_form(ens, "nhwc")

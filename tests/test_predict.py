@@ -205,3 +205,27 @@ def test_prediction_result_fields(sim_run: Path) -> None:
     )
     assert batch.ok.all() and batch[:1].status == ["ok"]
     assert [p.depth_um for p in est.predict_detailed(frames)] == list(batch.depth_um)
+
+
+def test_optimised_estimator_gives_the_plain_models_depths() -> None:
+    """The inference form (norms folded, layout timed) against the model as given,
+    on the six real frames."""
+    from microdepth.io import read_image
+    from microdepth.models import create_model
+    from microdepth.samples import real_frame_paths
+    from test_models import _trained_like
+
+    torch.manual_seed(0)
+    model = _trained_like(create_model("physics-resnet18", image_size=64))
+    meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": 64}}
+    fast = DepthEstimator(model, meta, device="cpu")
+    plain = DepthEstimator(model, meta, device="cpu", optimise=False)
+    frames = [read_image(p) for p in real_frame_paths()]
+    got, want = fast.predict_batch(frames), plain.predict_batch(frames)
+    np.testing.assert_allclose(got.depth_um, want.depth_um, rtol=2e-5, atol=2e-5)
+    assert float(np.std(want.depth_um)) > 1e-3
+    assert got.status == want.status
+    assert fast.layout in ("contiguous", "channels_last") and plain.layout == "contiguous"
+    assert plain.inference_model is plain.model is model
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.model.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.inference_model.modules())

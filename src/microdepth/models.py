@@ -61,6 +61,7 @@ __all__ = [
     "HEADS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",
+    "LAYOUTS",
     "OTMRCNN",
     "DeepEnsemble",
     "DepthRegressor",
@@ -73,6 +74,7 @@ __all__ = [
     "count_parameters",
     "create_model",
     "imagenet_weights_path",
+    "inference_form",
     "list_models",
     "model_spec",
     "model_table",
@@ -85,6 +87,8 @@ IMAGENET_STD = (0.229, 0.224, 0.225)
 
 #: Output heads: ``point`` (depth, MSE) and ``gaussian`` (depth and log-variance, Gaussian NLL).
 HEADS = ("point", "gaussian")
+#: Memory layouts of the convolution weights in `inference_form`; "auto" times both.
+LAYOUTS = ("auto", "contiguous", "channels_last")
 #: Log-variance range of a Gaussian head, um^2: sigma from about 2.5e-3 um to 400 um.
 LOG_VAR_RANGE = (-12.0, 12.0)
 
@@ -133,6 +137,8 @@ class DepthRegressor(nn.Module):
     model_name, model_kwargs
         What `create_model` was called with (set by it), so a checkpoint can
         rebuild the architecture.
+    inference_layout : str
+        Memory layout of the convolution weights (set by `inference_form`).
     """
 
     image_size: int
@@ -141,6 +147,7 @@ class DepthRegressor(nn.Module):
     model_name: str
     model_kwargs: dict[str, Any]
     head_type: str = "point"
+    inference_layout: str = "contiguous"
 
     def __init__(self, image_size: int) -> None:
         super().__init__()
@@ -739,6 +746,95 @@ def _physics_only(
     if weights is not None and str(weights).lower() != "none":
         raise ConfigError("physics-only has no pretrained weights; use --weights none")
     return PhysicsOnlyRegressor(image_size=image_size, grid=grid)
+
+
+# ----------------------------------------------------------------------------
+# inference
+# ----------------------------------------------------------------------------
+def _fold_batch_norms(net: nn.Module) -> nn.Module:
+    """``net`` with each batch norm that follows a convolution folded into it.
+
+    torch.fx traces the network and `torch.fx.experimental.optimization.fuse`
+    rewrites every convolution whose only use is a batch norm as one
+    convolution with the norm's scale and shift in its weights. A network
+    torch.fx cannot trace is returned as it is.
+    """
+    from torch.fx.experimental.optimization import fuse
+
+    try:
+        folded: nn.Module = fuse(net)
+    except Exception:  # not traceable (data-dependent control flow): keep its norms
+        return net
+    return folded
+
+
+def _conv_part(model: nn.Module) -> DepthRegressor | None:
+    """The first convolutional backbone inside a model (a member's, for an ensemble)."""
+    for module in model.modules():
+        if isinstance(module, TorchvisionRegressor | OTMRCNN):
+            return module
+    return None
+
+
+def _set_layout(model: nn.Module, layout: str) -> None:
+    fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
+    model.to(memory_format=fmt)  # 4-D tensors only: the convolution weights
+
+
+def _faster_layout(model: nn.Module, rounds: int = 3) -> str:
+    """The layout in which the model's backbone runs one frame faster, timed here.
+
+    oneDNN's channels-last convolutions are faster on large frames and can be
+    slower on small ones (a ResNet18 on one 224 px frame: about 0.8x the
+    time; on 112 px: about 1.15x, on a 2-core Xeon), so the choice is
+    measured: one call in each layout to warm up, then ``rounds`` calls
+    each, alternating, and the lower median wins.
+    """
+    import statistics
+    import time
+
+    deep = _conv_part(model)
+    if deep is None:
+        return "contiguous"
+    param = next(deep.parameters())
+    x = torch.zeros(1, 1, deep.image_size, deep.image_size, device=param.device)
+    times: dict[str, list[float]] = {"contiguous": [], "channels_last": []}
+    with torch.inference_mode():
+        for k in range(rounds + 1):
+            for layout, seen in times.items():
+                _set_layout(deep, layout)
+                t0 = time.perf_counter()
+                deep.forward_features(x)
+                if k:  # the first round warms up
+                    seen.append(time.perf_counter() - t0)
+    return min(times, key=lambda layout: statistics.median(times[layout]))
+
+
+def inference_form(model: DepthRegressor, layout: str = "contiguous") -> DepthRegressor:
+    """A copy of ``model`` for prediction only: the same function, computed faster.
+
+    Every batch norm that follows a convolution in a torchvision backbone is
+    folded into that convolution (`_fold_batch_norms`), which saves a pass
+    over each activation, and the convolution weights are stored in
+    ``layout`` (one of `LAYOUTS`; ``"auto"`` times both on this machine,
+    `_faster_layout`). The outputs equal the model's to float32 rounding
+    (about 1e-6 relative). The copy is in eval mode, without gradients, and
+    is not meant for training: its batch norms are gone. The model itself is
+    left as it is.
+
+    The chosen layout is the copy's ``inference_layout`` attribute.
+    """
+    if layout not in LAYOUTS:
+        raise ConfigError(f"layout must be one of {', '.join(LAYOUTS)}, got {layout!r}")
+    form = copy.deepcopy(model).eval().requires_grad_(False)
+    for module in list(form.modules()):
+        if isinstance(module, TorchvisionRegressor):
+            module.net = _fold_batch_norms(module.net)
+    if layout == "auto":
+        layout = _faster_layout(form)
+    _set_layout(form, layout)
+    form.inference_layout = layout
+    return form
 
 
 # ----------------------------------------------------------------------------

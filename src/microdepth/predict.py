@@ -2,8 +2,10 @@
 
 `DepthEstimator` runs exactly the path of training: the preprocessing the
 checkpoint records (`microdepth.preprocess.preprocess_frame` with its ROI and
-output size, or a plain resize), then the model, physics branch included.
-Every prediction carries
+output size, or a plain resize), then the model, physics branch included,
+in its inference form (`microdepth.models.inference_form`: batch norms
+folded into the convolutions, the faster memory layout; the same depths to
+float32 rounding). Every prediction carries
 
 ``depth_um``
     the model's depth;
@@ -54,7 +56,7 @@ from torch import nn
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
 from microdepth._kernels import thread_pool
-from microdepth.models import DeepEnsemble, DepthRegressor
+from microdepth.models import DeepEnsemble, DepthRegressor, inference_form
 
 __all__ = [
     "BatchPrediction",
@@ -211,6 +213,21 @@ class DepthEstimator:
     range_sigmas : float
         A depth is ``out_of_range`` when ``depth -+ range_sigmas * sigma``
         leaves the training depth range.
+    optimise : bool
+        Predict with `microdepth.models.inference_form` of the model: batch
+        norms folded into the convolutions and, on CPU, the faster of the
+        two memory layouts for one frame, timed once here (about a second
+        for a ResNet18 at 224 px). The same depths to float32 rounding, in
+        about 0.8x a ResNet18's time at 224 px on a 2-core Xeon. False runs
+        the model as given.
+
+    Attributes
+    ----------
+    model : DepthRegressor
+        The model as given (on ``device``, in eval mode).
+    layout : str
+        Memory layout the predictions run in (``"contiguous"`` or
+        ``"channels_last"``).
 
     Examples
     --------
@@ -228,6 +245,7 @@ class DepthEstimator:
         *,
         check_frames: bool = True,
         range_sigmas: float = 1.0,
+        optimise: bool = True,
     ) -> None:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
@@ -235,6 +253,11 @@ class DepthEstimator:
             raise ConfigError(f"range_sigmas must be a number >= 0, got {range_sigmas!r}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
+        self._net: nn.Module = self.model
+        if optimise and isinstance(model, DepthRegressor):
+            layout = "auto" if self.device.type == "cpu" else "contiguous"
+            self._net = inference_form(model, layout)
+        self.layout = str(getattr(self._net, "inference_layout", "contiguous"))
         self.meta = meta
         pre = meta.get("preprocess", {})
         self.image_size = int(pre.get("image_size", getattr(model, "image_size", 224)))
@@ -249,13 +272,20 @@ class DepthEstimator:
         span = meta.get("robot_span_px")
         self.robot_span_px: float | None = None if span is None else float(span)
 
+    @property
+    def inference_model(self) -> nn.Module:
+        """The module predictions run: `model`'s inference form, or `model` itself
+        without ``optimise``."""
+        return self._net
+
     @classmethod
     def from_checkpoint(
         cls, path: str | os.PathLike[str], device: str = "auto", **options: Any
     ) -> DepthEstimator:
         """Load a run folder or ``.safetensors`` checkpoint (no code is executed).
 
-        ``options`` go to the constructor (``check_frames``, ``range_sigmas``).
+        ``options`` go to the constructor (``check_frames``, ``range_sigmas``,
+        ``optimise``).
         """
         model, meta = ckpt.load_model(path)
         return cls(model, meta, device=device, **options)
@@ -327,7 +357,7 @@ class DepthEstimator:
 
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None].to(self.device)
         boxes, found = locate_robots(x[:, 0])
-        model: Any = self.model
+        model: Any = self._net
         with torch.inference_mode():
             if isinstance(model, DepthRegressor):
                 depth, sigma = model.predict_with_sigma(x, boxes.to(self.device))
