@@ -57,6 +57,29 @@ def test_estimator_bad_frames(run_dir: Path) -> None:
         est.predict_batch(np.zeros((48, 48), np.float32))
 
 
+def test_a_frame_check_that_fails_marks_its_frame_only(
+    run_dir: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The check's verdict is read after the model ran: its error becomes that
+    frame's ``error`` status, and the other frames keep their results."""
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    index = read_dataset(run_dir / "data")
+    raw = [cv2.imread(str(index.paths[k]), cv2.IMREAD_UNCHANGED) for k in range(3)]
+    want = est.predict_batch(raw)
+    real = est.assess
+
+    def assess(frame: np.ndarray, *, source: object = "frame") -> tuple[str, str]:
+        if source == "frame 1":
+            raise FrameError(source, "the check could not read it")
+        return real(frame, source=source)
+
+    monkeypatch.setattr(est, "assess", assess)
+    got = est.predict_batch(raw)
+    assert got.status == [want.status[0], "error", want.status[2]]
+    assert got[1].detail == "the check could not read it"
+    np.testing.assert_array_equal(got.depth_um, want.depth_um)
+
+
 def test_predict_cli_keeps_good_rows(run_dir: Path, tmp_path: Path) -> None:
     frames = sorted((run_dir / "data").glob("*.png"))[:3]
     stack = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in frames])

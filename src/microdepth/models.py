@@ -457,12 +457,13 @@ class PhysicsFusionRegressor(DepthRegressor):
     def forward_features(
         self, images: torch.Tensor, boxes: torch.Tensor | None = None
     ) -> torch.Tensor:
-        deep = self.backbone.forward_features(images)
+        # The physics branch first, while the frame is still in the cache from
+        # its preparation; the backbone then streams its weights through it.
         # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
         with torch.autocast(device_type=images.device.type, enabled=False):
             phys = self.physics(images.float(), boxes)
-        phys = phys.to(deep.dtype)
-        return torch.cat([deep, phys], dim=1)
+        deep = self.backbone.forward_features(images)
+        return torch.cat([deep, phys.to(deep.dtype)], dim=1)
 
 
 class PhysicsOnlyRegressor(DepthRegressor):

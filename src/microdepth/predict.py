@@ -42,7 +42,7 @@ import csv
 import math
 import os
 from collections.abc import Iterable, Iterator, Sequence
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -181,12 +181,25 @@ class BatchPrediction(Sequence[FramePrediction]):
 
 @dataclass
 class _Prepared:
-    """A frame made ready for the model, with the verdict on the raw frame."""
+    """A frame made ready for the model, with the verdict on the raw frame
+    (the frame check, still running on the side thread while ``check`` is set)."""
 
     image: np.ndarray
     roi: tuple[int, int, int, int]
     status: str = "ok"
     detail: str = ""
+    check: Future[tuple[str, str]] | None = None
+
+    def verdict(self) -> tuple[str, str]:
+        """Status and reason, once the check is done; a check that failed on a
+        frame the preparation could use gives ``error``."""
+        if self.check is not None:
+            try:
+                self.status, self.detail = self.check.result()
+            except MicrodepthError as exc:
+                self.status, self.detail = "error", getattr(exc, "problem", None) or str(exc)
+            self.check = None
+        return self.status, self.detail
 
 
 def _side_thread() -> ThreadPoolExecutor:
@@ -208,8 +221,9 @@ class DepthEstimator:
     check_frames : bool
         Judge each raw frame with `microdepth.quality.assess_frame` (about
         1.5 ms per 256x256 frame and 2 ms per 488x678 frame on one CPU core,
-        on a second thread while the frame is prepared); False reports every frame
-        ``ok`` unless its depth is out of range.
+        on a second thread while the frame is prepared, its robot located and
+        its physics features computed); False reports every frame ``ok``
+        unless its depth is out of range.
     range_sigmas : float
         A depth is ``out_of_range`` when ``depth -+ range_sigmas * sigma``
         leaves the training depth range.
@@ -341,14 +355,15 @@ class DepthEstimator:
         # The check and the preparation read the same raw frame and share
         # nothing: the check runs on a second thread meanwhile (their compiled
         # and OpenCV parts release the GIL), which takes it off the latency.
+        # Its verdict is read only when the depth is reported (`_finish`), so
+        # it also overlaps the localisation and the physics branch.
         check = _side_thread().submit(self.assess, frame, source=source)
         try:
             image, roi = self.prepare(frame, source=source)
         except BaseException:
             check.exception()  # let the check finish before the error goes up
             raise
-        status, detail = check.result()  # the check's own error, if it failed
-        return _Prepared(image, roi, status, detail)
+        return _Prepared(image, roi, check=check)
 
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
@@ -384,7 +399,7 @@ class DepthEstimator:
 
         out = []
         for p, d, s, box, ok in zip(prepared, depth, sigma, boxes, found, strict=True):
-            status, detail = p.status, p.detail
+            status, detail = p.verdict()
             if status == "ok" and self.depth_range_um is not None:
                 if out_of_range_status(d, s, self.depth_range_um, k=self.range_sigmas) != "ok":
                     lo, hi = self.depth_range_um
