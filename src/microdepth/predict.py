@@ -232,8 +232,8 @@ class DepthEstimator:
         norms folded into the convolutions and, on CPU, the faster of the
         two memory layouts for one frame, timed once here (about a second
         for a ResNet18 at 224 px). The same depths to float32 rounding, in
-        about 0.8x a ResNet18's time at 224 px on a 2-core Xeon. False runs
-        the model as given.
+        about 0.8x a ResNet18's time at 224 px on a 2-core Xeon; the form is
+        a copy, so the weights are held twice. False runs the model as given.
 
     Attributes
     ----------
