@@ -13,7 +13,9 @@ into the convolutions, the faster memory layout timed at start-up;
 `microdepth.models.inference_form`). So that what the stages add can be
 told apart from what the folding saves, a second reference runs the bare
 ResNet18 through the same two changes (torch.fx's conv-BN fusion and the
-layout the estimator chose): ``bare_resnet18_inference``.
+layout the estimator chose): ``bare_resnet18_inference``; and
+``end_to_end_plain`` is the whole path with ``optimise=False`` (the model as
+trained).
 
 Raw frames: the camera's full 488x678 (rows x cols) uint8 frame, made from a
 shipped real 256x256 ROI placed on a background with camera-like noise, and
@@ -117,6 +119,7 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
     model = create_model("physics-resnet18", image_size=size).eval()
     meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": size}}
     est = DepthEstimator(model, meta, device="cpu")
+    plain = DepthEstimator(model, meta, device="cpu", optimise=False)
     net = est.inference_model
     bare = torchvision.models.resnet18().eval()
     # the same ResNet18 with the estimator's two inference changes
@@ -130,7 +133,7 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
     clock = Clock()
     t_frame = [0.0]
 
-    def end_to_end(frame: np.ndarray) -> tuple[float, float]:
+    def end_to_end(frame: np.ndarray, est: DepthEstimator = est) -> tuple[float, float]:
         depth = est.predict_detailed([frame])[0].depth_um
         t_frame[0] += 0.05
         return kalman.update(depth, None, t_frame[0])
@@ -169,6 +172,7 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
             "end_to_end": lambda frame=frame: end_to_end(frame),
             "bare_resnet18": bare_resnet,
             "bare_resnet18_inference": bare_inference,
+            "end_to_end_plain": lambda frame=frame: end_to_end(frame, plain),
             "preprocess": lambda frame=frame: est.prepare(frame),
             "wiener": lambda gray=gray: wiener(gray),
             "localise": lambda x=x: locate_robots(x[:, 0]),
@@ -203,6 +207,10 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
             "ratio_inference": round(wall["end_to_end"] / wall["bare_resnet18_inference"], 3),
             "ratio_inference_paired_quartiles": clock.paired_ratios(
                 "end_to_end", "bare_resnet18_inference"
+            ),
+            "ratio_plain": round(wall["end_to_end_plain"] / wall["bare_resnet18"], 3),
+            "ratio_plain_paired_quartiles": clock.paired_ratios(
+                "end_to_end_plain", "bare_resnet18"
             ),
             "inference_over_bare": round(
                 wall["bare_resnet18_inference"] / wall["bare_resnet18"], 3
@@ -279,7 +287,9 @@ def main() -> None:
                 f"CPU time {r['ratio_cpu']:.2f}x); against the same ResNet18 folded, "
                 f"{res['layout']} ({ms['bare_resnet18_inference']:.1f} ms): "
                 f"{r['ratio_inference']:.2f}x (round by round "
-                f"{r['ratio_inference_paired_quartiles'][1]:.2f}x); preprocess "
+                f"{r['ratio_inference_paired_quartiles'][1]:.2f}x); with optimise=False "
+                f"{ms['end_to_end_plain']:.1f} ms = {r['ratio_plain']:.2f}x (round by round "
+                f"{r['ratio_plain_paired_quartiles'][1]:.2f}x); preprocess "
                 f"{ms['preprocess']:.1f} (Wiener "
                 f"{ms['wiener']:.1f}), localise "
                 f"{ms['localise']:.1f}, physics {ms['physics']:.1f}, backbone "
