@@ -457,8 +457,9 @@ class PhysicsFusionRegressor(DepthRegressor):
     def forward_features(
         self, images: torch.Tensor, boxes: torch.Tensor | None = None
     ) -> torch.Tensor:
-        # The physics branch first, while the frame is still in the cache from
-        # its preparation; the backbone then streams its weights through it.
+        # The physics branch first: one thread, like the localisation before
+        # it, so that work beside them (`microdepth.predict`'s frame check on
+        # a second thread) is done before the backbone takes every core.
         # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
         with torch.autocast(device_type=images.device.type, enabled=False):
             phys = self.physics(images.float(), boxes)
@@ -800,12 +801,15 @@ def _faster_layout(model: nn.Module, rounds: int = 3) -> str:
     param = next(deep.parameters())
     x = torch.zeros(1, 1, deep.image_size, deep.image_size, device=param.device)
     times: dict[str, list[float]] = {"contiguous": [], "channels_last": []}
+    cuda = x.device.type == "cuda"
     with torch.inference_mode():
         for k in range(rounds + 1):
             for layout, seen in times.items():
                 _set_layout(deep, layout)
                 t0 = time.perf_counter()
                 deep.forward_features(x)
+                if cuda:
+                    torch.cuda.synchronize(x.device)
                 if k:  # the first round warms up
                     seen.append(time.perf_counter() - t0)
     return min(times, key=lambda layout: statistics.median(times[layout]))
