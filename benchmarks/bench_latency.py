@@ -9,11 +9,12 @@ branch; the ResNet18 backbone; the fused head) and then the Kalman filter
 interleaved with the pipeline, so both see the same machine load.
 
 The estimator predicts with the model's inference form (batch norms folded
-into the convolutions, the faster memory layout timed at start-up;
-`microdepth.models.inference_form`). So that what the stages add can be
-told apart from what the folding saves, a second reference runs the bare
-ResNet18 through the same two changes (torch.fx's conv-BN fusion and the
-layout the estimator chose): ``bare_resnet18_inference``; and
+into the convolutions, max pools over channels-last memory, the faster
+memory layout timed at start-up; `microdepth.models.inference_form`). So
+that what the stages add can be told apart from what these changes save, a
+second reference runs the bare ResNet18 through the same changes
+(`microdepth.models.inference_network`, in the layout the estimator chose):
+``bare_resnet18_inference``; and
 ``end_to_end_plain`` is the whole path with ``optimise=False`` (the model as
 trained).
 
@@ -44,7 +45,6 @@ machine and versions. Results go to ``benchmarks/results/latency.json``.
 from __future__ import annotations
 
 import argparse
-import copy
 import json
 import os
 import platform
@@ -57,12 +57,11 @@ import cv2
 import numpy as np
 import torch
 import torchvision
-from torch.fx.experimental.optimization import fuse
 
 import microdepth
 from microdepth.evaluate import cpu_name
 from microdepth.io import read_image, to_gray
-from microdepth.models import create_model
+from microdepth.models import create_model, inference_network
 from microdepth.physics import locate_robots
 from microdepth.predict import DepthEstimator
 from microdepth.preprocess import grayscale, preprocess_frame, wiener
@@ -122,12 +121,8 @@ def measure(size: int, frames: dict[str, np.ndarray], warmup: int, repeats: int)
     plain = DepthEstimator(model, meta, device="cpu", optimise=False)
     net = est.inference_model
     bare = torchvision.models.resnet18().eval()
-    # the same ResNet18 with the estimator's two inference changes
-    bare_folded = fuse(copy.deepcopy(bare)).to(
-        memory_format=torch.channels_last
-        if est.layout == "channels_last"
-        else torch.contiguous_format
-    )
+    # the same ResNet18 with the estimator's inference changes
+    bare_folded = inference_network(bare, est.layout)
     bare_input = torch.rand(1, 3, size, size, generator=torch.Generator().manual_seed(0))
     kalman = DepthKalman(process_noise=10.0, measurement_sigma_um=0.3)
     clock = Clock()

@@ -15,6 +15,7 @@ from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError, MicrodepthError
 from microdepth.models import (
     OTMRCNN,
+    _ChannelsLastPool,
     count_macs,
     count_parameters,
     create_model,
@@ -260,6 +261,7 @@ def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
         ("physics-resnet18", "channels_last"),
         ("resnet18", "auto"),
         ("cnn", "channels_last"),
+        ("cnn", "contiguous"),
     ],
 )
 def test_inference_form_gives_the_models_depths(name: str, layout: str) -> None:
@@ -289,11 +291,52 @@ def test_inference_form_gives_the_models_depths(name: str, layout: str) -> None:
     )
     assert convs and all(c.weight.is_contiguous(memory_format=fmt) for c in convs)
     assert not any(p.requires_grad for p in form.parameters())
+    # every max pool reads channels-last memory
+    n_pools = sum(type(m) is torch.nn.MaxPool2d for m in model.modules())
+    assert n_pools == sum(isinstance(m, _ChannelsLastPool) for m in form.modules()) > 0
     # the model itself is untouched: its norms and weights as they were
     assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules()) == n_norms
     assert (n_norms > 0) == ("resnet" in name)
     after = model.state_dict()
     assert all(torch.equal(before[k], after[k]) for k in before)
+
+
+@pytest.mark.parametrize("pool", [torch.nn.MaxPool2d(3, 2, 1), torch.nn.MaxPool2d(2)])
+def test_channels_last_pool_gives_the_pools_maximum(pool: torch.nn.MaxPool2d) -> None:
+    wrapped = _ChannelsLastPool(pool)
+    x = torch.randn(1, 16, 33, 31, generator=torch.Generator().manual_seed(0))
+    want = pool(x)
+    got = wrapped(x)
+    assert torch.equal(got, want)  # a maximum: exact in any layout
+    assert got.is_contiguous()  # handed back in the input's layout
+    last = wrapped(x.contiguous(memory_format=torch.channels_last))
+    assert torch.equal(last, want) and last.is_contiguous(memory_format=torch.channels_last)
+    # odd sizes, padding and ceil mode go through the pool's own arguments
+    ceil = torch.nn.MaxPool2d(2, ceil_mode=True)
+    assert torch.equal(_ChannelsLastPool(ceil)(x), ceil(x))
+    assert ceil(x).shape[-2:] == (17, 16)
+
+
+def test_inference_network_of_torchvisions_resnet18() -> None:
+    import torchvision
+
+    from microdepth.models import inference_network
+
+    torch.manual_seed(0)
+    net = _trained_like(torchvision.models.resnet18())
+    x = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
+    with torch.inference_mode():
+        want = net(x)
+        for layout in ("contiguous", "channels_last"):
+            form = inference_network(net, layout)
+            torch.testing.assert_close(form(x), want, rtol=2e-5, atol=2e-5)
+            assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in form.modules())
+            assert sum(isinstance(m, _ChannelsLastPool) for m in form.modules()) == 1
+            fmt = torch.channels_last if layout == "channels_last" else torch.contiguous_format
+            assert form.conv1.weight.is_contiguous(memory_format=fmt)
+    assert sum(isinstance(m, torch.nn.BatchNorm2d) for m in net.modules()) == 20  # untouched
+    with pytest.raises(ConfigError, match="layout"):
+        inference_network(net, "auto")
 
 
 def test_inference_form_of_an_ensemble_and_a_bad_layout() -> None:

@@ -75,6 +75,7 @@ __all__ = [
     "create_model",
     "imagenet_weights_path",
     "inference_form",
+    "inference_network",
     "list_models",
     "model_spec",
     "model_table",
@@ -770,6 +771,40 @@ def _fold_batch_norms(net: nn.Module) -> nn.Module:
     return folded
 
 
+class _ChannelsLastPool(nn.Module):
+    """A max pool taken over channels-last memory, returned in the input's layout.
+
+    PyTorch's CPU max pool over one contiguous activation is several times
+    slower than over the same activation stored channels-last (a ResNet18's
+    stem pool on one 224 px frame: about 3 ms against 0.3 ms, 1 ms with the
+    two copies, on a 2-core Xeon). The maximum is the same either way, so the
+    result is exact. Other devices, and inputs already channels-last, go
+    straight to the pool.
+    """
+
+    def __init__(self, pool: nn.MaxPool2d) -> None:
+        super().__init__()
+        self.pool = pool
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        if (
+            x.dim() != 4
+            or x.device.type != "cpu"
+            or x.is_contiguous(memory_format=torch.channels_last)
+        ):
+            out: torch.Tensor = self.pool(x)
+            return out
+        return self.pool(x.contiguous(memory_format=torch.channels_last)).contiguous()
+
+
+def _pool_channels_last(net: nn.Module) -> None:
+    """Put each max pool in ``net`` (that returns no indices) in a `_ChannelsLastPool`."""
+    for parent in list(net.modules()):
+        for name, child in list(parent.named_children()):
+            if type(child) is nn.MaxPool2d and not child.return_indices:
+                setattr(parent, name, _ChannelsLastPool(child))
+
+
 def _conv_part(model: nn.Module) -> DepthRegressor | None:
     """The first convolutional backbone inside a model (a member's, for an ensemble)."""
     for module in model.modules():
@@ -783,14 +818,15 @@ def _set_layout(model: nn.Module, layout: str) -> None:
     model.to(memory_format=fmt)  # 4-D tensors only: the convolution weights
 
 
-def _faster_layout(model: nn.Module, rounds: int = 3) -> str:
+def _faster_layout(model: nn.Module, rounds: int = 5) -> str:
     """The layout in which the model's backbone runs one frame faster, timed here.
 
     oneDNN's channels-last convolutions are faster on large frames and can be
-    slower on small ones (a ResNet18 on one 224 px frame: about 0.8x the
-    time; on 112 px: about 1.15x, on a 2-core Xeon), so the choice is
-    measured: one call in each layout to warm up, then ``rounds`` calls
-    each, alternating, and the lower median wins.
+    slower on small ones, depending on the processor, so the choice is
+    measured: a copy of the backbone in each layout, two calls each to warm
+    up, then ``rounds`` calls each, alternating, and the lower median wins.
+    Each copy keeps its weights through the timing, as the model will in use
+    (weights converted between calls would be timed with their conversion).
     """
     import statistics
     import time
@@ -800,19 +836,40 @@ def _faster_layout(model: nn.Module, rounds: int = 3) -> str:
         return "contiguous"
     param = next(deep.parameters())
     x = torch.zeros(1, 1, deep.image_size, deep.image_size, device=param.device)
-    times: dict[str, list[float]] = {"contiguous": [], "channels_last": []}
+    copies: dict[str, nn.Module] = {}
+    for layout in LAYOUTS[1:]:
+        copies[layout] = copy.deepcopy(deep)
+        _set_layout(copies[layout], layout)
+    times: dict[str, list[float]] = {layout: [] for layout in copies}
     cuda = x.device.type == "cuda"
     with torch.inference_mode():
-        for k in range(rounds + 1):
-            for layout, seen in times.items():
-                _set_layout(deep, layout)
+        for k in range(rounds + 2):
+            for layout, net in copies.items():
                 t0 = time.perf_counter()
-                deep.forward_features(x)
+                net.forward_features(x)
                 if cuda:
                     torch.cuda.synchronize(x.device)
-                if k:  # the first round warms up
-                    seen.append(time.perf_counter() - t0)
+                if k >= 2:  # the first two rounds warm up
+                    times[layout].append(time.perf_counter() - t0)
     return min(times, key=lambda layout: statistics.median(times[layout]))
+
+
+def inference_network(net: nn.Module, layout: str = "contiguous") -> nn.Module:
+    """A copy of any network with `inference_form`'s changes, in a given layout.
+
+    Batch norms folded into the convolutions before them (`_fold_batch_norms`),
+    max pools over channels-last memory on CPU (`_ChannelsLastPool`), weights
+    in ``layout`` (``"contiguous"`` or ``"channels_last"``); eval mode, no
+    gradients. For a network outside this module, such as torchvision's own
+    ``resnet18()``, so that its time can be compared with a model's
+    inference form on equal terms (``benchmarks/bench_latency.py``).
+    """
+    if layout not in LAYOUTS[1:]:
+        raise ConfigError(f"layout must be one of {', '.join(LAYOUTS[1:])}, got {layout!r}")
+    form = _fold_batch_norms(copy.deepcopy(net).eval().requires_grad_(False))
+    _pool_channels_last(form)
+    _set_layout(form, layout)
+    return form
 
 
 def inference_form(model: DepthRegressor, layout: str = "contiguous") -> DepthRegressor:
@@ -820,7 +877,8 @@ def inference_form(model: DepthRegressor, layout: str = "contiguous") -> DepthRe
 
     Every batch norm that follows a convolution in a torchvision backbone is
     folded into that convolution (`_fold_batch_norms`), which saves a pass
-    over each activation, and the convolution weights are stored in
+    over each activation; max pools on CPU read channels-last memory
+    (`_ChannelsLastPool`); and the convolution weights are stored in
     ``layout`` (one of `LAYOUTS`; ``"auto"`` times both on this machine,
     `_faster_layout`). The outputs equal the model's to float32 rounding
     (about 1e-6 relative). The copy is in eval mode, without gradients, and
@@ -835,6 +893,7 @@ def inference_form(model: DepthRegressor, layout: str = "contiguous") -> DepthRe
     for module in list(form.modules()):
         if isinstance(module, TorchvisionRegressor):
             module.net = _fold_batch_norms(module.net)
+    _pool_channels_last(form)
     if layout == "auto":
         layout = _faster_layout(form)
     _set_layout(form, layout)
