@@ -825,8 +825,7 @@ def _faster_layout(model: nn.Module, rounds: int = 5) -> str:
     slower on small ones, depending on the processor, so the choice is
     measured: a copy of the backbone in each layout, two calls each to warm
     up, then ``rounds`` calls each, alternating, and the lower median wins.
-    Each copy keeps its weights through the timing, as the model will in use
-    (weights converted between calls would be timed with their conversion).
+    Each copy keeps its weights through the timing, as the model will in use.
     """
     import statistics
     import time
@@ -836,7 +835,7 @@ def _faster_layout(model: nn.Module, rounds: int = 5) -> str:
         return "contiguous"
     param = next(deep.parameters())
     x = torch.zeros(1, 1, deep.image_size, deep.image_size, device=param.device)
-    copies: dict[str, nn.Module] = {}
+    copies: dict[str, DepthRegressor] = {}
     for layout in LAYOUTS[1:]:
         copies[layout] = copy.deepcopy(deep)
         _set_layout(copies[layout], layout)

@@ -229,11 +229,12 @@ class DepthEstimator:
         leaves the training depth range.
     optimise : bool
         Predict with `microdepth.models.inference_form` of the model: batch
-        norms folded into the convolutions and, on CPU, the faster of the
-        two memory layouts for one frame, timed once here (about a second
-        for a ResNet18 at 224 px). The same depths to float32 rounding, in
-        about 0.8x a ResNet18's time at 224 px on a 2-core Xeon; the form is
-        a copy, so the weights are held twice. False runs the model as given.
+        norms folded into the convolutions, max pools over channels-last
+        memory and, on CPU, the faster of the two memory layouts for one
+        frame, timed once here (0.5-0.7 s for a ResNet18 at 224 px on a
+        2-core Xeon). The same depths to float32 rounding, in about 0.8x a
+        ResNet18's time at 224 px there; the form is a copy, so the weights
+        are held twice. False runs the model as given.
 
     Attributes
     ----------
