@@ -823,9 +823,11 @@ def _faster_layout(model: nn.Module, rounds: int = 5) -> str:
 
     oneDNN's channels-last convolutions are faster on large frames and can be
     slower on small ones, depending on the processor, so the choice is
-    measured: a copy of the backbone in each layout, two calls each to warm
-    up, then ``rounds`` calls each, alternating, and the lower median wins.
-    Each copy keeps its weights through the timing, as the model will in use.
+    measured: the backbone itself in the contiguous layout and one copy of
+    it in channels-last, two calls each to warm up, then ``rounds`` calls
+    each, alternating, and the lower median wins. Each keeps its weights
+    through the timing, as the model will in use; the model's backbone is
+    left contiguous.
     """
     import statistics
     import time
@@ -835,10 +837,10 @@ def _faster_layout(model: nn.Module, rounds: int = 5) -> str:
         return "contiguous"
     param = next(deep.parameters())
     x = torch.zeros(1, 1, deep.image_size, deep.image_size, device=param.device)
-    copies: dict[str, DepthRegressor] = {}
-    for layout in LAYOUTS[1:]:
-        copies[layout] = copy.deepcopy(deep)
-        _set_layout(copies[layout], layout)
+    _set_layout(deep, "contiguous")
+    last = copy.deepcopy(deep)
+    _set_layout(last, "channels_last")
+    copies: dict[str, DepthRegressor] = {"contiguous": deep, "channels_last": last}
     times: dict[str, list[float]] = {layout: [] for layout in copies}
     cuda = x.device.type == "cuda"
     with torch.inference_mode():
