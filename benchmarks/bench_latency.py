@@ -59,7 +59,7 @@ import torch
 import torchvision
 
 import microdepth
-from microdepth.evaluate import cpu_name
+from microdepth.cost import cpu_name
 from microdepth.io import read_image, to_gray
 from microdepth.models import create_model, inference_network
 from microdepth.physics import locate_robots

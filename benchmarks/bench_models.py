@@ -21,7 +21,7 @@ import torch
 
 
 def main(argv: list[str] | None = None) -> int:
-    from microdepth.evaluate import measure_cost
+    from microdepth.cost import measure_cost
     from microdepth.models import create_model, list_models
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

@@ -33,7 +33,7 @@ import torch
 
 import microdepth
 from microdepth import _kernels, focus
-from microdepth.evaluate import cpu_name
+from microdepth.cost import cpu_name
 from microdepth.focus import as_float_frames, focus_features, focus_maps
 from microdepth.grids import _hysteresis, adaptive_cells, expand_box, grid_partition
 from microdepth.io import read_frame

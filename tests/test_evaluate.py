@@ -10,7 +10,9 @@ import pytest
 import torch
 
 from microdepth._errors import InputError
-from microdepth.evaluate import depth_bands, evaluate, measure_cost, regression_metrics
+from microdepth.cost import measure_cost
+from microdepth.evaluate import evaluate
+from microdepth.metrics import depth_bands, regression_metrics
 from microdepth.models import create_model
 from microdepth.train import train
 from test_models import run_cli

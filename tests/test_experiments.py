@@ -150,7 +150,7 @@ class TestReproduce:
 
     def test_params_column_is_the_models_parameter_count(self, smoke: ReproduceResult) -> None:
         from microdepth import _checkpoint as ckpt
-        from microdepth.models import count_parameters
+        from microdepth.cost import count_parameters
 
         table = read_csv(smoke.out_dir / "table1.csv")
         for method in ("physics-cnn", "physics-only"):

@@ -13,11 +13,10 @@ import torch
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth.cost import count_macs, count_parameters
 from microdepth.models import (
     OTMRCNN,
     _ChannelsLastPool,
-    count_macs,
-    count_parameters,
     create_model,
     imagenet_weights_path,
     list_models,

@@ -12,9 +12,11 @@ import torch
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
-from microdepth.evaluate import calibration_metrics, evaluate, sign_metrics
+from microdepth.calibration import calibrated_sigma, fit_uncertainty
+from microdepth.evaluate import evaluate
+from microdepth.metrics import calibration_metrics, sign_metrics
 from microdepth.models import DeepEnsemble, build_model, create_model, model_spec
-from microdepth.train import calibrated_sigma, fit_uncertainty, gaussian_nll, train
+from microdepth.train import gaussian_nll, train
 from test_models import run_cli
 from test_train import make_blur_dataset, tiny_config
 

@@ -648,3 +648,19 @@ def split_datasets(
         "val": FrameDataset(index, split.val, **dataset_options),
         "test": FrameDataset(index, split.test, **dataset_options),
     }
+
+
+def frame_dataset(index: DatasetIndex, indices: Any, meta: Mapping[str, Any]) -> FrameDataset:
+    """The cached `FrameDataset` of ``indices`` prepared as a checkpoint's metadata says.
+
+    ``meta["preprocess"]`` holds ``enabled``, ``roi_size`` and ``image_size``.
+    """
+    pre = meta["preprocess"]
+    return FrameDataset(
+        index,
+        np.asarray(indices, np.int64).reshape(-1),
+        image_size=int(pre["image_size"]),
+        preprocess=bool(pre["enabled"]),
+        roi_size=int(pre["roi_size"]),
+        cache=True,
+    )

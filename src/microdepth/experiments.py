@@ -641,7 +641,7 @@ def _train_all(
 
 
 def _run_record(spec: RunSpec, run_dir: Path) -> dict[str, Any]:
-    from microdepth.evaluate import regression_metrics
+    from microdepth.metrics import regression_metrics
 
     record = json.loads((run_dir / "run.json").read_text())
     pred = _read_predictions(run_dir / "predictions.csv")
@@ -729,8 +729,8 @@ def _cost(
     """
     import torch
 
-    from microdepth.evaluate import cpu_name
-    from microdepth.models import count_macs, count_parameters, create_model
+    from microdepth.cost import count_macs, count_parameters, cpu_name
+    from microdepth.models import create_model
 
     cache_path = out / "cost.json"
     cache: dict[str, dict[str, Any]] = {}
@@ -859,8 +859,8 @@ def _physics_probe(
     import torch
 
     from microdepth.data import FrameDataset, split_indices
-    from microdepth.evaluate import regression_metrics
     from microdepth.io import read_dataset
+    from microdepth.metrics import regression_metrics
     from microdepth.physics import extract_features
 
     rows: list[dict[str, Any]] = []
@@ -911,9 +911,9 @@ def _fusion_knockout(
     import torch
 
     from microdepth import _checkpoint as ckpt
-    from microdepth.evaluate import regression_metrics
+    from microdepth.data import frame_dataset
     from microdepth.io import read_dataset
-    from microdepth.train import frame_dataset
+    from microdepth.metrics import regression_metrics
 
     fused = [
         r

@@ -150,17 +150,6 @@ class _CsvAppender:
         self._fh.close()
 
 
-def _fallback_sigma(estimator: Any) -> float | None:
-    """The checkpoint's validation RMSE, used when predictions carry no sigma."""
-    metrics = (getattr(estimator, "meta", None) or {}).get("metrics") or {}
-    mse = metrics.get("best_val_mse")
-    try:
-        value = math.sqrt(float(mse)) if mse is not None else math.nan
-    except (TypeError, ValueError):
-        return None
-    return value if math.isfinite(value) and value > 0 else None
-
-
 def _measure(estimator: Any, frame: Frame) -> tuple[float, float, str, str]:
     """(depth, sigma, status, detail) of one frame; NaN depth for a frame that cannot be used."""
     try:
@@ -279,9 +268,9 @@ def watch(
     if max_frames is not None and int(max_frames) < 1:
         raise ConfigError(f"max_frames must be at least 1, got {max_frames!r}")
     if track and kalman is None:
-        kalman = DepthKalman(measurement_sigma_um=_fallback_sigma(est))
+        kalman = DepthKalman(measurement_sigma_um=est._fallback_sigma())
     if track and kalman is not None and kalman.measurement_sigma_um is None:
-        kalman.measurement_sigma_um = _fallback_sigma(est)
+        kalman.measurement_sigma_um = est._fallback_sigma()
     src = source if isinstance(source, FrameSource) else open_source(source)
     writer = _CsvAppender(Path(csv_path)) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)

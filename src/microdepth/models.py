@@ -47,7 +47,6 @@ from __future__ import annotations
 
 import copy
 import hashlib
-import warnings
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -70,15 +69,12 @@ __all__ = [
     "PhysicsOnlyRegressor",
     "TorchvisionRegressor",
     "build_model",
-    "count_macs",
-    "count_parameters",
     "create_model",
     "imagenet_weights_path",
     "inference_form",
     "inference_network",
     "list_models",
     "model_spec",
-    "model_table",
     "register_model",
     "resolve_model_name",
 ]
@@ -900,84 +896,3 @@ def inference_form(model: DepthRegressor, layout: str = "contiguous") -> DepthRe
     _set_layout(form, layout)
     form.inference_layout = layout
     return form
-
-
-# ----------------------------------------------------------------------------
-# cost
-# ----------------------------------------------------------------------------
-def count_parameters(model: nn.Module) -> int:
-    """Number of parameters (learned tensors' elements); buffers are not counted."""
-    return sum(p.numel() for p in model.parameters())
-
-
-def count_macs(model: DepthRegressor, image_size: int | None = None) -> int:
-    """Multiply-accumulates of one forward pass of one frame, as ``thop.profile`` counts them.
-
-    This is the convention of the paper's Table I ("GFLOPs" there are thop's
-    MACs / 1e9): convolutions, linear and normalisation layers count, ReLU,
-    pooling and plain tensor arithmetic (the ImageNet normalisation, the
-    physics branch's focus maps) do not.
-    """
-    import thop
-
-    size = image_size or model.image_size
-    clone = copy.deepcopy(model).cpu().float().eval()
-    x = torch.rand(1, 1, size, size, generator=torch.Generator().manual_seed(0))
-    with torch.no_grad(), warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # thop's own deprecation noise
-        macs, _ = thop.profile(clone, inputs=(x,), verbose=False)
-    return int(macs)
-
-
-def model_table(image_size: int = 224, grid: str = "adaptive") -> list[dict[str, Any]]:
-    """Parameters and MACs of every registered model, with what the physics fusion adds.
-
-    Returns
-    -------
-    list of dict
-        One per `list_models` name: ``name``, ``params`` (int), ``params_m``,
-        ``macs``, ``gflops`` (thop MACs / 1e9), ``notes``; or ``name`` and
-        ``error`` when the model cannot be built here.
-    """
-    rows: list[dict[str, Any]] = []
-    base: dict[str, tuple[int, int]] = {}
-    # backbones before the physics models built on them, so the latter can report the difference
-    for name in sorted(list_models(), key=lambda n: (n.startswith("physics-"), n)):
-        kwargs: dict[str, Any] = {"image_size": image_size}
-        if name.startswith("physics-"):
-            kwargs["grid"] = grid
-        try:
-            model = create_model(name, **kwargs)
-        except (ImportError, ConfigError) as exc:
-            rows.append({"name": name, "error": str(exc)})
-            continue
-        params, macs = count_parameters(model), count_macs(model)
-        base[name] = (params, macs)
-        notes = ""
-        if isinstance(model, PhysicsFusionRegressor):
-            n_phys = model.num_features - model.backbone.num_features
-            backbone = name[len("physics-") :]
-            if backbone in base:
-                d_params = params - base[backbone][0]
-                d_macs = macs - base[backbone][1]
-                notes = (
-                    f"{backbone} + {n_phys} physics features ({grid}): "
-                    f"+{d_params} params, +{d_macs} MACs"
-                )
-        elif isinstance(model, PhysicsOnlyRegressor):
-            notes = f"{model.physics.num_features} physics features ({grid}) -> MLP"
-        elif isinstance(model, OTMRCNN):
-            notes = "OTMR baseline CNN"
-        elif isinstance(model, TorchvisionRegressor):
-            notes = f"torchvision {model.arch}, {model.num_features} pooled features"
-        rows.append(
-            {
-                "name": name,
-                "params": params,
-                "params_m": params / 1e6,
-                "macs": macs,
-                "gflops": macs / 1e9,
-                "notes": notes,
-            }
-        )
-    return rows

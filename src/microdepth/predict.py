@@ -11,7 +11,7 @@ float32 rounding). Every prediction carries
     the model's depth;
 ``sigma_um``
     its standard deviation, as the checkpoint's ``uncertainty`` record
-    says (`microdepth.train.calibrated_sigma`): a Gaussian head's or an
+    says (`microdepth.calibration.calibrated_sigma`): a Gaussian head's or an
     ensemble's own sigma calibrated on the validation split, or a point
     model's validation RMSE;
 ``status``
@@ -56,6 +56,7 @@ from torch import nn
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
 from microdepth._kernels import thread_pool
+from microdepth.calibration import calibrated_sigma, fallback_sigma
 from microdepth.models import DeepEnsemble, DepthRegressor, inference_form
 
 __all__ = [
@@ -369,7 +370,6 @@ class DepthEstimator:
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
         from microdepth.physics import locate_robots
-        from microdepth.train import calibrated_sigma
 
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None].to(self.device)
         boxes, found = locate_robots(x[:, 0])
@@ -542,15 +542,9 @@ class DepthEstimator:
         return preds
 
     def _fallback_sigma(self) -> float | None:
-        """The validation RMSE, for measurements whose sigma is unknown."""
-        rec = self.meta.get("uncertainty") or {}
-        value = rec.get("residual_um")
-        if value is None:
-            mse = (self.meta.get("metrics") or {}).get("best_val_mse")
-            value = math.sqrt(float(mse)) if mse is not None and float(mse) >= 0 else None
-        if value is None or not math.isfinite(float(value)) or float(value) <= 0:
-            return None
-        return float(value)
+        """The validation RMSE, for measurements whose sigma is unknown
+        (`microdepth.calibration.fallback_sigma`)."""
+        return fallback_sigma(self.meta)
 
     def _to_frame(
         self, box: np.ndarray, roi: tuple[int, int, int, int]

@@ -42,37 +42,52 @@ import dataclasses
 import json
 import math
 import os
-import platform
 import sys
 import time
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
+import torch.distributed
+import yaml
 from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
 
-from microdepth import __version__
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
-from microdepth.models import HEADS, DepthRegressor, create_model, model_spec, resolve_model_name
+from microdepth.calibration import calibrated_sigma, fit_uncertainty
+from microdepth.cost import versions
+from microdepth.data import Split, frame_dataset, split_indices, training_subset
+from microdepth.inference import autocast, predict_distribution
+from microdepth.io import atomic_write_text, read_dataset, to_gray
+from microdepth.metrics import gaussian_nll_um, held_out_metrics
+from microdepth.models import (
+    HEADS,
+    DeepEnsemble,
+    DepthRegressor,
+    create_model,
+    model_spec,
+    resolve_model_name,
+)
+from microdepth.quality import assess_frame
+from microdepth.simulate import simulate_dataset
 
 __all__ = [
     "RunResult",
     "TrainConfig",
-    "calibrated_sigma",
-    "fit_uncertainty",
     "gaussian_nll",
     "load_config",
-    "predict_distribution",
     "robot_span_px",
     "train",
 ]
 
 RUN_FILE = "run.json"
+#: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
+_SAME_RUN = {"same_run": True}
 
 
 @dataclass
@@ -112,32 +127,47 @@ class TrainConfig:
     """
 
     out: str = "runs/train"
-    data: str | None = None
-    z_step_um: float | None = None
-    model: str = "physics-resnet50"
-    grid: str = "adaptive"
-    weights: str = "none"
+    data: str | None = field(default=None, metadata=_SAME_RUN)
+    z_step_um: float | None = field(default=None, metadata=_SAME_RUN)
+    model: str = field(default="physics-resnet50", metadata=_SAME_RUN)
+    grid: str = field(default="adaptive", metadata=_SAME_RUN)
+    weights: str = field(default="none", metadata=_SAME_RUN)
     epochs: int = 20
-    batch_size: int = 16
-    lr: float = 1e-3
-    weight_decay: float = 0.0
-    image_size: int = 224
-    preprocess: bool = True
-    roi_size: int = 256
-    split: str = "random"
-    fractions: tuple[float, float, float] = (0.9, 0.05, 0.05)
-    fraction: float = 1.0
-    seed: int = 42
-    head: str = "point"
-    ensemble: int = 1
-    init_seed: int | None = None
+    batch_size: int = field(default=16, metadata=_SAME_RUN)
+    lr: float = field(default=1e-3, metadata=_SAME_RUN)
+    weight_decay: float = field(default=0.0, metadata=_SAME_RUN)
+    image_size: int = field(default=224, metadata=_SAME_RUN)
+    preprocess: bool = field(default=True, metadata=_SAME_RUN)
+    roi_size: int = field(default=256, metadata=_SAME_RUN)
+    split: str = field(default="random", metadata=_SAME_RUN)
+    fractions: tuple[float, float, float] = field(default=(0.9, 0.05, 0.05), metadata=_SAME_RUN)
+    fraction: float = field(default=1.0, metadata=_SAME_RUN)
+    seed: int = field(default=42, metadata=_SAME_RUN)
+    head: str = field(default="point", metadata=_SAME_RUN)
+    ensemble: int = field(default=1, metadata=_SAME_RUN)
+    init_seed: int | None = field(default=None, metadata=_SAME_RUN)
     device: str = "auto"
-    amp: bool = False
+    amp: bool = field(default=False, metadata=_SAME_RUN)
     num_workers: int = 0
-    simulate_robot: str | None = None
-    simulate_n: int = 256
+    simulate_robot: str | None = field(default=None, metadata=_SAME_RUN)
+    simulate_n: int = field(default=256, metadata=_SAME_RUN)
     resume: bool = True
     progress: bool = True
+
+    def identity(self) -> dict[str, Any]:
+        """The settings that change what the epochs compute, JSON-ready.
+
+        A run may be resumed only with the same identity (`IDENTITY_FIELDS`):
+        the fields marked ``same_run`` in their metadata. ``data`` is the
+        absolute path. Fields a run can change between epochs (``out``,
+        ``epochs``, ``device``, ``num_workers``, ``resume``, ``progress``)
+        are not part of it.
+        """
+        values = self.to_dict()
+        ident = {name: values[name] for name in IDENTITY_FIELDS}
+        if ident["data"] is not None:
+            ident["data"] = os.path.realpath(ident["data"])
+        return ident
 
     def validate(self) -> None:
         """Raise `ConfigError` naming the first option outside its range."""
@@ -186,10 +216,14 @@ class TrainConfig:
         return cls(**values)
 
 
+#: `TrainConfig` fields that must match for a run to be resumed (see `TrainConfig.identity`).
+IDENTITY_FIELDS = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("same_run")
+)
+
+
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a YAML config file into a dict of `TrainConfig` options (``-`` or ``_`` keys)."""
-    import yaml
-
     p = Path(path)
     try:
         values = yaml.safe_load(p.read_text())
@@ -241,15 +275,13 @@ def _init_distributed(device_kind: str) -> _Dist:
     world = int(os.environ.get("WORLD_SIZE", "1"))
     if world <= 1:
         return _Dist()
-    import torch.distributed as dist
-
     owns = False
-    if not dist.is_initialized():
-        dist.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
         owns = True
     return _Dist(
-        rank=dist.get_rank(),
-        world=dist.get_world_size(),
+        rank=torch.distributed.get_rank(),
+        world=torch.distributed.get_world_size(),
         local_rank=int(os.environ.get("LOCAL_RANK", "0")),
         owns_group=owns,
     )
@@ -273,8 +305,6 @@ def _dataset_path(cfg: TrainConfig, dist: _Dist) -> Path:
         return Path(cfg.data)
     target = Path(cfg.out) / "simulated"
     if dist.main and not (target / "labels.txt").is_file():
-        from microdepth.simulate import simulate_dataset
-
         kwargs: dict[str, Any] = {"n": cfg.simulate_n, "seed": cfg.seed}
         if cfg.simulate_robot:
             kwargs["robot"] = cfg.simulate_robot
@@ -287,101 +317,6 @@ def _indices(values: Any) -> list[int]:
     return [int(i) for i in np.asarray(values).ravel()]
 
 
-def frame_dataset(index: Any, indices: Any, meta: dict[str, Any]) -> Any:
-    """The `microdepth.data.FrameDataset` of ``indices`` prepared as a checkpoint says."""
-    from microdepth.data import FrameDataset
-
-    pre = meta["preprocess"]
-    return FrameDataset(
-        index,
-        _indices(indices),
-        image_size=int(pre["image_size"]),
-        preprocess=bool(pre["enabled"]),
-        roi_size=int(pre["roi_size"]),
-        cache=True,
-    )
-
-
-def predict_arrays(
-    model: nn.Module,
-    dataset: Any,
-    *,
-    batch_size: int,
-    device: torch.device,
-    amp: bool = False,
-    progress: bool = False,
-    desc: str = "predict",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``model`` over a dataset of ``(image, depth_um)`` pairs.
-
-    Returns
-    -------
-    predicted, true : (N,) float64 ndarrays, in dataset order.
-    """
-    pred, _, true = predict_distribution(
-        model,
-        dataset,
-        batch_size=batch_size,
-        device=device,
-        amp=amp,
-        progress=progress,
-        desc=desc,
-        with_sigma=False,
-    )
-    return pred, true
-
-
-def predict_distribution(
-    model: nn.Module,
-    dataset: Any,
-    *,
-    batch_size: int,
-    device: torch.device,
-    amp: bool = False,
-    progress: bool = False,
-    desc: str = "predict",
-    with_sigma: bool = True,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Depths and the model's own sigmas over a dataset of ``(image, depth_um)`` pairs.
-
-    Returns
-    -------
-    predicted, sigma, true : (N,) float64 ndarrays, in dataset order
-        ``sigma`` is `DepthRegressor.predict_with_sigma`'s (NaN for a point
-        head; all NaN when ``with_sigma`` is False), before calibration
-        (`calibrated_sigma`).
-    """
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
-    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
-    preds: list[np.ndarray] = []
-    sigmas: list[np.ndarray] = []
-    trues: list[np.ndarray] = []
-    was_training = model.training
-    model.eval()
-    with torch.no_grad():
-        for images, depth in tqdm(loader, desc=desc, disable=not progress, leave=False):
-            with _autocast(device, amp):
-                x = images.to(device)
-                if with_sigma and isinstance(model, DepthRegressor):
-                    out, sig = model.predict_with_sigma(x)
-                else:
-                    out = model(x)
-                    sig = torch.full_like(out, float("nan"))
-            preds.append(out.float().cpu().numpy())
-            sigmas.append(sig.float().cpu().numpy())
-            trues.append(np.asarray(depth, dtype=np.float64))
-    model.train(was_training)
-    if not preds:
-        return np.zeros(0), np.zeros(0), np.zeros(0)
-    return (
-        np.concatenate(preds).astype(np.float64),
-        np.concatenate(sigmas).astype(np.float64),
-        np.concatenate(trues),
-    )
-
-
 def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
     """Mean Gaussian negative log-likelihood, ``0.5 (log_var + (y - mu)^2 / exp(log_var))``.
 
@@ -390,94 +325,9 @@ def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor
     return 0.5 * torch.mean(log_var + (target - mean) ** 2 * torch.exp(-log_var))
 
 
-def fit_uncertainty(
-    model: DepthRegressor,
-    predicted: np.ndarray,
-    sigma: np.ndarray,
-    true: np.ndarray,
-    *,
-    split: str = "val",
-) -> dict[str, Any]:
-    """The checkpoint's ``uncertainty`` record, fitted on held-out predictions.
-
-    A point model has no sigma of its own: every prediction gets the RMSE
-    of ``predicted`` against ``true`` (``kind = "residual"``). A Gaussian
-    head or an ensemble keeps its own per-frame sigma, times one factor
-    ``scale = sqrt(mean(((predicted - true) / sigma)^2))`` so that the
-    normalised errors have unit variance on these frames (``kind =
-    "model"``; Kuleshov et al., ICML 2018, fit the same on held-out data).
-    With fewer than two frames the scale stays 1.
-
-    Returns
-    -------
-    dict
-        ``kind``, ``scale``, ``residual_um``, ``n``, ``split``.
-    """
-    err = np.asarray(predicted, np.float64) - np.asarray(true, np.float64)
-    s = np.asarray(sigma, np.float64)
-    n = int(err.size)
-    rmse = float(np.sqrt(np.mean(err**2))) if n else float("nan")
-    own = getattr(model, "head_type", "point") == "gaussian" or bool(
-        getattr(model, "members", None)
-    )
-    if not own:
-        return {"kind": "residual", "scale": 1.0, "residual_um": rmse, "n": n, "split": split}
-    scale = 1.0
-    good = np.isfinite(s) & (s > 0)
-    if int(good.sum()) >= 2:
-        value = float(np.sqrt(np.mean((err[good] / s[good]) ** 2)))
-        if math.isfinite(value) and value > 0:
-            scale = value
-    return {"kind": "model", "scale": scale, "residual_um": rmse, "n": n, "split": split}
-
-
-def calibrated_sigma(raw_sigma: np.ndarray, meta: dict[str, Any]) -> np.ndarray:
-    """Sigma of predictions in um, as the checkpoint's ``uncertainty`` record says.
-
-    ``raw_sigma`` is the model's own (`DepthRegressor.predict_with_sigma`).
-    ``kind = "residual"``: the validation RMSE for every frame; ``"model"``:
-    ``scale * raw_sigma``. A checkpoint without the record (written before
-    it existed) gives the model's raw sigma, or the square root of its best
-    validation MSE for a point model.
-    """
-    raw = np.asarray(raw_sigma, np.float64)
-    rec = meta.get("uncertainty")
-    if isinstance(rec, dict) and rec.get("kind") == "residual":
-        return np.full(raw.shape, float(rec.get("residual_um", float("nan"))))
-    if isinstance(rec, dict):
-        return raw * float(rec.get("scale", 1.0))
-    if np.all(np.isnan(raw)):
-        mse = (meta.get("metrics") or {}).get("best_val_mse")
-        value = math.sqrt(float(mse)) if mse is not None and float(mse) >= 0 else float("nan")
-        return np.full(raw.shape, value)
-    return raw
-
-
-@contextmanager
-def _autocast(device: torch.device, enabled: bool) -> Iterator[None]:
-    if enabled and device.type == "cuda":
-        with torch.autocast(device_type="cuda", dtype=torch.float16):
-            yield
-    else:
-        yield
-
-
 # ----------------------------------------------------------------------------
 # checkpoints
 # ----------------------------------------------------------------------------
-def _versions() -> dict[str, str]:
-    import torchvision
-
-    out = {
-        "microdepth": __version__,
-        "python": platform.python_version(),
-        "torch": torch.__version__,
-        "torchvision": torchvision.__version__,
-        "numpy": np.__version__,
-    }
-    if torch.cuda.is_available():
-        out["cuda"] = str(torch.version.cuda)
-    return out
 
 
 def _model_meta(model: DepthRegressor, cfg: TrainConfig) -> dict[str, Any]:
@@ -490,48 +340,26 @@ def _model_meta(model: DepthRegressor, cfg: TrainConfig) -> dict[str, Any]:
             "image_size": cfg.image_size,
         },
         "weights_init": getattr(model, "weights_source", cfg.weights),
-        "versions": _versions(),
+        "versions": versions(),
     }
 
 
-# Options whose change makes an existing run a different experiment.
-_RESUME_KEYS = (
-    "data",
-    "z_step_um",
-    "model",
-    "grid",
-    "image_size",
-    "preprocess",
-    "roi_size",
-    "split",
-    "fractions",
-    "fraction",
-    "seed",
-    "batch_size",
-    "simulate_robot",
-    "simulate_n",
-    "head",
-    "init_seed",
-    "ensemble",
-)
-
-
 def _check_resumable(last: Path, saved: dict[str, Any], cfg: TrainConfig) -> None:
-    now = cfg.to_dict()
+    """Refuse to resume the run saved in ``last`` with settings of another identity."""
     # Runs written before an option existed ran with its default.
-    defaults = TrainConfig().to_dict()
-    diff = [k for k in _RESUME_KEYS if saved.get(k, defaults[k]) != now.get(k)]
+    known = {f.name for f in dataclasses.fields(TrainConfig)}
+    before = TrainConfig.from_dict({k: v for k, v in saved.items() if k in known}).identity()
+    now = cfg.identity()
+    diff = [k for k in IDENTITY_FIELDS if before[k] != now[k]]
     if diff:
-        pairs = ", ".join(f"{k}: {saved.get(k, defaults[k])!r} -> {now.get(k)!r}" for k in diff)
+        pairs = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in diff)
         raise ConfigError(
             f"{last}: the run in {cfg.out} was started with other settings ({pairs}); "
-            "use another --out, or delete the folder to start over"
+            "use another --out, --no-resume to start it over, or the same settings"
         )
 
 
 def _write_json(path: Path, record: dict[str, Any]) -> None:
-    from microdepth.io import atomic_write_text
-
     atomic_write_text(path, json.dumps(record, indent=2, sort_keys=True, default=str) + "\n")
 
 
@@ -557,9 +385,6 @@ def _fit_physics(
     physics = getattr(model, "physics", None)
     if physics is None:
         return
-    from torch.utils.data import DataLoader
-    from tqdm import tqdm
-
     raws = []
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     with torch.no_grad():
@@ -577,9 +402,6 @@ def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) 
     is not refused as ``multiple`` (`microdepth.quality.assess_frame`).
     None when no frame shows a robot.
     """
-    from microdepth.io import to_gray
-    from microdepth.quality import assess_frame
-
     idx = np.asarray(indices, np.int64)
     if idx.size > max_frames:
         idx = idx[np.linspace(0, idx.size - 1, max_frames).round().astype(np.int64)]
@@ -591,18 +413,6 @@ def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) 
     if not spans:
         return None
     return float(1.1 * np.percentile(spans, 99))
-
-
-def _nll(pred: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> float:
-    """Mean Gaussian NLL of held-out depths, um units, constant included."""
-    var = np.maximum(sigma, 1e-12) ** 2
-    return float(np.mean(0.5 * np.log(2 * np.pi * var) + (pred - true) ** 2 / (2 * var)))
-
-
-def _held_out_metrics(pred: np.ndarray, sigma: np.ndarray, true: np.ndarray) -> dict[str, Any]:
-    from microdepth.evaluate import regression_metrics, uncertainty_metrics
-
-    return {**regression_metrics(pred, true), **uncertainty_metrics(pred, sigma, true)}
 
 
 def train(config: TrainConfig) -> RunResult:
@@ -640,12 +450,6 @@ def train(config: TrainConfig) -> RunResult:
 
 
 def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
-    from torch.utils.data import DataLoader, DistributedSampler
-    from tqdm import tqdm
-
-    from microdepth.data import split_indices, training_subset
-    from microdepth.io import read_dataset
-
     device = _device(cfg, dist)
     if cfg.batch_size % dist.world:
         raise ConfigError(
@@ -746,7 +550,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
         "selection": selection,
         "device": str(device),
         "world_size": dist.world,
-        "versions": _versions(),
+        "versions": versions(),
         "threads": torch.get_num_threads(),
     }
 
@@ -763,7 +567,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
                 images = images.to(device, non_blocking=True)
                 depth = depth.to(device, dtype=torch.float32, non_blocking=True)
                 optimizer.zero_grad(set_to_none=True)
-                with _autocast(device, use_amp):
+                with autocast(device, use_amp):
                     out = net(images, return_log_var=True) if gaussian else net(images)
                 if gaussian:
                     pred, log_var = out[0].float(), out[1].float()
@@ -788,7 +592,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
                 )
                 entry["val_mse"] = float(np.mean((pv - tv) ** 2))
                 if gaussian:
-                    entry["val_nll"] = _nll(pv, sv, tv)
+                    entry["val_nll"] = gaussian_nll_um(pv, sv, tv)
             else:  # no validation split: select on the training loss
                 entry["val_mse"] = train_mse
                 if gaussian:
@@ -860,7 +664,7 @@ def _train_one(cfg: TrainConfig, dist: _Dist) -> RunResult:
             batch_size=cfg.batch_size,
             device=device,
         )
-        test_metrics = _held_out_metrics(pt, calibrated_sigma(st, best_meta), tt)
+        test_metrics = held_out_metrics(pt, calibrated_sigma(st, best_meta), tt)
     metrics = _selection_metrics(history, best_epoch, selection)
     if dist.main:
         tensors, _ = ckpt.read_checkpoint(best_path)
@@ -904,10 +708,6 @@ def _selection_metrics(
 
 def _train_ensemble(cfg: TrainConfig, dist: _Dist) -> RunResult:
     """K members with seeds ``s, s + 1, ...`` on one split, written as one checkpoint."""
-    from microdepth.data import Split
-    from microdepth.io import read_dataset
-    from microdepth.models import DeepEnsemble
-
     run_dir = Path(cfg.out)
     run_dir.mkdir(parents=True, exist_ok=True)
     data_path = _dataset_path(cfg, dist)
@@ -970,7 +770,7 @@ def _train_ensemble(cfg: TrainConfig, dist: _Dist) -> RunResult:
             batch_size=cfg.batch_size,
             device=device,
         )
-        test_metrics = _held_out_metrics(pt, calibrated_sigma(st, meta), tt)
+        test_metrics = held_out_metrics(pt, calibrated_sigma(st, meta), tt)
     best_path = run_dir / ckpt.MODEL_FILE
     if dist.main:
         ckpt.write_checkpoint(best_path, ckpt.model_tensors(ensemble), meta)
@@ -990,7 +790,7 @@ def _train_ensemble(cfg: TrainConfig, dist: _Dist) -> RunResult:
                 "best_val_mse": metrics["best_val_mse"],
                 "uncertainty": uncertainty,
                 "test_metrics": test_metrics,
-                "versions": _versions(),
+                "versions": versions(),
                 "device": str(device),
                 "world_size": dist.world,
                 "finished": True,

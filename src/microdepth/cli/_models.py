@@ -23,7 +23,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from microdepth.models import model_table
+    from microdepth.cost import model_table
 
     rows = model_table(image_size=args.image_size, grid=args.grid)
     if args.json:
