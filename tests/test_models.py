@@ -16,12 +16,12 @@ from microdepth._errors import ConfigError, InputError, MicrodepthError
 from microdepth.cost import count_macs, count_parameters
 from microdepth.models import (
     OTMRCNN,
-    _ChannelsLastPool,
     create_model,
     imagenet_weights_path,
     list_models,
     register_model,
 )
+from microdepth.models._inference import _ChannelsLastPool
 
 HAVE_PHYSICS = importlib.util.find_spec("microdepth.physics") is not None
 needs_physics = pytest.mark.skipif(not HAVE_PHYSICS, reason="microdepth.physics not available")
