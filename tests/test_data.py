@@ -5,8 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import pickle
-import sys
-import types
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -306,16 +305,17 @@ def write_dataset(root: Path, shapes: list[tuple[int, int]], depths: list[float]
 @dataclass
 class FakeResult:
     image: np.ndarray
+    roi: tuple[int, int, int, int] = (0, 0, 1, 1)
 
 
-def fake_preprocess(calls: list[tuple[int, int, tuple[int, ...]]]) -> types.ModuleType:
-    def preprocess_frame(frame: np.ndarray, *, roi_size: int = 256, out_size: int = 224):
+def counting_chain(calls: list[tuple[int, int, tuple[int, ...]]]) -> Callable[..., FakeResult]:
+    """A preprocessing chain that records its sizes and returns the frame's maximum."""
+
+    def chain(frame: np.ndarray, *, roi_size: int, out_size: int, source: object) -> FakeResult:
         calls.append((roi_size, out_size, frame.shape))
         return FakeResult(np.full((out_size, out_size), float(frame.max()), np.float32))
 
-    module = types.ModuleType("microdepth.preprocess")
-    module.preprocess_frame = preprocess_frame  # type: ignore[attr-defined]
-    return module
+    return chain
 
 
 class TestFrameDataset:
@@ -349,13 +349,10 @@ class TestFrameDataset:
         assert images.shape == (4, 1, 16, 16)
         np.testing.assert_allclose(depths.numpy(), [0.0, 1.0, 2.0, 3.0])
 
-    def test_preprocess_is_called_with_sizes(
-        self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-    ) -> None:
+    def test_preprocess_is_called_with_sizes(self, tmp_path: Path) -> None:
         calls: list[tuple[int, int, tuple[int, ...]]] = []
-        monkeypatch.setitem(sys.modules, "microdepth.preprocess", fake_preprocess(calls))
         index = write_dataset(tmp_path, [(50, 60), (50, 60)], [1.0, 2.0])
-        ds = FrameDataset(index, image_size=24, roi_size=40)
+        ds = FrameDataset(index, image_size=24, roi_size=40, chain=counting_chain(calls))
         image, _ = ds[1]
         assert calls == [(40, 24, (50, 60))]
         assert image.shape == (1, 24, 24)
@@ -363,12 +360,11 @@ class TestFrameDataset:
 
     @pytest.mark.parametrize(("cache", "expected_calls"), [(True, 2), (False, 6)])
     def test_cache_prepares_each_frame_once(
-        self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, cache: bool, expected_calls: int
+        self, tmp_path: Path, cache: bool, expected_calls: int
     ) -> None:
         calls: list[tuple[int, int, tuple[int, ...]]] = []
-        monkeypatch.setitem(sys.modules, "microdepth.preprocess", fake_preprocess(calls))
         index = write_dataset(tmp_path, [(20, 20), (20, 20)], [1.0, 2.0])
-        ds = FrameDataset(index, image_size=16, cache=cache)
+        ds = FrameDataset(index, image_size=16, cache=cache, chain=counting_chain(calls))
         for _ in range(3):
             for k in range(len(ds)):
                 ds[k]
@@ -394,21 +390,15 @@ class TestFrameDataset:
         with pytest.raises(FrameError, match=r"frame_001\.png"):
             ds[1]
 
-    def test_preprocess_failure_names_the_file(
-        self, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
-    ) -> None:
-        def failing(frame: np.ndarray, *, roi_size: int = 256, out_size: int = 224) -> None:
-            raise FrameError("frame", "no robot found")
+    def test_preprocess_failure_names_the_file(self, tmp_path: Path) -> None:
+        def failing(frame: np.ndarray, *, roi_size: int, out_size: int, source: object) -> None:
+            raise FrameError(source, "no robot found")
 
-        module = types.ModuleType("microdepth.preprocess")
-        module.preprocess_frame = failing  # type: ignore[attr-defined]
-        monkeypatch.setitem(sys.modules, "microdepth.preprocess", module)
         index = write_dataset(tmp_path, [(20, 20)], [1.0])
         with pytest.raises(FrameError, match=r"frame_000\.png: preprocessing failed: no robot"):
-            FrameDataset(index, image_size=16)[0]
+            FrameDataset(index, image_size=16, chain=failing)[0]
 
     def test_real_preprocessing_shape(self, tmp_path: Path) -> None:
-        pytest.importorskip("microdepth.preprocess")
         rng = np.random.default_rng(0)
         base = np.full((120, 160), 80.0)
         cv2.circle(base, (80, 60), 12, 20.0, -1)
@@ -424,7 +414,7 @@ class TestFrameDataset:
         index = write_dataset(tmp_path, [(20, 20)], [1.0])
         with pytest.raises(ConfigError, match=r"indices \[1\] out of range"):
             FrameDataset(index, [0, 1])
-        with pytest.raises(ConfigError, match="image_size=4"):
+        with pytest.raises(ConfigError, match="image_size must be an integer >= 8"):
             FrameDataset(index, image_size=4)
         with pytest.raises(IndexError):
             FrameDataset(index, preprocess=False)[1]

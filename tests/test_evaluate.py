@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -14,13 +15,15 @@ from microdepth.cost import measure_cost
 from microdepth.evaluate import evaluate
 from microdepth.metrics import depth_bands, regression_metrics
 from microdepth.models import create_model
-from microdepth.train import train
-from test_models import run_cli
-from test_train import make_blur_dataset, tiny_config
+from microdepth.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run_dir(
+    tmp_path_factory: pytest.TempPathFactory,
+    tiny_config: Callable[..., TrainConfig],
+    make_blur_dataset: Callable[..., np.ndarray],
+) -> Path:
     root = tmp_path_factory.mktemp("eval")
     make_blur_dataset(root / "data", n=48, size=32, seed=1)
     train(tiny_config(root / "data", root / "run", model="physics-cnn", epochs=2))
@@ -58,7 +61,9 @@ def test_depth_bands_partition_the_frames() -> None:
     assert bands[-1]["hi_um"] == 10.0
 
 
-def test_evaluate_on_the_runs_test_split(run_dir: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_evaluate_on_the_runs_test_split(
+    run_dir: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[[str, list[str]], int]
+) -> None:
     argv = ["evaluate", "--checkpoint", str(run_dir / "run"), "--device", "cpu", "--json"]
     assert run_cli("_evaluate", argv) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -111,7 +116,9 @@ def test_cost_times_the_frames_it_is_given() -> None:
         measure_cost(model, batch_size=2, frames=torch.zeros(2, 1, 4, 4))
 
 
-def test_evaluate_bad_checkpoint(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+def test_evaluate_bad_checkpoint(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[[str, list[str]], int]
+) -> None:
     bad = tmp_path / "model.safetensors"
     bad.write_bytes(b"\x00" * 64)
     assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(bad)]) == 2

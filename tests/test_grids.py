@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 import pytest
 import torch
@@ -91,21 +93,10 @@ class TestLocaliseRealFrames:
             assert b[0] <= cb[0] and b[1] <= cb[1] and b[2] >= cb[2] and b[3] >= cb[3]
 
 
-def synthetic_robot(
-    shape: tuple[int, int], centre: tuple[int, int], radius: int, seed: int = 0
-) -> np.ndarray:
-    """A transparent 'ball': dark halo with a bright core, on a shaded noisy background (DN)."""
-    rng = np.random.default_rng(seed)
-    rows, cols = np.indices(shape)
-    rr = np.hypot(rows - centre[0], cols - centre[1])
-    img = 80.0 + np.linspace(-4, 4, shape[0])[:, None]
-    img = img - 45.0 * ((rr < radius) & (rr > radius / 3)) + 90.0 * (rr <= radius / 3)
-    img += rng.normal(0, 1.2, shape)
-    return np.clip(img, 0, 255).astype(np.uint8)
-
-
 class TestLocaliseConstructed:
-    def test_dark_and_bright_robot_found_where_it_is(self) -> None:
+    def test_dark_and_bright_robot_found_where_it_is(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((224, 224), (70, 150), 25)
         loc = localise(frame)
         assert loc.found
@@ -113,7 +104,9 @@ class TestLocaliseConstructed:
         r0, c0, r1, c1 = loc.contour_box
         assert abs(r0 - 45) <= 3 and abs(r1 - 95) <= 3 and abs(c0 - 125) <= 3 and abs(c1 - 175) <= 3
 
-    def test_box_is_expanded_by_factor_about_centre(self) -> None:
+    def test_box_is_expanded_by_factor_about_centre(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((224, 224), (112, 112), 30)
         loc = localise(frame, expand=1.2)
         assert loc.contour_box is not None
@@ -137,7 +130,9 @@ class TestLocaliseConstructed:
         grid = adaptive_grid(frame)
         assert not grid.found and grid.box == (0, 0, 224, 224)
 
-    def test_robot_at_the_corner_box_clipped_to_frame(self) -> None:
+    def test_robot_at_the_corner_box_clipped_to_frame(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((200, 300), (10, 290), 30)
         loc = localise(frame)
         assert loc.found
@@ -191,7 +186,9 @@ class TestGrids:
         sizes = cells[:36, 2:] - cells[:36, :2]
         assert (np.ptp(sizes, axis=0) <= 1).all()  # near-equal fine cells along each axis
 
-    def test_fine_and_coarse_sizes_are_parameters(self) -> None:
+    def test_fine_and_coarse_sizes_are_parameters(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((224, 224), (112, 112), 30)
         grid = adaptive_grid(frame, fine=3, coarse=2)
         assert grid.cells.shape == (13, 4) and grid.found

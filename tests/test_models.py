@@ -2,29 +2,26 @@
 
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import json
 import os
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
 import torch
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth._errors import ConfigError, InputError
 from microdepth.cost import count_macs, count_parameters
 from microdepth.models import (
     OTMRCNN,
     create_model,
     imagenet_weights_path,
     list_models,
+    model_spec,
     register_model,
 )
 from microdepth.models._inference import _ChannelsLastPool
-
-HAVE_PHYSICS = importlib.util.find_spec("microdepth.physics") is not None
-needs_physics = pytest.mark.skipif(not HAVE_PHYSICS, reason="microdepth.physics not available")
 
 
 def _frames(batch: int, size: int, seed: int = 0) -> torch.Tensor:
@@ -32,26 +29,11 @@ def _frames(batch: int, size: int, seed: int = 0) -> torch.Tensor:
     return torch.rand(batch, 1, size, size, generator=g)
 
 
-def run_cli(module: str, argv: list[str]) -> int:
-    """Run one sub-command the way ``microdepth.cli.main`` does."""
-    mod = importlib.import_module(f"microdepth.cli.{module}")
-    parser = argparse.ArgumentParser(prog="microdepth")
-    mod.add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args))
-    except MicrodepthError as exc:
-        print(f"microdepth {args.command}: error: {exc}")
-        return 2
-
-
 # ---------------------------------------------------------------------------
 # every registered model
 # ---------------------------------------------------------------------------
 @pytest.mark.parametrize("name", list_models())
 def test_every_registered_model_forward_backward(name: str) -> None:
-    if "physics" in name and not HAVE_PHYSICS:
-        pytest.skip("microdepth.physics not available")
     torch.manual_seed(0)
     model = create_model(name, image_size=64)
     images = _frames(2, 64)
@@ -93,7 +75,6 @@ def test_cnn_parameter_count_by_hand() -> None:
     assert count_parameters(OTMRCNN(224)) == convs + dense
 
 
-@needs_physics
 def test_fusion_adds_one_weight_per_physics_feature() -> None:
     fused = create_model("physics-resnet50")
     plain = create_model("resnet50")
@@ -102,7 +83,9 @@ def test_fusion_adds_one_weight_per_physics_feature() -> None:
     assert create_model("physics-resnet18", grid="uniform:4").physics.num_cells == 16
 
 
-def test_models_cli_prints_table_one(capsys: pytest.CaptureFixture[str]) -> None:
+def test_models_cli_prints_table_one(
+    capsys: pytest.CaptureFixture[str], run_cli: Callable[[str, list[str]], int]
+) -> None:
     assert run_cli("_models", ["models"]) == 0
     lines = {ln.split()[0]: ln.split() for ln in capsys.readouterr().out.splitlines() if ln}
     assert lines["cnn"][1:3] == ["25.78", "0.53"]
@@ -170,7 +153,7 @@ def test_imagenet_weights_load_from_cache(tmp_path: Path, monkeypatch: pytest.Mo
 # checkpoints
 # ---------------------------------------------------------------------------
 def _save(model: torch.nn.Module, path: Path) -> Path:
-    meta = {"model": {"name": model.model_name, "kwargs": model.model_kwargs}}
+    meta = ckpt.CheckpointMeta.from_json({"model": model_spec(model)})
     return ckpt.write_checkpoint(path, ckpt.model_tensors(model), meta)
 
 
@@ -178,7 +161,7 @@ def test_checkpoint_round_trip(tmp_path: Path) -> None:
     model = create_model("cnn", image_size=32)
     path = _save(model, tmp_path / "run" / "model.safetensors")
     loaded, meta = ckpt.load_model(tmp_path / "run")
-    assert meta["model"] == {"name": "cnn", "kwargs": {"image_size": 32}}
+    assert meta.model == ckpt.ModelSpec("cnn", {"image_size": 32})
     x = _frames(3, 32)
     model.eval()
     assert torch.equal(loaded(x), model(x))
@@ -221,7 +204,7 @@ def test_checkpoint_of_another_architecture(tmp_path: Path) -> None:
     # Metadata that names one architecture over the weights of another.
     other = create_model("tv:shufflenet_v2_x0_5", image_size=32)
     tensors = ckpt.model_tensors(other)
-    meta = {"model": {"name": "cnn", "kwargs": {"image_size": 32}}}
+    meta = ckpt.CheckpointMeta.from_json({"model": {"name": "cnn", "kwargs": {"image_size": 32}}})
     ckpt.write_checkpoint(path, tensors, meta)
     with pytest.raises(ckpt.CheckpointError, match="do not fit the architecture"):
         ckpt.load_model(path)
@@ -239,20 +222,6 @@ def test_checkpoint_metadata_is_plain_json(tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------
 # the inference form
 # ---------------------------------------------------------------------------
-def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
-    """Give every batch norm running statistics and an affine map away from the identity,
-    as training leaves them, so that folding them has something to fold."""
-    g = torch.Generator().manual_seed(seed)
-    for m in model.modules():
-        if isinstance(m, torch.nn.BatchNorm2d):
-            n = m.num_features
-            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
-            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
-            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
-            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
-    return model.eval()
-
-
 @pytest.mark.parametrize(
     ("name", "layout"),
     [
@@ -263,13 +232,13 @@ def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
         ("cnn", "contiguous"),
     ],
 )
-def test_inference_form_gives_the_models_depths(name: str, layout: str) -> None:
+def test_inference_form_gives_the_models_depths(
+    name: str, layout: str, trained_like: Callable[..., torch.nn.Module]
+) -> None:
     from microdepth.models import inference_form
 
-    if "physics" in name and not HAVE_PHYSICS:
-        pytest.skip("microdepth.physics not available")
     torch.manual_seed(0)
-    model = _trained_like(create_model(name, image_size=64))
+    model = trained_like(create_model(name, image_size=64))
     before = {k: v.clone() for k, v in model.state_dict().items()}
     n_norms = sum(isinstance(m, torch.nn.BatchNorm2d) for m in model.modules())
     form = inference_form(model, layout)
@@ -316,13 +285,15 @@ def test_channels_last_pool_gives_the_pools_maximum(pool: torch.nn.MaxPool2d) ->
     assert ceil(x).shape[-2:] == (17, 16)
 
 
-def test_inference_network_of_torchvisions_resnet18() -> None:
+def test_inference_network_of_torchvisions_resnet18(
+    trained_like: Callable[..., torch.nn.Module],
+) -> None:
     import torchvision
 
     from microdepth.models import inference_network
 
     torch.manual_seed(0)
-    net = _trained_like(torchvision.models.resnet18())
+    net = trained_like(torchvision.models.resnet18())
     x = torch.rand(2, 3, 64, 64, generator=torch.Generator().manual_seed(1))
     with torch.inference_mode():
         want = net(x)
@@ -338,11 +309,13 @@ def test_inference_network_of_torchvisions_resnet18() -> None:
         inference_network(net, "auto")
 
 
-def test_inference_form_of_an_ensemble_and_a_bad_layout() -> None:
+def test_inference_form_of_an_ensemble_and_a_bad_layout(
+    trained_like: Callable[..., torch.nn.Module],
+) -> None:
     from microdepth.models import DeepEnsemble, inference_form
 
     torch.manual_seed(0)
-    members = [_trained_like(create_model("resnet18", image_size=48), seed=s) for s in (0, 1)]
+    members = [trained_like(create_model("resnet18", image_size=48), seed=s) for s in (0, 1)]
     for m in members:
         m.set_head("gaussian")
     ens = DeepEnsemble(members).eval()

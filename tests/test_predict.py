@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -11,19 +13,20 @@ import pytest
 import tifffile
 import torch
 
-import _simulated
 from microdepth import DepthEstimator
 from microdepth._errors import FrameError, InputError
 from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
 from microdepth.predict import CSV_COLUMNS, FramePrediction
-from microdepth.train import train
-from test_models import run_cli
-from test_train import make_blur_dataset, tiny_config
+from microdepth.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run_dir(
+    tmp_path_factory: pytest.TempPathFactory,
+    tiny_config: Callable[..., TrainConfig],
+    make_blur_dataset: Callable[..., np.ndarray],
+) -> Path:
     root = tmp_path_factory.mktemp("pred")
     make_blur_dataset(root / "data", n=40, size=48, seed=2)
     cfg = tiny_config(root / "data", root / "run", model="physics-cnn", epochs=1)
@@ -80,7 +83,9 @@ def test_a_frame_check_that_fails_marks_its_frame_only(
     np.testing.assert_array_equal(got.depth_um, want.depth_um)
 
 
-def test_predict_cli_keeps_good_rows(run_dir: Path, tmp_path: Path) -> None:
+def test_predict_cli_keeps_good_rows(
+    run_dir: Path, tmp_path: Path, run_cli: Callable[[str, list[str]], int]
+) -> None:
     frames = sorted((run_dir / "data").glob("*.png"))[:3]
     stack = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in frames])
     tifffile.imwrite(tmp_path / "stack.tif", stack, photometric="minisblack")
@@ -104,11 +109,13 @@ def test_predict_cli_keeps_good_rows(run_dir: Path, tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize("name", ["physics-cnn", "physics-resnet18", "cnn"])
-def test_onnx_matches_torch(name: str, tmp_path: Path) -> None:
+def test_onnx_matches_torch(
+    name: str, tmp_path: Path, make_blur_dataset: Callable[..., np.ndarray]
+) -> None:
     ort = pytest.importorskip("onnxruntime")
+    from microdepth.export import export_onnx
     from microdepth.models import create_model
     from microdepth.physics import locate_robots
-    from microdepth.predict import export_onnx
 
     torch.manual_seed(0)
     model = create_model(name, image_size=48).eval()
@@ -136,23 +143,20 @@ def test_onnx_matches_torch(name: str, tmp_path: Path) -> None:
 # ---------------------------------------------------------------------------
 # uncertainty, status and tracking on a simulated robot
 # ---------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _simulated.trained_run(tmp_path_factory.getbasetemp())
-
-
-def moving_robot(n: int = 80, fps: float = 10.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def moving_robot(
+    sim_robot: Any, n: int = 80, fps: float = 10.0
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Times, true depths and frames of the small dumbbell swinging 1.25 um about 2.75 um."""
     t = np.arange(n) / fps
     truth = 2.75 + 1.25 * np.sin(2 * np.pi * t / 8.0)
-    return t, truth, _simulated.frames(truth, seed=21)
+    return t, truth, sim_robot.frames(truth, seed=21)
 
 
-def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path) -> None:
+def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path, sim_robot: Any) -> None:
     est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
-    t, truth, frames = moving_robot()
+    t, truth, frames = moving_robot(sim_robot)
     frames = list(frames)
-    frames[30] = _simulated.empty(seed=5)  # the robot lost for a frame
+    frames[30] = sim_robot.empty(seed=5)  # the robot lost for a frame
     frames[50] = np.zeros((96, 96, 5), np.uint8)  # a frame no camera of ours makes
     # q from the motion: a ~ 1.25 (2 pi / 8)^2 ~ 0.8 um/s^2 changing over ~1.3 s
     out = est.track(iter(frames), t, process_noise=1.0)
@@ -186,8 +190,10 @@ def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path) -> None:
     np.testing.assert_allclose(fsigma, ref_s, rtol=1e-12)
 
 
-def test_predict_cli_track(sim_run: Path, tmp_path: Path) -> None:
-    t, _, frames = moving_robot(n=24)
+def test_predict_cli_track(
+    sim_run: Path, tmp_path: Path, run_cli: Callable[[str, list[str]], int], sim_robot: Any
+) -> None:
+    t, _, frames = moving_robot(sim_robot, n=24)
     tifffile.imwrite(tmp_path / "moving.tif", frames, photometric="minisblack")
     out = tmp_path / "track.csv"
     argv = ["predict", "--checkpoint", str(sim_run), str(tmp_path / "moving.tif")]
@@ -213,9 +219,9 @@ def test_predict_cli_track(sim_run: Path, tmp_path: Path) -> None:
     assert tuple(next(csv.reader(plain.open()))) == CSV_COLUMNS
 
 
-def test_prediction_result_fields(sim_run: Path) -> None:
+def test_prediction_result_fields(sim_run: Path, sim_robot: Any) -> None:
     est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
-    frames = _simulated.frames([2.0, 3.5], seed=22)
+    frames = sim_robot.frames([2.0, 3.5], seed=22)
     batch = est.predict_batch(frames)
     one = est.predict(frames[0])
     assert isinstance(one, FramePrediction) and one.ok and one.status == "ok"
@@ -230,16 +236,17 @@ def test_prediction_result_fields(sim_run: Path) -> None:
     assert [p.depth_um for p in est.predict_detailed(frames)] == list(batch.depth_um)
 
 
-def test_optimised_estimator_gives_the_plain_models_depths() -> None:
+def test_optimised_estimator_gives_the_plain_models_depths(
+    trained_like: Callable[..., torch.nn.Module],
+) -> None:
     """The inference form (norms folded, layout timed) against the model as given,
     on the six real frames."""
     from microdepth.io import read_image
     from microdepth.models import create_model
     from microdepth.samples import real_frame_paths
-    from test_models import _trained_like
 
     torch.manual_seed(0)
-    model = _trained_like(create_model("physics-resnet18", image_size=64))
+    model = trained_like(create_model("physics-resnet18", image_size=64))
     meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": 64}}
     fast = DepthEstimator(model, meta, device="cpu")
     plain = DepthEstimator(model, meta, device="cpu", optimise=False)

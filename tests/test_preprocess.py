@@ -5,6 +5,7 @@ from __future__ import annotations
 import multiprocessing
 import os
 import warnings
+from collections.abc import Callable
 
 import cv2
 import numpy as np
@@ -35,7 +36,6 @@ from microdepth.preprocess import (
     wiener,
 )
 from microdepth.samples import real_frame_paths
-from test_grids import synthetic_robot
 
 
 def test_grayscale_rgb_and_16_bit() -> None:
@@ -173,7 +173,9 @@ def test_gaussian_taps_reproduce_opencv_8_bit_blur(sigma: float) -> None:
 
 @pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
 @pytest.mark.parametrize("sigma", [0.375, 0.75, 1.5])
-def test_compiled_threshold_front_end_equals_opencv_steps(sigma: float) -> None:
+def test_compiled_threshold_front_end_equals_opencv_steps(
+    sigma: float, synthetic_robot: Callable[..., np.ndarray]
+) -> None:
     rng = np.random.default_rng(9)
     frames = [to_uint8(grayscale(read_frame(p))) for p in real_frame_paths()]
     frames += [
@@ -199,7 +201,9 @@ def test_compiled_threshold_front_end_equals_opencv_steps(sigma: float) -> None:
 
 
 @pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-def test_compiled_threshold_front_end_in_bands(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_compiled_threshold_front_end_in_bands(
+    monkeypatch: pytest.MonkeyPatch, synthetic_robot: Callable[..., np.ndarray]
+) -> None:
     frame = synthetic_robot((301, 420), (140, 250), 30)
     taps, ring = _gaussian_taps(1.5), _ring(frame.shape)
     whole = _kernels.deviation_front_end(frame, taps, ring)
@@ -229,7 +233,7 @@ def test_robot_centroid_equals_the_edges_of_the_whole_frame() -> None:
     assert robot_centroid(np.zeros(shape, np.uint8)) is None
 
 
-def test_threshold_centroid_on_a_known_robot() -> None:
+def test_threshold_centroid_on_a_known_robot(synthetic_robot: Callable[..., np.ndarray]) -> None:
     frame = synthetic_robot((488, 678), (300, 420), 40)
     thr = deviation_threshold(frame)
     assert thr.significant and thr.level > 10
@@ -259,7 +263,9 @@ def test_resize_area_and_identity() -> None:
 
 
 class TestChain:
-    def test_raw_frame_roi_centred_on_robot(self) -> None:
+    def test_raw_frame_roi_centred_on_robot(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((488, 678), (150, 500), 40)
         res = preprocess_frame(frame)
         assert res.found and res.image.shape == (224, 224) and res.image.dtype == np.float32
@@ -271,7 +277,9 @@ class TestChain:
         r, c = np.unravel_index(np.argmax(res.image), res.image.shape)
         assert abs(r - 112) < 12 and abs(c - 112) < 12
 
-    def test_robot_near_border_is_padded_with_background(self) -> None:
+    def test_robot_near_border_is_padded_with_background(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         frame = synthetic_robot((300, 300), (20, 280), 18)
         res = preprocess_frame(frame, out_size=256)
         assert res.found and res.roi[0] < 0 and res.roi[3] > 300
@@ -280,7 +288,7 @@ class TestChain:
         assert res.image[: pad_rows - 2].std() < 1e-6
         assert res.image[: pad_rows - 2].mean() == pytest.approx(80 / 255, abs=6 / 255)
 
-    def test_small_frame_is_padded_up(self) -> None:
+    def test_small_frame_is_padded_up(self, synthetic_robot: Callable[..., np.ndarray]) -> None:
         frame = synthetic_robot((120, 90), (60, 45), 15)
         res = preprocess_frame(frame)
         assert res.found and res.image.shape == (224, 224)
@@ -295,7 +303,7 @@ class TestChain:
         with pytest.raises(FrameError, match=r"cam\.png: image is constant"):
             preprocess_frame(np.full((50, 50), 7, np.uint8), source="cam.png")
 
-    def test_roi_none_keeps_whole_frame(self) -> None:
+    def test_roi_none_keeps_whole_frame(self, synthetic_robot: Callable[..., np.ndarray]) -> None:
         frame = synthetic_robot((200, 240), (100, 120), 30)
         res = preprocess_frame(frame, roi_size=None, out_size=100)
         assert res.roi == (0, 0, 200, 240) and res.image.shape == (100, 100)
@@ -336,7 +344,9 @@ class TestChain:
         assert max(window_off) <= 5  # measured: 5 at most, 50 px over the 30 frames
         assert sum(window_off) < 0.75 * sum(whole_off)  # measured: 101 px
 
-    def test_window_needs_a_large_frame_and_a_robot(self) -> None:
+    def test_window_needs_a_large_frame_and_a_robot(
+        self, synthetic_robot: Callable[..., np.ndarray]
+    ) -> None:
         rng = np.random.default_rng(5)
         empty = np.clip(rng.normal(80, 1.5, (488, 678)), 0, 255).astype(np.uint8)
         res = preprocess_frame(empty)
@@ -355,6 +365,7 @@ class TestChain:
 @pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
 def test_preprocess_frame_same_with_and_without_the_kernels(
     monkeypatch: pytest.MonkeyPatch,
+    synthetic_robot: Callable[..., np.ndarray],
 ) -> None:
     # The compiled Wiener filter (clipped, with its 8-bit levels) and the
     # compiled threshold front end give the chain the numbers of the plain

@@ -9,12 +9,13 @@ range, the real OTMR frames) are checked not to be refused.
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
 
-import _simulated
 from microdepth._errors import ConfigError, FrameError
 from microdepth.quality import assess_frame, out_of_range_status
 from microdepth.simulate import Camera, Microscope, Optics, Pose, Sample, create_robot, render_scan
@@ -177,33 +178,28 @@ def test_bad_input() -> None:
 # ---------------------------------------------------------------------------
 # status of predictions
 # ---------------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def sim_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    return _simulated.trained_run(tmp_path_factory.getbasetemp())
-
-
-def test_checkpoint_records_the_trained_range_and_robot_span(sim_run: Path) -> None:
+def test_checkpoint_records_the_trained_range_and_robot_span(sim_run: Path, sim_robot: Any) -> None:
     from microdepth import _checkpoint as ckpt
     from microdepth.io import read_dataset
 
     _, meta = ckpt.read_checkpoint(sim_run)
-    index = read_dataset(meta["data"])
-    train_depths = index.depth_um[meta["split"]["train"]]
-    assert meta["depth_range_um"] == [float(train_depths.min()), float(train_depths.max())]
-    lo, hi = _simulated.TRAINED_RANGE
-    assert lo <= meta["depth_range_um"][0] < lo + 0.3 and hi - 0.3 < meta["depth_range_um"][1] <= hi
+    index = read_dataset(meta.data)
+    train_depths = index.depth_um[meta.split.train]
+    assert meta.depth_range_um == (float(train_depths.min()), float(train_depths.max()))
+    lo, hi = sim_robot.trained_range
+    assert lo <= meta.depth_range_um[0] < lo + 0.3 and hi - 0.3 < meta.depth_range_um[1] <= hi
     # the 3.5 um dumbbell is 64 px across; its two balls' spots fit in that
-    assert 50 < meta["robot_span_px"] < 1.1 * 96
+    assert 50 < meta.robot_span_px < 1.1 * 96
 
 
-def test_prediction_status_of_each_case(sim_run: Path) -> None:
+def test_prediction_status_of_each_case(sim_run: Path, sim_robot: Any) -> None:
     from microdepth import DepthEstimator
 
     est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
     # the training frames' pose, other camera patterns and noise
-    good = list(_simulated.frames([1.5, 3.0, 4.0], seed=7))
-    cut = _simulated.frames([3.0], seed=9, pose=Pose(offset_um=(0.0, 2.2)))[0]
-    cases = [*good, _simulated.empty(seed=8), _simulated.pair(2.0, seed=3), cut]
+    good = list(sim_robot.frames([1.5, 3.0, 4.0], seed=7))
+    cut = sim_robot.frames([3.0], seed=9, pose=Pose(offset_um=(0.0, 2.2)))[0]
+    cases = [*good, sim_robot.empty(seed=8), sim_robot.pair(2.0, seed=3), cut]
     result = est.predict_batch(cases)
     assert result.status == ["ok", "ok", "ok", "no_robot", "multiple", "cut_by_edge"]
     assert np.isfinite(result.sigma_um).all() and (result.sigma_um > 0).all()
@@ -213,7 +209,7 @@ def test_prediction_status_of_each_case(sim_run: Path) -> None:
     # but its interval reaches past it
     assert est.depth_range_um is not None
     hi = est.depth_range_um[1]
-    far = est.predict_batch(list(_simulated.frames([5.5, 6.5], seed=10)))
+    far = est.predict_batch(list(sim_robot.frames([5.5, 6.5], seed=10)))
     assert far.status == ["out_of_range"] * 2, (far.depth_um, far.sigma_um)
     assert np.all(far.depth_um + far.sigma_um > hi)
     # the frame checks can be switched off; the range check stays
@@ -223,13 +219,13 @@ def test_prediction_status_of_each_case(sim_run: Path) -> None:
     np.testing.assert_allclose(unchecked.depth_um, result.depth_um)
 
 
-def test_predict_cli_writes_sigma_and_status(sim_run: Path, tmp_path: Path) -> None:
+def test_predict_cli_writes_sigma_and_status(
+    sim_run: Path, tmp_path: Path, run_cli: Callable[[str, list[str]], int], sim_robot: Any
+) -> None:
     import cv2
 
-    from test_models import run_cli
-
     names = []
-    cases = [*_simulated.frames([2.0, 4.0], seed=11), _simulated.empty(seed=12)]
+    cases = [*sim_robot.frames([2.0, 4.0], seed=11), sim_robot.empty(seed=12)]
     for k, frame in enumerate(cases):
         names.append(tmp_path / f"f{k}.png")
         cv2.imwrite(str(names[-1]), frame)

@@ -7,6 +7,7 @@ import os
 import subprocess
 import sys
 import textwrap
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -16,57 +17,19 @@ import torch
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
+from microdepth.data import Preprocessing
+from microdepth.evaluate import evaluate
+from microdepth.models import create_model
 from microdepth.train import TrainConfig, load_config, train
 
 
-def make_blur_dataset(folder: Path, n: int = 96, size: int = 64, seed: int = 0) -> np.ndarray:
-    """Write an OTMR-layout folder of a ring target whose blur grows with depth.
-
-    The Gaussian blur sigma is 0.4 + 0.35 z px for depths z uniform in
-    [0, 10] um, so sharpness alone determines the depth. Returns the depths.
-    """
-    rng = np.random.default_rng(seed)
-    folder.mkdir(parents=True, exist_ok=True)
-    depths = rng.uniform(0.0, 10.0, n)
-    rows, cols = np.mgrid[:size, :size]
-    lines = []
-    for i, z in enumerate(depths):
-        r0, c0 = size / 2 + rng.uniform(-4, 4, 2)
-        radius = np.hypot(rows - r0, cols - c0)
-        target = np.full((size, size), 200.0)
-        target[(radius > size * 0.12) & (radius < size * 0.22)] = 60.0
-        target[(np.abs(rows - r0) < 1.5) & (radius < size * 0.12)] = 90.0
-        image = cv2.GaussianBlur(target, (0, 0), 0.4 + 0.35 * z)
-        image += rng.normal(0.0, 2.0, image.shape)
-        name = f"frame_{i:04d}.png"
-        cv2.imwrite(str(folder / name), np.clip(image, 0, 255).astype(np.uint8))
-        lines.append(f"{name} 0 {z:.4f}")
-    (folder / "labels.txt").write_text("\n".join(lines) + "\n")
-    return depths
-
-
 @pytest.fixture(scope="module")
-def blur_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def blur_data(
+    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
+) -> Path:
     folder = tmp_path_factory.mktemp("blur") / "data"
     make_blur_dataset(folder, n=72, size=48)
     return folder
-
-
-def tiny_config(data: Path, out: Path, **kw: object) -> TrainConfig:
-    values: dict[str, object] = {
-        "out": str(out),
-        "data": str(data),
-        "model": "cnn",
-        "image_size": 32,
-        "epochs": 2,
-        "batch_size": 8,
-        "preprocess": False,
-        "fractions": (0.6, 0.2, 0.2),
-        "device": "cpu",
-        "progress": False,
-    }
-    values.update(kw)
-    return TrainConfig.from_dict(values)
 
 
 def _weights(path: Path) -> dict[str, torch.Tensor]:
@@ -74,7 +37,9 @@ def _weights(path: Path) -> dict[str, torch.Tensor]:
     return {k: v for k, v in tensors.items() if k.startswith("model.")}
 
 
-def test_physics_resnet18_beats_the_mean(blur_data: Path, tmp_path: Path) -> None:
+def test_physics_resnet18_beats_the_mean(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
     cfg = tiny_config(blur_data, tmp_path / "run", model="physics-resnet18", image_size=48)
     cfg.epochs = 6
     cfg.batch_size = 16
@@ -93,18 +58,17 @@ def test_physics_resnet18_beats_the_mean(blur_data: Path, tmp_path: Path) -> Non
     assert test["r2"] > 0.8
     # The physics statistics come from the training split and travel with the model.
     model, meta = ckpt.load_model(result.checkpoint)
-    assert meta["preprocess"] == {"enabled": False, "roi_size": 256, "image_size": 48}
-    assert meta["model"] == {
-        "name": "physics-resnet18",
-        "kwargs": {"image_size": 48, "grid": "adaptive"},
-    }
+    assert meta.preprocessing == Preprocessing(enabled=False, roi_size=256, image_size=48)
+    assert meta.model == ckpt.ModelSpec("physics-resnet18", {"image_size": 48, "grid": "adaptive"})
     assert float(model.physics.feature_std.min()) > 0
     assert float(model.physics.feature_mean.abs().sum()) > 0
     assert run["finished"] and run["config"]["model"] == "physics-resnet18"
     assert {"torch", "torchvision", "microdepth"} <= set(run["versions"])
 
 
-def test_resume_equals_an_uninterrupted_run(blur_data: Path, tmp_path: Path) -> None:
+def test_resume_equals_an_uninterrupted_run(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
     straight = train(tiny_config(blur_data, tmp_path / "a", epochs=3))
     train(tiny_config(blur_data, tmp_path / "b", epochs=2))
     resumed = train(tiny_config(blur_data, tmp_path / "b", epochs=3))
@@ -121,7 +85,10 @@ def test_resume_equals_an_uninterrupted_run(blur_data: Path, tmp_path: Path) -> 
 
 
 def test_interrupted_run_keeps_finished_epochs(
-    blur_data: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+    blur_data: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    tiny_config: Callable[..., TrainConfig],
 ) -> None:
     calls = {"n": 0}
     real_step = torch.optim.Adam.step
@@ -137,19 +104,25 @@ def test_interrupted_run_keeps_finished_epochs(
         train(tiny_config(blur_data, tmp_path / "run", epochs=3))
     monkeypatch.setattr(torch.optim.Adam, "step", real_step)
     _, meta = ckpt.read_checkpoint(tmp_path / "run" / "last.safetensors")
-    assert meta["epoch"] == 1
+    assert meta.epoch == 1 and meta.resume is not None
     assert not list((tmp_path / "run").glob(".*tmp"))
     result = train(tiny_config(blur_data, tmp_path / "run", epochs=3))
     assert result.resumed_from_epoch == 1 and len(result.history) == 3
 
 
-def test_resume_with_other_settings_is_refused(blur_data: Path, tmp_path: Path) -> None:
+def test_resume_with_other_settings_is_refused(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
     train(tiny_config(blur_data, tmp_path / "run", epochs=1))
     with pytest.raises(ConfigError, match=r"other settings.*image_size"):
         train(tiny_config(blur_data, tmp_path / "run", epochs=2, image_size=64))
 
 
-def test_fewer_frames_than_one_batch(tmp_path: Path) -> None:
+def test_fewer_frames_than_one_batch(
+    tmp_path: Path,
+    tiny_config: Callable[..., TrainConfig],
+    make_blur_dataset: Callable[..., np.ndarray],
+) -> None:
     make_blur_dataset(tmp_path / "data", n=10, size=32)
     with pytest.raises(InputError, match="fewer than one batch of 8"):
         train(tiny_config(tmp_path / "data", tmp_path / "run"))
@@ -165,7 +138,9 @@ def test_fewer_frames_than_one_batch(tmp_path: Path) -> None:
         ({"split": "time"}, "split"),
     ],
 )
-def test_bad_config(tmp_path: Path, change: dict[str, object], match: str) -> None:
+def test_bad_config(
+    tmp_path: Path, change: dict[str, object], match: str, tiny_config: Callable[..., TrainConfig]
+) -> None:
     cfg = tiny_config(tmp_path, tmp_path / "run", **change)
     with pytest.raises(ConfigError, match=match):
         train(cfg)
@@ -195,9 +170,12 @@ def test_yaml_config_and_cli_override(tmp_path: Path) -> None:
         config_from_args(parser.parse_args(["train", "-c", str(path)]))
 
 
-def test_train_cli(blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    from test_models import run_cli
-
+def test_train_cli(
+    blur_data: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
+) -> None:
     argv = ["train", "--data", str(blur_data), "--model", "cnn", "--out", str(tmp_path / "r")]
     argv += ["--image-size", "32", "--epochs", "1", "--batch-size", "8", "--no-preprocess"]
     argv += ["--device", "cpu", "--no-progress", "--json"]
@@ -218,7 +196,11 @@ train(cfg)
 """
 
 
-def test_ddp_two_processes_equal_one(tmp_path: Path) -> None:
+def test_ddp_two_processes_equal_one(
+    tmp_path: Path,
+    tiny_config: Callable[..., TrainConfig],
+    make_blur_dataset: Callable[..., np.ndarray],
+) -> None:
     # 32 training frames: whole global batches, so no process pads its share.
     make_blur_dataset(tmp_path / "data", n=40, size=32, seed=3)
     script = tmp_path / "ddp_train.py"
@@ -240,10 +222,11 @@ def test_ddp_two_processes_equal_one(tmp_path: Path) -> None:
 
 
 def test_bad_input_on_the_command_line(
-    blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    blur_data: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
 ) -> None:
-    from test_models import run_cli
-
     common = ["--data", str(blur_data), "--image-size", "32", "--no-preprocess", "--epochs", "1"]
     common += ["--no-progress"]
     # an unknown model: non-zero exit, the valid names listed
@@ -255,10 +238,8 @@ def test_bad_input_on_the_command_line(
     assert run_cli("_train", argv) == 2
     assert "fewer than one batch of 100" in capsys.readouterr().out
     # weights of another architecture under a checkpoint's name
-    from microdepth.models import create_model
-
     path = tmp_path / "other" / "model.safetensors"
-    meta = {"model": {"name": "cnn", "kwargs": {"image_size": 32}}}
+    meta = ckpt.CheckpointMeta.from_json({"model": {"name": "cnn", "kwargs": {"image_size": 32}}})
     ckpt.write_checkpoint(path, ckpt.model_tensors(create_model("resnet18", image_size=32)), meta)
     frame = str(sorted(blur_data.glob("*.png"))[0])
     assert run_cli("_predict", ["predict", "--checkpoint", str(path.parent), frame]) == 2
@@ -267,9 +248,9 @@ def test_bad_input_on_the_command_line(
 
 @pytest.mark.gpu
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
-def test_mixed_precision_on_cuda(blur_data: Path, tmp_path: Path) -> None:
-    from microdepth.evaluate import evaluate
-
+def test_mixed_precision_on_cuda(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
     for head in ("point", "gaussian"):
         cfg = tiny_config(blur_data, tmp_path / head, model="physics-resnet18", image_size=48)
         cfg.device, cfg.amp, cfg.epochs, cfg.head = "cuda", True, 4, head
@@ -281,11 +262,12 @@ def test_mixed_precision_on_cuda(blur_data: Path, tmp_path: Path) -> None:
 
 
 def test_tiff_stack_needs_and_takes_a_z_step(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
+    make_blur_dataset: Callable[..., np.ndarray],
 ) -> None:
     import tifffile
-
-    from test_models import run_cli
 
     folder = tmp_path / "frames"
     make_blur_dataset(folder, n=40, size=32, seed=3)
@@ -302,7 +284,7 @@ def test_tiff_stack_needs_and_takes_a_z_step(
     assert run_cli("_train", argv) == 0
     capsys.readouterr()
     _, meta = ckpt.read_checkpoint(out / "model.safetensors")
-    assert meta["z_step_um"] == 0.25
+    assert meta.z_step_um == 0.25
     # depths 0, 0.25, ... 9.75 um: the run's own test split, re-read with its step
     assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(out), "--json"]) == 0
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])

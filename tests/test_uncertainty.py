@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -16,9 +17,7 @@ from microdepth.calibration import calibrated_sigma, fit_uncertainty
 from microdepth.evaluate import evaluate
 from microdepth.metrics import calibration_metrics, sign_metrics
 from microdepth.models import DeepEnsemble, build_model, create_model, model_spec
-from microdepth.train import gaussian_nll, train
-from test_models import run_cli
-from test_train import make_blur_dataset, tiny_config
+from microdepth.train import TrainConfig, gaussian_nll, train
 
 
 def _frames(batch: int, size: int, seed: int = 0) -> torch.Tensor:
@@ -72,17 +71,18 @@ def test_fit_uncertainty_scales_a_model_sigma_and_replaces_a_point_one() -> None
     true = rng.uniform(0, 10, 400)
     pred = true + 0.6 * rng.standard_normal(400)
     rec = fit_uncertainty(gauss, pred, np.full(400, 0.3), true)
-    assert rec["kind"] == "model" and rec["scale"] == pytest.approx(2.0, rel=0.1)
-    sigma = calibrated_sigma(np.full(400, 0.3), {"uncertainty": rec})
+    assert rec.kind == "model" and rec.scale == pytest.approx(2.0, rel=0.1)
+    sigma = calibrated_sigma(np.full(400, 0.3), rec)
     assert calibration_metrics(pred, sigma, true)["coverage_95"] == pytest.approx(0.95, abs=0.03)
     point = fit_uncertainty(create_model("cnn", image_size=32), pred, np.full(400, np.nan), true)
-    assert point["kind"] == "residual" and point["residual_um"] == pytest.approx(0.6, rel=0.1)
-    assert np.all(
-        calibrated_sigma(np.full(3, np.nan), {"uncertainty": point}) == point["residual_um"]
-    )
+    assert point.kind == "residual" and point.residual_um == pytest.approx(0.6, rel=0.1)
+    assert np.all(calibrated_sigma(np.full(3, np.nan), point) == point.residual_um)
     # a checkpoint from before the record existed: the validation RMSE
-    old = {"metrics": {"best_val_mse": 0.25}}
-    assert np.all(calibrated_sigma(np.full(2, np.nan), old) == 0.5)
+    old = ckpt.CheckpointMeta.from_json(
+        {"model": {"name": "cnn"}, "metrics": {"best_epoch": 3, "best_val_mse": 0.25}}
+    )
+    assert old.uncertainty.kind == "residual" and old.uncertainty.n == 0
+    assert np.all(calibrated_sigma(np.full(2, np.nan), old.uncertainty) == 0.5)
 
 
 # ---------------------------------------------------------------------------
@@ -164,10 +164,12 @@ def test_ensemble_rebuilds_from_its_spec_and_refuses_mixed_members() -> None:
 
 
 @pytest.mark.parametrize("kind", ["gaussian", "ensemble"])
-def test_onnx_gives_depth_and_sigma(kind: str, tmp_path: Path) -> None:
+def test_onnx_gives_depth_and_sigma(
+    kind: str, tmp_path: Path, make_blur_dataset: Callable[..., np.ndarray]
+) -> None:
     ort = pytest.importorskip("onnxruntime")
+    from microdepth.export import export_onnx
     from microdepth.physics import locate_robots
-    from microdepth.predict import export_onnx
 
     torch.manual_seed(0)
     if kind == "gaussian":
@@ -197,7 +199,9 @@ def test_onnx_gives_depth_and_sigma(kind: str, tmp_path: Path) -> None:
 # training
 # ---------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def blur(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def blur(
+    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
+) -> Path:
     root = tmp_path_factory.mktemp("unc")
     make_blur_dataset(root / "data", n=96, size=32, seed=5)
     make_blur_dataset(root / "fresh", n=80, size=32, seed=6)  # held out: another draw
@@ -205,7 +209,7 @@ def blur(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture(scope="module")
-def gaussian_run(blur: Path) -> Path:
+def gaussian_run(blur: Path, tiny_config: Callable[..., TrainConfig]) -> Path:
     torch.set_num_threads(2)
     cfg = tiny_config(blur / "data", blur / "gauss", head="gaussian", epochs=12)
     cfg.fractions = (0.6, 0.2, 0.2)
@@ -215,8 +219,8 @@ def gaussian_run(blur: Path) -> Path:
 
 def test_gaussian_head_is_calibrated_on_held_out_frames(blur: Path, gaussian_run: Path) -> None:
     _, meta = ckpt.read_checkpoint(gaussian_run)
-    assert meta["model"]["kwargs"]["head"] == "gaussian"
-    assert meta["uncertainty"]["kind"] == "model" and meta["uncertainty"]["split"] == "val"
+    assert meta.model.kwargs["head"] == "gaussian"
+    assert meta.uncertainty.kind == "model" and meta.uncertainty.split == "val"
     run = json.loads((gaussian_run / "run.json").read_text())
     assert run["selection"] == "val_nll" and "val_nll" in run["history"][0]
     res = evaluate(gaussian_run, blur / "fresh", device="cpu", plots=False)
@@ -236,7 +240,7 @@ def test_gaussian_head_is_calibrated_on_held_out_frames(blur: Path, gaussian_run
 
 
 def test_evaluate_reports_calibration_and_sign(
-    gaussian_run: Path, capsys: pytest.CaptureFixture[str]
+    gaussian_run: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[[str, list[str]], int]
 ) -> None:
     argv = ["evaluate", "--checkpoint", str(gaussian_run), "--device", "cpu", "--no-plots"]
     assert run_cli("_evaluate", [*argv, "--json"]) == 0
@@ -256,7 +260,9 @@ def test_evaluate_reports_calibration_and_sign(
     assert "near focus (|z| < 1 um)" in text
 
 
-def test_ensemble_trains_members_and_loads_as_one(blur: Path, tmp_path: Path) -> None:
+def test_ensemble_trains_members_and_loads_as_one(
+    blur: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
     torch.set_num_threads(2)
     cfg = tiny_config(blur / "data", tmp_path / "ens", ensemble=2, epochs=2)
     result = train(cfg)
@@ -266,7 +272,7 @@ def test_ensemble_trains_members_and_loads_as_one(blur: Path, tmp_path: Path) ->
     assert not torch.equal(w0["model.head.weight"], w1["model.head.weight"])  # other seeds
     model, meta = ckpt.load_model(tmp_path / "ens")
     assert isinstance(model, DeepEnsemble) and model.size == 2
-    assert meta["model"]["ensemble"] == 2 and meta["uncertainty"]["kind"] == "model"
+    assert meta.model.ensemble == 2 and meta.uncertainty.kind == "model"
     # the ensemble's test metrics, with a sigma of its own, in run.json
     run = json.loads((tmp_path / "ens" / "run.json").read_text())
     assert run["ensemble"] == 2 and run["test_metrics"]["n_sigma"] == run["n_test"]
@@ -280,11 +286,11 @@ def test_ensemble_trains_members_and_loads_as_one(blur: Path, tmp_path: Path) ->
     # ring each) are not refused by the frame checks, only perhaps by the range
     assert set(batch.status) <= {"ok", "out_of_range"}
     # the estimator's sigma: the members' mixture sigma times the validation scale
-    images = torch.from_numpy(np.stack([est.prepare(f)[0] for f in frames]))[:, None]
+    images = torch.from_numpy(np.stack([est.prepare(f).image for f in frames]))[:, None]
     with torch.no_grad():
         depth, sigma = model.predict_with_sigma(images)
     np.testing.assert_allclose(batch.depth_um, depth.numpy(), rtol=1e-5, atol=1e-5)
-    scale = meta["uncertainty"]["scale"]
+    scale = meta.uncertainty.scale
     np.testing.assert_allclose(batch.sigma_um, scale * sigma.numpy(), rtol=1e-5)
     # the same command again resumes the finished members instead of retraining
     again = train(tiny_config(blur / "data", tmp_path / "ens", ensemble=2, epochs=2))

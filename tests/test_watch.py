@@ -6,6 +6,7 @@ import csv
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -17,13 +18,15 @@ from microdepth import DepthEstimator
 from microdepth._errors import ConfigError, InputError
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
 from microdepth.tracking import DepthKalman, filter_series
-from microdepth.train import train
-from test_models import run_cli
-from test_train import make_blur_dataset, tiny_config
+from microdepth.train import TrainConfig, train
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run_dir(
+    tmp_path_factory: pytest.TempPathFactory,
+    tiny_config: Callable[..., TrainConfig],
+    make_blur_dataset: Callable[..., np.ndarray],
+) -> Path:
     root = tmp_path_factory.mktemp("watch")
     make_blur_dataset(root / "data", n=40, size=48, seed=2)
     # The plain CNN trains fastest; the estimator still locates the robot in
@@ -46,7 +49,8 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def fallback_sigma(est: DepthEstimator) -> float:
-    return math.sqrt(est.meta["metrics"]["best_val_mse"])
+    assert est.meta.metrics is not None and est.meta.metrics.best_val_mse is not None
+    return math.sqrt(est.meta.metrics.best_val_mse)
 
 
 def test_watch_a_tiff_stack(run_dir: Path, tmp_path: Path) -> None:
@@ -123,7 +127,10 @@ def test_watch_keeps_rows_when_interrupted_or_crashing(run_dir: Path, tmp_path: 
 
 
 def test_watch_command_on_a_folder_being_written(
-    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    run_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
 ) -> None:
     folder = tmp_path / "camera"
     folder.mkdir()
@@ -157,7 +164,9 @@ def test_watch_command_on_a_folder_being_written(
     assert len(printed) == 4 and "filtered" in printed[0] and "frame_0.png" in printed[0]
 
 
-def test_watch_command_options(run_dir: Path, tmp_path: Path) -> None:
+def test_watch_command_options(
+    run_dir: Path, tmp_path: Path, run_cli: Callable[[str, list[str]], int]
+) -> None:
     tifffile.imwrite(tmp_path / "rec.tif", np.stack(frames_of(run_dir)[:2]))
     base = ["watch", str(tmp_path / "rec.tif"), "--checkpoint", str(run_dir / "run")]
     assert run_cli("_watch", [*base, "--no-track", "--csv", str(tmp_path / "o.csv")]) == 0

@@ -5,6 +5,8 @@ features before the final regression layer, plus a wave-optics simulator so
 that every command runs without recorded data.
 """
 
+import importlib
+
 __version__ = "0.1.0"
 
 
@@ -28,7 +30,5 @@ def __dir__() -> list[str]:
 
 def __getattr__(name: str) -> object:
     if name in _LAZY:
-        import importlib
-
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'microdepth' has no attribute {name!r}")

@@ -1,48 +1,65 @@
-"""Checkpoint files: safetensors tensors plus one JSON metadata record, never pickle.
+"""Checkpoint files: safetensors tensors plus one typed JSON metadata record, never pickle.
 
 A checkpoint is one ``.safetensors`` file. Its tensors are the model's state
 dict under ``model.`` (physics normalisation statistics included, as the
 buffers ``physics.feature_mean`` / ``physics.feature_std``) and, in a
 training checkpoint, the optimizer state under ``optimizer.``. The file's
-string metadata holds one key, ``microdepth``, whose value is a JSON object:
+string metadata holds one key, ``microdepth``, whose value is a JSON object,
+read and written as a `CheckpointMeta`:
 
 ``format``, ``version``
     ``"microdepth-checkpoint"`` and `VERSION`;
 ``model``
-    ``{"name": ..., "kwargs": {...}}`` as given to `create_model` (the
-    output head among the kwargs), plus ``"ensemble": K`` for a
-    `microdepth.models.DeepEnsemble` of K members, whose tensors are
+    `ModelSpec`: ``{"name": ..., "kwargs": {...}}`` as given to
+    `create_model` (the output head among the kwargs), plus ``"ensemble": K``
+    for a `microdepth.models.DeepEnsemble` of K members, whose tensors are
     ``model.members.<k>.*``;
 ``preprocess``
-    how frames were prepared (``enabled``, ``roi_size``, ``image_size``);
-``depth_range_um``
-    ``[lo, hi]``, the smallest and largest training depth (the range
-    outside which a prediction is refused as ``out_of_range``);
+    `microdepth.data.Preprocessing`: how frames were prepared (``enabled``,
+    ``roi_size``, ``image_size``);
 ``uncertainty``
-    how a prediction's sigma is formed (see `microdepth.train.calibrated_sigma`):
-    ``kind`` ``"residual"`` (a point model: the validation RMSE for every
-    frame, ``residual_um``) or ``"model"`` (a Gaussian head or an ensemble:
-    the model's own sigma times ``scale``, fitted on the validation split);
-``metrics``, ``epoch``, ...
-    whatever the writer adds (training history, the best validation MSE).
+    `microdepth.calibration.Uncertainty`: how a prediction's sigma is formed;
+``depth_range_um``, ``robot_span_px``
+    the smallest and largest training depth (outside which a prediction is
+    refused as ``out_of_range``) and the most room one robot took in the
+    training frames;
+``data``, ``z_step_um``, ``split``
+    the training dataset (an absolute path), its z step and the split;
+``metrics``, ``epoch``, ``config``, ...
+    `RunMetrics`, the epoch of the weights, the training settings; a
+    training checkpoint adds its `ResumeState`.
 
 Reading never executes code from the file: the safetensors header is JSON,
 tensors are raw bytes, and the metadata goes through ``json.loads``. A file in
 PyTorch's pickle format (``torch.save``) is refused before anything is parsed.
+Every field is checked once, when the record is built (`CheckpointMeta.from_json`):
+a value outside its range is a `CheckpointError` naming the file and the field.
+Checkpoints written before a record existed get it there too, and only there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import math
 import os
 import struct
 import tempfile
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
+import numpy as np
 import torch
+from safetensors import safe_open
+from safetensors.torch import save_file
 
-from microdepth._errors import InputError
+from microdepth import _json
+from microdepth._errors import ConfigError, FieldError, InputError
+from microdepth.calibration import Uncertainty, unfitted_uncertainty
+from microdepth.data import Preprocessing, Split
+from microdepth.models import DepthRegressor, build_model, model_spec, resolve_model_name
 
 FORMAT = "microdepth-checkpoint"
 VERSION = 1
@@ -59,6 +76,391 @@ class CheckpointError(InputError):
         self.source = str(source)
         self.problem = problem
         super().__init__(f"{self.source}: {problem}")
+
+
+# ----------------------------------------------------------------------------
+# the metadata record
+# ----------------------------------------------------------------------------
+_R = TypeVar("_R")
+
+
+def _is_number(value: object) -> bool:
+    return isinstance(value, int | float | np.integer | np.floating) and not isinstance(value, bool)
+
+
+def _optional_number(
+    name: str, value: object, expected: str, *, positive: bool = False
+) -> float | None:
+    """None, or a finite float (> 0 with ``positive``); ``FieldError`` otherwise."""
+    if value is None:
+        return None
+    number = float(value) if _is_number(value) else math.nan  # type: ignore[arg-type]
+    if not math.isfinite(number) or (positive and number <= 0):
+        raise FieldError(name, expected, value)
+    return number
+
+
+def _record(cls: type[_R], value: object, name: str) -> _R:
+    """``cls(**value)`` for a JSON object; keys it does not know are left out."""
+    if not isinstance(value, Mapping):
+        raise FieldError(name, "a JSON object", value)
+    known = {f.name for f in fields(cls)}  # type: ignore[arg-type]
+    try:
+        return cls(**{k: v for k, v in value.items() if k in known})
+    except FieldError as exc:
+        where = f"{name}.{exc.field}" if name else exc.field
+        raise FieldError(where, exc.expected, exc.got) from None
+    except TypeError as exc:  # a field without a default is missing
+        raise FieldError(name, f"a record with {sorted(known)}", value) from exc
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What rebuilds a checkpoint's architecture: `create_model` name and kwargs.
+
+    Attributes
+    ----------
+    name : str
+        The canonical model name (`microdepth.models.resolve_model_name`).
+    kwargs : dict
+        Keyword arguments of `create_model` (``image_size``, ``grid``,
+        ``head``...).
+    ensemble : int
+        Number of members K of a `microdepth.models.DeepEnsemble`, 1 for a
+        single model.
+    """
+
+    name: str
+    kwargs: dict[str, Any] = field(default_factory=dict)
+    ensemble: int = 1
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.name, str) or not self.name:
+            raise FieldError("name", "a model name", self.name)
+        if not isinstance(self.kwargs, Mapping):
+            raise FieldError("kwargs", "a JSON object of create_model arguments", self.kwargs)
+        if isinstance(self.ensemble, bool) or not isinstance(self.ensemble, int | np.integer):
+            raise FieldError("ensemble", "an integer >= 1 (members)", self.ensemble)
+        if self.ensemble < 1:
+            raise FieldError("ensemble", "an integer >= 1 (members)", self.ensemble)
+        object.__setattr__(self, "kwargs", dict(self.kwargs))
+        object.__setattr__(self, "ensemble", int(self.ensemble))
+
+    @classmethod
+    def of(cls, model: DepthRegressor) -> ModelSpec:
+        """The spec of a model built by `create_model` (or an ensemble of them)."""
+        return _record(cls, model_spec(model), "model")
+
+    @property
+    def own_sigma(self) -> bool:
+        """Whether the model gives each prediction a sigma (a Gaussian head, an ensemble)."""
+        return self.kwargs.get("head", "point") == "gaussian" or self.ensemble > 1
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON record (`microdepth.models.model_spec`'s form)."""
+        out: dict[str, Any] = {"name": self.name, "kwargs": dict(self.kwargs)}
+        if self.ensemble > 1:
+            out["ensemble"] = self.ensemble
+        return out
+
+
+@dataclass(frozen=True)
+class EnsembleMember:
+    """One member run of an ensemble: where it is, its seed and how it did."""
+
+    run_dir: str
+    init_seed: int
+    best_epoch: int
+    best_val_mse: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run_dir": self.run_dir,
+            "init_seed": self.init_seed,
+            "best_epoch": self.best_epoch,
+            "best_val_mse": self.best_val_mse,
+        }
+
+
+def _history(value: object, name: str) -> tuple[dict[str, float], ...]:
+    if not isinstance(value, list | tuple) or not all(isinstance(h, Mapping) for h in value):
+        raise FieldError(name, "a list of per-epoch records", value)
+    return tuple({str(k): v for k, v in h.items()} for h in value)
+
+
+@dataclass(frozen=True)
+class RunMetrics:
+    """How a run went: its best epoch, the selection score and the per-epoch history.
+
+    Attributes
+    ----------
+    best_epoch : int
+        1-based epoch of the kept weights (0: none yet).
+    best_val_mse : float or None
+        Validation MSE of that epoch, um^2 (None when unknown).
+    selection : str
+        The score the best epoch was chosen on (``val_mse`` or ``val_nll``).
+    history : tuple of dict
+        One record per finished epoch (``epoch``, ``train_mse``, ``val_mse``,
+        ``seconds``, and the NLLs of a Gaussian head).
+    best_val_nll : float or None
+        Validation NLL of the best epoch (Gaussian heads).
+    members : tuple of EnsembleMember
+        The member runs of an ensemble.
+    """
+
+    best_epoch: int
+    best_val_mse: float | None = None
+    selection: str = "val_mse"
+    history: tuple[dict[str, float], ...] = ()
+    best_val_nll: float | None = None
+    members: tuple[EnsembleMember, ...] = ()
+
+    def __post_init__(self) -> None:
+        if isinstance(self.best_epoch, bool) or not isinstance(self.best_epoch, int | np.integer):
+            raise FieldError("best_epoch", "an integer >= 0", self.best_epoch)
+        if self.best_epoch < 0:
+            raise FieldError("best_epoch", "an integer >= 0", self.best_epoch)
+        object.__setattr__(self, "best_epoch", int(self.best_epoch))
+        for name in ("best_val_mse", "best_val_nll"):
+            value = getattr(self, name)
+            if value is not None and not _is_number(value):
+                raise FieldError(name, "a number or null", value)
+            if value is not None:
+                object.__setattr__(self, name, float(value) if math.isfinite(value) else None)
+        object.__setattr__(self, "history", _history(self.history, "history"))
+        members = tuple(
+            m if isinstance(m, EnsembleMember) else _record(EnsembleMember, m, f"members.{k}")
+            for k, m in enumerate(self.members)
+        )
+        object.__setattr__(self, "members", members)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The JSON record (``best_val_nll`` and ``members`` only where they apply)."""
+        out: dict[str, Any] = {
+            "best_epoch": self.best_epoch,
+            "best_val_mse": self.best_val_mse,
+            "selection": self.selection,
+            "history": [dict(h) for h in self.history],
+        }
+        if self.best_val_nll is not None:
+            out["best_val_nll"] = self.best_val_nll
+        if self.members:
+            out["members"] = [m.to_dict() for m in self.members]
+        return out
+
+
+@dataclass(frozen=True)
+class ResumeState:
+    """What a training checkpoint adds to resume after its epoch.
+
+    Attributes
+    ----------
+    optimizer : dict
+        The optimizer's JSON state (`optimizer_tensors`; its tensors are
+        under ``optimizer.`` in the file).
+    history : tuple of dict
+        The per-epoch records so far.
+    best_epoch : int
+        The best epoch so far (0: none).
+    best_val : float
+        Its selection score (``inf`` when there is none).
+    """
+
+    optimizer: dict[str, Any]
+    history: tuple[dict[str, float], ...] = ()
+    best_epoch: int = 0
+    best_val: float = math.inf
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.optimizer, Mapping) or "param_groups" not in self.optimizer:
+            raise FieldError("optimizer", "an optimizer state with param_groups", self.optimizer)
+        object.__setattr__(self, "history", _history(self.history, "history"))
+        best = math.inf if self.best_val is None else self.best_val
+        if not _is_number(best):
+            raise FieldError("best_val", "a number or null", self.best_val)
+        object.__setattr__(self, "best_val", float(best))
+
+
+def _depth_range(value: object) -> tuple[float, float] | None:
+    if value is None:
+        return None
+    expected = "[lo, hi] in um with lo <= hi, or null"
+    if not isinstance(value, list | tuple) or len(value) != 2:
+        raise FieldError("depth_range_um", expected, value)
+    lo, hi = (_optional_number("depth_range_um", v, expected) for v in value)
+    if lo is None or hi is None or lo > hi:
+        raise FieldError("depth_range_um", expected, value)
+    return (lo, hi)
+
+
+@dataclass(frozen=True)
+class CheckpointMeta:
+    """A checkpoint's metadata record (see the module docstring for the JSON keys).
+
+    Attributes
+    ----------
+    model : ModelSpec
+    preprocessing : Preprocessing
+        JSON key ``preprocess``.
+    uncertainty : Uncertainty
+    grid : str or None
+        Physics grid of a physics model.
+    depth_range_um : (lo, hi) or None
+        Smallest and largest training depth, um.
+    robot_span_px : float or None
+        The most room one robot takes in the training frames, frame px.
+    data : str or None
+        The training dataset, an absolute path.
+    z_step_um : float or None
+        The z step given for a TIFF z-stack without one.
+    split : Split or None
+        The run's train/val/test split.
+    metrics : RunMetrics or None
+    epoch : int or None
+        The epoch the weights are from.
+    weights_init : str or None
+        Where the initial weights came from.
+    versions : dict of str to str
+        Library versions of the writer.
+    config : dict or None
+        The training settings (`microdepth.train.TrainConfig.to_dict`).
+    resume : ResumeState or None
+        Set in a training checkpoint (``last.safetensors``).
+    """
+
+    model: ModelSpec
+    preprocessing: Preprocessing
+    uncertainty: Uncertainty
+    grid: str | None = None
+    depth_range_um: tuple[float, float] | None = None
+    robot_span_px: float | None = None
+    data: str | None = None
+    z_step_um: float | None = None
+    split: Split | None = None
+    metrics: RunMetrics | None = None
+    epoch: int | None = None
+    weights_init: str | None = None
+    versions: dict[str, str] = field(default_factory=dict)
+    config: dict[str, Any] | None = None
+    resume: ResumeState | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "depth_range_um", _depth_range(self.depth_range_um))
+        span = _optional_number(
+            "robot_span_px", self.robot_span_px, "a number > 0 (px) or null", positive=True
+        )
+        object.__setattr__(self, "robot_span_px", span)
+        step = _optional_number(
+            "z_step_um", self.z_step_um, "a number > 0 (um) or null", positive=True
+        )
+        object.__setattr__(self, "z_step_um", step)
+        for name in ("grid", "data", "weights_init"):
+            value = getattr(self, name)
+            if value is not None and not isinstance(value, str):
+                raise FieldError(name, "a string or null", value)
+        if self.epoch is not None and (
+            isinstance(self.epoch, bool) or not isinstance(self.epoch, int) or self.epoch < 0
+        ):
+            raise FieldError("epoch", "an integer >= 0 or null", self.epoch)
+
+    def replace(self, **changes: Any) -> CheckpointMeta:
+        """A copy with some fields changed (`dataclasses.replace`)."""
+        return dataclasses.replace(self, **changes)
+
+    @classmethod
+    def from_json(cls, record: Mapping[str, Any], *, source: object = "metadata") -> CheckpointMeta:
+        """The record of a parsed JSON object; every field checked, older records completed.
+
+        Raises
+        ------
+        CheckpointError
+            Naming ``source``, the field and what it may hold.
+        """
+        try:
+            return cls._from_json(record)
+        except FieldError as exc:
+            raise CheckpointError(
+                source, f"metadata field '{exc.field}' must be {exc.expected}, got {exc.got!r}"
+            ) from None
+
+    @classmethod
+    def _from_json(cls, record: Mapping[str, Any]) -> CheckpointMeta:
+        model = _record(ModelSpec, record.get("model"), "model")
+        # Checkpoints of the first versions had no preprocessing record: the defaults.
+        pre_record = record.get("preprocess")
+        if pre_record is None:
+            pre_record = {"image_size": model.kwargs.get("image_size", 224)}
+        metrics = record.get("metrics")
+        metrics = None if metrics is None else _record(RunMetrics, metrics, "metrics")
+        # ... and none of how their sigma was formed (nor one written during training).
+        uncertainty = record.get("uncertainty")
+        if uncertainty is None:
+            best = None if metrics is None else metrics.best_val_mse
+            uncertainty = unfitted_uncertainty(own_sigma=model.own_sigma, best_val_mse=best)
+        else:
+            uncertainty = _record(Uncertainty, uncertainty, "uncertainty")
+        split = record.get("split")
+        if split is not None:
+            try:
+                split = Split.from_dict(split)
+            except (ConfigError, TypeError, ValueError) as exc:
+                raise FieldError("split", "a train/val/test split", f"({exc})") from None
+        resume = None
+        if record.get("optimizer") is not None:
+            resume = _record(ResumeState, record, "")
+        versions = record.get("versions") or {}
+        if not isinstance(versions, Mapping):
+            raise FieldError("versions", "a JSON object of library versions", versions)
+        config = record.get("config")
+        if config is not None and not isinstance(config, Mapping):
+            raise FieldError("config", "a JSON object of training settings", config)
+        return cls(
+            model=model,
+            preprocessing=_record(Preprocessing, pre_record, "preprocess"),
+            uncertainty=uncertainty,
+            grid=record.get("grid"),
+            depth_range_um=record.get("depth_range_um"),
+            robot_span_px=record.get("robot_span_px"),
+            data=record.get("data"),
+            z_step_um=record.get("z_step_um"),
+            split=split,
+            metrics=metrics,
+            epoch=record.get("epoch"),
+            weights_init=record.get("weights_init"),
+            versions={str(k): str(v) for k, v in versions.items()},
+            config=None if config is None else dict(config),
+            resume=resume,
+        )
+
+    def to_json(self) -> dict[str, Any]:
+        """The JSON object `from_json` reads back (``format`` and ``version`` left out)."""
+        out: dict[str, Any] = {
+            "model": self.model.to_dict(),
+            "preprocess": self.preprocessing.to_dict(),
+            "uncertainty": self.uncertainty.to_dict(),
+            "grid": self.grid,
+            "depth_range_um": None if self.depth_range_um is None else list(self.depth_range_um),
+            "robot_span_px": self.robot_span_px,
+            "data": self.data,
+            "z_step_um": self.z_step_um,
+            "split": None if self.split is None else self.split.to_dict(),
+            "metrics": None if self.metrics is None else self.metrics.to_dict(),
+            "epoch": self.epoch,
+            "weights_init": self.weights_init,
+            "versions": dict(self.versions),
+            "config": self.config,
+        }
+        if self.resume is not None:
+            out["optimizer"] = self.resume.optimizer
+            out["history"] = [dict(h) for h in self.resume.history]
+            out["best_epoch"] = self.resume.best_epoch
+            out["best_val"] = self.resume.best_val
+        return out
+
+    def __getitem__(self, key: str) -> Any:
+        """The JSON record's value under ``key``, for code written against the plain record."""
+        return self.to_json()[key]
 
 
 def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
@@ -94,7 +496,7 @@ def _check_header(path: Path) -> None:
 
 
 def write_checkpoint(
-    path: str | os.PathLike[str], tensors: dict[str, torch.Tensor], meta: dict[str, Any]
+    path: str | os.PathLike[str], tensors: dict[str, torch.Tensor], meta: CheckpointMeta
 ) -> Path:
     """Write tensors and metadata atomically (temporary file in the same folder + ``os.replace``).
 
@@ -104,15 +506,14 @@ def write_checkpoint(
         Destination ``.safetensors`` file; its folder is created.
     tensors : dict of str to Tensor
         Saved as CPU, contiguous copies.
-    meta : dict
-        JSON-serialisable; ``format`` and ``version`` are added.
+    meta : CheckpointMeta
+        Written as strict JSON (`microdepth._json.dumps`), with ``format`` and
+        ``version`` added.
     """
-    from safetensors.torch import save_file
-
     dest = Path(path)
     dest.parent.mkdir(parents=True, exist_ok=True)
-    record = {"format": FORMAT, "version": VERSION, **meta}
-    text = json.dumps(record, sort_keys=True)
+    record = {"format": FORMAT, "version": VERSION, **meta.to_json()}
+    text = _json.dumps(record, sort_keys=True)
     flat = {k: v.detach().to("cpu").contiguous().clone() for k, v in tensors.items()}
     fd, tmp = tempfile.mkstemp(prefix=f".{dest.name}.", suffix=".tmp", dir=dest.parent)
     os.close(fd)
@@ -125,23 +526,21 @@ def write_checkpoint(
     return dest
 
 
-def read_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:
+def read_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tensor], CheckpointMeta]:
     """Read a checkpoint written by `write_checkpoint`.
 
     Returns
     -------
     tensors : dict of str to Tensor (CPU)
-    meta : dict
-        The JSON metadata record.
+    meta : CheckpointMeta
+        The metadata record, every field checked (`CheckpointMeta.from_json`).
 
     Raises
     ------
     CheckpointError
-        Missing, pickled, corrupt, or not a microdepth checkpoint, or of a
-        newer format version.
+        Missing, pickled, corrupt, or not a microdepth checkpoint, of a
+        newer format version, or with a metadata field outside its range.
     """
-    from safetensors import safe_open
-
     p = resolve_checkpoint(path)
     _check_header(p)
     try:
@@ -160,13 +559,13 @@ def read_checkpoint(path: str | os.PathLike[str]) -> tuple[dict[str, torch.Tenso
         raise CheckpointError(p, f"metadata is not valid JSON ({exc})") from None
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise CheckpointError(p, f"metadata does not describe a {FORMAT}")
-    if int(meta.get("version", 0)) > VERSION:
+    if not isinstance(meta.get("version", 0), int) or meta.get("version", 0) > VERSION:
         raise CheckpointError(
             p, f"format version {meta['version']} is newer than this microdepth reads ({VERSION})"
         )
     if not isinstance(meta.get("model"), dict) or "name" not in meta["model"]:
         raise CheckpointError(p, "metadata lacks the model architecture ('model': {'name': ...})")
-    return tensors, meta
+    return tensors, CheckpointMeta.from_json(meta, source=p)
 
 
 def model_tensors(model: torch.nn.Module) -> dict[str, torch.Tensor]:
@@ -193,22 +592,22 @@ def optimizer_tensors(
 def load_optimizer_state(
     optimizer: torch.optim.Optimizer,
     tensors: dict[str, torch.Tensor],
-    meta: dict[str, Any],
+    state: Mapping[str, Any],
     *,
     source: object = "checkpoint",
 ) -> None:
-    """Inverse of `optimizer_tensors`."""
-    state: dict[int, dict[str, Any]] = {}
+    """Inverse of `optimizer_tensors` (``state`` is its JSON part, `ResumeState.optimizer`)."""
+    groups: dict[int, dict[str, Any]] = {}
     for name, value in tensors.items():
         if not name.startswith("optimizer."):
             continue
         _, pid, key = name.split(".", 2)
-        state.setdefault(int(pid), {})[key] = value
-    for name, value in meta.get("scalars", {}).items():
+        groups.setdefault(int(pid), {})[key] = value
+    for name, value in state.get("scalars", {}).items():
         pid, key = name.split(".", 1)
-        state.setdefault(int(pid), {})[key] = value
+        groups.setdefault(int(pid), {})[key] = value
     try:
-        optimizer.load_state_dict({"state": state, "param_groups": meta["param_groups"]})
+        optimizer.load_state_dict({"state": groups, "param_groups": state["param_groups"]})
     except (KeyError, ValueError) as exc:
         raise CheckpointError(source, f"optimizer state does not fit this model ({exc})") from None
 
@@ -239,7 +638,7 @@ def load_model_state(
 
 def load_model(
     path: str | os.PathLike[str], *, expect: str | None = None
-) -> tuple[Any, dict[str, Any]]:
+) -> tuple[Any, CheckpointMeta]:
     """Rebuild the model a checkpoint describes and load its weights.
 
     Parameters
@@ -255,21 +654,16 @@ def load_model(
     model : DepthRegressor
         In eval mode, on the CPU (a `microdepth.models.DeepEnsemble` for an
         ensemble checkpoint).
-    meta : dict
+    meta : CheckpointMeta
         The checkpoint's metadata.
     """
-    from microdepth._errors import ConfigError
-    from microdepth.models import build_model, resolve_model_name
-
     p = resolve_checkpoint(path)
     tensors, meta = read_checkpoint(p)
-    spec = meta["model"]
-    if expect is not None and resolve_model_name(expect) != spec["name"]:
-        raise CheckpointError(p, f"holds a {spec['name']} model, not {resolve_model_name(expect)}")
-    if not isinstance(spec.get("kwargs", {}), dict) or not isinstance(spec.get("ensemble", 1), int):
-        raise CheckpointError(p, "metadata 'model' entry is malformed (kwargs, ensemble)")
+    spec = meta.model
+    if expect is not None and resolve_model_name(expect) != spec.name:
+        raise CheckpointError(p, f"holds a {spec.name} model, not {resolve_model_name(expect)}")
     try:
-        model = build_model(spec)
+        model = build_model(spec.to_dict())
     except ConfigError as exc:
         raise CheckpointError(p, f"cannot rebuild its architecture: {exc}") from None
     load_model_state(model, tensors, source=p)

@@ -36,3 +36,17 @@ class DatasetError(InputError):
 
 class ConfigError(MicrodepthError, ValueError):
     """An option with a value outside its allowed set or range."""
+
+
+class FieldError(ConfigError):
+    """A field of a record (an option, a checkpoint's metadata) outside its allowed values.
+
+    ``field`` names it, ``expected`` says what it may hold and ``got`` is the
+    value found, so a reader can name the file and the field in one line.
+    """
+
+    def __init__(self, field: str, expected: str, got: object) -> None:
+        self.field = field
+        self.expected = expected
+        self.got = got
+        super().__init__(f"{field} must be {expected}, got {got!r}")

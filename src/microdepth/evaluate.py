@@ -9,7 +9,6 @@ residual-vs-depth plots, and optionally the model's cost
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,12 +19,13 @@ import torch
 from matplotlib.figure import Figure
 
 from microdepth import _checkpoint as ckpt
+from microdepth import _json
 from microdepth._errors import ConfigError, InputError
 from microdepth.calibration import calibrated_sigma
 from microdepth.cost import measure_cost
-from microdepth.data import Split, frame_dataset
+from microdepth.data import frame_dataset
 from microdepth.inference import predict_distribution
-from microdepth.io import read_dataset
+from microdepth.io import atomic_write_text, read_dataset
 from microdepth.metrics import depth_bands, regression_metrics, uncertainty_metrics
 
 __all__ = ["EvalResult", "evaluate", "plot_predictions"]
@@ -149,14 +149,23 @@ def evaluate(
         indices: Any = np.arange(len(index))
         source = f"{data} (all {len(index)} frames)"
     else:
-        if "data" not in meta or "split" not in meta:
+        if meta.data is None or meta.split is None:
             raise ConfigError(
                 f"{path}: the checkpoint records no dataset and split; pass --data DIR"
             )
-        index = read_dataset(meta["data"], z_step_um=meta.get("z_step_um"))
-        split = Split.from_dict(meta["split"], n=len(index))
-        indices = split.test
-        source = f"{meta['data']} (test split, {len(indices)} frames)"
+        if not Path(meta.data).exists():
+            raise InputError(
+                f"{path}: the run's stored dataset path {meta.data} does not exist (moved or "
+                "deleted?); pass the dataset with --data DIR (data=... in Python)"
+            )
+        index = read_dataset(meta.data, z_step_um=meta.z_step_um)
+        if meta.split.n != len(index):
+            raise InputError(
+                f"{path}: the run's split is for {meta.split.n} frames; {meta.data} now holds "
+                f"{len(index)}; pass --data DIR"
+            )
+        indices = meta.split.test
+        source = f"{meta.data} (test split, {len(indices)} frames)"
         if len(indices) == 0:
             raise InputError(f"{path}: the run's test split is empty; pass --data DIR")
     dataset = frame_dataset(index, indices, meta)
@@ -164,12 +173,12 @@ def evaluate(
     pred, raw_sigma, true = predict_distribution(
         model, dataset, batch_size=batch_size, device=dev, progress=progress, desc="evaluate"
     )
-    sigma = calibrated_sigma(raw_sigma, meta)
+    sigma = calibrated_sigma(raw_sigma, meta.uncertainty)
     metrics = regression_metrics(pred, true)
     uncertainty = uncertainty_metrics(pred, sigma, true)
     bands = depth_bands(pred, true, n_bands)
     out = Path(out_dir) if out_dir is not None else path.parent / "eval"
-    plot_paths = plot_predictions(pred, true, out, title=meta["model"]["name"]) if plots else []
+    plot_paths = plot_predictions(pred, true, out, title=meta.model.name) if plots else []
     cost_info = None
     if cost:
         timed = torch.stack([dataset[k][0] for k in range(min(len(dataset), cost_batch_size))])
@@ -181,7 +190,7 @@ def evaluate(
         true=true,
         source=source,
         checkpoint=str(path),
-        model=meta["model"]["name"],
+        model=meta.model.name,
         plots=plot_paths,
         cost=cost_info,
         sigma=sigma,
@@ -189,19 +198,11 @@ def evaluate(
         sigma_source=_sigma_source(meta),
     )
     out.mkdir(parents=True, exist_ok=True)
-    (out / "evaluation.json").write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    atomic_write_text(out / "evaluation.json", _json.dumps(result.to_dict(), indent=2) + "\n")
     return result
 
 
-def _sigma_source(meta: dict[str, Any]) -> dict[str, Any]:
+def _sigma_source(meta: ckpt.CheckpointMeta) -> dict[str, Any]:
     """Where the evaluated sigma comes from, for the report."""
-    rec = meta.get("uncertainty")
-    spec = meta.get("model", {})
-    head = (spec.get("kwargs") or {}).get("head", "point")
-    members = int(spec.get("ensemble", 1))
-    out: dict[str, Any] = {"head": head, "ensemble": members}
-    if isinstance(rec, dict):
-        out.update(rec)
-    else:
-        out["kind"] = "model" if head == "gaussian" or members > 1 else "validation_mse"
-    return out
+    head = meta.model.kwargs.get("head", "point")
+    return {"head": head, "ensemble": meta.model.ensemble, **meta.uncertainty.to_dict()}

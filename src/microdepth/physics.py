@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from torch import nn
+from tqdm.auto import tqdm
 
 from microdepth._errors import FrameError, InputError
 from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, check_frames, focus_features
@@ -209,8 +210,6 @@ def features_for_files(
     resize, so all frames end up ``out_size`` square); without it the frame
     is used as read.
     """
-    from tqdm.auto import tqdm
-
     spec = parse_grid(grid)
     table = FeatureTable()
     done: dict[int, tuple[Path, np.ndarray, bool]] = {}

@@ -1,11 +1,12 @@
-"""Prediction: depth, sigma and status of raw frames from a checkpoint, CSV output, ONNX export.
+"""Prediction: depth, sigma and status of raw frames from a checkpoint, and CSV output.
 
-`DepthEstimator` runs exactly the path of training: the preprocessing the
-checkpoint records (`microdepth.preprocess.preprocess_frame` with its ROI and
-output size, or a plain resize), then the model, physics branch included,
-in its inference form (`microdepth.models.inference_form`: batch norms
-folded into the convolutions, the faster memory layout; the same depths to
-float32 rounding). Every prediction carries
+`DepthEstimator` runs exactly the path of training: the frame goes through
+`microdepth.data.prepare_frame` with the preprocessing record the checkpoint
+holds (`microdepth.preprocess.preprocess_frame` with its ROI and output
+size, or a plain resize), then the model, physics branch included, in its
+inference form (`microdepth.models.inference_form`: batch norms folded into
+the convolutions, the faster memory layout; the same depths to float32
+rounding). Every prediction carries
 
 ``depth_um``
     the model's depth;
@@ -26,158 +27,59 @@ float32 rounding). Every prediction carries
 (`microdepth.tracking`) over a sequence of frames, refused frames only
 predicting.
 
-`predict_files` reads frame files, folders and TIFF stacks, keeps every good
-row when some files are bad and lists the bad ones. `export_onnx` writes the
-whole model to ONNX. For the physics models the robot localisation (Gaussian
-blur, Otsu threshold, OpenCV contours) is not a tensor program and stays
-outside the graph: the exported model takes the robot boxes as a second
-input, ``boxes`` ``(B, 4)`` int64 from `microdepth.physics.locate_robots`,
-and computes the grid, the six focus measures, the normalisation, the
-backbone and the fused head inside the graph.
+`predict_files` reads frame files, folders and TIFF stacks page by page,
+keeps every good row when some files or pages are bad and lists the bad
+ones. The records it returns live in `microdepth._predictions`; the ONNX
+export in `microdepth.export`.
 """
 
 from __future__ import annotations
 
-import csv
 import math
 import os
-from collections.abc import Iterable, Iterator, Sequence
+import threading
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
-from contextlib import contextmanager
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, overload
+from typing import Any
 
-import cv2
 import numpy as np
+import tifffile
 import torch
 from torch import nn
+from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
-from microdepth._kernels import thread_pool
+from microdepth._predictions import (
+    CSV_COLUMNS,
+    TRACK_COLUMNS,
+    BatchPrediction,
+    FailedInput,
+    FramePrediction,
+    PredictionTable,
+)
 from microdepth.calibration import calibrated_sigma, fallback_sigma
-from microdepth.models import DeepEnsemble, DepthRegressor, inference_form
+from microdepth.data import PreparedFrame, prepare_frame
+from microdepth.io import list_frames, read_frame, read_tiff_page, to_gray
+from microdepth.models import DepthRegressor, inference_form, model_spec
+from microdepth.physics import locate_robots
+from microdepth.quality import assess_frame, out_of_range_status
+from microdepth.tracking import filter_series
 
 __all__ = [
+    "CSV_COLUMNS",
+    "TRACK_COLUMNS",
     "BatchPrediction",
     "DepthEstimator",
+    "FailedInput",
     "FramePrediction",
     "PredictionTable",
-    "export_onnx",
     "predict_files",
 ]
 
-CSV_COLUMNS = (
-    "file",
-    "frame",
-    "depth_um",
-    "sigma_um",
-    "status",
-    "robot_found",
-    "box_row0",
-    "box_col0",
-    "box_row1",
-    "box_col1",
-)
-#: Columns `predict_files` adds with ``track=True``.
-TRACK_COLUMNS = ("time_s", "filtered_depth_um", "filtered_sigma_um")
-
 _NAN = float("nan")
-
-
-@dataclass
-class FramePrediction:
-    """Depth of one frame, its uncertainty and status, and where the robot was found.
-
-    ``box`` is the robot's box (row0, col0, row1, col1) in the raw frame's
-    pixels: the physics branch's localisation on the network image, mapped
-    back through the ROI crop and resize. ``float(p)`` and ``np.asarray(p)``
-    give ``depth_um``, so code written for plain depths keeps working.
-
-    Attributes
-    ----------
-    depth_um, sigma_um : float
-        Depth and its standard deviation, um (NaN for a frame that could not
-        be used at all, status ``error``).
-    status : str
-        ``ok`` or the reason for refusal (`microdepth.quality.STATUSES`).
-    detail : str
-        One line saying why, for logs.
-    filtered_depth_um, filtered_sigma_um, time_s : float
-        Set by `DepthEstimator.track` (NaN otherwise).
-    """
-
-    depth_um: float
-    box: tuple[int, int, int, int]
-    found: bool
-    roi: tuple[int, int, int, int]
-    sigma_um: float = _NAN
-    status: str = "ok"
-    detail: str = ""
-    filtered_depth_um: float = _NAN
-    filtered_sigma_um: float = _NAN
-    time_s: float = _NAN
-
-    @property
-    def ok(self) -> bool:
-        """Whether the depth may steer a robot (status ``ok``)."""
-        return self.status == "ok"
-
-    def __float__(self) -> float:
-        return float(self.depth_um)
-
-    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
-        return np.asarray(self.depth_um, dtype=dtype or np.float64)
-
-
-class BatchPrediction(Sequence[FramePrediction]):
-    """The `FramePrediction` of each frame of a batch, with the fields as arrays.
-
-    ``np.asarray(batch)`` is the ``(B,)`` depth array, so a batch can be
-    compared and stored like the plain depths of earlier versions.
-    """
-
-    def __init__(self, frames: Sequence[FramePrediction]) -> None:
-        self.frames = list(frames)
-
-    @property
-    def depth_um(self) -> np.ndarray:
-        """(B,) float64 depths, um."""
-        return np.asarray([p.depth_um for p in self.frames], np.float64)
-
-    @property
-    def sigma_um(self) -> np.ndarray:
-        """(B,) float64 standard deviations, um."""
-        return np.asarray([p.sigma_um for p in self.frames], np.float64)
-
-    @property
-    def status(self) -> list[str]:
-        """Status of each frame."""
-        return [p.status for p in self.frames]
-
-    @property
-    def ok(self) -> np.ndarray:
-        """(B,) bool: status ``ok``."""
-        return np.asarray([p.ok for p in self.frames], bool)
-
-    def __len__(self) -> int:
-        return len(self.frames)
-
-    @overload
-    def __getitem__(self, k: int) -> FramePrediction: ...
-    @overload
-    def __getitem__(self, k: slice) -> BatchPrediction: ...
-    def __getitem__(self, k: int | slice) -> FramePrediction | BatchPrediction:
-        if isinstance(k, slice):
-            return BatchPrediction(self.frames[k])
-        return self.frames[k]
-
-    def __array__(self, dtype: Any = None, copy: bool | None = None) -> np.ndarray:
-        return np.asarray(self.depth_um, dtype=dtype or np.float64)
-
-    def __repr__(self) -> str:
-        return f"BatchPrediction(depth_um={self.depth_um!r}, status={self.status!r})"
 
 
 @dataclass
@@ -198,14 +100,35 @@ class _Prepared:
             try:
                 self.status, self.detail = self.check.result()
             except MicrodepthError as exc:
-                self.status, self.detail = "error", getattr(exc, "problem", None) or str(exc)
+                self.status, self.detail = "error", _problem(exc)
             self.check = None
         return self.status, self.detail
 
 
-def _side_thread() -> ThreadPoolExecutor:
-    """One worker thread, shared, for work that overlaps a frame's preparation."""
-    return thread_pool("check", 1)
+_CHECK_LOCK = threading.Lock()
+_CHECK_POOL: tuple[int, ThreadPoolExecutor] | None = None
+
+
+def _check_thread() -> ThreadPoolExecutor | None:
+    """This module's one worker thread for the frame check beside a frame's preparation.
+
+    None while torch runs on one thread: a caller that asked for one core
+    gets the check in line, after the preparation. A forked child (a data
+    loading worker) makes its own: the parent's thread does not exist there.
+    """
+    global _CHECK_POOL
+    if torch.get_num_threads() < 2:
+        return None
+    with _CHECK_LOCK:
+        if _CHECK_POOL is None or _CHECK_POOL[0] != os.getpid():
+            executor = ThreadPoolExecutor(1, thread_name_prefix="microdepth-check")
+            _CHECK_POOL = (os.getpid(), executor)
+        return _CHECK_POOL[1]
+
+
+def _problem(exc: MicrodepthError) -> str:
+    """The reason of an error without the name of the file it came from."""
+    return getattr(exc, "problem", None) or str(exc)
 
 
 class DepthEstimator:
@@ -214,9 +137,11 @@ class DepthEstimator:
     Parameters
     ----------
     model : DepthRegressor
-    meta : dict
-        The checkpoint metadata (``preprocess``, ``uncertainty``,
-        ``depth_range_um`` and ``robot_span_px`` are used when present).
+    meta : CheckpointMeta or mapping
+        The checkpoint's metadata (its preprocessing, uncertainty, depth
+        range and robot span are used), or a mapping of some of its JSON
+        fields (``{"preprocess": {...}}``, say), read as a checkpoint of
+        ``model`` with them would be (`microdepth._checkpoint.CheckpointMeta.from_json`).
     device : str
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
     check_frames : bool
@@ -256,7 +181,7 @@ class DepthEstimator:
     def __init__(
         self,
         model: nn.Module,
-        meta: dict[str, Any],
+        meta: ckpt.CheckpointMeta | Mapping[str, Any],
         device: str = "auto",
         *,
         check_frames: bool = True,
@@ -274,19 +199,20 @@ class DepthEstimator:
             layout = "auto" if self.device.type == "cpu" else "contiguous"
             self._net = inference_form(model, layout)
         self.layout = str(getattr(self._net, "inference_layout", "contiguous"))
+        if not isinstance(meta, ckpt.CheckpointMeta):
+            # a record by hand: what a checkpoint of this model would say
+            spec = model_spec(model) if isinstance(model, DepthRegressor) else {"name": "module"}
+            meta = ckpt.CheckpointMeta.from_json({"model": spec, **meta})
         self.meta = meta
-        pre = meta.get("preprocess", {})
-        self.image_size = int(pre.get("image_size", getattr(model, "image_size", 224)))
-        self.roi_size = int(pre.get("roi_size", 256))
-        self.preprocess = bool(pre.get("enabled", True))
+        self.preprocessing = meta.preprocessing
+        self.image_size = self.preprocessing.image_size
         self.check_frames = bool(check_frames)
         self.range_sigmas = float(range_sigmas)
-        rng = meta.get("depth_range_um")
+        rng = meta.depth_range_um
         self.depth_range_um: tuple[float, float] | None = (
-            (float(rng[0]), float(rng[1])) if rng is not None and rng[0] < rng[1] else None
+            rng if rng is not None and rng[0] < rng[1] else None
         )
-        span = meta.get("robot_span_px")
-        self.robot_span_px: float | None = None if span is None else float(span)
+        self.robot_span_px: float | None = meta.robot_span_px
 
     @property
     def inference_model(self) -> nn.Module:
@@ -306,44 +232,16 @@ class DepthEstimator:
         model, meta = ckpt.load_model(path)
         return cls(model, meta, device=device, **options)
 
-    def prepare(
-        self, frame: np.ndarray, *, source: object = "frame"
-    ) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+    def prepare(self, frame: np.ndarray, *, source: object = "frame") -> PreparedFrame:
         """Raw frame -> network image ``(S, S)`` float32 in [0, 1] and its ROI in the frame.
 
-        Identical to `microdepth.data.FrameDataset`'s preparation of training frames.
+        `microdepth.data.prepare_frame` with the checkpoint's `Preprocessing`
+        record: the path training's `microdepth.data.FrameDataset` takes.
         """
-        from microdepth.io import to_gray
-        from microdepth.preprocess import preprocess_frame
-
-        arr = np.asarray(frame)
-        if arr.ndim not in (2, 3):
-            raise FrameError(
-                source, f"expected one (H, W) or (H, W, C) frame, got shape {arr.shape}"
-            )
-        size = self.image_size
-        if self.preprocess:
-            res = preprocess_frame(arr, roi_size=self.roi_size, out_size=size, source=source)
-            image, roi = np.asarray(res.image, np.float32), tuple(int(v) for v in res.roi)
-        else:
-            gray = to_gray(arr, source=source)
-            roi = (0, 0, gray.shape[0], gray.shape[1])
-            image = np.asarray(
-                gray
-                if gray.shape == (size, size)
-                else cv2.resize(gray, (size, size), interpolation=cv2.INTER_AREA),
-                np.float32,
-            )
-        if not np.all(np.isfinite(image)):
-            raise FrameError(source, "prepared image holds NaN or Inf pixels")
-        r0, c0, r1, c1 = roi
-        return np.clip(image, 0.0, 1.0).astype(np.float32), (r0, c0, r1, c1)
+        return prepare_frame(frame, self.preprocessing, source=source)
 
     def assess(self, frame: np.ndarray, *, source: object = "frame") -> tuple[str, str]:
         """Status and reason of a raw frame before the model (`microdepth.quality.assess_frame`)."""
-        from microdepth.io import to_gray
-        from microdepth.quality import assess_frame
-
         arr = np.asarray(frame)
         # 8-bit gray frames go as they are: the check works on 8-bit levels
         gray = arr if arr.ndim == 2 and arr.dtype == np.uint8 else to_gray(arr, source=source)
@@ -352,25 +250,31 @@ class DepthEstimator:
 
     def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
         if not self.check_frames:
-            image, roi = self.prepare(frame, source=source)
-            return _Prepared(image, roi, "ok", "")
+            ready = self.prepare(frame, source=source)
+            return _Prepared(ready.image, ready.roi, "ok", "")
         # The check and the preparation read the same raw frame and share
         # nothing: the check runs on a second thread meanwhile (their compiled
         # and OpenCV parts release the GIL), which takes it off the latency.
         # Its verdict is read only when the depth is reported (`_finish`), so
         # it also overlaps the localisation and the physics branch.
-        check = _side_thread().submit(self.assess, frame, source=source)
+        pool = _check_thread()
+        if pool is None:
+            ready = self.prepare(frame, source=source)
+            try:
+                status, detail = self.assess(frame, source=source)
+            except MicrodepthError as exc:
+                status, detail = "error", _problem(exc)
+            return _Prepared(ready.image, ready.roi, status, detail)
+        check = pool.submit(self.assess, frame, source=source)
         try:
-            image, roi = self.prepare(frame, source=source)
+            ready = self.prepare(frame, source=source)
         except BaseException:
             check.exception()  # let the check finish before the error goes up
             raise
-        return _Prepared(image, roi, check=check)
+        return _Prepared(ready.image, ready.roi, check=check)
 
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
-        from microdepth.physics import locate_robots
-
         x = torch.from_numpy(np.ascontiguousarray(images, np.float32))[:, None].to(self.device)
         boxes, found = locate_robots(x[:, 0])
         model: Any = self._net
@@ -383,7 +287,7 @@ class DepthEstimator:
         raw = sigma.float().cpu().numpy().astype(np.float64)
         return (
             depth.float().cpu().numpy().astype(np.float64),
-            calibrated_sigma(raw, self.meta),
+            calibrated_sigma(raw, self.meta.uncertainty),
             boxes.numpy(),
             found.numpy(),
         )
@@ -396,8 +300,6 @@ class DepthEstimator:
         boxes: np.ndarray,
         found: np.ndarray,
     ) -> list[FramePrediction]:
-        from microdepth.quality import out_of_range_status
-
         out = []
         for p, d, s, box, ok in zip(prepared, depth, sigma, boxes, found, strict=True):
             status, detail = p.verdict()
@@ -493,8 +395,6 @@ class DepthEstimator:
             One per frame, with the raw ``depth_um`` / ``sigma_um`` and the
             filtered ``filtered_depth_um`` / ``filtered_sigma_um`` and ``time_s``.
         """
-        from microdepth.tracking import filter_series
-
         if batch_size < 1:
             raise ConfigError(f"batch_size must be at least 1, got {batch_size!r}")
         preds: list[FramePrediction] = []
@@ -514,7 +414,7 @@ class DepthEstimator:
             try:
                 pending.append(self._prepare(frame, f"frame {i}"))
             except MicrodepthError as exc:
-                problem = getattr(exc, "problem", None) or str(exc)
+                problem = _problem(exc)
                 nan_box = (0, 0, 0, 0)
                 pending.append(
                     FramePrediction(_NAN, nan_box, False, nan_box, status="error", detail=problem)
@@ -544,7 +444,7 @@ class DepthEstimator:
     def _fallback_sigma(self) -> float | None:
         """The validation RMSE, for measurements whose sigma is unknown
         (`microdepth.calibration.fallback_sigma`)."""
-        return fallback_sigma(self.meta)
+        return fallback_sigma(self.meta.uncertainty)
 
     def _to_frame(
         self, box: np.ndarray, roi: tuple[int, int, int, int]
@@ -559,38 +459,42 @@ class DepthEstimator:
         )
 
 
-@dataclass
-class PredictionTable:
-    """Result of `predict_files`: one row per good frame, and the bad files."""
-
-    rows: list[dict[str, Any]] = field(default_factory=list)
-    failed: list[tuple[str, str]] = field(default_factory=list)
-    columns: tuple[str, ...] = CSV_COLUMNS
-
-    def write_csv(self, path: str | os.PathLike[str]) -> Path:
-        import io
-
-        from microdepth.io import atomic_write_text
-
-        buf = io.StringIO()
-        writer = csv.DictWriter(buf, fieldnames=self.columns)
-        writer.writeheader()
-        writer.writerows(self.rows)
-        return atomic_write_text(path, buf.getvalue())
+def _tiff_pages(path: Path) -> int:
+    """Number of pages of a TIFF file."""
+    try:
+        with tifffile.TiffFile(path) as tif:
+            n_pages = len(tif.pages)
+    except Exception as exc:  # tifffile raises many types for damaged files
+        if not path.is_file():
+            problem = "no such file" if not path.exists() else "not a regular file"
+            raise FrameError(path, problem) from None
+        raise FrameError(path, f"unreadable TIFF ({exc})") from None
+    if n_pages == 0:
+        raise FrameError(path, "TIFF file holds no image")
+    return n_pages
 
 
-def _frames_of(path: Path) -> Iterator[tuple[int, np.ndarray]]:
-    """(frame index, frame) of a file: one for an image, one per page for a TIFF stack."""
-    from microdepth.io import read_frame, read_stack
+def _frames_of(path: Path) -> Iterator[tuple[int | None, np.ndarray | FailedInput]]:
+    """(frame index, frame) of a file: one for an image, one per page for a TIFF stack.
 
-    if path.suffix.lower() in (".tif", ".tiff"):
-        yield from enumerate(read_stack(path))
+    A frame that cannot be read comes as a `FailedInput` in its place (index
+    None when the file as a whole cannot be read), so the other pages go on.
+    """
+    try:
+        if path.suffix.lower() not in (".tif", ".tiff"):
+            yield 0, read_frame(path)
+            return
+        n_pages = _tiff_pages(path)
+    except MicrodepthError as exc:
+        yield None, FailedInput(str(path), None, _problem(exc))
         return
-    yield 0, read_frame(path)
-
-
-def _num(value: float) -> str:
-    return f"{value:.6f}" if math.isfinite(value) else "nan"
+    for page in range(n_pages):
+        try:
+            frame = read_tiff_page(path, page)
+        except MicrodepthError as exc:
+            yield page, FailedInput(str(path), page, _problem(exc))
+            continue
+        yield page, frame
 
 
 def predict_files(
@@ -603,19 +507,15 @@ def predict_files(
     fps: float = 1.0,
     process_noise: float = 10.0,
 ) -> PredictionTable:
-    """Predict every frame of the given files, folders and TIFF stacks.
+    """Predict every frame of the given files, folders and TIFF stacks (page by page).
 
-    A file that cannot be read or preprocessed is recorded in ``failed`` with
-    its problem and the others go on. With ``track`` the frames, in the
-    order given, are one recording at ``fps`` frames per second, filtered by
-    `DepthEstimator.track`'s Kalman filter (``time_s``,
-    ``filtered_depth_um``, ``filtered_sigma_um`` columns; a failed file is a
-    gap in time).
+    A file or page that cannot be read or prepared is recorded in ``failed``
+    (a `FailedInput`: file, page, problem) and the others go on. With
+    ``track`` the frames, in the order given, are one recording at ``fps``
+    frames per second, filtered by `DepthEstimator.track`'s Kalman filter
+    (``time_s``, ``filtered_depth_um``, ``filtered_sigma_um`` columns; a
+    failed file or page is a gap in time).
     """
-    from tqdm import tqdm
-
-    from microdepth.io import list_frames
-
     if not (math.isfinite(fps) and fps > 0):
         raise ConfigError(f"fps must be a positive number of frames per second, got {fps!r}")
     files = list_frames(inputs)
@@ -624,259 +524,45 @@ def predict_files(
     table = PredictionTable(columns=CSV_COLUMNS + (TRACK_COLUMNS if track else ()))
     pending: list[tuple[str, int, _Prepared]] = []
     preds: list[FramePrediction] = []
-    positions: list[int] = []
-    position = 0
+    positions: list[int] = []  # place of each predicted frame in the recording
 
     def flush() -> None:
-        if not pending:
-            return
-        prepared = [p[2] for p in pending]
-        results = estimator._finish(
-            prepared, *estimator._run(np.stack([p.image for p in prepared]))
-        )
-        for (name, idx, _), pred in zip(pending, results, strict=True):
-            r0, c0, r1, c1 = pred.box
-            table.rows.append(
-                {
-                    "file": name,
-                    "frame": idx,
-                    "depth_um": _num(pred.depth_um),
-                    "sigma_um": _num(pred.sigma_um),
-                    "status": pred.status,
-                    "robot_found": int(pred.found),
-                    "box_row0": r0,
-                    "box_col0": c0,
-                    "box_row1": r1,
-                    "box_col1": c1,
-                }
-            )
-            preds.append(pred)
-        pending.clear()
+        if pending:
+            prepared = [p for _, _, p in pending]
+            images = np.stack([p.image for p in prepared])
+            for (name, idx, _), pred in zip(
+                pending, estimator._finish(prepared, *estimator._run(images)), strict=True
+            ):
+                table.add(name, idx, pred)
+                preds.append(pred)
+            pending.clear()
 
+    position = -1
     for path in tqdm(files, desc="predict", unit="file", disable=not progress):
-        try:
-            for idx, frame in _frames_of(Path(path)):
-                prepared = estimator._prepare(frame, f"{path} frame {idx}")
-                pending.append((str(path), idx, prepared))
-                positions.append(position)
-                position += 1
-                if len(pending) >= batch_size:
-                    flush()
-        except MicrodepthError as exc:
-            table.failed.append((str(path), str(exc)))
+        for idx, frame in _frames_of(Path(path)):
             position += 1
+            if isinstance(frame, FailedInput):
+                table.failed.append(frame)
+                continue
+            assert idx is not None
+            try:
+                ready = estimator._prepare(frame, f"{path} frame {idx}")
+            except MicrodepthError as exc:
+                table.failed.append(FailedInput(str(path), idx, _problem(exc)))
+                continue
+            pending.append((str(path), idx, ready))
+            positions.append(position)
+            if len(pending) >= batch_size:
+                flush()
     flush()
     if track and preds:
-        from microdepth.tracking import filter_series
-
         t = np.asarray(positions, np.float64) / fps
         depth = np.asarray([p.depth_um if p.ok else _NAN for p in preds], np.float64)
         sigma = np.asarray([p.sigma_um for p in preds], np.float64)
+        fallback = estimator._fallback_sigma()
         fd, fs = filter_series(
-            depth,
-            sigma,
-            t,
-            process_noise=process_noise,
-            measurement_sigma_um=estimator._fallback_sigma(),
+            depth, sigma, t, process_noise=process_noise, measurement_sigma_um=fallback
         )
-        for row, ti, d, s in zip(table.rows, t, fd, fs, strict=True):
-            row.update(time_s=f"{ti:.6f}", filtered_depth_um=_num(d), filtered_sigma_um=_num(s))
+        for row, (ti, d, s) in enumerate(zip(t, fd, fs, strict=True)):
+            table.add_track(row, float(ti), float(d), float(s))
     return table
-
-
-class _OnnxGraph(nn.Module):
-    """The export form of a model: the frame size fixed, robot boxes as an input.
-
-    Outputs the depth and, for a Gaussian head or an ensemble, the sigma
-    times ``sigma_scale`` (the checkpoint's calibration).
-    """
-
-    def __init__(self, model: DepthRegressor, sigma_scale: float = 1.0) -> None:
-        super().__init__()
-        self.model = model
-        self.image_size = int(model.image_size)
-        self.sigma_scale = float(sigma_scale)
-        self.with_sigma = model.head_type == "gaussian" or isinstance(model, DeepEnsemble)
-
-    def _physics(self, physics: Any, images: torch.Tensor, boxes: torch.Tensor) -> Any:
-        from microdepth.focus import focus_features
-        from microdepth.grids import grid_partition
-
-        size = self.image_size
-        # The frame size is fixed by the model, so the grid edges are built from
-        # Python integers and end up as constants of the graph.
-        part = grid_partition(physics.spec, (size, size), boxes, device=images.device)
-        return physics.normalise(focus_features(images, part))
-
-    def _features(self, m: Any, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
-        from microdepth.models import PhysicsFusionRegressor, PhysicsOnlyRegressor
-
-        if isinstance(m, PhysicsFusionRegressor):
-            deep = m.backbone.forward_features(images)
-            return torch.cat([deep, self._physics(m.physics, images, boxes).to(deep.dtype)], 1)
-        if isinstance(m, PhysicsOnlyRegressor):
-            out: torch.Tensor = m.mlp(self._physics(m.physics, images, boxes))
-            return out
-        feats: torch.Tensor = m.forward_features(images)
-        return feats
-
-    def _member(
-        self, m: Any, images: torch.Tensor, boxes: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor]:
-        feats = self._features(m, images, boxes)
-        if m.head_type == "gaussian":
-            mean, log_var = m.forward_head_dist(feats)
-            return mean, torch.exp(log_var)
-        depth: torch.Tensor = m.forward_head(feats)
-        return depth, torch.zeros_like(depth)
-
-    def forward(self, images: torch.Tensor, boxes: torch.Tensor) -> Any:
-        m: Any = self.model
-        if isinstance(m, DeepEnsemble):
-            outs = [self._member(member, images, boxes) for member in m.members]
-            means = torch.stack([o[0] for o in outs])
-            mean = means.mean(0)
-            var = torch.stack([o[1] for o in outs]).mean(0) + ((means - mean) ** 2).mean(0)
-        else:
-            mean, var = self._member(m, images, boxes)
-        if not self.with_sigma:
-            return mean
-        return mean, self.sigma_scale * torch.sqrt(var)
-
-
-def export_onnx(
-    checkpoint: str | os.PathLike[str] | nn.Module,
-    path: str | os.PathLike[str],
-    *,
-    opset: int = 18,
-) -> Path:
-    """Export a model (a checkpoint or a module) to ONNX, physics branch included.
-
-    The graph has the input ``images`` ``(B, 1, S, S)`` float32 in [0, 1]
-    and, for physics models, ``boxes`` ``(B, 4)`` int64 robot boxes (row0,
-    col0, row1, col1) on those images from `microdepth.physics.locate_robots`
-    (the OpenCV localisation is not exportable; models without a physics
-    branch have no ``boxes`` input); output ``depth_um`` ``(B,)`` and, for a
-    Gaussian head or an ensemble, ``sigma_um`` ``(B,)`` (calibrated as the
-    checkpoint's ``uncertainty`` record says; a point model's constant
-    sigma is the record's ``residual_um``). The batch is dynamic, the frame
-    size fixed at the model's ``image_size``. The frame checks of
-    `microdepth.quality` are not part of the graph.
-    """
-    scale = 1.0
-    if isinstance(checkpoint, nn.Module):
-        model: Any = checkpoint
-    else:
-        model, meta = ckpt.load_model(checkpoint)
-        rec = meta.get("uncertainty") or {}
-        if rec.get("kind") == "model":
-            scale = float(rec.get("scale", 1.0))
-    model = model.cpu().float().eval()
-    size = int(model.image_size)
-    graph = _OnnxGraph(model, sigma_scale=scale).eval()
-    images = torch.rand(2, 1, size, size, generator=torch.Generator().manual_seed(0))
-    boxes = torch.tensor([[size // 4, size // 4, 3 * size // 4, 3 * size // 4]] * 2)
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    import warnings
-
-    outputs = ["depth_um", "sigma_um"] if graph.with_sigma else ["depth_um"]
-    axes = {"images": {0: "batch"}, "boxes": {0: "batch"}} | {o: {0: "batch"} for o in outputs}
-    _register_onnx_symbolics(opset)
-    with warnings.catch_warnings(), _traceable_focus_maps():
-        warnings.simplefilter("ignore")  # tracer warnings about constant sizes
-        torch.onnx.export(
-            graph,
-            (images, boxes),
-            str(out),
-            input_names=["images", "boxes"],
-            output_names=outputs,
-            dynamic_axes=axes,
-            opset_version=opset,
-            dynamo=False,
-        )
-    return out
-
-
-@contextmanager
-def _traceable_focus_maps() -> Iterator[None]:
-    """Swap in a Brenner map the tracer records (it drops ``torch.sub(..., out=view)``).
-
-    Same values: (I[r, c+2] - I[r, c])^2 for c < W - 2 and zero in the last
-    two columns, built with a pad instead of a write into a slice.
-    """
-    import torch.nn.functional as F
-
-    from microdepth import focus
-
-    original = focus.focus_maps
-
-    def focus_maps(frames: torch.Tensor) -> Any:
-        maps = original(frames)
-        diff = frames[:, :, 2:] - frames[:, :, :-2]
-        return maps._replace(brenner=F.pad(diff * diff, (0, 2)))
-
-    focus.focus_maps = focus_maps
-    try:
-        yield
-    finally:
-        focus.focus_maps = original
-
-
-def _register_onnx_symbolics(opset: int) -> None:
-    """ONNX forms of the scatter-max the focus pooling uses (``index_reduce`` "amax").
-
-    ``out.index_reduce_(0, index, src, "amax", include_self=True)`` with a 1-D
-    ``index`` is ScatterND(out, index[:, None], src, reduction="max")
-    (reductions need opset 18).
-    """
-    if opset < 18:
-        raise InputError(f"ONNX export needs opset 18 or newer (scatter max), got {opset}")
-    from torch.onnx import register_custom_op_symbolic
-
-    def index_reduce(
-        g: Any, self: Any, dim: Any, index: Any, source: Any, reduce: Any, include_self: Any
-    ) -> Any:
-        from torch.onnx import symbolic_helper as sym
-
-        d = sym._get_const(dim, "i", "dim")
-        how = sym._get_const(reduce, "s", "reduce")
-        keep = sym._get_const(include_self, "b", "include_self")
-        if d != 0 or how != "amax" or not keep:
-            raise InputError(f"ONNX export: index_reduce(dim={d}, {how!r}) is not supported")
-        axis = g.op("Constant", value_t=torch.tensor([1], dtype=torch.int64))
-        idx = g.op("Unsqueeze", index, axis)
-        return g.op("ScatterND", self, idx, source, reduction_s="max")
-
-    def bincount(g: Any, self: Any, weights: Any, minlength: Any) -> Any:
-        # Only the form the focus pooling uses: no weights, every value below
-        # minlength, so the result has exactly minlength bins.
-        from torch.onnx import symbolic_helper as sym
-
-        if not sym._is_none(weights):
-            raise InputError("ONNX export: weighted bincount is not supported")
-        one = g.op("Constant", value_t=torch.tensor([1], dtype=torch.int64))
-        length = g.op("Reshape", g.op("Cast", minlength, to_i=7), one)
-        zeros = g.op("ConstantOfShape", length, value_t=torch.tensor([0], dtype=torch.int64))
-        index = g.op(
-            "Reshape", g.op("Cast", self, to_i=7), g.op("Constant", value_t=torch.tensor([-1]))
-        )
-        ones = g.op(
-            "ConstantOfShape", g.op("Shape", index), value_t=torch.tensor([1], dtype=torch.int64)
-        )
-        return g.op("ScatterElements", zeros, index, ones, axis_i=0, reduction_s="add")
-
-    def index_add(g: Any, self: Any, dim: Any, index: Any, source: Any, alpha: Any) -> Any:
-        # torch's own form scatters without reduction: wrong for repeated indices.
-        from torch.onnx import symbolic_helper as sym
-
-        d = sym._get_const(dim, "i", "dim")
-        if d != 0 or (not sym._is_none(alpha) and sym._maybe_get_const(alpha, "f") != 1):
-            raise InputError(f"ONNX export: index_add(dim={d}) with alpha is not supported")
-        axis = g.op("Constant", value_t=torch.tensor([1], dtype=torch.int64))
-        idx = g.op("Unsqueeze", index, axis)
-        return g.op("ScatterND", self, idx, source, reduction_s="add")
-
-    register_custom_op_symbolic("aten::index_reduce", index_reduce, opset)
-    register_custom_op_symbolic("aten::index_add", index_add, opset)
-    register_custom_op_symbolic("aten::bincount", bincount, opset)

@@ -3,8 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import json
 import math
+
+from microdepth import _json
+from microdepth.evaluate import evaluate
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -44,8 +46,6 @@ def _pct(x: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from microdepth.evaluate import evaluate
-
     res = evaluate(
         args.checkpoint,
         args.data,
@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         z_step_um=args.z_step,
     )
     if args.json:
-        print(json.dumps(res.to_dict()))
+        print(_json.dumps(res.to_dict()))
         return 0
     m = res.metrics
     print(f"{res.model} on {res.source}")

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import argparse
-import json
+
+from microdepth import _json
+from microdepth.cost import model_table
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -23,11 +25,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from microdepth.cost import model_table
-
     rows = model_table(image_size=args.image_size, grid=args.grid)
     if args.json:
-        print(json.dumps({"image_size": args.image_size, "grid": args.grid, "models": rows}))
+        print(_json.dumps({"image_size": args.image_size, "grid": args.grid, "models": rows}))
         return 0
     print(f"{'model':<18} {'params (M)':>10} {'GFLOPs':>7}  notes")
     for row in rows:

@@ -5,6 +5,10 @@ from __future__ import annotations
 import argparse
 import sys
 
+from microdepth._errors import ConfigError
+from microdepth.export import export_onnx
+from microdepth.predict import DepthEstimator, predict_files
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -49,11 +53,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import csv
-
-    from microdepth._errors import ConfigError
-    from microdepth.predict import DepthEstimator, export_onnx, predict_files
-
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
     if args.onnx:
@@ -77,15 +76,13 @@ def run(args: argparse.Namespace) -> int:
         table.write_csv(args.out)
         print(f"{len(table.rows)} frame(s) -> {args.out}", file=sys.stderr)
     else:
-        writer = csv.DictWriter(sys.stdout, fieldnames=table.columns)
-        writer.writeheader()
-        writer.writerows(table.rows)
+        table.write(sys.stdout)
     refused = sum(r["status"] != "ok" for r in table.rows)
     if refused:
         print(f"{refused} frame(s) with a status other than ok", file=sys.stderr)
     if table.failed:
-        print(f"{len(table.failed)} file(s) failed:", file=sys.stderr)
-        for name, problem in table.failed:
-            print(f"  {name}: {problem}", file=sys.stderr)
+        print(f"{len(table.failed)} file(s) or page(s) failed:", file=sys.stderr)
+        for failure in table.failed:
+            print(f"  {failure}", file=sys.stderr)
         return 1
     return 0

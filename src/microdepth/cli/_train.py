@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from typing import Any
+
+from microdepth import _json
+from microdepth.train import TrainConfig, load_config, train
 
 # option name on the command line -> TrainConfig field
 _FLAGS = {
@@ -94,10 +96,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
-def config_from_args(args: argparse.Namespace) -> Any:
+def config_from_args(args: argparse.Namespace) -> TrainConfig:
     """TrainConfig defaults, overridden by ``-c`` YAML, overridden by explicit flags."""
-    from microdepth.train import TrainConfig, load_config
-
     values: dict[str, Any] = load_config(args.config) if args.config else {}
     for flag, name in _FLAGS.items():
         value = getattr(args, flag, None)
@@ -107,8 +107,6 @@ def config_from_args(args: argparse.Namespace) -> Any:
 
 
 def run(args: argparse.Namespace) -> int:
-    from microdepth.train import train
-
     cfg = config_from_args(args)
     result = train(cfg)
     summary = {
@@ -120,7 +118,7 @@ def run(args: argparse.Namespace) -> int:
         "test": result.test_metrics,
     }
     if args.json:
-        print(json.dumps(summary))
+        print(_json.dumps(summary))
     else:
         test = result.test_metrics
         line = f"best epoch {result.best_epoch}, val MSE {result.best_val_mse:.4g} um^2"

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import hashlib
+import pickle
+import re
 from pathlib import Path
 
 import torch
@@ -42,9 +44,19 @@ def _read_state_dict(path: Path) -> dict[str, torch.Tensor]:
             raise InputError(f"{path}: not a readable safetensors file ({exc})") from None
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
+    except pickle.UnpicklingError as exc:
+        # torch's message is several lines of advice to unpickle it anyway
+        found = re.search(r"GLOBAL (\S+)", str(exc))
+        what = f" (such as {found.group(1)})" if found else ""
         raise InputError(
-            f"{path}: cannot read as a weights-only state dict ({type(exc).__name__}: {exc})"
+            f"{path}: holds pickled Python objects{what}, not a state dict of tensors; "
+            "microdepth does not unpickle code: save model.state_dict() with safetensors "
+            "or torch.save"
+        ) from None
+    except Exception as exc:
+        first = (str(exc).strip().splitlines() or [""])[0]
+        raise InputError(
+            f"{path}: cannot read as a weights-only state dict ({type(exc).__name__}: {first})"
         ) from None
     if isinstance(state, dict) and "state_dict" in state and isinstance(state["state_dict"], dict):
         state = state["state_dict"]

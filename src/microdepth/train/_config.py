@@ -1,0 +1,167 @@
+"""The settings of a training run: `TrainConfig`, its resume identity, YAML files."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+import yaml
+
+from microdepth._errors import ConfigError
+from microdepth.models import HEADS, resolve_model_name
+
+#: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
+_SAME_RUN = {"same_run": True}
+
+
+@dataclass
+class TrainConfig:
+    """Everything that defines a training run.
+
+    Attributes
+    ----------
+    out : str
+        Run folder (created; an existing run there is resumed when ``resume``).
+    data : str or None
+        Dataset path for `microdepth.io.read_dataset`; None simulates
+        ``simulate_n`` frames of ``simulate_robot`` into ``<out>/simulated``.
+    z_step_um : float or None
+        z step of a TIFF z-stack whose metadata gives none (`read_dataset`).
+    model, grid, weights
+        `create_model` name; physics grid (``"adaptive"`` or ``"uniform:N"``,
+        used by physics models only); ``"none"``, ``"imagenet"`` (local
+        torch cache only) or a weights file.
+    epochs, batch_size, lr, weight_decay
+        Adam with a constant learning rate; ``batch_size`` is global.
+    image_size, preprocess, roi_size
+        Network input side; whether frames go through
+        `microdepth.preprocess.preprocess_frame` (ROI crop around the robot).
+    split, fractions, fraction, seed
+        ``"random"`` or ``"blocked"`` split with train/val/test fractions;
+        the share of the training split used (data-size study); one seed for
+        split, initialisation and shuffling.
+    head, ensemble, init_seed
+        Output head (``"point"``: MSE; ``"gaussian"``: mean and log-variance,
+        Gaussian NLL); number of ensemble members (1: a single model);
+        seed of initialisation and shuffling when it should differ from
+        ``seed`` (ensemble members; the split always follows ``seed``).
+    device, amp
+        ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; mixed
+        precision on CUDA.
+    """
+
+    out: str = "runs/train"
+    data: str | None = field(default=None, metadata=_SAME_RUN)
+    z_step_um: float | None = field(default=None, metadata=_SAME_RUN)
+    model: str = field(default="physics-resnet50", metadata=_SAME_RUN)
+    grid: str = field(default="adaptive", metadata=_SAME_RUN)
+    weights: str = field(default="none", metadata=_SAME_RUN)
+    epochs: int = 20
+    batch_size: int = field(default=16, metadata=_SAME_RUN)
+    lr: float = field(default=1e-3, metadata=_SAME_RUN)
+    weight_decay: float = field(default=0.0, metadata=_SAME_RUN)
+    image_size: int = field(default=224, metadata=_SAME_RUN)
+    preprocess: bool = field(default=True, metadata=_SAME_RUN)
+    roi_size: int = field(default=256, metadata=_SAME_RUN)
+    split: str = field(default="random", metadata=_SAME_RUN)
+    fractions: tuple[float, float, float] = field(default=(0.9, 0.05, 0.05), metadata=_SAME_RUN)
+    fraction: float = field(default=1.0, metadata=_SAME_RUN)
+    seed: int = field(default=42, metadata=_SAME_RUN)
+    head: str = field(default="point", metadata=_SAME_RUN)
+    ensemble: int = field(default=1, metadata=_SAME_RUN)
+    init_seed: int | None = field(default=None, metadata=_SAME_RUN)
+    device: str = "auto"
+    amp: bool = field(default=False, metadata=_SAME_RUN)
+    num_workers: int = 0
+    simulate_robot: str | None = field(default=None, metadata=_SAME_RUN)
+    simulate_n: int = field(default=256, metadata=_SAME_RUN)
+    resume: bool = True
+    progress: bool = True
+
+    def identity(self) -> dict[str, Any]:
+        """The settings that change what the epochs compute, JSON-ready.
+
+        A run may be resumed only with the same identity (`IDENTITY_FIELDS`):
+        the fields marked ``same_run`` in their metadata. ``data`` is the
+        absolute path. Fields a run can change between epochs (``out``,
+        ``epochs``, ``device``, ``num_workers``, ``resume``, ``progress``)
+        are not part of it.
+        """
+        values = self.to_dict()
+        ident = {name: values[name] for name in IDENTITY_FIELDS}
+        if ident["data"] is not None:
+            ident["data"] = os.path.realpath(ident["data"])
+        return ident
+
+    def validate(self) -> None:
+        """Raise `ConfigError` naming the first option outside its range."""
+        resolve_model_name(self.model)
+        checks = [
+            (self.epochs >= 1, "epochs", "at least 1", self.epochs),
+            (self.batch_size >= 1, "batch_size", "at least 1", self.batch_size),
+            (self.lr > 0 and math.isfinite(self.lr), "lr", "a positive number", self.lr),
+            (self.weight_decay >= 0, "weight_decay", "0 or more", self.weight_decay),
+            (self.image_size >= 16, "image_size", "at least 16", self.image_size),
+            (self.roi_size >= 16, "roi_size", "at least 16", self.roi_size),
+            (self.split in ("random", "blocked"), "split", "'random' or 'blocked'", self.split),
+            (0 < self.fraction <= 1, "fraction", "in (0, 1]", self.fraction),
+            (self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device),
+            (self.simulate_n >= 2, "simulate_n", "at least 2", self.simulate_n),
+            (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
+            (self.head in HEADS, "head", " or ".join(HEADS), self.head),
+            (self.ensemble >= 1, "ensemble", "at least 1 member", self.ensemble),
+        ]
+        for ok, name, expected, got in checks:
+            if not ok:
+                raise ConfigError(f"{name} must be {expected}, got {got!r}")
+        fr = tuple(float(f) for f in self.fractions)
+        if len(fr) != 3 or min(fr) < 0 or fr[0] <= 0 or abs(sum(fr) - 1) > 1e-6:
+            raise ConfigError(
+                f"fractions must be three shares (train, val, test) summing to 1, got {fr}"
+            )
+        if self.device == "cuda" and not torch.cuda.is_available():
+            raise ConfigError("device 'cuda' requested but CUDA is not available here")
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["fractions"] = list(self.fractions)
+        return d
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, source: object = "config") -> TrainConfig:
+        """Build from a mapping (a parsed YAML file, say); unknown keys are an error."""
+        names = {f.name for f in dataclasses.fields(cls)}
+        bad = sorted(set(values) - names)
+        if bad:
+            raise ConfigError(f"{source}: unknown option(s) {bad}; valid: {sorted(names)}")
+        values = dict(values)
+        if "fractions" in values:
+            values["fractions"] = tuple(values["fractions"])
+        return cls(**values)
+
+
+#: `TrainConfig` fields that must match for a run to be resumed (see `TrainConfig.identity`).
+IDENTITY_FIELDS = tuple(
+    f.name for f in dataclasses.fields(TrainConfig) if f.metadata.get("same_run")
+)
+
+
+def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """Read a YAML config file into a dict of `TrainConfig` options (``-`` or ``_`` keys)."""
+    p = Path(path)
+    try:
+        values = yaml.safe_load(p.read_text())
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read config ({exc.strerror})") from None
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{p}: not valid YAML ({exc})") from None
+    if values is None:
+        return {}
+    if not isinstance(values, dict):
+        raise ConfigError(f"{p}: expected a mapping of option: value, got {type(values).__name__}")
+    return {str(k).replace("-", "_"): v for k, v in values.items()}

@@ -1,0 +1,585 @@
+"""The stages of a training run, each a function of its own.
+
+`setup_data` (the dataset, its split, the prepared frames), `build_or_resume`
+(a fresh model with its physics statistics, or the last finished epoch of
+the run in the folder), `distribute` (DDP), `train_epoch`, `validate`,
+`save_epoch` (the best and last checkpoints, ``run.json``) and the parts of
+`finalise` (`calibrate_and_test`, `run_record`, `write_run`), which the
+single-model and ensemble runs share.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.distributed
+from torch import nn
+from torch.utils.data import DataLoader, DistributedSampler
+from tqdm import tqdm
+
+from microdepth import _checkpoint as ckpt
+from microdepth import _json
+from microdepth._errors import ConfigError, InputError
+from microdepth.calibration import (
+    Uncertainty,
+    calibrated_sigma,
+    fit_uncertainty,
+    unfitted_uncertainty,
+)
+from microdepth.cost import versions
+from microdepth.data import (
+    FrameDataset,
+    Preprocessing,
+    Split,
+    frame_dataset,
+    split_indices,
+    training_subset,
+)
+from microdepth.inference import autocast, predict_distribution
+from microdepth.io import DatasetIndex, atomic_write_text, read_dataset, to_gray
+from microdepth.metrics import gaussian_nll_um, held_out_metrics
+from microdepth.models import DepthRegressor, create_model, resolve_model_name
+from microdepth.quality import assess_frame
+from microdepth.simulate import simulate_dataset
+from microdepth.train._config import IDENTITY_FIELDS, TrainConfig
+
+RUN_FILE = "run.json"
+
+
+@dataclass
+class RunResult:
+    """What `microdepth.train.train` produced."""
+
+    run_dir: Path
+    checkpoint: Path
+    best_epoch: int
+    best_val_mse: float
+    history: list[dict[str, float]] = field(default_factory=list)
+    test_metrics: dict[str, Any] = field(default_factory=dict)
+    resumed_from_epoch: int = 0
+    members: list[RunResult] = field(default_factory=list)
+
+
+# ----------------------------------------------------------------------------
+# processes and devices
+# ----------------------------------------------------------------------------
+@dataclass
+class Dist:
+    """This process's place in a distributed run (one process: rank 0 of 1)."""
+
+    rank: int = 0
+    world: int = 1
+    local_rank: int = 0
+    owns_group: bool = False
+
+    @property
+    def main(self) -> bool:
+        return self.rank == 0
+
+    def barrier(self) -> None:
+        if self.world > 1:
+            torch.distributed.barrier()
+
+
+def init_distributed(device_kind: str) -> Dist:
+    """Join the process group torchrun describes (``WORLD_SIZE``), if any."""
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if world <= 1:
+        return Dist()
+    owns = False
+    if not torch.distributed.is_initialized():
+        torch.distributed.init_process_group(backend="nccl" if device_kind == "cuda" else "gloo")
+        owns = True
+    return Dist(
+        rank=torch.distributed.get_rank(),
+        world=torch.distributed.get_world_size(),
+        local_rank=int(os.environ.get("LOCAL_RANK", "0")),
+        owns_group=owns,
+    )
+
+
+def run_device(cfg: TrainConfig, dist: Dist) -> torch.device:
+    """The device this process trains on."""
+    kind = cfg.device
+    if kind == "auto":
+        kind = "cuda" if torch.cuda.is_available() else "cpu"
+    if kind == "cuda":
+        torch.cuda.set_device(dist.local_rank)
+        return torch.device("cuda", dist.local_rank)
+    return torch.device("cpu")
+
+
+def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+    """Mean Gaussian negative log-likelihood, ``0.5 (log_var + (y - mu)^2 / exp(log_var))``.
+
+    The constant ``0.5 log(2 pi)`` is left out (it moves no gradient).
+    """
+    return 0.5 * torch.mean(log_var + (target - mean) ** 2 * torch.exp(-log_var))
+
+
+# ----------------------------------------------------------------------------
+# resume
+# ----------------------------------------------------------------------------
+def saved_run(cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], ckpt.CheckpointMeta] | None:
+    """The last finished epoch of the run in ``cfg.out`` to resume, or None to start anew.
+
+    Read before anything is written, so a refused resume changes nothing.
+
+    Raises
+    ------
+    ConfigError
+        The run there was started with settings of another identity
+        (`TrainConfig.identity`).
+    """
+    last = Path(cfg.out) / ckpt.LAST_FILE
+    if not cfg.resume or not last.is_file():
+        return None
+    tensors, saved = ckpt.read_checkpoint(last)
+    if saved.resume is None or saved.epoch is None:
+        raise ckpt.CheckpointError(last, "holds no training state to resume from")
+    # Runs written before an option existed ran with its default.
+    known = set(TrainConfig.__dataclass_fields__)
+    before_cfg = {k: v for k, v in (saved.config or {}).items() if k in known}
+    before, now = TrainConfig.from_dict(before_cfg).identity(), cfg.identity()
+    diff = [k for k in IDENTITY_FIELDS if before[k] != now[k]]
+    if diff:
+        pairs = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in diff)
+        raise ConfigError(
+            f"{last}: the run in {cfg.out} was started with other settings ({pairs}); "
+            "use another --out, --no-resume to start it over, or the same settings"
+        )
+    return tensors, saved
+
+
+def replace_earlier_run(cfg: TrainConfig, dist: Dist) -> None:
+    """Remove an earlier run's files from ``cfg.out`` when ``cfg.resume`` is off, and say so."""
+    run_dir = Path(cfg.out)
+    files = [run_dir / name for name in (ckpt.LAST_FILE, ckpt.MODEL_FILE, RUN_FILE)]
+    found = [p for p in files if p.is_file()]
+    if cfg.resume or not found:
+        return
+    if dist.main:
+        print(
+            f"starting a new run in {run_dir} (resume off): the earlier run's "
+            f"{', '.join(p.name for p in found)} are replaced",
+            file=sys.stderr,
+        )
+        for p in found:
+            p.unlink()
+    dist.barrier()
+
+
+# ----------------------------------------------------------------------------
+# data set-up
+# ----------------------------------------------------------------------------
+def _indices(values: Any) -> list[int]:
+    return [int(i) for i in np.asarray(values).ravel()]
+
+
+@dataclass
+class RunData:
+    """The data set-up stage: the dataset, its split and how its frames are prepared."""
+
+    path: Path
+    index: DatasetIndex
+    split: Split
+    train_idx: list[int]
+    val_idx: list[int]
+    test_idx: list[int]
+    preprocessing: Preprocessing
+    _datasets: dict[tuple[int, ...], FrameDataset] = field(default_factory=dict, repr=False)
+
+    @property
+    def train_depths(self) -> np.ndarray:
+        """(N_train,) float64 depths of the training frames, um."""
+        return np.asarray(self.index.depth_um, np.float64)[self.train_idx]
+
+    def dataset(self, indices: Sequence[int]) -> FrameDataset:
+        """The dataset of ``indices``, prepared as the checkpoint will say; one per set of
+        frames, so each frame is prepared once (the datasets cache)."""
+        key = tuple(indices)
+        if key not in self._datasets:
+            self._datasets[key] = frame_dataset(self.index, indices, self.preprocessing)
+        return self._datasets[key]
+
+    def held_out(self) -> tuple[list[int], str]:
+        """The frames the sigma is calibrated on: the validation split, else the training one."""
+        return (self.val_idx, "val") if self.val_idx else (self.train_idx, "train")
+
+
+def dataset_path(cfg: TrainConfig, dist: Dist) -> Path:
+    """The dataset of the run: ``cfg.data``, or frames simulated into ``<out>/simulated``."""
+    if cfg.data is not None:
+        return Path(cfg.data)
+    target = Path(cfg.out) / "simulated"
+    if dist.main and not (target / "labels.txt").is_file():
+        kwargs: dict[str, Any] = {"n": cfg.simulate_n, "seed": cfg.seed}
+        if cfg.simulate_robot:
+            kwargs["robot"] = cfg.simulate_robot
+        simulate_dataset(target, **kwargs)
+    dist.barrier()
+    return target.absolute()
+
+
+def setup_data(cfg: TrainConfig, dist: Dist) -> RunData:
+    """Read the dataset, split it and check there is a batch to train on."""
+    path = dataset_path(cfg, dist)
+    index = read_dataset(path, z_step_um=cfg.z_step_um)
+    split = split_indices(index, method=cfg.split, fractions=cfg.fractions, seed=cfg.seed)
+    train_idx = _indices(training_subset(split, cfg.fraction, seed=cfg.seed))
+    if len(train_idx) < cfg.batch_size:
+        raise InputError(
+            f"{path}: {len(train_idx)} training frame(s) after the split "
+            f"(of {len(index.depth_um)} in all), fewer than one batch of {cfg.batch_size}; "
+            "add frames or lower --batch-size"
+        )
+    preprocessing = Preprocessing(cfg.preprocess, cfg.roi_size, cfg.image_size)
+    return RunData(
+        path, index, split, train_idx, _indices(split.val), _indices(split.test), preprocessing
+    )
+
+
+def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) -> float | None:
+    """The most room one robot takes in a dataset's raw frames, frame pixels.
+
+    The 99th percentile of `microdepth.quality.FrameQuality.span_px` over up
+    to ``max_frames`` frames spread evenly over ``indices``, plus 10 %. The
+    checkpoint keeps it so that a robot seen as separate spots at some depth
+    is not refused as ``multiple`` (`microdepth.quality.assess_frame`).
+    None when no frame shows a robot.
+    """
+    idx = np.asarray(indices, np.int64)
+    if idx.size > max_frames:
+        idx = idx[np.linspace(0, idx.size - 1, max_frames).round().astype(np.int64)]
+    spans = []
+    for i in idx:
+        span = assess_frame(to_gray(index.load(int(i)))).span_px
+        if span is not None:
+            spans.append(span)
+    if not spans:
+        return None
+    return float(1.1 * np.percentile(spans, 99))
+
+
+# ----------------------------------------------------------------------------
+# build or resume
+# ----------------------------------------------------------------------------
+@dataclass
+class Fit:
+    """What the epochs change: the model, its optimizer, the history and the best epoch."""
+
+    model: DepthRegressor
+    optimizer: torch.optim.Optimizer
+    meta: ckpt.CheckpointMeta
+    history: list[dict[str, float]] = field(default_factory=list)
+    start_epoch: int = 0
+    best_epoch: int = 0
+    best_val: float = math.inf
+
+    @property
+    def gaussian(self) -> bool:
+        return self.model.head_type == "gaussian"
+
+    @property
+    def selection(self) -> str:
+        """The score the best epoch is chosen on."""
+        return "val_nll" if self.gaussian else "val_mse"
+
+
+def make_model(cfg: TrainConfig) -> DepthRegressor:
+    """A fresh model as ``cfg`` names it (initialised from torch's global RNG)."""
+    kwargs: dict[str, Any] = {"image_size": cfg.image_size}
+    name = resolve_model_name(cfg.model)
+    if name.startswith("physics"):
+        kwargs["grid"] = cfg.grid
+    if cfg.weights.lower() != "none":
+        kwargs["weights"] = cfg.weights
+    if cfg.head != "point":
+        kwargs["head"] = cfg.head
+    return create_model(name, **kwargs)
+
+
+def _fit_physics(
+    model: DepthRegressor, dataset: Any, *, batch_size: int, device: torch.device, progress: bool
+) -> None:
+    """Fit the physics branch's log1p standardisation on the training frames."""
+    physics = getattr(model, "physics", None)
+    if physics is None:
+        return
+    raws = []
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    with torch.no_grad():
+        for images, _ in tqdm(loader, desc="physics statistics", disable=not progress, leave=False):
+            raws.append(physics.raw_features(images.to(device)).float().cpu())
+    physics.fit_normalisation(torch.cat(raws))
+
+
+def _start_at_the_mean(model: DepthRegressor, depths: np.ndarray) -> None:
+    # Start the output at the mean training depth rather than 0 um (and a
+    # Gaussian head's variance at the depths' variance), so the first
+    # epochs are not spent learning the offset.
+    head = model.head
+    if isinstance(head, nn.Linear) and head.bias is not None:
+        with torch.no_grad():
+            head.bias[0] = float(np.mean(depths))
+            if model.head_type == "gaussian":
+                head.bias[1] = math.log(max(float(np.var(depths)), 1e-6))
+
+
+def build_or_resume(
+    cfg: TrainConfig,
+    data: RunData,
+    saved: tuple[dict[str, torch.Tensor], ckpt.CheckpointMeta] | None,
+    *,
+    device: torch.device,
+    progress: bool,
+) -> Fit:
+    """The model and optimizer: the ``saved`` epoch's, or fresh ones with their physics
+    statistics fitted on the training frames.
+
+    The model is drawn from torch's global RNG, seeded here with the run's
+    initialisation seed (`microdepth.train.train` forks that RNG for the run).
+    """
+    torch.manual_seed(cfg.seed if cfg.init_seed is None else cfg.init_seed)
+    model = make_model(cfg)
+    depths = data.train_depths
+    meta = ckpt.CheckpointMeta(
+        model=ckpt.ModelSpec.of(model),
+        preprocessing=data.preprocessing,
+        uncertainty=unfitted_uncertainty(own_sigma=cfg.head == "gaussian", best_val_mse=None),
+        grid=getattr(model, "grid", None),
+        depth_range_um=(float(depths.min()), float(depths.max())),
+        robot_span_px=robot_span_px(data.index, data.train_idx),
+        data=str(data.path),
+        z_step_um=cfg.z_step_um,
+        split=data.split,
+        weights_init=getattr(model, "weights_source", cfg.weights),
+        versions=versions(),
+        config=cfg.to_dict(),
+    )
+    model.to(device)
+    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    fit = Fit(model, optimizer, meta)
+    if saved is None:
+        train_ds = data.dataset(data.train_idx)
+        _fit_physics(model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress)
+        _start_at_the_mean(model, depths)
+        return fit
+    tensors, last = saved
+    assert last.resume is not None and last.epoch is not None
+    source = Path(cfg.out) / ckpt.LAST_FILE
+    ckpt.load_model_state(model, tensors, source=source)
+    ckpt.load_optimizer_state(optimizer, tensors, last.resume.optimizer, source=source)
+    fit.history = [dict(h) for h in last.resume.history]
+    fit.start_epoch, fit.best_epoch = last.epoch, last.resume.best_epoch
+    fit.best_val = last.resume.best_val
+    return fit
+
+
+def distribute(model: nn.Module, device: torch.device, dist: Dist) -> nn.Module:
+    """The module the epochs run: ``model`` itself, or its DDP wrapper on several processes."""
+    if dist.world <= 1:
+        return model
+    net = nn.SyncBatchNorm.convert_sync_batchnorm(model) if device.type == "cuda" else model
+    return nn.parallel.DistributedDataParallel(
+        net, device_ids=[device.index] if device.type == "cuda" else None
+    )
+
+
+def train_loader(
+    cfg: TrainConfig, data: RunData, dist: Dist
+) -> tuple[DataLoader[Any], DistributedSampler[Any]]:
+    """The shuffled training batches of this process, and their sampler."""
+    train_ds = data.dataset(data.train_idx)
+    # A one-process run uses the same sampler (one replica) so that N processes
+    # see, batch for batch, the frames one process would.
+    init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
+    sampler: DistributedSampler[Any] = DistributedSampler(
+        train_ds, num_replicas=dist.world, rank=dist.rank, shuffle=True, seed=init_seed
+    )
+    loader = DataLoader(
+        train_ds,
+        batch_size=cfg.batch_size // dist.world,
+        sampler=sampler,
+        num_workers=cfg.num_workers,
+        drop_last=False,
+    )
+    return loader, sampler
+
+
+# ----------------------------------------------------------------------------
+# one epoch, validation, saving
+# ----------------------------------------------------------------------------
+def train_epoch(
+    net: nn.Module,
+    loader: DataLoader[Any],
+    fit: Fit,
+    scaler: torch.amp.GradScaler,
+    *,
+    device: torch.device,
+    amp: bool,
+    desc: str,
+    progress: bool,
+) -> dict[str, float]:
+    """One pass over the training batches: ``train_mse`` (and ``train_nll``)."""
+    gaussian = fit.gaussian
+    loss_fn = nn.MSELoss()
+    net.train()
+    total, total_mse, count = 0.0, 0.0, 0
+    bar = tqdm(loader, desc=desc, disable=not progress, leave=False)
+    for images, depth in bar:
+        images = images.to(device, non_blocking=True)
+        depth = depth.to(device, dtype=torch.float32, non_blocking=True)
+        fit.optimizer.zero_grad(set_to_none=True)
+        with autocast(device, amp):
+            out = net(images, return_log_var=True) if gaussian else net(images)
+        if gaussian:
+            pred, log_var = out[0].float(), out[1].float()
+            loss = gaussian_nll(pred, log_var, depth)
+        else:
+            pred = out.float()
+            loss = loss_fn(pred, depth)
+        scaler.scale(loss).backward()
+        scaler.step(fit.optimizer)
+        scaler.update()
+        total += float(loss.detach()) * len(depth)
+        total_mse += float(torch.mean((pred.detach() - depth) ** 2)) * len(depth)
+        count += len(depth)
+        bar.set_postfix(loss=f"{total / count:.4g}")
+    entry = {"train_mse": total_mse / max(count, 1)}
+    if gaussian:
+        entry["train_nll"] = total / max(count, 1)
+    return entry
+
+
+def validate(
+    fit: Fit,
+    val_ds: FrameDataset | None,
+    trained: Mapping[str, float],
+    *,
+    batch_size: int,
+    device: torch.device,
+    amp: bool,
+) -> dict[str, float]:
+    """The selection scores of the epoch: ``val_mse`` (and ``val_nll``) on the validation
+    split, or the training scores for a run without one."""
+    if val_ds is None:
+        out = {"val_mse": trained["train_mse"]}
+        if "train_nll" in trained:
+            out["val_nll"] = trained["train_nll"]
+        return out
+    pv, sv, tv = predict_distribution(
+        fit.model, val_ds, batch_size=batch_size, device=device, amp=amp
+    )
+    out = {"val_mse": float(np.mean((pv - tv) ** 2))}
+    if fit.gaussian:
+        out["val_nll"] = gaussian_nll_um(pv, sv, tv)
+    return out
+
+
+def selection_metrics(fit: Fit) -> ckpt.RunMetrics:
+    """The checkpoint's `microdepth._checkpoint.RunMetrics` of the run so far."""
+    best = fit.history[fit.best_epoch - 1] if fit.best_epoch else {}
+    return ckpt.RunMetrics(
+        best_epoch=fit.best_epoch,
+        best_val_mse=float(best["val_mse"]) if "val_mse" in best else None,
+        selection=fit.selection,
+        history=tuple(fit.history),
+        best_val_nll=float(best["val_nll"]) if "val_nll" in best else None,
+    )
+
+
+def save_epoch(
+    fit: Fit, epoch: int, improved: bool, run_dir: Path, record: Mapping[str, Any]
+) -> ckpt.RunMetrics:
+    """Write the best checkpoint (when ``improved``), the last one and ``run.json``."""
+    metrics = selection_metrics(fit)
+    if improved:
+        unfitted = unfitted_uncertainty(own_sigma=fit.gaussian, best_val_mse=metrics.best_val_mse)
+        ckpt.write_checkpoint(
+            run_dir / ckpt.MODEL_FILE,
+            ckpt.model_tensors(fit.model),
+            fit.meta.replace(metrics=metrics, epoch=epoch, uncertainty=unfitted),
+        )
+    opt_tensors, opt_meta = ckpt.optimizer_tensors(fit.optimizer)
+    state = ckpt.ResumeState(opt_meta, tuple(fit.history), fit.best_epoch, fit.best_val)
+    ckpt.write_checkpoint(
+        run_dir / ckpt.LAST_FILE,
+        {**ckpt.model_tensors(fit.model), **opt_tensors},
+        fit.meta.replace(epoch=epoch, resume=state),
+    )
+    write_run(run_dir, {**record, **metrics.to_dict(), "finished": False})
+    return metrics
+
+
+def epoch_line(epoch: int, epochs: int, entry: Mapping[str, float], improved: bool) -> str:
+    """The progress line of a finished epoch."""
+    extra = f", val NLL {entry['val_nll']:.4g}" if "val_nll" in entry else ""
+    return (
+        f"epoch {epoch}/{epochs}: train MSE {entry['train_mse']:.4g}, "
+        f"val MSE {entry['val_mse']:.4g}{extra}{' (best)' if improved else ''}"
+    )
+
+
+# ----------------------------------------------------------------------------
+# finalise
+# ----------------------------------------------------------------------------
+def calibrate_and_test(
+    model: nn.Module, data: RunData, *, batch_size: int, device: torch.device
+) -> tuple[Uncertainty, dict[str, Any], float]:
+    """Fit the sigma on the held-out frames and measure the test split with it.
+
+    Returns
+    -------
+    uncertainty : Uncertainty
+    test_metrics : dict
+        `microdepth.metrics.held_out_metrics` of the test split (empty without one).
+    held_mse : float
+        MSE on the frames the sigma was fitted on, um^2.
+    """
+    held_idx, held_name = data.held_out()
+    pv, sv, tv = predict_distribution(
+        model, data.dataset(held_idx), batch_size=batch_size, device=device
+    )
+    uncertainty = fit_uncertainty(model, pv, sv, tv, split=held_name)
+    test_metrics: dict[str, Any] = {}
+    if data.test_idx:
+        pt, st, tt = predict_distribution(
+            model, data.dataset(data.test_idx), batch_size=batch_size, device=device
+        )
+        test_metrics = held_out_metrics(pt, calibrated_sigma(st, uncertainty), tt)
+    return uncertainty, test_metrics, float(np.mean((pv - tv) ** 2))
+
+
+def run_record(
+    cfg: TrainConfig, data: RunData, device: torch.device, dist: Dist, **extra: Any
+) -> dict[str, Any]:
+    """The fields of ``run.json`` every run has, and ``extra``."""
+    return {
+        "config": cfg.to_dict(),
+        "data": str(data.path),
+        "n_frames": len(data.index.depth_um),
+        "split": data.split.to_dict(),
+        "n_train": len(data.train_idx),
+        "n_val": len(data.val_idx),
+        "n_test": len(data.test_idx),
+        "depth_range_um": [float(data.train_depths.min()), float(data.train_depths.max())],
+        "device": str(device),
+        "world_size": dist.world,
+        "versions": versions(),
+        "threads": torch.get_num_threads(),
+        **extra,
+    }
+
+
+def write_run(run_dir: Path, record: Mapping[str, Any]) -> None:
+    """Write ``run.json`` atomically, as strict JSON (a non-finite number is ``null``)."""
+    atomic_write_text(run_dir / RUN_FILE, _json.dumps(record, indent=2, sort_keys=True) + "\n")

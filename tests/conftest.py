@@ -1,0 +1,236 @@
+"""Shared test fixtures.
+
+Each block below is one group of fixtures; test modules take them as
+arguments and never import each other.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from microdepth._errors import MicrodepthError
+from microdepth.simulate import Camera, Microscope, Optics, Pose, Sample, create_robot, render_scan
+from microdepth.train import TrainConfig, train
+
+
+# ---------------------------------------------------------------------------
+# the command line, blur datasets, tiny training configs, trained-looking
+# batch norms, a constructed robot frame
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="session")
+def run_cli() -> Callable[[str, list[str]], int]:
+    """Run one sub-command the way ``microdepth.cli.main`` does: its exit status."""
+
+    def run(module: str, argv: list[str]) -> int:
+        mod = importlib.import_module(f"microdepth.cli.{module}")
+        parser = argparse.ArgumentParser(prog="microdepth")
+        mod.add_parser(parser.add_subparsers(dest="command", required=True))
+        args = parser.parse_args(argv)
+        try:
+            return int(args.func(args))
+        except MicrodepthError as exc:
+            print(f"microdepth {args.command}: error: {exc}")
+            return 2
+
+    return run
+
+
+def _make_blur_dataset(folder: Path, n: int = 96, size: int = 64, seed: int = 0) -> np.ndarray:
+    """Write an OTMR-layout folder of a ring target whose blur grows with depth.
+
+    The Gaussian blur sigma is 0.4 + 0.35 z px for depths z uniform in
+    [0, 10] um, so sharpness alone determines the depth. Returns the depths.
+    """
+    rng = np.random.default_rng(seed)
+    folder.mkdir(parents=True, exist_ok=True)
+    depths = rng.uniform(0.0, 10.0, n)
+    rows, cols = np.mgrid[:size, :size]
+    lines = []
+    for i, z in enumerate(depths):
+        r0, c0 = size / 2 + rng.uniform(-4, 4, 2)
+        radius = np.hypot(rows - r0, cols - c0)
+        target = np.full((size, size), 200.0)
+        target[(radius > size * 0.12) & (radius < size * 0.22)] = 60.0
+        target[(np.abs(rows - r0) < 1.5) & (radius < size * 0.12)] = 90.0
+        image = cv2.GaussianBlur(target, (0, 0), 0.4 + 0.35 * z)
+        image += rng.normal(0.0, 2.0, image.shape)
+        name = f"frame_{i:04d}.png"
+        cv2.imwrite(str(folder / name), np.clip(image, 0, 255).astype(np.uint8))
+        lines.append(f"{name} 0 {z:.4f}")
+    (folder / "labels.txt").write_text("\n".join(lines) + "\n")
+    return depths
+
+
+@pytest.fixture(scope="session")
+def make_blur_dataset() -> Callable[..., np.ndarray]:
+    """``make_blur_dataset(folder, n=96, size=64, seed=0)``: a blur-vs-depth dataset
+    written to ``folder``; returns its depths."""
+    return _make_blur_dataset
+
+
+def _tiny_config(data: Path, out: Path, **kw: object) -> TrainConfig:
+    values: dict[str, object] = {
+        "out": str(out),
+        "data": str(data),
+        "model": "cnn",
+        "image_size": 32,
+        "epochs": 2,
+        "batch_size": 8,
+        "preprocess": False,
+        "fractions": (0.6, 0.2, 0.2),
+        "device": "cpu",
+        "progress": False,
+    }
+    values.update(kw)
+    return TrainConfig.from_dict(values)
+
+
+@pytest.fixture(scope="session")
+def tiny_config() -> Callable[..., TrainConfig]:
+    """``tiny_config(data, out, **changes)``: a CPU training config that runs in seconds
+    (a 32 px ``cnn``, 2 epochs, batch 8, no preprocessing)."""
+    return _tiny_config
+
+
+def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:
+    g = torch.Generator().manual_seed(seed)
+    for m in model.modules():
+        if isinstance(m, torch.nn.BatchNorm2d):
+            n = m.num_features
+            m.running_mean.copy_(0.2 * torch.randn(n, generator=g))
+            m.running_var.copy_(0.5 + torch.rand(n, generator=g))
+            m.weight.data.copy_(0.5 + torch.rand(n, generator=g))
+            m.bias.data.copy_(0.1 * torch.randn(n, generator=g))
+    return model.eval()
+
+
+@pytest.fixture(scope="session")
+def trained_like() -> Callable[..., torch.nn.Module]:
+    """``trained_like(model, seed=0)``: give every batch norm running statistics and an
+    affine map away from the identity, as training leaves them, so that folding them
+    has something to fold; returns the model in eval mode."""
+    return _trained_like
+
+
+def _synthetic_robot(
+    shape: tuple[int, int], centre: tuple[int, int], radius: int, seed: int = 0
+) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    rows, cols = np.indices(shape)
+    rr = np.hypot(rows - centre[0], cols - centre[1])
+    img = 80.0 + np.linspace(-4, 4, shape[0])[:, None]
+    img = img - 45.0 * ((rr < radius) & (rr > radius / 3)) + 90.0 * (rr <= radius / 3)
+    img += rng.normal(0, 1.2, shape)
+    return np.clip(img, 0, 255).astype(np.uint8)
+
+
+@pytest.fixture(scope="session")
+def synthetic_robot() -> Callable[..., np.ndarray]:
+    """``synthetic_robot(shape, centre, radius, seed=0)``: a uint8 frame of a transparent
+    'ball' (dark halo, bright core) on a shaded, noisy background."""
+    return _synthetic_robot
+
+
+# ---------------------------------------------------------------------------
+# a small simulated robot, and a Gaussian-head model trained on it
+# ---------------------------------------------------------------------------
+@dataclass(frozen=True)
+class SimulatedRobot:
+    """The dumbbell at 0.4 scale (3.5 um across, about 64 px) in ``size`` x ``size``
+    frames from the default camera, which renders fast."""
+
+    size: int = 96
+    #: Depths, um, of the frames `sim_run` is trained on (one side of focus, so the
+    #: depth is a function of the blur alone).
+    trained_range: tuple[float, float] = (1.0, 5.0)
+
+    @property
+    def robot(self) -> object:
+        return create_robot("dumbbell", scale=0.4)
+
+    def frames(
+        self,
+        depths: Sequence[float] | np.ndarray,
+        *,
+        seed: int,
+        pose: Pose | None = None,
+        size: int | None = None,
+    ) -> np.ndarray:
+        """(Z, size, size) uint8 frames of the robot at ``depths`` (um)."""
+        side = self.size if size is None else size
+        return render_scan(self.robot, depths, seed=seed, size=side, pose=pose).images
+
+    def empty(self, seed: int, size: int | None = None) -> np.ndarray:
+        """A frame with no robot: the camera's shading, dust and noise only."""
+        side = self.size if size is None else size
+        camera = Camera()
+        rng = np.random.default_rng(seed)
+        field = camera.illumination((side, side), rng)
+        return camera.expose(np.ones((side, side), np.float32), field, rng)
+
+    def pair(
+        self, depth: float, *, seed: int, offset_um: float = 3.0, size: int = 192
+    ) -> np.ndarray:
+        """Two robots side by side, ``2 * offset_um`` apart, one turned by 90 degrees."""
+        robot = self.robot
+        scope = Microscope(Optics.preset("fast"), size=size)
+        left = scope.intensity(Sample(robot, Pose(offset_um=(0.0, -offset_um))), [depth])[0]
+        right = scope.intensity(
+            Sample(robot, Pose(rotation_deg=90, offset_um=(0.0, offset_um))), [depth]
+        )
+        camera = Camera()
+        rng = np.random.default_rng(seed)
+        field = camera.illumination((size, size), rng)
+        # Weak objects apart from each other: the transmitted intensities multiply.
+        return camera.expose(left * right[0], field, rng)
+
+
+@pytest.fixture(scope="session")
+def sim_robot() -> SimulatedRobot:
+    """The small simulated dumbbell (`SimulatedRobot`)."""
+    return SimulatedRobot()
+
+
+@pytest.fixture(scope="session")
+def sim_run(tmp_path_factory: pytest.TempPathFactory, sim_robot: SimulatedRobot) -> Path:
+    """Run folder of a Gaussian-head ``physics-cnn`` at 48x48 trained once per session
+    on 96 frames of `sim_robot` in its trained range, in four recordings (their own
+    camera patterns and noise)."""
+    base = tmp_path_factory.mktemp("sim_run")
+    data = base / "data"
+    data.mkdir()
+    rng = np.random.default_rng(0)
+    depths = np.sort(rng.uniform(*sim_robot.trained_range, 96))
+    lines = []
+    for k in range(4):
+        scan = sim_robot.frames(depths[k::4], seed=10 + k)
+        for j, (image, z) in enumerate(zip(scan, depths[k::4], strict=True)):
+            name = f"s{k}_f{j:03d}.png"
+            cv2.imwrite(str(data / name), image)
+            lines.append(f"{name} {k} {z:.4f}")
+    (data / "labels.txt").write_text("\n".join(lines) + "\n")
+    torch.set_num_threads(2)
+    cfg = TrainConfig(
+        out=str(base / "run"),
+        data=str(data),
+        model="physics-cnn",
+        head="gaussian",
+        image_size=48,
+        epochs=10,
+        batch_size=16,
+        preprocess=False,
+        fractions=(0.7, 0.15, 0.15),
+        device="cpu",
+        progress=False,
+    )
+    train(cfg)
+    return base / "run"
