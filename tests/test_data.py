@@ -19,13 +19,17 @@ from microdepth._errors import ConfigError, FrameError
 from microdepth.data import (
     TRAINING_FRACTIONS,
     FrameDataset,
+    Preprocessing,
     Split,
     block_ids,
+    prepare_frame,
     split_datasets,
     split_indices,
     training_subset,
 )
-from microdepth.io import DatasetIndex, read_dataset
+from microdepth.io import DatasetIndex, read_dataset, read_frame
+from microdepth.preprocess import preprocess_frame
+from microdepth.samples import real_frame_paths
 
 
 def make_index(depth_um: np.ndarray, scan: np.ndarray | None = None) -> DatasetIndex:
@@ -437,3 +441,22 @@ def test_split_datasets(tmp_path: Path) -> None:
     assert {k: len(v) for k, v in sets.items()} == {"train": 18, "val": 2, "test": 2}
     np.testing.assert_array_equal(sets["test"].indices, split.test)
     assert np.isin(sets["train"].indices, split.train).all()
+
+
+def test_prepare_frame_is_the_chain_or_a_resize_on_the_shipped_frames() -> None:
+    """The one frame -> image path against its parts, on the six real frames."""
+    for path in real_frame_paths():
+        frame = read_frame(path)
+        for size in (224, 112):
+            ready = prepare_frame(frame, Preprocessing(True, 256, size), source=path)
+            chain = preprocess_frame(frame, roi_size=256, out_size=size)
+            np.testing.assert_array_equal(ready.image, chain.image)
+            assert ready.image.dtype == np.float32 and ready.roi == tuple(chain.roi)
+        plain = prepare_frame(frame, Preprocessing(False, 256, 64), source=path)
+        resized = cv2.resize(frame, (64, 64), interpolation=cv2.INTER_AREA)
+        np.testing.assert_array_equal(plain.image, resized)
+        assert plain.roi == (0, 0, *frame.shape)
+    with pytest.raises(FrameError, match=r"x\.png: preprocessing failed: image is constant"):
+        prepare_frame(np.full((40, 40), 0.5, np.float32), Preprocessing(), source="x.png")
+    with pytest.raises(ConfigError, match="roi_size must be an integer >= 8"):
+        Preprocessing(roi_size=-5)

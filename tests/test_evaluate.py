@@ -124,3 +124,42 @@ def test_evaluate_bad_checkpoint(
     assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(bad)]) == 2
     assert "not a safetensors file" in capsys.readouterr().out
     assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(tmp_path / "nope")]) == 2
+
+
+def _strict(text: str) -> object:
+    """Parse JSON as strictly as other readers do: NaN and Infinity are not JSON."""
+
+    def refuse(token: str) -> float:
+        raise ValueError(f"{token} in the JSON text")
+
+    return json.loads(text, parse_constant=refuse)
+
+
+def test_results_are_strict_json(
+    run_dir: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
+) -> None:
+    # Depths in two clusters, none near focus: empty depth bands and no near-focus
+    # sign error, both NaN, which used to be written as NaN.
+    data = run_dir / "data"
+    lines = (data / "labels.txt").read_text().splitlines()
+    gapped = tmp_path / "labels.csv"
+    rows = ["path,depth_um"]
+    for k, line in enumerate(lines):
+        name, _, depth = line.split()
+        rows.append(f"{data / name},{(2.0 if k % 2 else 8.0) + float(depth) / 20:.4f}")
+    gapped.write_text("\n".join(rows) + "\n")
+    argv = ["evaluate", "--checkpoint", str(run_dir / "run"), "--data", str(gapped)]
+    argv += ["--device", "cpu", "--json", "--out", str(tmp_path / "eval"), "--no-plots"]
+    assert run_cli("_evaluate", argv) == 0
+    printed = _strict(capsys.readouterr().out.strip().splitlines()[-1])
+    written = _strict((tmp_path / "eval" / "evaluation.json").read_text())
+    assert printed == written
+    assert isinstance(written, dict)
+    empty = [b for b in written["bands"] if b["n"] == 0]
+    assert empty and all(b["mse"] is None for b in empty)
+    assert written["sign_error_rate_near_focus"] is None
+    run = _strict((run_dir / "run" / "run.json").read_text())
+    assert isinstance(run, dict) and run["finished"]

@@ -14,10 +14,11 @@ import tifffile
 import torch
 
 from microdepth import DepthEstimator
+from microdepth import predict as predict_module
 from microdepth._errors import FrameError, InputError
 from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
-from microdepth.predict import CSV_COLUMNS, FramePrediction
+from microdepth.predict import CSV_COLUMNS, FramePrediction, predict_files
 from microdepth.train import TrainConfig, train
 
 
@@ -106,6 +107,26 @@ def test_predict_cli_keeps_good_rows(
     assert {"box_row0", "box_col1", "robot_found"} <= set(rows[0])
     argv = ["predict", "--checkpoint", str(run_dir / "run"), "--out", str(tmp_path / "b.csv")]
     assert run_cli("_predict", [*argv, str(frames[1]), "--no-progress"]) == 0
+
+
+def test_a_bad_page_of_a_stack_loses_only_itself(run_dir: Path, tmp_path: Path) -> None:
+    """One NaN page of a float stack used to lose the whole stack (no rows at all)."""
+    frames = sorted((run_dir / "data").glob("*.png"))[:4]
+    stack = np.stack([cv2.imread(str(f), cv2.IMREAD_UNCHANGED) for f in frames]) / 255.0
+    stack = stack.astype(np.float32)
+    stack[2, 5, 7] = np.nan
+    tifffile.imwrite(tmp_path / "float.tif", stack, photometric="minisblack")
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    table = predict_files(est, [tmp_path / "float.tif", tmp_path / "missing.png"])
+    assert [int(r["frame"]) for r in table.rows] == [0, 1, 3]
+    assert [(Path(f.file).name, f.frame) for f in table.failed] == [
+        ("float.tif", 2),
+        ("missing.png", None),
+    ]
+    assert "NaN" in table.failed[0].problem and "float.tif frame 2: " in str(table.failed[0])
+    # the good pages have the depths of the same frames read one by one
+    alone = est.predict_batch([stack[0], stack[1], stack[3]]).depth_um
+    np.testing.assert_allclose([float(r["depth_um"]) for r in table.rows], alone, atol=1e-5)
 
 
 @pytest.mark.parametrize("name", ["physics-cnn", "physics-resnet18", "cnn"])
@@ -259,3 +280,17 @@ def test_optimised_estimator_gives_the_plain_models_depths(
     assert plain.inference_model is plain.model is model
     assert any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.model.modules())
     assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fast.inference_model.modules())
+
+
+def test_the_frame_check_thread_follows_torchs_thread_count() -> None:
+    """One torch thread: the check runs in line; more: on the module's own worker."""
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        assert predict_module._check_thread() is None
+        torch.set_num_threads(2)
+        pool = predict_module._check_thread()
+        assert pool is not None and pool is predict_module._check_thread()
+        assert pool._max_workers == 1
+    finally:
+        torch.set_num_threads(threads)

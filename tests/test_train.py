@@ -291,3 +291,85 @@ def test_tiff_stack_needs_and_takes_a_z_step(
     assert result["n"] > 0
     assert run_cli("_evaluate", ["evaluate", "--checkpoint", str(out), "--data", str(tif)]) == 2
     assert "--z-step" in capsys.readouterr().out  # run_cli prints the error line there
+
+
+# ---------------------------------------------------------------------------
+# resume, data paths, failed runs, random state
+# ---------------------------------------------------------------------------
+def test_resume_with_another_lr_is_refused_on_the_command_line(
+    blur_data: Path,
+    tmp_path: Path,
+    run_cli: Callable[[str, list[str]], int],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    out = tmp_path / "run"
+    argv = ["train", "--data", str(blur_data), "--model", "cnn", "--out", str(out)]
+    argv += ["--image-size", "32", "--epochs", "2", "--batch-size", "8", "--no-preprocess"]
+    argv += ["--device", "cpu", "--no-progress"]
+    assert run_cli("_train", argv) == 0
+    files = {name: (out / name).read_bytes() for name in ("run.json", "last.safetensors")}
+    capsys.readouterr()
+    # the finished run was once "resumed" and its run.json rewritten with lr 0.01
+    assert run_cli("_train", [*argv, "--lr", "0.01"]) == 2
+    captured = capsys.readouterr()
+    assert "other settings (lr: 0.001 -> 0.01)" in captured.out
+    assert "resuming" not in captured.err
+    assert {name: (out / name).read_bytes() for name in files} == files
+    # --no-resume starts a new run, and says so
+    assert run_cli("_train", [*argv, "--lr", "0.01", "--no-resume"]) == 0
+    assert "starting a new run" in capsys.readouterr().err
+    run = json.loads((out / "run.json").read_text())
+    assert run["config"]["lr"] == 0.01 and [h["epoch"] for h in run["history"]] == [1, 2]
+
+
+def test_the_data_path_is_stored_absolute(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    make_blur_dataset: Callable[..., np.ndarray],
+    tiny_config: Callable[..., TrainConfig],
+) -> None:
+    (tmp_path / "a").mkdir()
+    make_blur_dataset(tmp_path / "a" / "sim", n=40, size=32, seed=7)
+    monkeypatch.chdir(tmp_path / "a")
+    train(tiny_config(Path("sim"), Path("run"), epochs=1))
+    run = json.loads(Path("run/run.json").read_text())
+    _, meta = ckpt.read_checkpoint(Path("run"))
+    where = str(tmp_path / "a" / "sim")
+    assert run["data"] == run["config"]["data"] == meta.data == where
+    # evaluated from another folder: the run's own test split is found
+    monkeypatch.chdir(tmp_path)
+    assert evaluate(tmp_path / "a" / "run", plots=False).metrics["n"] == run["n_test"]
+    # a dataset that has moved: the message says it is the stored path, and what to do
+    (tmp_path / "a" / "sim").rename(tmp_path / "moved")
+    with pytest.raises(InputError, match=r"the run's stored dataset path .*sim.* --data"):
+        evaluate(tmp_path / "a" / "run", plots=False)
+
+
+def test_a_run_that_cannot_start_leaves_no_folder(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
+    pickled = tmp_path / "whole_model.pth"
+    torch.save(create_model("cnn", image_size=32), pickled)
+    with pytest.raises(InputError) as info:
+        train(tiny_config(blur_data, tmp_path / "a", weights=str(pickled)))
+    # torch's seven lines of advice to unpickle it anyway used to come through
+    assert "\n" not in str(info.value) and "pickled Python objects" in str(info.value)
+    with pytest.raises(InputError, match="fewer than one batch"):
+        train(tiny_config(blur_data, tmp_path / "b", batch_size=200))
+    with pytest.raises(InputError):
+        train(tiny_config(tmp_path / "missing", tmp_path / "c"))
+    assert not any((tmp_path / name).exists() for name in ("a", "b", "c"))
+
+
+def test_training_leaves_the_callers_random_state_alone(
+    blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
+) -> None:
+    torch.manual_seed(123)
+    before = torch.get_rng_state()
+    first = train(tiny_config(blur_data, tmp_path / "a", epochs=1, seed=5))
+    assert torch.equal(torch.get_rng_state(), before)
+    torch.rand(1000)  # another global state: the same seed still gives the same run
+    second = train(tiny_config(blur_data, tmp_path / "b", epochs=1, seed=5))
+    assert first.best_val_mse == second.best_val_mse
+    wa, wb = _weights(first.checkpoint), _weights(second.checkpoint)
+    assert all(torch.equal(wa[k], wb[k]) for k in wa)
