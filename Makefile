@@ -15,6 +15,7 @@ demo: $(STAMP)
 	$(BIN)/microdepth demo --out runs/demo
 
 test: $(STAMP)
+	$(BIN)/lint-imports
 	$(BIN)/python -m pytest -q
 
 lint: $(STAMP)
