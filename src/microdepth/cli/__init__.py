@@ -27,6 +27,7 @@ COMMANDS = (
     "_predict",
     "_watch",
     "_simulate",
+    "_limit",
     "_reproduce",
 )
 

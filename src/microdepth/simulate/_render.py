@@ -146,6 +146,8 @@ class Microscope:
         sample: Sample,
         depths_um: Sequence[float] | np.ndarray,
         shifts_um: np.ndarray | None = None,
+        *,
+        spectra: tuple[int, list[torch.Tensor]] | None = None,
     ) -> np.ndarray:
         """Noise-free intensity frames, 1.0 = unobstructed illumination.
 
@@ -156,6 +158,9 @@ class Microscope:
             Stage defocus of each frame (> 0: focal plane downstream of the robot).
         shifts_um : (Z, 2) ndarray, optional
             Lateral (row, col) displacement per frame, added to the pose's offset.
+        spectra : (grid, spectra), optional
+            ``exit_spectra(sample)`` computed before, so that several calls on
+            one pose pass through the robot once.
 
         Returns
         -------
@@ -168,7 +173,7 @@ class Microscope:
         if shifts.shape != (depths.size, 2):
             raise ConfigError(f"shifts_um must have shape ({depths.size}, 2), got {shifts.shape}")
         shifts = shifts + np.asarray(sample.pose.offset_um, dtype=np.float64)[None, :]
-        grid, spectra = self.exit_spectra(sample)
+        grid, spectra_ = self.exit_spectra(sample) if spectra is None else spectra
         opt = self.optics
         weights = np.asarray(opt.wavelength_weights, np.float64)
         weights = weights / weights.sum()
@@ -176,7 +181,7 @@ class Microscope:
         total = torch.zeros((depths.size, self.size, self.size), dtype=torch.float32)
         z_t = torch.as_tensor(depths, dtype=torch.float32)
         s_t = torch.as_tensor(shifts, dtype=torch.float32)
-        for wl, w, spec in zip(opt.wavelengths_um, weights, spectra, strict=True):
+        for wl, w, spec in zip(opt.wavelengths_um, weights, spectra_, strict=True):
             imager = _imager(opt, wl, grid, str(self.device))
             frames = imager.intensity(spec, z_t, s_t)
             crop = frames[:, start : start + self.size, start : start + self.size]

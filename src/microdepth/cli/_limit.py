@@ -1,0 +1,117 @@
+"""``microdepth limit``: the physical limit of depth precision of a simulated setup."""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+import numpy as np
+
+from microdepth.simulate import depth_crlb, list_robots, write_bound
+
+
+def _positive_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (value > 0 and math.isfinite(value)):
+        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    return value
+
+
+def _finite_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
+    return value
+
+
+class _DepthRange(argparse.Action):
+    """Two finite depths LO < HI."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        lo, hi = values
+        if not lo < hi:
+            parser.error(f"argument {option_string}: expected LO < HI, got {lo:g} {hi:g}")
+        setattr(namespace, self.dest, (lo, hi))
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "limit",
+        help="Cramer-Rao lower bound on depth of a simulated robot (the physical limit)",
+        description=(
+            "Compute the Cramer-Rao lower bound on the depth z of a simulated robot from the "
+            "wave-optics simulator and the camera's noise, with the pose known and unknown, "
+            "at full resolution and at the network's input, and write limit.csv, limit.json "
+            "and limit.png into --out."
+        ),
+    )
+    p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
+    p.add_argument(
+        "--z-range", type=_finite_float, nargs=2, action=_DepthRange, default=(-8.0, 8.0),
+        metavar=("LO", "HI"),
+        help="depth range in um (default -8 8)",
+    )  # fmt: skip
+    p.add_argument("--n-depths", type=_positive_int, default=20, help="depths (default 20)")
+    p.add_argument(
+        "--photons", type=_positive_float, default=None,
+        help="photo-electrons per pixel at the background level (default: the camera's, 790)",
+    )  # fmt: skip
+    p.add_argument(
+        "--image-size", type=_positive_int, default=224,
+        help="network input side after the 256 px ROI (default 224)",
+    )  # fmt: skip
+    p.add_argument("--size", type=_positive_int, default=256, help="frame side (default 256)")
+    p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
+    p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def _span(values: np.ndarray) -> str:
+    finite = values[np.isfinite(values)] * 1e3
+    if finite.size == 0:
+        return "inf"
+    return f"{np.min(finite):.3g}-{np.max(finite):.3g} nm (median {np.median(finite):.3g})"
+
+
+def run(args: argparse.Namespace) -> int:
+    lo, hi = args.z_range
+    bound = depth_crlb(
+        args.robot,
+        np.linspace(lo, hi, args.n_depths),
+        photons_per_pixel=args.photons,
+        image_size=args.image_size,
+        size=args.size,
+        preset=args.preset,
+        device=args.device,
+        progress=not args.quiet,
+    )
+    paths = write_bound(bound, args.out)
+    s = bound.settings
+    print(
+        f"{s.robot}, {s.photons_per_pixel:.0f} photons per background pixel, "
+        f"z {lo:g}..{hi:g} um, {args.n_depths} depths"
+    )
+    print(f"  {s.size} px, pose known:    {_span(bound.crlb_known_um)}")
+    print(f"  {s.size} px, pose unknown:  {_span(bound.crlb_full_um)}")
+    print(f"  input {s.image_size} px, known:   {_span(bound.input_known_um)}")
+    print(f"  input {s.image_size} px, unknown: {_span(bound.input_full_um)}")
+    print("wrote " + ", ".join(str(path) for path in paths))
+    return 0

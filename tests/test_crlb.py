@@ -1,0 +1,353 @@
+"""Cramer-Rao bounds on depth: the Fisher machinery against closed forms, the simulator's
+bound against its own maximum-likelihood fits, and `microdepth limit`.
+
+The simulated cases use the dumbbell at 0.4 scale (3.5 um across) in 64-pixel frames,
+which render in a fraction of a second per pose.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import cv2
+import numpy as np
+import pytest
+from scipy.special import ndtr
+
+from microdepth.cli import main
+from microdepth.preprocess import resize
+from microdepth.simulate import (
+    Camera,
+    DerivativeSteps,
+    IlluminationField,
+    Microscope,
+    Optics,
+    PixelNoise,
+    Sample,
+    binned_fisher,
+    bound_per_bin,
+    create_robot,
+    crlb,
+    depth_crlb,
+    fisher_information,
+    fisher_matrix,
+    resize_weights,
+)
+
+ROBOT = create_robot("dumbbell", scale=0.4)
+SIZE = 64
+#: No clipping at the depths used below (the brightest pixel stays < 220 DN), no codec blur.
+CAMERA = Camera(correlation_px=0.0, background_dn=60.0)
+DEPTHS = (-3.0, -1.5, 0.0, 2.0, 3.0)
+
+
+@pytest.fixture(scope="module")
+def small_bound():
+    return depth_crlb(ROBOT, DEPTHS, size=SIZE, image_size=32, camera=CAMERA)
+
+
+# --------------------------------------------------------------------------- closed forms
+
+S0_PX, Z_R_UM, SPOT_PHOTONS = 2.5, 1.0, 2.0e4
+
+
+def _spot(theta: np.ndarray, n: int = 64, background: float = 0.0) -> np.ndarray:
+    """Photons per pixel of a 2-D Gaussian spot of width s(z)^2 = s0^2 (1 + (z / zR)^2).
+
+    theta = (z_um[, row_px, col_px, background]); sampled at pixel centres, so the
+    sum over pixels is the integral of the continuous spot to many digits.
+    """
+    z = theta[0]
+    row, col = (theta[1], theta[2]) if theta.size > 1 else (0.0, 0.0)
+    bg = theta[3] if theta.size > 3 else background
+    s2 = S0_PX**2 * (1.0 + (z / Z_R_UM) ** 2)
+    r = np.arange(n) - (n - 1) / 2.0
+    rr, cc = np.meshgrid(r - row, r - col, indexing="ij")
+    return SPOT_PHOTONS * np.exp(-(rr**2 + cc**2) / (2.0 * s2)) / (2.0 * math.pi * s2) + bg
+
+
+def _spot_bound_um(z: float) -> float:
+    """Poisson CRLB on z of the spot, N photons in all.
+
+    I_s = 4 N / s^2 for the width, so sigma_z = zR^2 (1 + (z / zR)^2) / (2 |z| sqrt N).
+    """
+    return Z_R_UM**2 * (1.0 + (z / Z_R_UM) ** 2) / (2.0 * abs(z) * math.sqrt(SPOT_PHOTONS))
+
+
+@pytest.mark.parametrize("z", [0.3, 1.0, 2.0, -1.5])
+def test_gaussian_spot_matches_closed_form(z):
+    fisher = fisher_information(_spot, [z], lambda mean: mean, [1e-3])
+    known, full = crlb(fisher)
+    assert float(known) == pytest.approx(_spot_bound_um(z), rel=0.01)
+    assert float(full) == float(known)
+
+
+def test_spot_diverges_in_focus_and_without_depth_dependence():
+    known, full = crlb(fisher_information(_spot, [0.0], lambda m: m, [1e-3]))
+    assert np.isinf(known) and np.isinf(full)
+
+    def no_depth(theta: np.ndarray) -> np.ndarray:
+        return np.full((8, 8), 100.0 + 0.0 * theta[0])
+
+    assert np.all(np.isinf(crlb(fisher_information(no_depth, [1.0], lambda m: m, [0.1]))))
+    # near focus the bound is finite but grows like 1 / |z|
+    near = [crlb(fisher_information(_spot, [z], lambda m: m, [1e-4]))[0] for z in (0.01, 0.001)]
+    assert near[1] == pytest.approx(10.0 * near[0], rel=0.01)
+
+
+def test_nuisance_parameters_never_lower_the_bound():
+    theta_extra = [0.0, 0.0, 5.0]  # shift (px) and a background of 5 photons per pixel
+    steps = [1e-3, 1e-3, 1e-3, 1e-3]
+    for z in (0.3, 0.8, 1.5, 3.0):
+        fisher = fisher_information(_spot, [z, *theta_extra], lambda m: m, steps)
+        known, full = crlb(fisher)
+        assert full >= known
+    # the background trades against the width: an unknown background costs precision
+    fisher = fisher_information(_spot, [1.0, *theta_extra], lambda m: m, steps)
+    known, full = crlb(fisher)
+    assert full > 1.005 * known
+    # a nuisance parameter the frame says nothing about leaves the bound alone
+    padded = np.zeros((5, 5))
+    padded[:4, :4] = fisher
+    assert crlb(padded)[1] == pytest.approx(full, rel=1e-9)
+
+
+def test_simulated_bound_full_at_least_known(small_bound):
+    b = small_bound
+    assert np.all(b.crlb_full_um >= b.crlb_known_um)
+    assert np.all(b.input_full_um >= b.input_known_um)
+    # binning can only lose information: the network input's bound is never lower
+    assert np.all(b.input_known_um >= b.crlb_known_um * (1 - 1e-9))
+    assert np.all(np.isfinite(b.crlb_full_um)) and np.all(b.crlb_full_um < 0.05)
+    assert b.fisher.shape == (len(DEPTHS), 5, 5)
+    assert b.parameters == ("z_um", "row_um", "col_um", "rotation_deg", "gain")
+
+
+def test_simulated_bound_diverges_without_a_robot():
+    # a robot of the medium's own index scatters nothing: no frame depends on z
+    ghost = create_robot("dumbbell", scale=0.4, n_particle=Optics().n_medium)
+    b = depth_crlb(ghost, [1.0], size=SIZE, image_size=None, camera=CAMERA, nuisance=())
+    assert np.isinf(b.crlb_known_um[0]) or b.crlb_known_um[0] > 1e3
+
+
+# --------------------------------------------------------------------------- noise and scaling
+
+
+def test_bound_falls_as_one_over_sqrt_photons():
+    # 16-bit (rounding negligible), no read noise, a dim background: nothing clips
+    camera = CAMERA.with_(read_noise_e=0.0, bit_depth=16, background_dn=30.0)
+    scaled = []
+    for photons in (100.0, 1000.0, 10000.0):
+        b = depth_crlb(
+            ROBOT, (-2.0, 2.5), photons_per_pixel=photons, size=SIZE, image_size=None,
+            camera=camera, nuisance=("row_um", "gain"),
+        )  # fmt: skip
+        scaled.append(np.concatenate([b.crlb_known_um, b.crlb_full_um]) * math.sqrt(photons))
+    np.testing.assert_allclose(scaled[1], scaled[0], rtol=2e-3)
+    np.testing.assert_allclose(scaled[2], scaled[0], rtol=2e-3)
+    # read noise only adds variance: the bound rises
+    noisy = depth_crlb(
+        ROBOT, (-2.0,), photons_per_pixel=100.0, size=SIZE, image_size=None,
+        camera=camera.with_(read_noise_e=20.0), nuisance=(),
+    )  # fmt: skip
+    assert noisy.crlb_known_um[0] > 1.2 * scaled[0][0] / 10.0
+
+
+def _censored_information(mu: float, sigma: float, top: float) -> float:
+    """Information on mu of clip(N(mu, sigma^2), 0, top), from the outcomes' probabilities alone."""
+    edges = np.linspace(0.0, top, 20001)
+
+    def probs(m: float) -> np.ndarray:
+        cdf = ndtr((edges - m) / sigma)
+        return np.concatenate([[cdf[0]], np.diff(cdf), [1.0 - cdf[-1]]])
+
+    h = 1e-3 * sigma
+    p, dp = probs(mu), (probs(mu + h) - probs(mu - h)) / (2 * h)
+    keep = p > 1e-300
+    return float(np.sum(dp[keep] ** 2 / p[keep]))
+
+
+def test_clipped_pixels_carry_less_information():
+    noise = PixelNoise(photons_per_dn=0.5, read_noise_dn=1.0, quantisation_dn2=0.0)
+    means = np.array([2.0, 100.0, 250.0, 255.0, 262.0, 400.0])
+    sigma = np.sqrt(noise.variance(means))
+    info = 1.0 / noise.effective_variance(means)
+    reference = [_censored_information(m, s, 255.0) for m, s in zip(means, sigma, strict=True)]
+    np.testing.assert_allclose(info, reference, rtol=2e-3, atol=1e-12)
+    assert info[1] == pytest.approx(1.0 / sigma[1] ** 2, rel=1e-9)
+    assert info[-1] < 1e-4 * info[1]
+    # the clipped value's slope and variance, against quadrature
+    slope, var = noise.clipped_response(means)
+    for m, s, sl, v in zip(means, sigma, slope, var, strict=True):
+        x = np.linspace(m - 12 * s, m + 12 * s, 200001)
+        w = np.exp(-0.5 * ((x - m) / s) ** 2)
+        w /= w.sum()
+        y = np.clip(x, 0.0, 255.0)
+        assert sl == pytest.approx(float(np.sum(w[(x > 0) & (x < 255)])), abs=1e-4)
+        assert v == pytest.approx(float(np.sum(w * y * y) - np.sum(w * y) ** 2), rel=1e-3, abs=1e-6)
+
+
+def test_noise_from_camera_maps_photons_to_gray_levels():
+    noise = PixelNoise.from_camera(Camera(), photons_per_pixel=300.0)
+    assert noise.photons_per_dn == pytest.approx(300.0 / 79.0)
+    assert noise.read_noise_dn == pytest.approx(10.0 / noise.photons_per_dn)
+    # at the background: 300 photons of shot noise, 10 e- read noise, 1/12 DN^2 rounding
+    expected = (300.0 + 100.0) / noise.photons_per_dn**2 + 1.0 / 12.0
+    assert noise.variance(np.array([79.0]))[0] == pytest.approx(expected)
+    assert PixelNoise.from_camera(Camera()).photons_per_dn == 10.0
+    sixteen = PixelNoise.from_camera(Camera(bit_depth=16))
+    assert sixteen.quantisation_dn2 == pytest.approx(1.0 / (12.0 * 257.0**2))
+
+
+# --------------------------------------------------------------------------- attainability
+
+
+def _ml_depths(frames: np.ndarray, table: np.ndarray, z_table: np.ndarray, noise) -> np.ndarray:
+    """Maximum-likelihood depth of each frame (R, P) under Gaussian noise of variance(mean).
+
+    Nodes of the table (K, P) first, then the mean interpolated by the local quadratic
+    through the best node and its neighbours, on a fine grid and a parabola at its best.
+    """
+    var = noise.variance(table)
+    cost = (
+        (frames**2) @ (1.0 / var).T - 2.0 * frames @ (table / var).T
+        + np.sum(table**2 / var + np.log(var), axis=1)[None]
+    )  # fmt: skip
+    best = np.clip(np.argmin(cost, axis=1), 1, len(z_table) - 2)
+    t = np.linspace(-1.0, 1.0, 81)
+    out = np.empty(len(frames))
+    for r, k in enumerate(best):
+        lo, mid, hi = table[k - 1], table[k], table[k + 1]
+        mean = mid + t[:, None] * (hi - lo) / 2 + t[:, None] ** 2 * (hi - 2 * mid + lo) / 2
+        v = noise.variance(mean)
+        c = np.sum((frames[r] - mean) ** 2 / v + np.log(v), axis=1)
+        i = int(np.clip(np.argmin(c), 1, t.size - 2))
+        curv = c[i - 1] - 2 * c[i] + c[i + 1]
+        shift = 0.5 * (c[i - 1] - c[i + 1]) / curv if curv > 0 else 0.0
+        out[r] = z_table[k] + (t[i] + shift * (t[1] - t[0])) * (z_table[1] - z_table[0])
+    return out
+
+
+def test_maximum_likelihood_reaches_the_bound():
+    z0, n_frames = 2.0, 300
+    bound = depth_crlb(ROBOT, [z0], size=SIZE, image_size=None, camera=CAMERA, nuisance=())
+    sigma = float(bound.crlb_known_um[0])
+    scope = Microscope(Optics.preset("fast"), CAMERA, size=SIZE)
+    sample = Sample(ROBOT)
+    step = sigma / 2.0
+    z_table = z0 + step * np.arange(-16, 17)
+    table = scope.intensity(sample, z_table).astype(np.float64) * CAMERA.background_dn
+    assert table.max() < 230.0  # no clipping: the Gaussian likelihood is the camera's
+    flat = IlluminationField(np.ones((SIZE, SIZE), np.float32), [])
+    rng = np.random.default_rng(7)
+    frames, _ = scope.record(sample, np.full(n_frames, z0), rng, illumination=flat)
+    noise = PixelNoise.from_camera(CAMERA)
+    estimates = _ml_depths(
+        frames.reshape(n_frames, -1).astype(np.float64),
+        table.reshape(len(z_table), -1), z_table, noise,
+    )  # fmt: skip
+    rmse = float(np.sqrt(np.mean((estimates - z0) ** 2)))
+    assert abs(float(np.mean(estimates)) - z0) < 0.3 * sigma  # unbiased
+    assert rmse == pytest.approx(sigma, rel=0.2)
+
+
+# --------------------------------------------------------------------------- steps and binning
+
+
+def test_derivative_steps_converged(small_bound):
+    half = depth_crlb(
+        ROBOT, DEPTHS, size=SIZE, image_size=32, camera=CAMERA, steps=DerivativeSteps().halved()
+    )
+    for name in ("crlb_known_um", "crlb_full_um", "input_known_um", "input_full_um"):
+        np.testing.assert_allclose(getattr(half, name), getattr(small_bound, name), rtol=0.01)
+
+
+@pytest.mark.parametrize(("size_in", "size_out"), [(256, 112), (256, 224), (96, 48), (64, 100)])
+def test_resize_weights_are_the_preprocessing_resize(size_in, size_out):
+    a = resize_weights(size_in, size_out)
+    frame = np.random.default_rng(0).random((size_in, size_in)).astype(np.float32)
+    np.testing.assert_allclose(a @ frame @ a.T, resize(frame, size_out), atol=2e-6)
+    np.testing.assert_allclose(a.sum(axis=1), 1.0, atol=1e-6)
+
+
+def test_binning_keeps_information_of_blockwise_constant_means():
+    rng = np.random.default_rng(1)
+    blocks = rng.random((3, 16, 16))
+    jac = np.kron(blocks, np.ones((4, 4)))  # constant over each 4 x 4 block
+    var = np.kron(rng.uniform(1.0, 5.0, (16, 16)), np.ones((4, 4)))
+    np.testing.assert_allclose(binned_fisher(jac, var, 16), fisher_matrix(jac, var), rtol=1e-9)
+    # a pattern that averages out over every block is lost
+    checker = np.indices((64, 64)).sum(axis=0) % 2 * 2.0 - 1.0
+    lost = binned_fisher(checker[None], var, 16)
+    assert lost[0, 0] < 1e-20 * fisher_matrix(checker[None], var)[0, 0] + 1e-20
+
+
+def test_binning_at_a_fractional_factor_never_gains():
+    rng = np.random.default_rng(2)
+    r = np.linspace(-1, 1, 256)
+    smooth = np.stack([np.outer(np.sin(3 * r + k), np.cos(2 * r - k)) for k in range(3)])
+    rough = rng.standard_normal((2, 256, 256))
+    var = rng.uniform(1.0, 30.0, (256, 256))
+    smooth_var = 10.0 + 5.0 * np.outer(np.cos(r), np.sin(2 * r))
+    for jac, v in ((smooth, var), (rough, var), (smooth, smooth_var)):
+        full = fisher_matrix(jac, v)
+        for out in (112, 224):
+            binned = binned_fisher(jac, v, out)
+            assert np.linalg.eigvalsh(full - binned).min() > -1e-9 * np.trace(full)
+    # a mean and noise smooth on the scale of the bins keep nearly all the information;
+    # averaging pixels of unequal noise with equal weights loses some (harmonic vs
+    # arithmetic mean of the variances)
+    ratio = binned_fisher(smooth, smooth_var, 112)[0, 0] / fisher_matrix(smooth, smooth_var)[0, 0]
+    assert 0.99 < ratio <= 1.0
+    ratio = binned_fisher(smooth, var, 112)[0, 0] / fisher_matrix(smooth, var)[0, 0]
+    assert 0.4 < ratio < 0.8
+
+
+# --------------------------------------------------------------------------- bins, CLI
+
+
+def test_bound_per_bin_is_the_rms_of_the_bound(small_bound):
+    binned = bound_per_bin(small_bound, [-4.0, -1.0, 2.0, 4.0, 5.0])
+    np.testing.assert_array_equal(binned.counts, [2, 1, 2, 0])
+    expected = math.sqrt(np.mean(small_bound.crlb_full_um[3:5] ** 2))
+    assert binned.full_um[2] == pytest.approx(expected)
+    assert binned.known_um[1] == pytest.approx(small_bound.crlb_known_um[2])
+    assert np.isnan(binned.full_um[3])
+    np.testing.assert_allclose(binned.centres_um, [-2.5, 0.5, 3.0, 4.5])
+
+
+def test_limit_cli_writes_csv_and_png(tmp_path, capsys):
+    out = tmp_path / "limit"
+    status = main(
+        ["limit", "--robot", "dumbbell", "--size", "96", "--z-range", "-7", "-1", "--n-depths",
+         "4", "--photons", "300", "--image-size", "48", "--out", str(out), "--quiet"]
+    )  # fmt: skip
+    assert status == 0
+    assert "pose unknown" in capsys.readouterr().out
+    rows = np.loadtxt(out / "limit.csv", delimiter=",", skiprows=1)
+    assert rows.shape == (4, 5)
+    z, known, full, in_known, in_full = rows.T
+    np.testing.assert_allclose(z, np.linspace(-7.0, -1.0, 4))
+    assert np.all(full >= known) and np.all(in_full >= in_known) and np.all(in_known >= known)
+    # away from focus the defocus blur spreads the signal: the bound grows with |z|
+    for column in (known, full, in_known, in_full):
+        assert np.all(np.diff(column) < 0)
+    assert np.all((known > 1e-4) & (known < 0.1))
+    settings = json.loads((out / "limit.json").read_text())["settings"]
+    assert settings["photons_per_pixel"] == pytest.approx(300.0)
+    assert settings["camera"]["gain_e_per_dn"] == pytest.approx(300.0 / 79.0)
+    png = cv2.imread(str(out / "limit.png"))
+    assert png is not None and png.shape[0] > 200 and png.std() > 10
+
+
+@pytest.mark.parametrize(
+    ("option", "value", "message"),
+    [("--photons", "-3", "positive"), ("--photons", "nan", "positive"),
+     ("--n-depths", "0", "positive"), ("--image-size", "x", "whole number")],
+)  # fmt: skip
+def test_limit_cli_rejects_bad_numbers(tmp_path, capsys, option, value, message):
+    with pytest.raises(SystemExit):
+        main(["limit", option, value, "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert err.startswith("microdepth limit: error: argument") and message in err
