@@ -79,7 +79,7 @@ def _spot_bound_um(z: float) -> float:
 def test_gaussian_spot_matches_closed_form(z):
     fisher = fisher_information(_spot, [z], lambda mean: mean, [1e-3])
     known, full = crlb(fisher)
-    assert float(known) == pytest.approx(_spot_bound_um(z), rel=0.01)
+    assert float(known) == pytest.approx(_spot_bound_um(z), rel=1e-4)
     assert float(full) == float(known)
 
 
@@ -144,8 +144,8 @@ def test_bound_falls_as_one_over_sqrt_photons():
             camera=camera, nuisance=("row_um", "gain"),
         )  # fmt: skip
         scaled.append(np.concatenate([b.crlb_known_um, b.crlb_full_um]) * math.sqrt(photons))
-    np.testing.assert_allclose(scaled[1], scaled[0], rtol=2e-3)
-    np.testing.assert_allclose(scaled[2], scaled[0], rtol=2e-3)
+    np.testing.assert_allclose(scaled[1], scaled[0], rtol=1e-4)
+    np.testing.assert_allclose(scaled[2], scaled[0], rtol=1e-4)
     # read noise only adds variance: the bound rises
     noisy = depth_crlb(
         ROBOT, (-2.0,), photons_per_pixel=100.0, size=SIZE, image_size=None,
@@ -276,7 +276,7 @@ def test_binning_keeps_information_of_blockwise_constant_means():
     blocks = rng.random((3, 16, 16))
     jac = np.kron(blocks, np.ones((4, 4)))  # constant over each 4 x 4 block
     var = np.kron(rng.uniform(1.0, 5.0, (16, 16)), np.ones((4, 4)))
-    np.testing.assert_allclose(binned_fisher(jac, var, 16), fisher_matrix(jac, var), rtol=1e-9)
+    np.testing.assert_allclose(binned_fisher(jac, var, 16), fisher_matrix(jac, var), rtol=1e-8)
     # a pattern that averages out over every block is lost
     checker = np.indices((64, 64)).sum(axis=0) % 2 * 2.0 - 1.0
     lost = binned_fisher(checker[None], var, 16)

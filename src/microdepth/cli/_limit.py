@@ -10,24 +10,23 @@ import numpy as np
 from microdepth.simulate import depth_crlb, list_robots, write_bound
 
 
-def _positive_float(text: str) -> float:
+def _number(text: str, *, positive: bool) -> float:
     try:
         value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (value > 0 and math.isfinite(value)):
-        raise argparse.ArgumentTypeError(f"expected a positive finite number, got {text!r}")
+    if not math.isfinite(value) or (positive and value <= 0):
+        kind = "a positive finite" if positive else "a finite"
+        raise argparse.ArgumentTypeError(f"expected {kind} number, got {text!r}")
     return value
+
+
+def _positive_float(text: str) -> float:
+    return _number(text, positive=True)
 
 
 def _finite_float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
-    return value
+    return _number(text, positive=False)
 
 
 def _positive_int(text: str) -> int:

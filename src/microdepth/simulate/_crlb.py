@@ -35,8 +35,8 @@ from microdepth.simulate._fisher import (
     fisher_matrix,
 )
 from microdepth.simulate._optics import Optics
-from microdepth.simulate._render import Microscope, Sample
-from microdepth.simulate._sample import Pose, Robot, create_robot
+from microdepth.simulate._render import Microscope, Sample, _as_robot
+from microdepth.simulate._sample import Pose, Robot
 
 __all__ = [
     "NUISANCE",
@@ -157,10 +157,6 @@ class DepthBound:
         """Settings and rows in plain types (JSON; inf and NaN stay floats)."""
         rows = [dict(zip(self.COLUMNS, row, strict=True)) for row in self.to_rows()]
         return {"settings": self.settings.to_dict(), "parameters": self.parameters, "rows": rows}
-
-
-def _as_robot(robot: str | Robot) -> Robot:
-    return create_robot(robot) if isinstance(robot, str) else robot
 
 
 def _check_nuisance(nuisance: Sequence[str]) -> tuple[str, ...]:
@@ -455,13 +451,20 @@ def bound_per_bin(bound: DepthBound, edges_um: Sequence[float] | np.ndarray) -> 
 
 
 def plot_bound(bound: DepthBound, path: str | os.PathLike[str]) -> Path:
-    """PNG of the bound against depth (log y, nm): pose known and unknown, both resolutions."""
+    """PNG of the bound against depth: pose known and unknown, both resolutions.
+
+    Top: the bounds in nm on a log axis. Bottom: each bound over the
+    full-resolution, pose-known one, which shows what the nuisance parameters
+    and the network's input cost.
+    """
     # matplotlib's object API without pyplot: no backend is chosen for the caller
     from matplotlib.figure import Figure
+    from matplotlib.ticker import FormatStrFormatter
 
     s = bound.settings
-    fig = Figure(figsize=(6.0, 4.0), dpi=120)
-    ax = fig.subplots()
+    fig = Figure(figsize=(6.4, 5.6), dpi=120)
+    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1.0))
+    reference = bound.crlb_known_um
     curves = [
         (bound.crlb_known_um, f"{s.size} px, pose known", "C0", "-"),
         (bound.crlb_full_um, f"{s.size} px, pose unknown", "C0", "--"),
@@ -469,15 +472,23 @@ def plot_bound(bound: DepthBound, path: str | os.PathLike[str]) -> Path:
         (bound.input_full_um, f"input {s.image_size} px, pose unknown", "C1", "--"),
     ]
     for values, label, colour, style in curves:
-        nm = np.where(np.isfinite(values), values * 1e3, np.nan)
-        if np.any(np.isfinite(nm)):
-            ax.plot(bound.depths_um, nm, style, color=colour, marker=".", label=label)
-    ax.set_yscale("log")
-    ax.set_xlabel("depth z (um)")
-    ax.set_ylabel("Cramer-Rao bound on z (nm)")
-    ax.set_title(f"{s.robot}, {s.photons_per_pixel:.0f} photons per background pixel")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
+        finite = np.isfinite(values)
+        if not np.any(finite):
+            continue
+        nm = np.where(finite, values * 1e3, np.nan)
+        top.plot(bound.depths_um, nm, style, color=colour, marker=".", label=label)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            bottom.plot(bound.depths_um, values / reference, style, color=colour, marker=".")
+    top.set_yscale("log")
+    top.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    top.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
+    top.set_ylabel("Cramer-Rao bound on z (nm)")
+    top.set_title(f"{s.robot}, {s.photons_per_pixel:.0f} photons per background pixel")
+    top.legend(fontsize=8)
+    bottom.set_ylabel(f"over {s.size} px known")
+    bottom.set_xlabel("depth z (um)")
+    for ax in (top, bottom):
+        ax.grid(True, which="both", alpha=0.3)
     fig.tight_layout()
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)

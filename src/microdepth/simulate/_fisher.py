@@ -44,6 +44,9 @@ MeanFn = Callable[[np.ndarray], np.ndarray]
 #: The noise variance of each pixel of a mean image: (...) -> (...).
 VarianceFn = Callable[[np.ndarray], np.ndarray]
 
+#: Ridge added to the covariance of resized pixels, relative to their mean variance.
+RIDGE = 1e-10
+
 _SQRT_2_OVER_PI = math.sqrt(2.0 / math.pi)
 _INV_SQRT_2PI = 1.0 / math.sqrt(2.0 * math.pi)
 
@@ -350,7 +353,8 @@ def binned_fisher(jacobian: np.ndarray, variance: np.ndarray, size_out: int) -> 
         mean the weighted mean, its variance the sum of squared weights times
         the variances: the mean variance over the number of pixels averaged,
         for equal weights); where the factor is not an integer, neighbours
-        share source pixels and S holds those covariances. With locally
+        share source pixels and S holds those covariances (plus a ridge of
+        ``RIDGE`` times its mean variance, which keeps it invertible). With locally
         constant means over each block of an integer factor the information
         equals that of the full frame; it never exceeds it.
     """
@@ -368,6 +372,11 @@ def binned_fisher(jacobian: np.ndarray, variance: np.ndarray, size_out: int) -> 
         return np.zeros((j.shape[0], j.shape[0]))
     if not np.all(active):
         cov, jb = cov[active][:, active].tocsc(), jb[active]
+    # Neighbours whose noisy source pixels are all shared (beside padding or pixels
+    # clipped deep below their noise) make S singular; a ridge of RIDGE times the mean
+    # variance leaves the information of the others, lowered by about that fraction.
+    ridge = RIDGE * float(np.mean(cov.diagonal()))
+    cov = (cov + scipy.sparse.identity(cov.shape[0], format="csc") * ridge).tocsc()
     solved = scipy.sparse.linalg.splu(cov).solve(jb)
     out = jb.T @ solved
     return 0.5 * (out + out.T)
