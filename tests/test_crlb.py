@@ -203,29 +203,37 @@ def test_noise_from_camera_maps_photons_to_gray_levels():
 # --------------------------------------------------------------------------- attainability
 
 
-def _ml_depths(frames: np.ndarray, table: np.ndarray, z_table: np.ndarray, noise) -> np.ndarray:
-    """Maximum-likelihood depth of each frame (R, P) under Gaussian noise of variance(mean).
-
-    Nodes of the table (K, P) first, then the mean interpolated by the local quadratic
-    through the best node and its neighbours, on a fine grid and a parabola at its best.
-    """
-    var = noise.variance(table)
-    cost = (
-        (frames**2) @ (1.0 / var).T - 2.0 * frames @ (table / var).T
-        + np.sum(table**2 / var + np.log(var), axis=1)[None]
+def _gaussian_cost(frames: np.ndarray, means: np.ndarray, noise: PixelNoise) -> np.ndarray:
+    """-2 log-likelihood (R, K) of frames (R, P) under means (K, P), Gaussian of variance(mean)."""
+    var = noise.variance(means)
+    return (
+        (frames**2) @ (1.0 / var).T - 2.0 * frames @ (means / var).T
+        + np.sum(means**2 / var + np.log(var), axis=1)[None]
     )  # fmt: skip
-    best = np.clip(np.argmin(cost, axis=1), 1, len(z_table) - 2)
-    t = np.linspace(-1.0, 1.0, 81)
+
+
+def _ml_depths(
+    frames: np.ndarray, table: np.ndarray, z_table: np.ndarray, noise: PixelNoise
+) -> np.ndarray:
+    """Maximum-likelihood depth of each frame (R, P) from a table of means (K, P) at z_table.
+
+    The best node first, then the mean interpolated by the local quadratic through
+    that node and its neighbours on a fine grid, and a parabola through the best three.
+    """
+    best = np.clip(np.argmin(_gaussian_cost(frames, table, noise), axis=1), 1, len(z_table) - 2)
+    t = np.linspace(-1.0, 1.0, 41)[:, None]
     out = np.empty(len(frames))
-    for r, k in enumerate(best):
+    for k in np.unique(best):
         lo, mid, hi = table[k - 1], table[k], table[k + 1]
-        mean = mid + t[:, None] * (hi - lo) / 2 + t[:, None] ** 2 * (hi - 2 * mid + lo) / 2
-        v = noise.variance(mean)
-        c = np.sum((frames[r] - mean) ** 2 / v + np.log(v), axis=1)
-        i = int(np.clip(np.argmin(c), 1, t.size - 2))
-        curv = c[i - 1] - 2 * c[i] + c[i + 1]
-        shift = 0.5 * (c[i - 1] - c[i + 1]) / curv if curv > 0 else 0.0
-        out[r] = z_table[k] + (t[i] + shift * (t[1] - t[0])) * (z_table[1] - z_table[0])
+        fine = mid + t * (hi - lo) / 2 + t**2 * (hi - 2 * mid + lo) / 2
+        cost = _gaussian_cost(frames[best == k], fine, noise)
+        i = np.clip(np.argmin(cost, axis=1), 1, t.size - 2)
+        rows = np.arange(len(i))
+        c0, c1, c2 = cost[rows, i - 1], cost[rows, i], cost[rows, i + 1]
+        curv = c0 - 2 * c1 + c2
+        shift = np.where(curv > 0, 0.5 * (c0 - c2) / np.where(curv > 0, curv, 1.0), 0.0)
+        step = (t[1, 0] - t[0, 0]) * (z_table[1] - z_table[0])
+        out[best == k] = z_table[k] + t[i, 0] * (z_table[1] - z_table[0]) + shift * step
     return out
 
 
@@ -239,9 +247,12 @@ def test_maximum_likelihood_reaches_the_bound():
     z_table = z0 + step * np.arange(-16, 17)
     table = scope.intensity(sample, z_table).astype(np.float64) * CAMERA.background_dn
     assert table.max() < 230.0  # no clipping: the Gaussian likelihood is the camera's
+    # the simulator's camera on the one noise-free frame (what `Microscope.record` does
+    # for each of n_frames identical depths), with a flat field
     flat = IlluminationField(np.ones((SIZE, SIZE), np.float32), [])
     rng = np.random.default_rng(7)
-    frames, _ = scope.record(sample, np.full(n_frames, z0), rng, illumination=flat)
+    clean = scope.intensity(sample, [z0])[0]
+    frames = np.stack([CAMERA.expose(clean, flat, rng) for _ in range(n_frames)])
     noise = PixelNoise.from_camera(CAMERA)
     estimates = _ml_depths(
         frames.reshape(n_frames, -1).astype(np.float64),

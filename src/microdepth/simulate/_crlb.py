@@ -325,7 +325,8 @@ def depth_crlb(
     -----
     The camera's noise correlation (``correlation_px``, a blur after
     detection) is not modelled: the bound is that of the detector's
-    independent pixels, which a blur applied afterwards cannot raise. The
+    independent pixels, which a blur applied afterwards cannot lower (so it
+    stays a lower bound for the camera with the blur). The
     ROI stays where the robot's origin is (the crop is not a function of the
     parameters).
     """
@@ -342,8 +343,10 @@ def depth_crlb(
     gain = np.ones((size, size)) if illumination is None else np.asarray(illumination.gain, float)
     if gain.shape != (size, size):
         raise ConfigError(f"illumination field is {gain.shape}, the frame ({size}, {size})")
-    if chunk < 1:
-        raise ConfigError(f"chunk must be >= 1 depth, got {chunk}")
+    if chunk < 1 or roi_size < 1 or (image_size is not None and image_size < 1):
+        raise ConfigError(
+            f"chunk, roi_size and image_size must be >= 1, got {chunk}, {roi_size}, {image_size}"
+        )
     render = _PoseJacobian(scope, sample, steps, names)
     centre = _robot_centre(scope, sample)
     p = 1 + len(names)
