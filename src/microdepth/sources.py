@@ -1,24 +1,19 @@
 """Frame sources: recorded or live frames, one at a time, with their timestamps.
 
-A source is an iterable of `Frame` items (index, time in seconds, the image
-as stored, a name) and a context manager that releases what it holds:
+A source is an iterable of `Frame` items and a context manager that releases
+what it holds: `VideoSource` (OpenCV; times from the container or the frame
+rate), `TiffStackSource` (tifffile, page by page; times from ImageJ or OME
+metadata), `SingleImageSource`, `FolderSource` (a folder a camera writes
+into, polled until an idle timeout, `stop` or Ctrl-C), `MMCoreSource` (the
+current camera of Micro-Manager's core through pymmcore-plus, optional) and
+`MicroManagerSource` (the Micro-Manager application through pycromanager,
+optional); both Micro-Manager sources run a continuous sequence acquisition
+and take the frame times from the image metadata.
 
-``VideoSource``
-    a video file through OpenCV (``.avi``, ``.mp4``, ...); times from the
-    container, or the frame rate.
-``TiffStackSource``
-    the pages of a multi-page TIFF (tifffile), read one at a time; times
-    from ImageJ or OME metadata, or a fixed interval.
-``FolderSource``
-    a folder a camera writes frames into: polls for new files, takes a file
-    once its size has stopped changing and it decodes completely, and stops
-    after an idle timeout, on `stop`, or on Ctrl-C.
-``MicroManagerSource``
-    a running Micro-Manager through pycromanager (optional: installed
-    separately), continuous sequence acquisition.
-
-`open_source` picks one from a spec string: ``mm:`` (or ``mm:PORT``) for
-Micro-Manager, a folder, a TIFF stack, a video file or a single image.
+`open_source` picks one from a spec: ``mmcore:[CONFIG]``, ``mm:[PORT]``, a
+folder, a TIFF stack, a video file or an image. A frame a source could not
+read (a file that never decodes or stays empty) is still yielded, with an
+empty image and its ``problem``, so that it is reported instead of lost.
 
 Examples
 --------
@@ -29,6 +24,7 @@ Examples
 
 from __future__ import annotations
 
+import inspect
 import math
 import os
 import re
@@ -44,17 +40,20 @@ from typing import Any
 import numpy as np
 
 from microdepth._errors import ConfigError, FrameError, InputError
+from microdepth._mmcore import PycromanagerCore, metadata_number, new_core, pycromanager_core
 
 __all__ = [
     "VIDEO_SUFFIXES",
     "FolderSource",
     "Frame",
     "FrameSource",
+    "MMCoreSource",
     "MicroManagerSource",
     "SingleImageSource",
     "TiffStackSource",
     "VideoSource",
     "open_source",
+    "source_kind",
 ]
 
 #: File suffixes opened as video (through OpenCV's FFmpeg backend).
@@ -79,12 +78,18 @@ class Frame:
         The frame as stored (native dtype; video frames are (H, W) uint8 gray).
     name : str
         Where it came from: ``file.png``, ``stack.tif[3]``, ``video.avi#12``.
+    problem : str
+        Why the frame could not be read (``image`` is then (0, 0)); "" if good.
+    stage_um : float
+        Z stage position at the exposure, um, where the source knows it (NaN).
     """
 
     index: int
     time_s: float
     image: np.ndarray
     name: str
+    problem: str = ""
+    stage_um: float = math.nan
 
 
 class FrameSource(ABC):
@@ -270,36 +275,35 @@ def _natural_key(name: str) -> list[Any]:
 class FolderSource(FrameSource):
     """Frames written into a folder, taken as they are completed.
 
-    Each poll lists the frame files (by suffix; hidden files and temporary
-    names such as ``x.png.tmp`` never match) not yet taken, in natural name
-    order (``img2`` before ``img10``). A file is taken once its size and
-    modification time are unchanged for ``settle_s`` and it decodes
-    completely (a truncated PNG or JPEG is waited for); one that still does
-    not decode ``give_up_s`` after it stopped changing is skipped and listed
-    in ``skipped``. The idle timeout counts from the last change seen in
-    the folder and waits for files still pending. A writer that writes to
-    a temporary name and renames is seen only once complete.
+    Each poll lists the frame files not yet taken (by suffix; hidden files and
+    temporary names such as ``x.png.tmp`` never match) in natural name order
+    (``img2`` before ``img10``). A file is taken once its size and mtime are
+    unchanged for ``settle_s`` and it decodes completely. Every file that
+    appears gives exactly one frame: one still undecodable or empty
+    ``give_up_s`` after it stopped changing is yielded as a bad frame
+    (``problem`` set) and listed in ``skipped``. The idle timeout counts from
+    the last change seen (a new file, a file that grew, a frame taken); a file
+    waiting unchanged does not hold it off, and the files still pending when
+    it fires get their verdict then. A writer that renames a temporary file
+    is seen only once complete.
 
     Parameters
     ----------
     path : path-like
         The folder (must exist).
     existing : bool
-        Also take the files already there at the start (in name order);
-        False takes only files that appear later.
+        Also take the files already there at the start; False: only new ones.
     poll_s : float
         Time between polls of the folder.
     settle_s : float
         How long a file must stay unchanged before it is read.
     idle_timeout_s : float or None
-        Stop when no new frame has arrived for this long; None waits until
-        `stop` or Ctrl-C.
+        Stop when nothing has changed for this long; None waits for `stop`.
     give_up_s : float
-        Skip a file that stays undecodable for this long after it stopped
-        changing.
+        Report a file as bad once it stays undecodable or empty this long.
     clock : {"mtime", "arrival"}
-        Frame time from the file's modification time, or from when this
-        source took it; seconds from the first frame.
+        Frame time from the file's mtime or from when it was taken; seconds
+        from the first frame.
     """
 
     def __init__(
@@ -331,9 +335,11 @@ class FolderSource(FrameSource):
         self._taken: set[str] = set()
         if not existing:
             self._taken.update(p.name for p in self._candidates())
-        #: Files skipped as undecodable, with the problem.
+        #: Files reported as bad (never decoded, or stayed empty), with the problem.
         self.skipped: list[tuple[str, str]] = []
         self._stop = threading.Event()
+        self._index = 0
+        self._t0: float | None = None
 
     def stop(self) -> None:
         """Make the iteration end at its next poll (callable from another thread)."""
@@ -355,14 +361,41 @@ class FolderSource(FrameSource):
                 out.append(Path(entry.path))
         return sorted(out, key=lambda p: _natural_key(p.name))
 
-    def __iter__(self) -> Iterator[Frame]:
+    def _take(self, name: str, mtime_ns: int, image: np.ndarray | None, problem: str = "") -> Frame:
+        """The frame of one file, good (``image``) or bad (``problem``)."""
+        self._taken.add(name)
+        stamp = mtime_ns / 1e9 if self.clock == "mtime" else time.time()
+        if self._t0 is None:
+            self._t0 = stamp
+        if image is None:
+            self.skipped.append((name, problem))
+            image = np.zeros((0, 0), np.uint8)
+        frame = Frame(self._index, stamp - self._t0, image, name, problem)
+        self._index += 1
+        return frame
+
+    def _verdict(
+        self, path: Path, size: int, mtime_ns: int, quiet_s: float, *, final: bool = False
+    ) -> Frame | None:
+        """The file's frame once it decodes or is given up (``final``: now); else None."""
         from microdepth.io import read_image
 
+        give_up = final or quiet_s >= self.give_up_s
+        when = "when the watch ended" if final else f"{quiet_s:.1f} s after its last change"
+        if size == 0:
+            return self._take(path.name, mtime_ns, None, f"empty file {when}") if give_up else None
+        try:
+            image = read_image(path)
+        except FrameError as exc:
+            return (
+                self._take(path.name, mtime_ns, None, f"{exc.problem} {when}") if give_up else None
+            )
+        return self._take(path.name, mtime_ns, image)
+
+    def __iter__(self) -> Iterator[Frame]:
         # name -> (size, mtime_ns, monotonic time the pair was first seen)
         seen: dict[str, tuple[int, int, float]] = {}
-        index = 0
-        t0: float | None = None
-        last_arrival = time.monotonic()
+        last_change = time.monotonic()
         while not self._stop.is_set():
             progressed = False
             candidates = self._candidates()
@@ -370,116 +403,136 @@ class FolderSource(FrameSource):
             for gone in [name for name in seen if name not in listed]:
                 del seen[gone]  # deleted or renamed before it was complete
             for path in candidates:
-                name = path.name
                 try:
                     st = path.stat()
                 except FileNotFoundError:  # renamed or deleted meanwhile
-                    seen.pop(name, None)
+                    seen.pop(path.name, None)
                     continue
                 now = time.monotonic()
                 state = (st.st_size, st.st_mtime_ns)
-                before = seen.get(name)
+                before = seen.get(path.name)
                 if before is None or before[:2] != state:
-                    seen[name] = (*state, now)
-                    last_arrival = now  # a file being written counts as activity
+                    seen[path.name] = (*state, now)
+                    last_change = now  # a file being written counts as activity
                     continue
-                if st.st_size == 0 or now - before[2] < self.settle_s:
+                if now - before[2] < self.settle_s:
                     continue
-                try:
-                    image = read_image(path)
-                except FrameError as exc:
-                    if now - before[2] >= self.give_up_s:
-                        self.skipped.append((name, exc.problem))
-                        self._taken.add(name)
-                        seen.pop(name, None)
+                frame = self._verdict(path, *state, now - before[2])
+                if frame is None:
                     continue
-                self._taken.add(name)
-                seen.pop(name, None)
-                stamp = st.st_mtime_ns / 1e9 if self.clock == "mtime" else time.time()
-                if t0 is None:
-                    t0 = stamp
-                yield Frame(index, stamp - t0, image, name)
-                index += 1
+                seen.pop(path.name, None)
+                yield frame
                 progressed = True
-                last_arrival = time.monotonic()
+                last_change = time.monotonic()
                 if self._stop.is_set():
                     return
             if progressed:
                 continue
-            # A file still being written or not yet decodable keeps the watch alive.
             if (
                 self.idle_timeout_s is not None
-                and not seen
-                and time.monotonic() - last_arrival >= self.idle_timeout_s
+                and time.monotonic() - last_change >= self.idle_timeout_s
             ):
+                yield from self._last_verdicts(seen)
                 return
             self._stop.wait(self.poll_s)
+
+    def _last_verdicts(self, pending: dict[str, tuple[int, int, float]]) -> Iterator[Frame]:
+        """One frame for each file still pending when the watch ends."""
+        for name in sorted(pending, key=_natural_key):
+            size, mtime_ns, _ = pending[name]
+            frame = self._verdict(self.path / name, size, mtime_ns, 0.0, final=True)
+            if frame is not None:
+                yield frame
 
 
 # --------------------------------------------------------------------------- Micro-Manager
 
 
-def _import_pycromanager() -> Any:
-    try:
-        import pycromanager
-    except ImportError:
-        raise ConfigError(
-            "Micro-Manager input (mm:) needs the optional package pycromanager, which is not "
-            "installed: pip install pycromanager; then start Micro-Manager with its server "
-            "enabled (Tools > Options > Run server on port 4827)"
-        ) from None
-    return pycromanager
+class MMCoreSource(FrameSource):
+    """Live frames of the current camera of Micro-Manager's core (pymmcore-plus).
 
-
-class MicroManagerSource(FrameSource):
-    """Live frames from Micro-Manager's camera through pycromanager.
-
-    Starts a continuous sequence acquisition on the current camera and
-    yields every image it delivers; `close` stops the acquisition. Frame
-    times come from the image's ``ElapsedTime-ms`` tag when present, else
-    from the arrival time.
+    Starts a continuous sequence acquisition and yields every image it
+    delivers; `close` stops the acquisition. The source ends when the camera
+    stops delivering (the sequence is over and the buffer empty), after
+    ``idle_timeout_s`` without an image, after ``max_frames`` or on `stop`.
 
     Parameters
     ----------
-    port : int, optional
-        The Micro-Manager server port (pycromanager's default when None).
-    idle_timeout_s : float or None
-        Stop when no image has arrived for this long.
-    max_frames : int, optional
-        Stop after this many frames.
-    poll_s : float
-        Wait between checks of the camera buffer.
+    core : CMMCorePlus, optional
+        The core with its camera (default: a new ``CMMCorePlus``); any object
+        with the ``CMMCorePlus`` methods used here will do.
+    config : path, optional
+        A Micro-Manager configuration file to load into the core.
+    time_tag : str
+        Metadata tag with the frame time in ms (the core's ``ElapsedTime-ms``);
+        the arrival time when it is missing.
+    stage_tag : str, optional
+        Metadata tag with the Z stage position in um (default ``ZPositionUm``,
+        else ``<focus device>-Position``).
+    idle_timeout_s, max_frames, poll_s
+        Stop after this long without an image (None: never), or after this
+        many frames; the wait between checks of the camera buffer.
     """
+
+    prefix = "mmcore"
 
     def __init__(
         self,
+        core: Any = None,
         *,
-        port: int | None = None,
+        config: str | os.PathLike[str] | None = None,
+        time_tag: str = "ElapsedTime-ms",
+        stage_tag: str | None = None,
         idle_timeout_s: float | None = 10.0,
         max_frames: int | None = None,
         poll_s: float = 0.002,
     ) -> None:
-        pycromanager = _import_pycromanager()
+        self._loop_options(idle_timeout_s, max_frames, poll_s)
+        self.core: Any = new_core() if core is None else core
+        if config is not None:
+            path = Path(config)
+            if not path.is_file():
+                raise InputError(f"{path}: no such Micro-Manager configuration file")
+            try:
+                self.core.loadSystemConfiguration(str(path))
+            except Exception as exc:  # the core raises its own types for a bad file
+                raise InputError(f"{path}: Micro-Manager cannot load it ({exc})") from None
+        if not self.core.getCameraDevice():
+            raise ConfigError(
+                f"mmcore: {config or 'the core'} has no current camera; give a configuration "
+                "file with one (mmcore:CONFIG.cfg) or set the core's camera device"
+            )
+        self.time_tag = time_tag
+        focus = self.core.getFocusDevice()
+        self._stage_tags = [stage_tag] if stage_tag else ["ZPositionUm", f"{focus}-Position"]
+
+    def _loop_options(
+        self, idle_timeout_s: float | None, max_frames: int | None, poll_s: float
+    ) -> None:
         self.idle_timeout_s = _positive("idle_timeout_s", idle_timeout_s, allow_none=True)
         self.poll_s = float(_positive("poll_s", poll_s) or 0.0)
         self.max_frames = None if max_frames is None else int(max_frames)
-        try:
-            self._core: Any = pycromanager.Core() if port is None else pycromanager.Core(port=port)
-        except Exception as exc:  # the bridge raises its own types on a refused connection
-            where = f"port {port}" if port is not None else "the default port"
-            raise InputError(
-                f"mm: cannot reach Micro-Manager on {where} ({exc}); is it running with the "
-                "server enabled?"
-            ) from None
         self._running = False
         self._stop = threading.Event()
 
     def stop(self) -> None:
+        """Make the iteration end at its next check (callable from another thread)."""
         self._stop.set()
 
+    def _frame(self, index: int, t0: float | None) -> tuple[Frame, float]:
+        image, tags = self.core.popNextImageAndMD()
+        ms = metadata_number(tags, self.time_tag)
+        stamp = time.monotonic() if ms is None else ms / 1e3
+        t0 = stamp if t0 is None else t0
+        stage = next(
+            (v for k in self._stage_tags if (v := metadata_number(tags, k)) is not None), math.nan
+        )
+        name = f"{self.prefix}#{index}"
+        return Frame(index, stamp - t0, np.asarray(image), name, stage_um=stage), t0
+
     def __iter__(self) -> Iterator[Frame]:
-        core = self._core
-        core.start_continuous_sequence_acquisition(0)
+        core = self.core
+        core.startContinuousSequenceAcquisition(0)
         self._running = True
         index = 0
         t0: float | None = None
@@ -488,7 +541,10 @@ class MicroManagerSource(FrameSource):
             while not self._stop.is_set():
                 if self.max_frames is not None and index >= self.max_frames:
                     return
-                if core.get_remaining_image_count() == 0:
+                if core.getRemainingImageCount() == 0:
+                    # a camera that stopped delivering ends the source, its frames kept
+                    if not core.isSequenceRunning() and core.getRemainingImageCount() == 0:
+                        return
                     if (
                         self.idle_timeout_s is not None
                         and time.monotonic() - last >= self.idle_timeout_s
@@ -496,15 +552,8 @@ class MicroManagerSource(FrameSource):
                         return
                     self._stop.wait(self.poll_s)
                     continue
-                tagged = core.pop_next_tagged_image()
-                tags = dict(tagged.tags)
-                height, width = int(tags["Height"]), int(tags["Width"])
-                image = np.reshape(np.asarray(tagged.pix), (height, width))
-                elapsed = tags.get("ElapsedTime-ms")
-                stamp = float(elapsed) / 1e3 if elapsed is not None else time.monotonic()
-                if t0 is None:
-                    t0 = stamp
-                yield Frame(index, stamp - t0, image, f"mm#{index}")
+                frame, t0 = self._frame(index, t0)
+                yield frame
                 index += 1
                 last = time.monotonic()
         finally:
@@ -513,10 +562,67 @@ class MicroManagerSource(FrameSource):
     def close(self) -> None:
         if self._running:
             self._running = False
-            self._core.stop_sequence_acquisition()
+            self.core.stopSequenceAcquisition()
+
+
+class MicroManagerSource(MMCoreSource):
+    """Live frames of the Micro-Manager application's camera through pycromanager:
+    the loop of `MMCoreSource` on pycromanager's ``Core``.
+
+    Parameters
+    ----------
+    core : object, optional
+        pycromanager's ``Core`` (or an object with its snake_case methods
+        ``start_continuous_sequence_acquisition``, ``get_remaining_image_count``,
+        ``pop_next_tagged_image``, ``is_sequence_running``,
+        ``stop_sequence_acquisition``); default: connect on ``port``.
+    port : int, optional
+        The Micro-Manager server port (pycromanager's default when None).
+    idle_timeout_s, max_frames, poll_s
+        As for `MMCoreSource`.
+    """
+
+    prefix = "mm"
+
+    def __init__(
+        self,
+        core: Any = None,
+        *,
+        port: int | None = None,
+        idle_timeout_s: float | None = 10.0,
+        max_frames: int | None = None,
+        poll_s: float = 0.002,
+    ) -> None:
+        self._loop_options(idle_timeout_s, max_frames, poll_s)
+        self.core = PycromanagerCore(pycromanager_core(port) if core is None else core)
+        self.time_tag = "ElapsedTime-ms"
+        self._stage_tags = []
 
 
 # --------------------------------------------------------------------------- choose
+
+
+def _is_spec(text: str, prefix: str) -> bool:
+    low = text.lower()
+    return low == prefix or low.startswith(prefix + ":")
+
+
+def source_kind(spec: str | os.PathLike[str]) -> type[FrameSource]:
+    """The source class `open_source` uses for a spec (the path need not exist yet)."""
+    text = os.fspath(spec)
+    if _is_spec(text, "mmcore"):
+        return MMCoreSource
+    if _is_spec(text, "mm"):
+        return MicroManagerSource
+    path = Path(text)
+    if path.is_dir():
+        return FolderSource
+    suffix = path.suffix.lower()
+    if suffix in _TIFF_SUFFIXES:
+        return TiffStackSource
+    if suffix in VIDEO_SUFFIXES:
+        return VideoSource
+    return SingleImageSource
 
 
 def open_source(spec: str | os.PathLike[str], **options: Any) -> FrameSource:
@@ -525,24 +631,29 @@ def open_source(spec: str | os.PathLike[str], **options: Any) -> FrameSource:
     Parameters
     ----------
     spec : str or path-like
-        ``mm:`` or ``mm:PORT`` (Micro-Manager), a folder (watched for new
-        frames), a ``.tif``/``.tiff`` stack, a video file (`VIDEO_SUFFIXES`),
-        or one image file.
+        ``mmcore:[CONFIG]`` (Micro-Manager's core, with a configuration file),
+        ``mm:[PORT]`` (the application), a folder, a ``.tif`` stack, a video
+        (`VIDEO_SUFFIXES`) or an image file.
     **options
-        Passed to the source's constructor (e.g. ``idle_timeout_s`` for a
-        folder, ``fps`` for a video, ``interval_s`` for a TIFF stack).
+        Passed to the source's constructor (``idle_timeout_s``, ``fps``,
+        ``interval_s``, ``core``, ...).
 
     Raises
     ------
     InputError
         For a path that does not exist or has an unknown suffix.
     ConfigError
-        For ``mm:`` without pycromanager, or options the source does not take.
+        For ``mm:`` / ``mmcore:`` without their optional package, or options
+        the source does not take.
     """
     from microdepth.io import FRAME_SUFFIXES
 
     text = os.fspath(spec)
-    if text.lower() == "mm" or text.lower().startswith("mm:"):
+    kind = source_kind(text)
+    if kind is MMCoreSource:
+        config = text[len("mmcore") + 1 :].strip()
+        return _build(MMCoreSource, text, **({"config": config} if config else {}), **options)
+    if kind is MicroManagerSource:
         port_text = text[3:].strip()
         if port_text and not port_text.isdigit():
             raise ConfigError(f"mm:PORT needs a port number, got {text!r}")
@@ -550,26 +661,20 @@ def open_source(spec: str | os.PathLike[str], **options: Any) -> FrameSource:
             MicroManagerSource, text, port=int(port_text) if port_text else None, **options
         )
     path = Path(text)
-    if path.is_dir():
+    if kind is FolderSource:
         return _build(FolderSource, text, path, **options)
     if not path.exists():
         raise InputError(f"{path}: no such file or folder")
-    suffix = path.suffix.lower()
-    if suffix in _TIFF_SUFFIXES:
-        return _build(TiffStackSource, text, path, **options)
-    if suffix in VIDEO_SUFFIXES:
-        return _build(VideoSource, text, path, **options)
-    if suffix in {s.lower() for s in FRAME_SUFFIXES}:
-        return _build(SingleImageSource, text, path, **options)
-    raise InputError(
-        f"{path}: unknown source type {suffix or '(no suffix)'!r}; expected a folder, a TIFF "
-        f"stack, a video ({', '.join(VIDEO_SUFFIXES)}), an image, or mm:[PORT]"
-    )
+    if kind is SingleImageSource and path.suffix.lower() not in {s.lower() for s in FRAME_SUFFIXES}:
+        raise InputError(
+            f"{path}: unknown source type {path.suffix.lower() or '(no suffix)'!r}; expected a "
+            f"folder, a TIFF stack, a video ({', '.join(VIDEO_SUFFIXES)}), an image, "
+            "mmcore:[CONFIG] or mm:[PORT]"
+        )
+    return _build(kind, text, path, **options)
 
 
 def _build(cls: type[FrameSource], spec: str, *args: Any, **options: Any) -> FrameSource:
-    import inspect
-
     try:
         inspect.signature(cls).bind(*args, **options)
     except TypeError as exc:

@@ -26,6 +26,7 @@ COMMANDS = (
     "_evaluate",
     "_predict",
     "_watch",
+    "_lock",
     "_simulate",
     "_reproduce",
 )

@@ -8,16 +8,21 @@ import argparse
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "watch",
-        help="depth, sigma and status of frames as they arrive (folder, video, TIFF, mm:)",
+        help="depth, sigma and status of frames as they arrive (folder, video, TIFF, mmcore:, mm:)",
         description=(
             "Estimate the depth of every frame of SOURCE as it arrives and print depth, sigma, "
             "status and the Kalman-filtered depth per frame. SOURCE is a folder a camera "
             "writes frames into (watched until --idle-timeout or Ctrl-C), a video file, a "
-            "multi-page TIFF, or mm:[PORT] for Micro-Manager (needs pycromanager). "
+            "multi-page TIFF, mmcore:[CONFIG] for Micro-Manager's core (needs pymmcore-plus: "
+            "the current camera of a configuration file) or mm:[PORT] for the Micro-Manager "
+            "application (needs pycromanager). A file of a folder that never decodes gets a "
+            "bad_frame row; their count is printed at the end and makes the exit status 1. "
             "--csv appends one row per frame, flushed as it is written."
         ),
     )
-    p.add_argument("source", metavar="SOURCE", help="folder, video, .tif stack, or mm:[PORT]")
+    p.add_argument(
+        "source", metavar="SOURCE", help="folder, video, .tif stack, mmcore:[CONFIG] or mm:[PORT]"
+    )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
     p.add_argument("--csv", help="CSV file to append rows to (created with a header)")
     p.add_argument("--no-track", action="store_true", help="no temporal filtering")
@@ -43,8 +48,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--idle-timeout",
         type=float,
-        help="folder or mm: stop after this many seconds without a new frame (default 10; "
-        "0 waits for Ctrl-C)",
+        help="folder, mmcore: or mm: stop after this many seconds without a new frame "
+        "(default 10; 0 waits for Ctrl-C)",
+    )
+    p.add_argument(
+        "--give-up",
+        type=float,
+        metavar="S",
+        help="folder: a file still undecodable or empty S seconds after its last change is a "
+        "bad_frame (default 2)",
     )
     p.add_argument("--new-only", action="store_true", help="folder: skip the files already there")
     p.add_argument("--max-frames", type=int, help="stop after this many frames")
@@ -65,7 +77,11 @@ def run(args: argparse.Namespace) -> int:
         kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)
     estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
     source = open_live_source(
-        args.source, fps=args.fps, idle_timeout_s=args.idle_timeout, new_only=args.new_only
+        args.source,
+        fps=args.fps,
+        idle_timeout_s=args.idle_timeout,
+        new_only=args.new_only,
+        give_up_s=args.give_up,
     )
     summary = watch(
         source,
@@ -75,12 +91,15 @@ def run(args: argparse.Namespace) -> int:
         csv_path=args.csv,
         out=None if args.quiet else sys.stdout,
         max_frames=args.max_frames,
+        log=sys.stderr,
+        label=args.source,
     )
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.statuses.items())) or "none"
     end = " (interrupted)" if summary.interrupted else ""
     where = f" -> {summary.csv_path}" if summary.csv_path else ""
+    bad = f"; {summary.n_bad_files} unreadable file(s)"
     print(
-        f"{summary.n_frames} frame(s) in {summary.seconds:.1f} s: {counts}{where}{end}",
+        f"{summary.n_frames} frame(s) in {summary.seconds:.1f} s: {counts}{bad}{where}{end}",
         file=sys.stderr,
     )
-    return 0
+    return 1 if summary.n_bad_files else 0
