@@ -43,6 +43,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--off", action="store_true", help="run the loop without moving (reference)")
     sim = p.add_argument_group("simulated microscope (without --source)")
     sim.add_argument("--robot", default="dumbbell", help="robot to simulate (dumbbell)")
+    sim.add_argument("--robot-scale", type=float, default=1.0, help="robot size factor (1)")
     sim.add_argument("--size", type=int, default=256, help="frame side, px (256)")
     sim.add_argument("--fps", type=float, default=20.0, help="simulated frame rate (20)")
     sim.add_argument("--start-depth", type=float, help="robot depth at the start (--target)")
@@ -61,12 +62,13 @@ def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, f
     import numpy as np
 
     from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+    from microdepth.simulate import create_robot
     from microdepth.sources import MMCoreSource
 
     limits = tuple(args.stage_limits) if args.stage_limits else (-100.0, 100.0)
     start = args.target if args.start_depth is None else args.start_depth
     scope = SimulatedMicroscope(
-        args.robot,
+        create_robot(args.robot, scale=args.robot_scale),
         rng=np.random.default_rng(args.seed),
         size=args.size,
         drift=Drift(args.drift, args.walk, (0.0, 0.0), args.xy_walk),

@@ -1,0 +1,112 @@
+"""Tests for the napari plugin, headless: the reader, the widget, what it draws.
+
+Qt runs on the offscreen platform (tests/conftest.py sets QT_QPA_PLATFORM).
+The widget runs on a ``ViewerModel`` (napari's viewer without a canvas), so
+the test needs no OpenGL; what the shapes layer draws is checked on napari's
+own rasterisation of it and the plot on the pixels of its canvas. The
+screenshot of a full viewer needs an OpenGL context and is checked only
+where one can be made.
+"""
+
+from __future__ import annotations
+
+import csv
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("napari", reason="needs microdepth[napari]")
+pytest.importorskip("pytestqt", reason="needs pytest-qt")
+
+from conftest import SmallModel  # noqa: E402
+
+from microdepth.napari._reader import get_reader, read_folder  # noqa: E402
+from microdepth.napari._widget import FINE_COLOUR, DepthWidget, frame_grid  # noqa: E402
+from microdepth.predict import CSV_COLUMNS  # noqa: E402
+from microdepth.samples import real_frame_paths  # noqa: E402
+
+
+def test_the_manifest_names_real_commands() -> None:
+    import npe2
+
+    manifest = npe2.PluginManifest.from_file(
+        Path(__file__).parents[1] / "src" / "microdepth" / "napari" / "napari.yaml"
+    )
+    for command in manifest.contributions.commands or []:
+        assert callable(command.exec) or command.python_name  # resolvable
+        module, _, name = command.python_name.partition(":")
+        assert getattr(__import__(module, fromlist=[name]), name)
+
+
+def test_reader_opens_the_shipped_frames_and_an_otmr_folder(tmp_path: Path) -> None:
+    folder = real_frame_paths()[0].parent
+    reader = get_reader(str(folder))
+    assert reader is read_folder
+    (data, kwargs, kind), = reader(str(folder))
+    assert kind == "image" and data.shape[0] == 6 and data.shape[1:3] == (256, 256)
+    assert kwargs["metadata"]["files"] == [p.name for p in real_frame_paths()]
+    assert kwargs["metadata"]["depth_um"] is None  # no labels shipped
+    # an OTMR folder: frames in label order, the depths with them
+    import cv2
+
+    for k, name in enumerate(["b.png", "a.png"]):
+        cv2.imwrite(str(tmp_path / name), np.full((20, 30), 40 * (k + 1), np.uint8))
+    (tmp_path / "labels.txt").write_text("b.png 0 1.5\na.png 0 2.5\n")
+    (data, kwargs, _), = read_folder(str(tmp_path))
+    assert kwargs["metadata"]["depth_um"] == [1.5, 2.5]
+    assert [int(data[i, 0, 0]) for i in range(2)] == [40, 80]
+    assert get_reader(str(tmp_path / "labels.txt")) is None
+
+
+def test_widget_estimates_the_frames_and_draws_their_grids(
+    small_model: SmallModel, qtbot: object, tmp_path: Path
+) -> None:
+    from napari.components import ViewerModel
+
+    viewer = ViewerModel()
+    (data, kwargs, _), = read_folder(str(real_frame_paths()[0].parent))
+    viewer.add_image(data, name="otmr", metadata=kwargs["metadata"])
+    widget = DepthWidget(viewer)
+    qtbot.addWidget(widget)  # type: ignore[attr-defined]
+    widget.load(small_model.run)
+    worker = widget.estimate("otmr")
+    with qtbot.waitSignal(worker.finished, timeout=120_000):  # type: ignore[attr-defined]
+        pass
+    qtbot.waitUntil(lambda: "otmr grid" in viewer.layers, timeout=10_000)  # type: ignore[attr-defined]
+    assert widget.progress.value() == 6 and len(widget.results) == 6
+    shapes = viewer.layers["otmr grid"]
+    first = widget.results[0]
+    _, cells = frame_grid(widget.estimator, data[0])  # type: ignore[arg-type]
+    np.testing.assert_allclose(first.cells, cells)
+    assert first.prediction.found
+    # fine cells tile the robot box, which is the estimator's own box mapped to the frame
+    np.testing.assert_allclose(first.box, first.prediction.box, atol=2.0)
+    # frame 0's fine cells as napari rasterises them: each covers its own pixels
+    from napari.layers import Shapes
+
+    n_coarse = 16
+    fine = Shapes(shapes.data[n_coarse : n_coarse + 36], shape_type="rectangle")
+    labels = fine.to_labels(labels_shape=data.shape[:3])[0]
+    for j in range(36):
+        r0, c0, r1, c1 = first.cells[j]
+        inside = labels[int(r0) + 1 : int(np.ceil(r1)) - 1, int(c0) + 1 : int(np.ceil(c1)) - 1]
+        assert inside.size and np.all(inside == j + 1), j
+    colours = np.asarray(shapes.edge_color)
+    assert np.allclose(colours[n_coarse], [0.0, 1.0, 1.0, 1.0])  # FINE_COLOUR, cyan
+    assert FINE_COLOUR == "#00ffff"
+    # the plot shows depth against frame: the line's blue is on the canvas
+    widget.canvas.draw()
+    pixels = np.asarray(widget.canvas.buffer_rgba())
+    blue = (np.abs(pixels[..., :3].astype(int) - [31, 119, 180]).sum(-1) < 30).sum()
+    assert blue > 50
+    # and the CSV has predict's columns and opens again as the boxes
+    out = widget.save_csv(tmp_path / "pred.csv")
+    with open(out, newline="") as fh:  # type: ignore[arg-type]
+        table = list(csv.DictReader(fh))
+    assert tuple(table[0]) == CSV_COLUMNS and len(table) == 6
+    assert table[0]["file"] == real_frame_paths()[0].name
+    reader = get_reader(str(out))
+    (boxes, box_kwargs, kind), = reader(str(out))  # type: ignore[misc]
+    assert kind == "shapes" and len(boxes) == 6
+    assert box_kwargs["features"]["status"] == [r.prediction.status for r in widget.results]
