@@ -133,7 +133,9 @@ def test_the_lock_holds_a_drifting_robot(
                                    [h.stage_um for h in scope.history[:200]], atol=1e-5)  # fmt: skip
         if not enabled:
             assert all(r["command_um"] == "" for r in table)
-    print(f"lock RMS {errors[True]:.3f} um, off {errors[False]:.3f}, model {small_model.test_rmse_um:.3f}")
+    print(
+        f"lock RMS {errors[True]:.3f} um, off {errors[False]:.3f}, model {small_model.test_rmse_um:.3f}"
+    )
     assert errors[True] <= 2.0 * small_model.test_rmse_um
     assert errors[True] * 5.0 <= errors[False]
 

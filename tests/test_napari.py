@@ -43,7 +43,7 @@ def test_reader_opens_the_shipped_frames_and_an_otmr_folder(tmp_path: Path) -> N
     folder = real_frame_paths()[0].parent
     reader = get_reader(str(folder))
     assert reader is read_folder
-    (data, kwargs, kind), = reader(str(folder))
+    ((data, kwargs, kind),) = reader(str(folder))
     assert kind == "image" and data.shape[0] == 6 and data.shape[1:3] == (256, 256)
     assert kwargs["metadata"]["files"] == [p.name for p in real_frame_paths()]
     assert kwargs["metadata"]["depth_um"] is None  # no labels shipped
@@ -53,7 +53,7 @@ def test_reader_opens_the_shipped_frames_and_an_otmr_folder(tmp_path: Path) -> N
     for k, name in enumerate(["b.png", "a.png"]):
         cv2.imwrite(str(tmp_path / name), np.full((20, 30), 40 * (k + 1), np.uint8))
     (tmp_path / "labels.txt").write_text("b.png 0 1.5\na.png 0 2.5\n")
-    (data, kwargs, _), = read_folder(str(tmp_path))
+    ((data, kwargs, _),) = read_folder(str(tmp_path))
     assert kwargs["metadata"]["depth_um"] == [1.5, 2.5]
     assert [int(data[i, 0, 0]) for i in range(2)] == [40, 80]
     assert get_reader(str(tmp_path / "labels.txt")) is None
@@ -65,7 +65,7 @@ def test_widget_estimates_the_frames_and_draws_their_grids(
     from napari.components import ViewerModel
 
     viewer = ViewerModel()
-    (data, kwargs, _), = read_folder(str(real_frame_paths()[0].parent))
+    ((data, kwargs, _),) = read_folder(str(real_frame_paths()[0].parent))
     viewer.add_image(data, name="otmr", metadata=kwargs["metadata"])
     widget = DepthWidget(viewer)
     qtbot.addWidget(widget)  # type: ignore[attr-defined]
@@ -107,6 +107,6 @@ def test_widget_estimates_the_frames_and_draws_their_grids(
     assert tuple(table[0]) == CSV_COLUMNS and len(table) == 6
     assert table[0]["file"] == real_frame_paths()[0].name
     reader = get_reader(str(out))
-    (boxes, box_kwargs, kind), = reader(str(out))  # type: ignore[misc]
+    ((boxes, box_kwargs, kind),) = reader(str(out))  # type: ignore[misc]
     assert kind == "shapes" and len(boxes) == 6
     assert box_kwargs["features"]["status"] == [r.prediction.status for r in widget.results]

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 import threading
 import time
 import types
@@ -14,9 +13,11 @@ import pytest
 import tifffile
 
 from microdepth._errors import ConfigError, InputError
+from microdepth._mmcore import optional_import
 from microdepth.sources import (
     FolderSource,
     MicroManagerSource,
+    MMCoreSource,
     SingleImageSource,
     TiffStackSource,
     VideoSource,
@@ -136,11 +137,15 @@ def test_folder_source_takes_files_only_when_complete(tmp_path: Path) -> None:
     start = time.monotonic()
     got = list(source)
     writer.join()
-    assert [f.name for f in got] == ["img2.png", "img10.png", "img11.png"]
-    np.testing.assert_array_equal(got[0].image, frames[1])  # the whole frame, not half
-    np.testing.assert_array_equal(got[1].image, frames[2])
-    assert [f.index for f in got] == [0, 1, 2]
-    assert got[0].time_s == 0.0 and got[2].time_s >= got[1].time_s >= 0.0
+    good = [f for f in got if not f.problem]
+    assert [f.name for f in good] == ["img2.png", "img10.png", "img11.png"]
+    np.testing.assert_array_equal(good[0].image, frames[1])  # the whole frame, not half
+    np.testing.assert_array_equal(good[1].image, frames[2])
+    assert [f.index for f in got] == list(range(4))
+    assert good[0].time_s == 0.0 and good[2].time_s >= good[1].time_s >= 0.0
+    # the broken file is one frame too, with its problem and no image
+    (bad,) = [f for f in got if f.problem]
+    assert bad.name == "broken.png" and bad.image.size == 0 and "0.6 s" in bad.problem
     assert [name for name, _ in source.skipped] == ["broken.png"]
     # stopped by the idle timeout once nothing was pending, not before
     assert 1.0 < time.monotonic() - start < 5.0
@@ -172,22 +177,18 @@ def test_folder_source_bad_arguments(tmp_path: Path) -> None:
 # --------------------------------------------------------------------------- Micro-Manager
 
 
-def test_micromanager_without_pycromanager_says_how_to_install(
-    monkeypatch: pytest.MonkeyPatch,
-) -> None:
-    monkeypatch.setitem(sys.modules, "pycromanager", None)  # import fails even if installed
-    with pytest.raises(ConfigError, match="pip install pycromanager"):
-        open_source("mm:")
+def test_optional_packages_say_how_to_install() -> None:
+    with pytest.raises(ConfigError, match=r"needs the optional package no_such_pkg.*pip install x"):
+        optional_import("no_such_pkg", "this input", "pip install x")
     with pytest.raises(ConfigError, match="port number"):
         open_source("mm:abc")
 
 
-class FakeCore:
+class FakePycromanagerCore:
     """The part of pycromanager's Core that MicroManagerSource uses."""
 
-    def __init__(self, port: int | None = None) -> None:
-        self.port = port
-        self.images = [np.full((4, 6), k, np.uint16) for k in range(3)]
+    def __init__(self, n: int = 3) -> None:
+        self.images = [np.full((4, 6), k, np.uint16) for k in range(n)]
         self.running = False
         self.stopped = False
 
@@ -196,6 +197,9 @@ class FakeCore:
 
     def get_remaining_image_count(self) -> int:
         return len(self.images) if self.running else 0
+
+    def is_sequence_running(self) -> bool:
+        return self.running and not self.stopped
 
     def pop_next_tagged_image(self) -> types.SimpleNamespace:
         image = self.images.pop(0)
@@ -207,22 +211,57 @@ class FakeCore:
         self.stopped = True
 
 
-def test_micromanager_frames_through_pycromanager(monkeypatch: pytest.MonkeyPatch) -> None:
-    cores: list[FakeCore] = []
-
-    def core(port: int | None = None) -> FakeCore:
-        cores.append(FakeCore(port))
-        return cores[-1]
-
-    monkeypatch.setitem(sys.modules, "pycromanager", types.SimpleNamespace(Core=core))
-    source = open_source("mm:4827", idle_timeout_s=0.1)
+def test_micromanager_frames_through_pycromanager() -> None:
+    core = FakePycromanagerCore()
+    source = open_source("mm:", core=core, idle_timeout_s=0.1)
     assert isinstance(source, MicroManagerSource)
     with source:
         frames = list(source)
-    assert cores[0].port == 4827 and cores[0].stopped
+    assert core.stopped
     assert [f.time_s for f in frames] == pytest.approx([0.0, 0.04, 0.08])
     assert frames[2].image.shape == (4, 6) and int(frames[2].image[0, 0]) == 2
     assert [f.name for f in frames] == ["mm#0", "mm#1", "mm#2"]
+
+
+def test_mmcore_source_reads_a_core_with_python_devices() -> None:
+    pytest.importorskip("pymmcore_plus", reason="needs microdepth[mmcore]")
+    from pymmcore_plus.experimental.unicore import CameraDevice
+
+    from microdepth._mmcore import new_core
+
+    class Ramp(CameraDevice):  # type: ignore[misc]
+        """Five frames, each of one value, 40 ms apart by its own clock."""
+
+        def get_exposure(self) -> float:
+            return 1.0
+
+        def set_exposure(self, exposure: float) -> None: ...
+
+        def shape(self) -> tuple[int, int]:
+            return (5, 7)
+
+        def dtype(self) -> type:
+            return np.uint16
+
+        def start_sequence(self, n, get_buffer):  # type: ignore[no-untyped-def]
+            for k in range(5):
+                get_buffer((5, 7), np.uint16)[:] = 100 * k
+                yield {"CameraTime-ms": str(40.0 * k), "ZPositionUm": str(k / 2)}
+
+    core = new_core(python_devices=True)
+    core.loadPyDevice("Ramp", Ramp())
+    core.initializeDevice("Ramp")
+    core.setCameraDevice("Ramp")
+    with open_source("mmcore:", core=core, time_tag="CameraTime-ms") as source:
+        assert isinstance(source, MMCoreSource)
+        frames = list(source)  # ends when the camera stops
+    assert [int(f.image[0, 0]) for f in frames] == [0, 100, 200, 300, 400]
+    assert [f.time_s for f in frames] == pytest.approx([0.0, 0.04, 0.08, 0.12, 0.16])
+    assert [f.stage_um for f in frames] == [0.0, 0.5, 1.0, 1.5, 2.0]
+    assert frames[0].name == "mmcore#0" and not core.isSequenceRunning()
+    empty = new_core(python_devices=True)
+    with pytest.raises(ConfigError, match="no current camera"):
+        MMCoreSource(empty)
 
 
 # --------------------------------------------------------------------------- open_source

@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import csv
+import io
 import math
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -13,25 +15,26 @@ import numpy as np
 import pytest
 import tifffile
 
+from conftest import SmallModel
 from microdepth import DepthEstimator
 from microdepth._errors import ConfigError, InputError
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
+from microdepth.simulate import create_robot, render_scan
 from microdepth.tracking import DepthKalman, filter_series
-from microdepth.train import train
-from test_models import run_cli
-from test_train import make_blur_dataset, tiny_config
+
+RunCli = Callable[[str, list[str]], int]
 
 
 @pytest.fixture(scope="module")
-def run_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+def run_dir(tmp_path_factory: pytest.TempPathFactory, small_model: SmallModel) -> Path:
+    """A folder with ``run`` (the session's small model) and six frames in ``frames``."""
     root = tmp_path_factory.mktemp("watch")
-    make_blur_dataset(root / "data", n=40, size=48, seed=2)
-    # The plain CNN trains fastest; the estimator still locates the robot in
-    # every frame, and preprocessing runs the whole chain (denoise, crop, resize).
-    cfg = tiny_config(root / "data", root / "run", model="cnn", epochs=1)
-    cfg.preprocess, cfg.roi_size = True, 40
-    train(cfg)
-    make_blur_dataset(root / "frames", n=6, size=48, seed=9)
+    (root / "run").symlink_to(small_model.run, target_is_directory=True)
+    robot = create_robot("dumbbell", scale=small_model.robot_scale)
+    scan = render_scan(robot, [2.0, 2.8, 3.5, 4.1, 5.0, 5.6], seed=9, size=small_model.size)
+    (root / "frames").mkdir()
+    for k, image in enumerate(scan.images):
+        cv2.imwrite(str(root / "frames" / f"frame_{k:04d}.png"), image)
     return root
 
 
@@ -58,14 +61,13 @@ def test_watch_a_tiff_stack(run_dir: Path, tmp_path: Path) -> None:
     out = tmp_path / "live.csv"
     summary = watch(tmp_path / "rec.tif", est, csv_path=out, on_row=rows.append)
     assert summary.n_frames == 7 and summary.n_ok == 6 and not summary.interrupted
-    assert [r.status for r in rows] == ["ok"] * 3 + ["bad_frame"] + ["ok"] * 3
-    assert "constant" in rows[3].detail and math.isnan(rows[3].depth_um)
+    assert [r.status for r in rows] == ["ok"] * 3 + ["no_robot"] + ["ok"] * 3
     # per frame: exactly the estimator's depth
     expected = est.predict_batch(frames)
     got = np.array([r.depth_um for r in rows if r.status == "ok"])
     np.testing.assert_allclose(got, expected, rtol=1e-6, atol=1e-6)
     # and the filter over them, the blank page only predicting
-    depth = np.array([r.depth_um for r in rows])
+    depth = np.array([r.depth_um if r.status == "ok" else math.nan for r in rows])
     sigma = np.array([r.sigma_um for r in rows])
     sigma = np.where(np.isfinite(sigma), sigma, fallback_sigma(est))
     times = np.array([r.time_s for r in rows])
@@ -78,7 +80,7 @@ def test_watch_a_tiff_stack(run_dir: Path, tmp_path: Path) -> None:
     table = read_rows(out)
     assert tuple(table[0]) == CSV_COLUMNS
     assert [r["name"] for r in table] == [f"rec.tif[{k}]" for k in range(7)]
-    assert table[3]["depth_um"] == "" and table[3]["status"] == "bad_frame"
+    assert table[3]["status"] == "no_robot"
     assert float(table[5]["filtered_depth_um"]) == pytest.approx(ref_d[5], abs=1e-5)
     assert all(float(r["latency_ms"]) > 0 for r in table)
     # a second watch appends below the first, with one header
@@ -123,7 +125,7 @@ def test_watch_keeps_rows_when_interrupted_or_crashing(run_dir: Path, tmp_path: 
 
 
 def test_watch_command_on_a_folder_being_written(
-    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
 ) -> None:
     folder = tmp_path / "camera"
     folder.mkdir()
@@ -157,7 +159,7 @@ def test_watch_command_on_a_folder_being_written(
     assert len(printed) == 4 and "filtered" in printed[0] and "frame_0.png" in printed[0]
 
 
-def test_watch_command_options(run_dir: Path, tmp_path: Path) -> None:
+def test_watch_command_options(run_dir: Path, tmp_path: Path, run_cli: RunCli) -> None:
     tifffile.imwrite(tmp_path / "rec.tif", np.stack(frames_of(run_dir)[:2]))
     base = ["watch", str(tmp_path / "rec.tif"), "--checkpoint", str(run_dir / "run")]
     assert run_cli("_watch", [*base, "--no-track", "--csv", str(tmp_path / "o.csv")]) == 0
@@ -166,6 +168,8 @@ def test_watch_command_options(run_dir: Path, tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="--new-only"):
         open_live_source(tmp_path / "rec.tif", new_only=True)
     assert open_live_source(tmp_path / "rec.tif", fps=20.0).interval_s == 0.05  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match="--give-up"):
+        open_live_source(tmp_path / "rec.tif", give_up_s=5.0)
 
 
 def test_format_row_and_kalman_fallback_sigma(run_dir: Path, tmp_path: Path) -> None:
@@ -183,3 +187,117 @@ def test_format_row_and_kalman_fallback_sigma(run_dir: Path, tmp_path: Path) -> 
     if math.isnan(rows[0].sigma_um):
         assert rows[0].filtered_sigma_um == pytest.approx(fallback_sigma(est))
     assert kf.measurement_sigma_um == pytest.approx(fallback_sigma(est))
+
+
+# --------------------------------------------------------------------------- regressions
+
+
+def png(image: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", image)
+    assert ok
+    return buf.tobytes()
+
+
+def test_a_file_that_never_decodes_gets_a_bad_frame_row_and_exit_status_1(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
+) -> None:
+    """It used to be skipped with no row, no message and exit status 0."""
+    folder = tmp_path / "camera"
+    folder.mkdir()
+    frames = frames_of(run_dir)
+    (folder / "a_good.png").write_bytes(png(frames[0]))
+    (folder / "b_corrupt.png").write_bytes(b"\x89PNG\r\n\x1a\n this is not a PNG")
+    (folder / "c_good.png").write_bytes(png(frames[1]))
+    out = tmp_path / "live.csv"
+    argv = ["watch", str(folder), "--checkpoint", str(run_dir / "run"), "--csv", str(out)]
+    argv += ["--idle-timeout", "0.5", "--give-up", "0.3", "--device", "cpu", "--quiet"]
+    assert run_cli("_watch", argv) == 1
+    table = read_rows(out)
+    status = {r["name"]: r["status"] for r in table}  # the bad one comes once given up
+    assert status == {"a_good.png": "ok", "b_corrupt.png": "bad_frame", "c_good.png": "ok"}
+    assert len(table) == 3
+    assert "1 unreadable file(s)" in capsys.readouterr().err
+
+
+def test_a_writer_that_pauses_longer_than_the_give_up_time(run_dir: Path, tmp_path: Path) -> None:
+    """Half a PNG, a 3 s pause, the rest: a bad frame at --give-up 2, a good one at 5."""
+    frames = frames_of(run_dir)
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    for give_up, expected in ((2.0, "bad_frame"), (5.0, "ok")):
+        folder = tmp_path / f"give_up_{give_up:g}"
+        folder.mkdir()
+        data = png(frames[2])
+
+        def slow_writer(target: Path = folder / "slow.png", data: bytes = data) -> None:
+            with open(target, "wb") as fh:
+                fh.write(data[: len(data) // 2])
+                fh.flush()
+                time.sleep(3.0)
+                fh.write(data[len(data) // 2 :])
+
+        writer = threading.Thread(target=slow_writer)
+        writer.start()
+        source = open_live_source(folder, idle_timeout_s=6.0, give_up_s=give_up)
+        rows: list[LiveRow] = []
+        watch(source, est, on_row=rows.append)
+        writer.join()
+        assert [(r.name, r.status) for r in rows] == [("slow.png", expected)], give_up
+        if expected == "bad_frame":
+            assert "after its last change" in rows[0].detail
+
+
+def test_an_empty_file_ends_as_a_bad_frame_and_the_idle_timeout_fires(
+    run_dir: Path, tmp_path: Path
+) -> None:
+    """A 0-byte file used to stay pending for ever: the watch never ended."""
+    (tmp_path / "empty.png").write_bytes(b"")
+    (tmp_path / "frame.png").write_bytes(png(frames_of(run_dir)[0]))
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    rows: list[LiveRow] = []
+    start = time.monotonic()
+    summary = watch(open_live_source(tmp_path, idle_timeout_s=1.0, give_up_s=0.5), est,
+                    on_row=rows.append)  # fmt: skip
+    assert time.monotonic() - start < 10.0
+    by_name = {r.name: r for r in rows}
+    assert set(by_name) == {"empty.png", "frame.png"} and summary.n_bad_files == 1
+    assert by_name["empty.png"].status == "bad_frame" and "empty" in by_name["empty.png"].detail
+    # with an idle timeout shorter than the give-up time the pending file still gets its row
+    (tmp_path / "later").mkdir()
+    (tmp_path / "later" / "empty.png").write_bytes(b"")
+    rows = []
+    watch(open_live_source(tmp_path / "later", idle_timeout_s=0.3, give_up_s=30.0), est,
+          on_row=rows.append)  # fmt: skip
+    assert [(r.name, r.status) for r in rows] == [("empty.png", "bad_frame")]
+    assert "when the watch ended" in rows[0].detail
+
+
+class CountingEstimator:
+    """An estimator that records what it was asked, in order, for the ready line's test."""
+
+    def __init__(self, inner: DepthEstimator, events: list[str]) -> None:
+        self.inner, self.events = inner, events
+        self.meta, self.roi_size, self.preprocess = inner.meta, 64, False
+        self.image_size = inner.image_size
+
+    def predict_detailed(self, frames: list[np.ndarray]) -> list[object]:
+        self.events.append(f"predict {frames[0].shape}")
+        return self.inner.predict_detailed(frames)
+
+
+def test_watch_says_when_it_is_ready_after_warming_up(run_dir: Path, tmp_path: Path) -> None:
+    """Nothing was printed until the first frame, 10-17 s after the launch."""
+    tifffile.imwrite(tmp_path / "rec.tif", np.stack(frames_of(run_dir)[:2]))
+    events: list[str] = []
+    est = CountingEstimator(DepthEstimator.from_checkpoint(run_dir / "run", device="cpu"), events)
+
+    class Log(io.StringIO):
+        def write(self, text: str) -> int:
+            if text.strip():
+                events.append(f"log {text.strip()}")
+            return super().write(text)
+
+    watch(tmp_path / "rec.tif", est, log=Log(), label="rec.tif")
+    size = run_dir and frames_of(run_dir)[0].shape
+    assert events[0].startswith("predict (")  # the dummy frame, before the line
+    assert events[1] == "log watching rec.tif (model physics-cnn, ready)"
+    assert events[2:] == [f"predict {size}"] * 2
