@@ -76,17 +76,9 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> SmallModel:
     train(TrainConfig.from_dict(cfg))
     # held out: other recordings (camera seeds), depths drawn anew
     truth = np.sort(rng.uniform(lo + 0.25, hi - 0.25, 80))
-    frames = np.concatenate(
-        [
-            render_scan(
-                create_robot(SMALL_ROBOT[0], scale=SMALL_ROBOT[1]),
-                truth[k::2],
-                seed=50 + k,
-                size=size,
-            ).images
-            for k in range(2)
-        ]  # fmt: skip
-    )
+    robot = create_robot(SMALL_ROBOT[0], scale=SMALL_ROBOT[1])
+    scans = [render_scan(robot, truth[k::2], seed=50 + k, size=size).images for k in range(2)]
+    frames = np.concatenate(scans)
     order = np.concatenate([truth[0::2], truth[1::2]])
     est = DepthEstimator.from_checkpoint(base / "run", device="cpu")
     pred = est.predict_batch(frames).depth_um

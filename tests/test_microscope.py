@@ -15,10 +15,9 @@ import pytest
 
 pytest.importorskip("pymmcore_plus", reason="needs microdepth[mmcore]")
 
-from conftest import SmallModel  # noqa: E402 - the fixture's record type
-
-from microdepth._errors import ConfigError  # noqa: E402
-from microdepth.live import (  # noqa: E402
+from conftest import SmallModel
+from microdepth._errors import ConfigError
+from microdepth.live import (
     LOCK_COLUMNS,
     CoreZStage,
     FocusLock,
@@ -27,10 +26,10 @@ from microdepth.live import (  # noqa: E402
     lock,
     watch,
 )
-from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope  # noqa: E402
-from microdepth.predict import DepthEstimator  # noqa: E402
-from microdepth.simulate import create_robot  # noqa: E402
-from microdepth.sources import MMCoreSource  # noqa: E402
+from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.predict import DepthEstimator
+from microdepth.simulate import create_robot
+from microdepth.sources import MMCoreSource
 
 
 def scope_of(model: SmallModel, seed: int, **options: object) -> SimulatedMicroscope:

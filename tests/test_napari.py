@@ -19,12 +19,11 @@ import pytest
 pytest.importorskip("napari", reason="needs microdepth[napari]")
 pytest.importorskip("pytestqt", reason="needs pytest-qt")
 
-from conftest import SmallModel  # noqa: E402
-
-from microdepth.napari._reader import get_reader, read_folder  # noqa: E402
-from microdepth.napari._widget import FINE_COLOUR, DepthWidget, frame_grid  # noqa: E402
-from microdepth.predict import CSV_COLUMNS  # noqa: E402
-from microdepth.samples import real_frame_paths  # noqa: E402
+from conftest import SmallModel
+from microdepth.napari._reader import get_reader, read_folder
+from microdepth.napari._widget import FINE_COLOUR, DepthWidget, frame_grid
+from microdepth.predict import CSV_COLUMNS
+from microdepth.samples import real_frame_paths
 
 
 def test_the_manifest_names_real_commands() -> None:

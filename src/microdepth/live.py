@@ -144,7 +144,7 @@ def _csv_value(row: object, key: str) -> str | int:
     value = getattr(row, key)
     if isinstance(value, float):
         return _fmt(value, ".3f" if key == "latency_ms" else ".6f")
-    return value  # type: ignore[no-any-return]
+    return value
 
 
 class _CsvAppender:
@@ -287,7 +287,9 @@ def _run(
 ) -> None:
     """The loop `watch` and `lock` share: measure each frame, ``step`` it into a
     row, then write, print and hand on the row; Ctrl-C ends it cleanly."""
-    handlers = [h for h in (writer and writer.write, on_row) if h is not None]
+    handlers: list[Callable[[Any], None]] = [writer.write] if writer is not None else []
+    if on_row is not None:
+        handlers.append(on_row)
     if out is not None:
         handlers.insert(1, lambda row: print(show(row), file=out, flush=True))
     start = time.perf_counter()

@@ -384,7 +384,7 @@ def _device_types() -> tuple[type, type]:
         "pip install 'microdepth[mmcore]'",
     )
 
-    class SimCamera(unicore.CameraDevice):  # type: ignore[misc, name-defined]
+    class SimCamera(unicore.CameraDevice):  # type: ignore[name-defined]
         """The camera of a `SimulatedMicroscope`."""
 
         def __init__(self, scope: SimulatedMicroscope) -> None:
@@ -413,7 +413,7 @@ def _device_types() -> tuple[type, type]:
                 buffer[:] = image
                 yield _metadata(shot)
 
-    class SimZStage(unicore.StageDevice):  # type: ignore[misc, name-defined]
+    class SimZStage(unicore.StageDevice):  # type: ignore[name-defined]
         """The Z stage of a `SimulatedMicroscope` (refuses moves outside its limits)."""
 
         def __init__(self, scope: SimulatedMicroscope) -> None:

@@ -91,13 +91,14 @@ def run(args: argparse.Namespace) -> int:
     from microdepth.tracking import DepthKalman
 
     estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
+    limits: tuple[float, float] | None
     if args.source is None:
         core, source, limits = _simulated(args)
         label = f"the simulated microscope ({args.robot}, drift {args.drift:g} um/s)"
     elif source_kind(args.source) is MMCoreSource:
         source = open_source(args.source)
         core, label = source.core, args.source  # type: ignore[attr-defined]
-        limits = tuple(args.stage_limits) if args.stage_limits else None
+        limits = (args.stage_limits[0], args.stage_limits[1]) if args.stage_limits else None
     else:
         raise ConfigError(f"--source {args.source}: the lock needs mmcore:[CONFIG] (a Z stage)")
     focus_lock = FocusLock(
@@ -106,7 +107,7 @@ def run(args: argparse.Namespace) -> int:
         gain=args.gain,
         integral_gain=args.integral_gain,
         max_step_um=args.max_step,
-        limits_um=limits,  # type: ignore[arg-type]
+        limits_um=limits,
         depth_per_stage=args.depth_per_stage,
         dead_frames=args.dead_frames,
         max_missing=args.max_missing,

@@ -80,7 +80,8 @@ def read_predictions(path: str | os.PathLike[str] | list[str]) -> list[LayerData
     if not rows:
         raise InputError(f"{table}: no prediction rows")
     order: dict[tuple[str, str], int] = {}
-    shapes, features = [], {"depth_um": [], "sigma_um": [], "status": [], "file": []}
+    shapes: list[np.ndarray] = []
+    features: dict[str, list[Any]] = {"depth_um": [], "sigma_um": [], "status": [], "file": []}
     for n, row in enumerate(rows, start=2):
         try:
             r0, c0, r1, c1 = (float(row[k]) for k in _BOX)

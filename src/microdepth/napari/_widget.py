@@ -120,13 +120,13 @@ class DepthWidget(QWidget):
         self.checkpoint = QLineEdit()
         self.checkpoint.setPlaceholderText("run folder or .safetensors")
         load = QPushButton("Load")
-        load.clicked.connect(lambda: self.load())
+        load.clicked.connect(self._on_load)
         self.layer_box = QComboBox()
         self.run_button = QPushButton("Estimate every frame")
         self.run_button.clicked.connect(lambda: self.estimate())
         self.progress = QProgressBar()
         self.save_button = QPushButton("Save CSV")
-        self.save_button.clicked.connect(lambda: self.save_csv())
+        self.save_button.clicked.connect(self._on_save)
         self.message = QLabel("")
         self.figure = Figure(figsize=(4, 2.6), tight_layout=True)
         self.canvas = FigureCanvasQTAgg(self.figure)
@@ -141,6 +141,12 @@ class DepthWidget(QWidget):
         self.viewer.layers.events.inserted.connect(self._refresh_layers)
         self.viewer.layers.events.removed.connect(self._refresh_layers)
         self._refresh_layers()
+
+    def _on_load(self) -> None:
+        self.load()
+
+    def _on_save(self) -> None:
+        self.save_csv()
 
     def _refresh_layers(self, *_: Any) -> None:
         names = [layer.name for layer in self.viewer.layers if isinstance(layer, Image)]
