@@ -36,9 +36,8 @@ def small_model(work: Path) -> Path:
     depths = np.sort(np.random.default_rng(0).uniform(1.0, 7.0, 160))
     lines = []
     for k in range(4):
-        for j, (image, z) in enumerate(
-            zip(render_scan(ROBOT, depths[k::4], seed=10 + k, size=96).images, depths[k::4])
-        ):
+        images = render_scan(ROBOT, depths[k::4], seed=10 + k, size=96).images
+        for j, (image, z) in enumerate(zip(images, depths[k::4], strict=True)):
             cv2.imwrite(str(data / f"s{k}_f{j:03d}.png"), image)
             lines.append(f"s{k}_f{j:03d}.png {k} {z:.4f}")
     (data / "labels.txt").write_text("\n".join(lines) + "\n")

@@ -128,13 +128,12 @@ def test_the_lock_holds_a_drifting_robot(
             table = list(csv.DictReader(fh))
         assert tuple(table[0]) == LOCK_COLUMNS and len(table) == 200
         # each frame's stage position in the log is the one it was taken at
-        np.testing.assert_allclose([float(r["stage_um"]) for r in table],
-                                   [h.stage_um for h in scope.history[:200]], atol=1e-5)  # fmt: skip
+        logged = [float(r["stage_um"]) for r in table]
+        np.testing.assert_allclose(logged, [h.stage_um for h in scope.history[:200]], atol=1e-5)
         if not enabled:
             assert all(r["command_um"] == "" for r in table)
-    print(
-        f"lock RMS {errors[True]:.3f} um, off {errors[False]:.3f}, model {small_model.test_rmse_um:.3f}"
-    )
+    model = small_model.test_rmse_um
+    print(f"lock RMS {errors[True]:.3f} um, off {errors[False]:.3f}, model {model:.3f}")
     assert errors[True] <= 2.0 * small_model.test_rmse_um
     assert errors[True] * 5.0 <= errors[False]
 
