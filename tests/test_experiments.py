@@ -18,19 +18,19 @@ import pytest
 
 from microdepth._errors import ConfigError
 from microdepth.experiments import (
-    PROBE_PENALTIES,
     ReproduceConfig,
     ReproduceResult,
     RunSpec,
-    _ridge_fit,
-    _run_dir,
-    _run_state,
-    _train_all,
-    _train_config,
     plan_runs,
     reproduce,
     run_demo,
 )
+from microdepth.experiments.config import RUN_FIELDS
+from microdepth.experiments.diagnostics import PROBE_PENALTIES, ridge_fit
+from microdepth.experiments.plan import resolve_weights, run_dir, run_state, train_config
+from microdepth.experiments.runner import Predictions, RunRecord, train_all
+from microdepth.experiments.summary import per_seed, summarise
+from microdepth.train import TrainConfig
 
 
 def read_csv(path: Path) -> list[dict[str, str]]:
@@ -51,8 +51,8 @@ class TestPlan:
             "smoke",
             methods=("physics-only",),
             splits=("random",),
-            ablation_grids=("adaptive", "uniform:2"),
-            datasize_fractions=(1.0, 0.5),
+            ablation={"grids": ("adaptive", "uniform:2")},
+            datasize={"fractions": (1.0, 0.5)},
         )
         plan = plan_runs(cfg, ["spring"])
         shared = RunSpec("spring", "physics-only", "adaptive", "random", 1.0, 0)
@@ -67,8 +67,8 @@ class TestPlan:
             seeds=(0, 1, 2),
             method_seeds={"resnet50": (0,)},
             method_robots={"resnet50": 1},
-            ablation_grids=(),
-            datasize_methods=(),
+            ablation={"grids": ()},
+            datasize={"methods": ()},
         )
         plan = plan_runs(cfg, ["a", "b"])
         cnn = [s for s in plan if s.method == "cnn"]
@@ -85,6 +85,146 @@ class TestPlan:
             ReproduceConfig.preset_config("smoke", splits=("shuffled",))
         with pytest.raises(ConfigError, match="unknown model"):
             ReproduceConfig.preset_config("smoke", methods=("resnet51",))
+
+
+class TestConfig:
+    def test_presets_build_the_recipe(self) -> None:
+        quick = ReproduceConfig.preset_config("quick")
+        paper = ReproduceConfig.preset_config("paper")
+        assert isinstance(quick.recipe, TrainConfig)
+        assert (quick.recipe.image_size, quick.recipe.epochs) == (48, 4)
+        assert quick.recipe.fractions == (0.7, 0.15, 0.15)
+        assert (paper.recipe.image_size, paper.recipe.epochs) == (224, 20)
+        assert paper.recipe.weights == "imagenet-if-available"
+        assert paper.ablation.splits == paper.datasize.splits == ("random", "blocked")
+        # a fresh config per call: changing one does not change the preset
+        quick.method_seeds["cnn"] = (0,)
+        assert ReproduceConfig.preset_config("quick").method_seeds == {}
+
+    def test_overrides_go_into_the_recipe_and_the_named_settings(self) -> None:
+        cfg = ReproduceConfig.preset_config(
+            "smoke", epochs=3, lr=0.01, device="cpu", ablation={"grids": ["adaptive"]}
+        )
+        assert (cfg.recipe.epochs, cfg.recipe.lr, cfg.recipe.device) == (3, 0.01, "cpu")
+        assert cfg.recipe.image_size == 32  # the preset's
+        assert cfg.ablation.grids == ("adaptive",)  # a list becomes a tuple
+        assert cfg.ablation.model == "physics-only"  # not named: the preset's
+        again = ReproduceConfig.preset_config("smoke", recipe={"epochs": 3})
+        assert again.recipe == dataclasses.replace(
+            ReproduceConfig.preset_config("smoke").recipe, epochs=3
+        )
+
+    def test_per_run_settings_are_refused(self) -> None:
+        with pytest.raises(ConfigError, match="set for each run"):
+            ReproduceConfig.preset_config("smoke", seed=3)
+        with pytest.raises(ConfigError, match="set for each run"):
+            ReproduceConfig.preset_config("smoke", recipe={"model": "cnn"})
+        with pytest.raises(ConfigError, match="unknown ablation option"):
+            ReproduceConfig.preset_config("smoke", ablation={"grid": ()})
+        with pytest.raises(ConfigError, match="epochs must be at least 1"):
+            ReproduceConfig.preset_config("smoke", epochs=0)
+
+    @pytest.mark.parametrize("preset", ["paper", "quick", "demo", "smoke"])
+    def test_config_json_round_trip(self, preset: str) -> None:
+        cfg = ReproduceConfig.preset_config(preset, method_seeds={"cnn": (0, 1)})
+        saved = json.loads(json.dumps(cfg.to_dict()))
+        assert not set(saved["recipe"]) & set(RUN_FIELDS)
+        assert ReproduceConfig.from_dict(saved) == cfg
+
+
+class TestRunConfig:
+    def test_a_run_is_the_recipe_with_its_own_fields(self, tmp_path: Path) -> None:
+        cfg = ReproduceConfig.preset_config("smoke", lr=0.005, progress=False)
+        spec = RunSpec("spring", "physics-cnn", "uniform:4", "blocked", 0.5, 7)
+        assert spec.name == "physics-cnn_uniform4_blocked_f050_s7"
+        assert RunSpec("a", "cnn", "adaptive", "random", 1.0, 0).name == "cnn_random_f100_s0"
+        folder = run_dir(tmp_path, spec)
+        assert folder == tmp_path / "runs" / "spring" / spec.name
+        tcfg = train_config(spec, cfg, tmp_path / "data", folder)
+        assert (tcfg.model, tcfg.grid, tcfg.split, tcfg.fraction, tcfg.seed) == (
+            "physics-cnn", "uniform:4", "blocked", 0.5, 7,
+        )  # fmt: skip
+        assert (tcfg.out, tcfg.data) == (str(folder), str(tmp_path / "data"))
+        assert (tcfg.lr, tcfg.image_size, tcfg.batch_size) == (0.005, 32, 8)
+        assert tcfg.progress is False and tcfg.resume is True
+
+    def test_imagenet_if_available_has_no_weights_for_the_small_models(self) -> None:
+        for method in ("cnn", "physics-cnn", "physics-only"):
+            assert resolve_weights("imagenet-if-available", method) == "none"
+        assert resolve_weights("none", "resnet18") == "none"
+        assert resolve_weights("weights.safetensors", "cnn") == "weights.safetensors"
+
+
+class TestReuseRule:
+    """A finished run is reused only with the same identity and the same epochs."""
+
+    @staticmethod
+    def _finished_run(folder: Path, tcfg: TrainConfig, *, finished: bool = True) -> None:
+        folder.mkdir(parents=True)
+        record = {"config": tcfg.to_dict(), "finished": finished}
+        (folder / "run.json").write_text(json.dumps(record))
+        (folder / "predictions.csv").write_text("index,file,scan,true_um,predicted_um\n")
+
+    def _wanted(self, tmp_path: Path, **change: object) -> TrainConfig:
+        cfg = ReproduceConfig.preset_config("smoke")
+        spec = RunSpec("spring", "physics-only", "adaptive", "random", 1.0, 0)
+        recipe = dataclasses.replace(cfg.recipe, **change)
+        folder = run_dir(tmp_path, spec)
+        return train_config(spec, dataclasses.replace(cfg, recipe=recipe), tmp_path, folder)
+
+    def test_same_identity_and_epochs_is_reused(self, tmp_path: Path) -> None:
+        wanted = self._wanted(tmp_path)
+        folder = Path(wanted.out)
+        assert run_state(folder, wanted) == "todo"  # nothing there yet
+        self._finished_run(folder, wanted)
+        assert run_state(folder, wanted) == "done"
+        # settings outside the identity do not matter
+        for change in ({"device": "cpu"}, {"num_workers": 2}):
+            assert run_state(folder, self._wanted(tmp_path, **change)) == "done", change
+
+    def test_other_settings_make_the_run_stale(self, tmp_path: Path) -> None:
+        wanted = self._wanted(tmp_path)
+        folder = Path(wanted.out)
+        self._finished_run(folder, wanted)
+        for change in ({"lr": 0.01}, {"weight_decay": 1e-4}, {"epochs": 2}, {"image_size": 48}):
+            assert run_state(folder, self._wanted(tmp_path, **change)) == "stale", change
+
+    def test_unfinished_run_is_resumed(self, tmp_path: Path) -> None:
+        wanted = self._wanted(tmp_path)
+        folder = Path(wanted.out)
+        self._finished_run(folder, wanted, finished=False)
+        assert run_state(folder, wanted) == "todo"
+        (folder / "run.json").write_text(json.dumps({"config": wanted.to_dict(), "finished": True}))
+        (folder / "predictions.csv").unlink()
+        assert run_state(folder, wanted) == "todo"  # predictions still to be written
+        (folder / "run.json").write_text("{not json")
+        assert run_state(folder, wanted) == "todo"
+
+
+def _record(seed: int, mse: float, r2: float, **fields: object) -> RunRecord:
+    empty = np.zeros(0)
+    base: dict[str, object] = dict(
+        robot="spring", method="cnn", grid="", split="random", fraction=1.0, seed=seed,
+        n_train=10, n_val=3, n_test=3, mse=mse, r2=r2, rmse=mse**0.5, mae=0.0, bias=0.0,
+        best_epoch=1, train_seconds=1.0, weights="none", studies="table", run=f"cnn_s{seed}",
+        predictions=Predictions(empty, empty, empty, empty, empty),
+    )  # fmt: skip
+    return RunRecord(**{**base, **fields})
+
+
+def test_summaries_are_mean_and_sample_sd_over_the_seeds() -> None:
+    records = [
+        _record(0, 1.0, 0.5),
+        _record(1, 3.0, 0.7),
+        _record(2, float("nan"), float("nan")),  # a failed score is left out
+        _record(0, 8.0, 0.1, method="resnet18"),
+    ]
+    cnn, resnet = summarise(records, ("robot", "split", "method"))
+    assert (cnn.method, cnn.n_seeds, cnn.seeds) == ("cnn", 2, "0 1 2")
+    assert cnn.mse_mean == pytest.approx(2.0) and cnn.mse_std == pytest.approx(2**0.5)
+    assert cnn.r2_mean == pytest.approx(0.6) and cnn.r2_std == pytest.approx(0.02**0.5)
+    assert (resnet.n_seeds, resnet.mse_mean, resnet.mse_std) == (1, 8.0, 0.0)
+    assert per_seed(records, method="cnn", split="random")[1] == 3.0
 
 
 class TestReproduce:
@@ -135,18 +275,18 @@ class TestReproduce:
     def test_blocked_split_keeps_each_scan_on_one_side(self, smoke: ReproduceResult) -> None:
         from microdepth.io import read_dataset
 
-        blocked = [r for r in smoke.runs if r["split"] == "blocked"]
+        blocked = [r for r in smoke.runs if r.split == "blocked"]
         assert blocked
         for rec in blocked:
-            run_dir = smoke.out_dir / "runs" / rec["robot"] / rec["run"]
-            record = json.loads((run_dir / "run.json").read_text())
+            folder = smoke.out_dir / "runs" / rec.robot / rec.run
+            record = json.loads((folder / "run.json").read_text())
             index = read_dataset(record["data"])
             sides = [set(index.scan[np.asarray(record["split"][s], int)]) for s in
                      ("train", "val", "test")]  # fmt: skip
             assert all(sides)
             assert not (sides[0] & sides[1] or sides[0] & sides[2] or sides[1] & sides[2])
             # and the saved predictions are of test-scan frames only
-            assert set(rec["_pred"]["scan"].tolist()) <= sides[2]
+            assert set(rec.predictions.scan.tolist()) <= sides[2]
 
     def test_params_column_is_the_models_parameter_count(self, smoke: ReproduceResult) -> None:
         from microdepth import _checkpoint as ckpt
@@ -154,8 +294,8 @@ class TestReproduce:
 
         table = read_csv(smoke.out_dir / "table1.csv")
         for method in ("physics-cnn", "physics-only"):
-            rec = next(r for r in smoke.runs if r["method"] == method)
-            model, _ = ckpt.load_model(smoke.out_dir / "runs" / rec["robot"] / rec["run"])
+            rec = next(r for r in smoke.runs if r.method == method)
+            model, _ = ckpt.load_model(smoke.out_dir / "runs" / rec.robot / rec.run)
             for row in (r for r in table if r["method"] == method):
                 assert float(row["params_m"]) * 1e6 == pytest.approx(count_parameters(model))
 
@@ -165,19 +305,19 @@ class TestReproduce:
         ds = read_csv(smoke.out_dir / "datasize.csv")
         n_train = {float(r["fraction"]): int(r["n_train"]) for r in ds}
         assert n_train[0.5] == pytest.approx(n_train[1.0] / 2, abs=1)
-        assert {c["split"] for c in smoke.claims} <= {"random", "blocked"}
+        assert {c.split for c in smoke.claims} <= {"random", "blocked"}
         # the grid claim, seed by seed, from the saved runs
         runs = [r for r in read_csv(smoke.out_dir / "runs.csv") if "ablation" in r["studies"]]
         mse = {r["grid"]: float(r["mse"]) for r in runs if r["split"] == "random"}
-        claim = next(c for c in smoke.claims if c["claim"].startswith("adaptive grid"))
-        assert claim["seeds"] == f"{int(mse['adaptive'] < mse['uniform:2'])} of 1"
-        assert claim["holds"] == (mse["adaptive"] < mse["uniform:2"])
+        claim = next(c for c in smoke.claims if c.claim.startswith("adaptive grid"))
+        assert claim.seeds == f"{int(mse['adaptive'] < mse['uniform:2'])} of 1"
+        assert claim.holds == (mse["adaptive"] < mse["uniform:2"])
 
     def test_rerun_skips_finished_runs(self, smoke: ReproduceResult) -> None:
         again = reproduce(_config_of(smoke))
         assert again.trained == 0 and again.skipped == len(smoke.runs)
         before = read_csv(smoke.out_dir / "runs.csv")
-        assert [r["mse"] for r in before] == [f"{r['mse']:.9g}" for r in again.runs]
+        assert [r["mse"] for r in before] == [f"{r.mse:.9g}" for r in again.runs]
 
 
 class TestInvestigations:
@@ -208,7 +348,7 @@ class TestInvestigations:
         w_true = rng.normal(size=5)
         x = rng.normal(size=(400, 5))
         y = x @ w_true + 3.0 + rng.normal(scale=0.01, size=400)
-        w, b, alpha = _ridge_fit(x[:300], y[:300], x[300:], y[300:])
+        w, b, alpha = ridge_fit(x[:300], y[:300], x[300:], y[300:])
         assert alpha == min(PROBE_PENALTIES)
         np.testing.assert_allclose(w, w_true, atol=0.01)
         assert b == pytest.approx(3.0, abs=0.01)
@@ -221,10 +361,10 @@ class TestInvestigations:
             for split in ("random", "blocked")
         ]
         datasets = {"spring": smoke.out_dir / "data" / "spring"}
-        _train_all(cfg, specs, datasets, tmp_path)
+        train_all(cfg, specs, datasets, tmp_path)
         for spec in specs:
-            serial = read_csv(_run_dir(smoke.out_dir, spec) / "predictions.csv")
-            parallel = read_csv(_run_dir(tmp_path, spec) / "predictions.csv")
+            serial = read_csv(run_dir(smoke.out_dir, spec) / "predictions.csv")
+            parallel = read_csv(run_dir(tmp_path, spec) / "predictions.csv")
             assert [r["index"] for r in parallel] == [r["index"] for r in serial]
             np.testing.assert_allclose(
                 [float(r["predicted_um"]) for r in parallel],
@@ -238,14 +378,15 @@ def test_runs_made_with_other_settings_are_not_reused(smoke: ReproduceResult) ->
     cfg = _config_of(smoke)
     data = smoke.out_dir / "data" / "spring"
     spec = RunSpec("spring", "physics-only", "adaptive", "random", 1.0, 0)
-    run_dir = _run_dir(smoke.out_dir, spec)
-    same = _train_config(spec, cfg, data, run_dir).to_dict()
-    assert _run_state(run_dir, same) == "done"
+    folder = run_dir(smoke.out_dir, spec)
+    same = train_config(spec, cfg, data, folder)
+    assert run_state(folder, same) == "done"
     for change in ({"epochs": 2}, {"image_size": 48}, {"lr": 1e-2}):
-        other = _train_config(spec, dataclasses.replace(cfg, **change), data, run_dir)
-        assert _run_state(run_dir, other.to_dict()) == "stale", change
-    elsewhere = _train_config(spec, cfg, smoke.out_dir / "data" / "other", run_dir)
-    assert _run_state(run_dir, elsewhere.to_dict()) == "stale"
+        recipe = dataclasses.replace(cfg.recipe, **change)
+        other = train_config(spec, dataclasses.replace(cfg, recipe=recipe), data, folder)
+        assert run_state(folder, other) == "stale", change
+    elsewhere = train_config(spec, cfg, smoke.out_dir / "data" / "other", folder)
+    assert run_state(folder, elsewhere) == "stale"
 
 
 def test_invocations_are_logged(smoke: ReproduceResult) -> None:
@@ -267,32 +408,19 @@ def test_command_line_options_reach_the_config() -> None:
     ]  # fmt: skip
     args = build_parser().parse_args(argv)
     cfg = config_from_args(args)
-    assert cfg.epochs == 20 and cfg.robots == ("cross4",) and cfg.jobs == 1
+    assert cfg.recipe.epochs == 20 and cfg.robots == ("cross4",) and cfg.jobs == 1
     assert cfg.methods == ("resnet18", "physics-resnet18")
-    assert cfg.splits == cfg.datasize_splits == ("blocked",)
-    assert cfg.ablation_grids == () and cfg.datasize_methods == ("physics-resnet50", "resnet50")
-    assert cfg.seeds == cfg.datasize_seeds == (3, 4)
-    assert cfg.image_size == 48  # the preset's, not overridden
+    assert cfg.splits == cfg.datasize.splits == ("blocked",)
+    assert cfg.ablation.grids == () and cfg.datasize.methods == ("physics-resnet50", "resnet50")
+    assert cfg.seeds == cfg.datasize.seeds == (3, 4)
+    assert cfg.recipe.image_size == 48  # the preset's, not overridden
     # the command quoted in the report parses back to the same config
     again = build_parser().parse_args(_command_line(args).split()[1:])
     assert config_from_args(again) == cfg
 
 
 def _config_of(result: ReproduceResult) -> ReproduceConfig:
-    cfg = ReproduceConfig(**json.loads((result.out_dir / "config.json").read_text()))
-    return _from_json(cfg)
-
-
-def _from_json(cfg: ReproduceConfig) -> ReproduceConfig:
-    """Tuples come back from JSON as lists: restore them."""
-    fixed = {}
-    for f in dataclasses.fields(cfg):
-        v = getattr(cfg, f.name)
-        if isinstance(v, list):
-            fixed[f.name] = tuple(v)
-        elif isinstance(v, dict):
-            fixed[f.name] = {k: tuple(x) if isinstance(x, list) else x for k, x in v.items()}
-    return dataclasses.replace(cfg, **fixed)
+    return ReproduceConfig.from_dict(json.loads((result.out_dir / "config.json").read_text()))
 
 
 def test_run_demo_writes_features_overlays_and_report(
@@ -304,8 +432,8 @@ def test_run_demo_writes_features_overlays_and_report(
         data=(str(smoke.out_dir / "data" / "spring"),),
         methods=("physics-only",),
         splits=("random",),
-        ablation_grids=(),
-        datasize_methods=(),
+        ablation={"grids": ()},
+        datasize={"methods": ()},
         progress=False,
     )
     result = run_demo(tmp_path / "demo", progress=False, experiment=small)

@@ -81,37 +81,42 @@ def _command_line(args: argparse.Namespace) -> str:
 
 
 def config_from_args(args: argparse.Namespace) -> ReproduceConfig:
-    """The `ReproduceConfig` the parsed options ask for: the preset, then the overrides."""
+    """The `ReproduceConfig` the parsed options ask for: the preset, then the overrides.
+
+    ``--seeds`` and ``--splits`` apply to every study; ``--studies`` leaves
+    out the others (no Table I methods, ablation grids or data-size methods);
+    ``--epochs``, ``--image-size`` and ``--device`` go into the recipe.
+    """
     overrides: dict[str, Any] = {}
+    studies: dict[str, dict[str, Any]] = {"ablation": {}, "datasize": {}}
     if args.data:
         overrides["data"] = tuple(args.data)
     if args.out:
         overrides["out"] = args.out
     if args.seeds:
-        seeds = tuple(args.seeds)
-        overrides.update(seeds=seeds, ablation_seeds=seeds, datasize_seeds=seeds, method_seeds={})
+        overrides.update(seeds=tuple(args.seeds), method_seeds={})
+        for settings in studies.values():
+            settings["seeds"] = tuple(args.seeds)
     if args.methods:
         overrides["methods"] = tuple(args.methods)
     if args.robots:
         overrides["robots"] = tuple(args.robots)
     if args.splits:
-        splits = tuple(args.splits)
-        overrides.update(splits=splits, ablation_splits=splits, datasize_splits=splits)
+        overrides["splits"] = tuple(args.splits)
+        for settings in studies.values():
+            settings["splits"] = tuple(args.splits)
     if args.studies:
         if "table" not in args.studies:
             overrides["methods"] = ()
         if "ablation" not in args.studies:
-            overrides["ablation_grids"] = ()
+            studies["ablation"]["grids"] = ()
         if "datasize" not in args.studies:
-            overrides["datasize_methods"] = ()
-    if args.epochs is not None:
-        overrides["epochs"] = args.epochs
-    if args.image_size is not None:
-        overrides["image_size"] = args.image_size
+            studies["datasize"]["methods"] = ()
+    overrides.update({name: values for name, values in studies.items() if values})
+    recipe = {"epochs": args.epochs, "image_size": args.image_size, "device": args.device}
+    overrides.update({k: v for k, v in recipe.items() if v is not None})
     if args.frames is not None:
-        overrides["frames_per_robot"] = args.frames
-    if args.device:
-        overrides["device"] = args.device
+        overrides["simulation"] = {"frames_per_robot": args.frames}
     if args.jobs is not None:
         overrides["jobs"] = args.jobs
     if args.threads is not None:
@@ -128,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
         f"in {result.seconds / 60:.1f} min"
     )
     for c in result.claims:
-        verdict = "holds" if c["holds"] else "does not hold"
-        print(f"{c['split']:>7}: {c['claim']}: {c['observed']} -> {verdict} (seeds: {c['seeds']})")
+        verdict = "holds" if c.holds else "does not hold"
+        print(f"{c.split:>7}: {c.claim}: {c.observed} -> {verdict} (seeds: {c.seeds})")
     print(f"report: {result.report}")
     return 0

@@ -1,7 +1,8 @@
-"""Figures and written reports: what people would rather look at than read.
+"""Figures: grid overlays, prediction panels, metric bars and curves, focus curves.
 
-matplotlib runs on the non-interactive Agg backend, so figures are written
-to PNG files on machines without a screen.
+Every figure is a `matplotlib.figure.Figure` written straight to a PNG file
+(no pyplot, no backend switch), so plotting works on machines without a
+screen and changes nothing process-wide.
 """
 
 from __future__ import annotations
@@ -11,12 +12,17 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 
 import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.figure import Figure
+from matplotlib.patches import Rectangle
 
 from microdepth._errors import ConfigError
+from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
+from microdepth.io import read_frame
+from microdepth.preprocess import preprocess_frame
 
 __all__ = [
     "grid_overlay_for_file",
-    "markdown_table",
     "plot_focus_vs_depth",
     "plot_grid_comparison",
     "plot_grid_overlay",
@@ -30,17 +36,8 @@ COARSE_COLOUR = "#ffb000"
 BOX_COLOUR = "#ff2d55"
 
 
-def _pyplot():
-    import matplotlib
-
-    matplotlib.use("Agg", force=False)
-    import matplotlib.pyplot as plt
-
-    return plt
-
-
 def _draw_grid(
-    ax,
+    ax: Axes,
     frame: np.ndarray,
     cells: np.ndarray,
     box: tuple[int, int, int, int],
@@ -48,8 +45,6 @@ def _draw_grid(
     num_fine: int,
     draw_box: bool = True,
 ) -> None:
-    from matplotlib.patches import Rectangle
-
     ax.imshow(frame, cmap="gray", interpolation="nearest")
     for k, (r0, c0, r1, c1) in enumerate(np.asarray(cells)):
         fine = k < num_fine
@@ -97,9 +92,9 @@ def plot_grid_overlay(
     -------
     The path written.
     """
-    plt = _pyplot()
     h, w = frame.shape
-    fig, ax = plt.subplots(figsize=(5, 5 * h / w), dpi=150)
+    fig = Figure(figsize=(5, 5 * h / w), dpi=150)
+    ax = fig.subplots()
     _draw_grid(ax, frame, cells, box, num_fine=num_fine)
     label = title or ""
     if not found:
@@ -108,12 +103,10 @@ def plot_grid_overlay(
     return _save(fig, path)
 
 
-def _save(fig, path: str | os.PathLike[str]) -> Path:
-    plt = _pyplot()
+def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, bbox_inches="tight", pad_inches=0.02)
-    plt.close(fig)
     return out
 
 
@@ -133,10 +126,6 @@ def grid_overlay_for_file(
     -------
     (path written, whether the robot was found)
     """
-    from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
-    from microdepth.io import read_frame
-    from microdepth.preprocess import preprocess_frame
-
     frame = read_frame(path)
     if preprocess:
         frame = preprocess_frame(frame, source=path).image
@@ -172,13 +161,9 @@ def plot_grid_comparison(
     -------
     The path written.
     """
-    from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
-
-    plt = _pyplot()
     n_rows, n_cols = len(frames), len(grids)
-    fig, axes = plt.subplots(
-        n_rows, n_cols, figsize=(2.0 * n_cols, 2.0 * n_rows + 0.3), dpi=80, squeeze=False
-    )
+    fig = Figure(figsize=(2.0 * n_cols, 2.0 * n_rows + 0.3), dpi=80)
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
     for i, (label, frame) in enumerate(frames):
         h, w = frame.shape
         for j, grid in enumerate(grids):
@@ -222,13 +207,10 @@ def plot_prediction_panels(
     """
     if kind not in ("pred_vs_true", "residual"):
         raise ConfigError(f"kind must be 'pred_vs_true' or 'residual', got {kind!r}")
-    plt = _pyplot()
     rows = list(dict.fromkeys(r for r, _ in panels))
     cols = list(dict.fromkeys(c for _, c in panels))
-    fig, axes = plt.subplots(
-        len(rows), len(cols), figsize=(2.3 * len(cols), 2.2 * len(rows) + 0.4), dpi=120,
-        squeeze=False, sharex="row", sharey="row",
-    )  # fmt: skip
+    fig = Figure(figsize=(2.3 * len(cols), 2.2 * len(rows) + 0.4), dpi=120)
+    axes = fig.subplots(len(rows), len(cols), squeeze=False, sharex="row", sharey="row")
     for i, r in enumerate(rows):
         for j, c in enumerate(cols):
             ax = axes[i][j]
@@ -276,11 +258,9 @@ def plot_metric_bars(
     values : mapping metric -> series -> [(mean, spread) per category]
         One panel per metric, one bar colour per series (e.g. split).
     """
-    plt = _pyplot()
     metrics = list(values)
-    fig, axes = plt.subplots(
-        1, len(metrics), figsize=(4.2 * len(metrics), 3.2), dpi=120, squeeze=False
-    )
+    fig = Figure(figsize=(4.2 * len(metrics), 3.2), dpi=120)
+    axes = fig.subplots(1, len(metrics), squeeze=False)
     x = np.arange(len(categories))
     for k, metric in enumerate(metrics):
         ax = axes[0][k]
@@ -316,11 +296,9 @@ def plot_metric_curves(
     x : the x values (e.g. training fractions in %)
     curves : mapping metric -> series label -> [(mean, spread) per x]
     """
-    plt = _pyplot()
     metrics = list(curves)
-    fig, axes = plt.subplots(
-        1, len(metrics), figsize=(4.2 * len(metrics), 3.2), dpi=120, squeeze=False
-    )
+    fig = Figure(figsize=(4.2 * len(metrics), 3.2), dpi=120)
+    axes = fig.subplots(1, len(metrics), squeeze=False)
     for k, metric in enumerate(metrics):
         ax = axes[0][k]
         for label, points in curves[metric].items():
@@ -352,13 +330,11 @@ def plot_focus_vs_depth(
     features : mapping measure -> robot -> (N,) values (any scale; each robot's
         values are standardised so that the robots share an axis)
     """
-    plt = _pyplot()
     names = list(features)
     n_cols = min(3, len(names))
     n_rows = -(-len(names) // n_cols)
-    fig, axes = plt.subplots(
-        n_rows, n_cols, figsize=(3.2 * n_cols, 2.5 * n_rows), dpi=120, squeeze=False
-    )
+    fig = Figure(figsize=(3.2 * n_cols, 2.5 * n_rows), dpi=120)
+    axes = fig.subplots(n_rows, n_cols, squeeze=False)
     for k, name in enumerate(names):
         ax = axes[k // n_cols][k % n_cols]
         for robot, values in features[name].items():
@@ -377,16 +353,3 @@ def plot_focus_vs_depth(
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return _save(fig, path)
-
-
-def markdown_table(header: Sequence[str], rows: Sequence[Sequence[object]]) -> str:
-    """A GitHub markdown table; floats are written with 4 significant digits."""
-
-    def cell(v: object) -> str:
-        if isinstance(v, float):
-            return "nan" if v != v else f"{v:.4g}"
-        return str(v)
-
-    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in rows]
-    return "\n".join(lines)

@@ -1,0 +1,31 @@
+"""Figures and written reports: what people would rather look at than read.
+
+- `microdepth.report.figures`: PNG figures (grid overlays, prediction
+  panels, metric bars and curves, focus measures against depth).
+- `microdepth.report.records`: the results the reproduction report shows,
+  one frozen dataclass per kind of row (also the rows of its CSV files).
+- `microdepth.report.text`: the reproduction report's markdown, one function
+  per section, and `markdown_table`.
+"""
+
+from microdepth.report.figures import (
+    grid_overlay_for_file,
+    plot_focus_vs_depth,
+    plot_grid_comparison,
+    plot_grid_overlay,
+    plot_metric_bars,
+    plot_metric_curves,
+    plot_prediction_panels,
+)
+from microdepth.report.text import markdown_table
+
+__all__ = [
+    "grid_overlay_for_file",
+    "markdown_table",
+    "plot_focus_vs_depth",
+    "plot_grid_comparison",
+    "plot_grid_overlay",
+    "plot_metric_bars",
+    "plot_metric_curves",
+    "plot_prediction_panels",
+]
