@@ -187,6 +187,10 @@ def _worker_train(spec: RunSpec, cfg: ReproduceConfig, data: str, folder: str) -
     return spec.name
 
 
+#: One run to train: its spec, its dataset and its folder.
+_Job = tuple[RunSpec, Path, Path]
+
+
 def train_all(
     cfg: ReproduceConfig, todo: Sequence[RunSpec], datasets: Mapping[str, Path], out: Path
 ) -> None:
@@ -197,55 +201,41 @@ def train_all(
     serial path sets them in this process for its runs and restores them.
     """
     threads = threads_per_run(cfg)
+    jobs = [(spec, datasets[spec.robot], run_dir(out, spec)) for spec in todo]
     bar = tqdm(total=len(todo), desc="reproduce", unit="run", disable=not cfg.progress)
     try:
-        if cfg.jobs == 1 or len(todo) <= 1:
-            _train_serial(cfg, todo, datasets, out, threads, bar)
+        if cfg.jobs == 1 or len(jobs) <= 1:
+            _train_serial(cfg, jobs, threads, bar)
         else:
-            _train_pool(cfg, todo, datasets, out, max(1, threads), bar)
+            _train_pool(cfg, jobs, max(1, threads), bar)
     finally:
         bar.close()
 
 
-def _train_serial(
-    cfg: ReproduceConfig,
-    todo: Sequence[RunSpec],
-    datasets: Mapping[str, Path],
-    out: Path,
-    threads: int,
-    bar: tqdm,
-) -> None:
+def _train_serial(cfg: ReproduceConfig, jobs: Sequence[_Job], threads: int, bar: tqdm) -> None:
     before = torch.get_num_threads()
     if threads:
         torch.set_num_threads(threads)
     try:
-        for spec in todo:
+        for spec, data, folder in jobs:
             bar.set_postfix_str(f"{spec.robot}/{spec.name}")
-            train_one(spec, cfg, datasets[spec.robot], run_dir(out, spec))
+            train_one(spec, cfg, data, folder)
             bar.update()
     finally:
         torch.set_num_threads(before)
 
 
-def _train_pool(
-    cfg: ReproduceConfig,
-    todo: Sequence[RunSpec],
-    datasets: Mapping[str, Path],
-    out: Path,
-    threads: int,
-    bar: tqdm,
-) -> None:
+def _train_pool(cfg: ReproduceConfig, jobs: Sequence[_Job], threads: int, bar: tqdm) -> None:
     pool = ProcessPoolExecutor(
-        max_workers=min(cfg.jobs, len(todo)),
+        max_workers=min(cfg.jobs, len(jobs)),
         mp_context=multiprocessing.get_context("spawn"),
         initializer=_worker_init,
         initargs=(threads,),
     )
     pending: set[Future[str]] = set()
     try:
-        for spec in todo:
-            folder = str(run_dir(out, spec))
-            pending.add(pool.submit(_worker_train, spec, cfg, str(datasets[spec.robot]), folder))
+        for spec, data, folder in jobs:
+            pending.add(pool.submit(_worker_train, spec, cfg, str(data), str(folder)))
         while pending:
             finished, pending = wait(pending, return_when=FIRST_COMPLETED)
             for fut in finished:

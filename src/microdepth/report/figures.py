@@ -110,6 +110,20 @@ def _save(fig: Figure, path: str | os.PathLike[str]) -> Path:
     return out
 
 
+def _finish(fig: Figure, path: str | os.PathLike[str], title: str) -> Path:
+    """Title the figure (when ``title``), lay it out tight and write it."""
+    if title:
+        fig.suptitle(title, fontsize=9)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
+def _metric_panels(n: int) -> tuple[Figure, np.ndarray]:
+    """A figure with ``n`` metric panels side by side; axes (1, n)."""
+    fig = Figure(figsize=(4.2 * n, 3.2), dpi=120)
+    return fig, fig.subplots(1, n, squeeze=False)
+
+
 def grid_overlay_for_file(
     path: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -184,8 +198,7 @@ def plot_grid_comparison(
                     -0.04, 0.5, label, transform=ax.transAxes, rotation=90,
                     ha="right", va="center", fontsize=7,
                 )  # fmt: skip
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path, "")
 
 
 def plot_prediction_panels(
@@ -237,10 +250,7 @@ def plot_prediction_panels(
                 ax.set_ylabel(f"{r}\n{ylabel}", fontsize=7)
             if i == len(rows) - 1:
                 ax.set_xlabel("true depth (um)", fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path, title)
 
 
 def plot_metric_bars(
@@ -259,8 +269,7 @@ def plot_metric_bars(
         One panel per metric, one bar colour per series (e.g. split).
     """
     metrics = list(values)
-    fig = Figure(figsize=(4.2 * len(metrics), 3.2), dpi=120)
-    axes = fig.subplots(1, len(metrics), squeeze=False)
+    fig, axes = _metric_panels(len(metrics))
     x = np.arange(len(categories))
     for k, metric in enumerate(metrics):
         ax = axes[0][k]
@@ -275,10 +284,7 @@ def plot_metric_bars(
         ax.tick_params(labelsize=7)
         if len(series) > 1:
             ax.legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path, title)
 
 
 def plot_metric_curves(
@@ -297,8 +303,7 @@ def plot_metric_curves(
     curves : mapping metric -> series label -> [(mean, spread) per x]
     """
     metrics = list(curves)
-    fig = Figure(figsize=(4.2 * len(metrics), 3.2), dpi=120)
-    axes = fig.subplots(1, len(metrics), squeeze=False)
+    fig, axes = _metric_panels(len(metrics))
     for k, metric in enumerate(metrics):
         ax = axes[0][k]
         for label, points in curves[metric].items():
@@ -309,10 +314,7 @@ def plot_metric_curves(
         ax.tick_params(labelsize=7)
         ax.invert_xaxis()
         ax.legend(fontsize=7)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path, title)
 
 
 def plot_focus_vs_depth(
@@ -349,7 +351,4 @@ def plot_focus_vs_depth(
     for k in range(len(names), n_rows * n_cols):
         axes[k // n_cols][k % n_cols].set_axis_off()
     axes[0][0].legend(fontsize=6, markerscale=3)
-    if title:
-        fig.suptitle(title, fontsize=9)
-    fig.tight_layout()
-    return _save(fig, path)
+    return _finish(fig, path, title)
