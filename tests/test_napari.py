@@ -3,14 +3,18 @@
 Qt runs on the offscreen platform (tests/conftest.py sets QT_QPA_PLATFORM).
 The widget runs on a ``ViewerModel`` (napari's viewer without a canvas), so
 the test needs no OpenGL; what the shapes layer draws is checked on napari's
-own rasterisation of it and the plot on the pixels of its canvas. The
-screenshot of a full viewer needs an OpenGL context and is checked only
-where one can be made.
+own rasterisation of it and the plot on the pixels of its canvas. A real
+viewer (which needs an X display and OpenGL: Xvfb and Mesa here) runs in a
+process of its own, and its screenshot is checked for the grid's lines.
 """
 
 from __future__ import annotations
 
 import csv
+import os
+import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -109,3 +113,56 @@ def test_widget_estimates_the_frames_and_draws_their_grids(
     ((boxes, box_kwargs, kind),) = reader(str(out))  # type: ignore[misc]
     assert kind == "shapes" and len(boxes) == 6
     assert box_kwargs["features"]["status"] == [r.prediction.status for r in widget.results]
+
+
+def _display_command() -> list[str]:
+    """How to run a Qt program with a display: directly, or under a virtual X server."""
+    if os.environ.get("DISPLAY"):
+        return []
+    if shutil.which("xvfb-run"):
+        return ["xvfb-run", "-a", "-s", "-screen 0 1280x1024x24"]
+    pytest.skip("no display and no Xvfb (Debian package xvfb) for a real viewer's screenshot")
+
+
+def _line_positions(mask: np.ndarray, axis: int, min_pixels: int) -> list[int]:
+    """Centres of the runs of rows (axis 1) or columns (axis 0) holding a line of ``mask``."""
+    full = np.flatnonzero(mask.sum(axis=axis) >= min_pixels)
+    if full.size == 0:
+        return []
+    runs = np.split(full, np.flatnonzero(np.diff(full) > 1) + 1)
+    return [int(r.mean()) for r in runs]
+
+
+def test_a_real_viewer_shows_the_grid_on_screen(small_model: SmallModel, tmp_path: Path) -> None:
+    """The canvas of a real napari viewer (under Xvfb here) shows the adaptive grid:
+    toggling the grid layer changes the screenshot by cyan lines of the 6 x 6 fine
+    cells and magenta lines of the coarse ones, nothing else."""
+    script = Path(__file__).with_name("_napari_screenshot.py")
+    out = tmp_path / "shot.npz"
+    env = {**os.environ, "QT_QPA_PLATFORM": "xcb"}
+    folder = str(real_frame_paths()[0].parent)
+    cmd = [*_display_command(), sys.executable, str(script), folder, str(small_model.run), str(out)]
+    done = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 0, done.stderr[-2000:]
+    shots = np.load(out)
+    on, off = (shots[k][..., :3].astype(int) for k in ("with_grid", "without_grid"))
+    changed = np.abs(on - off).sum(-1) > 30
+    cyan = changed & (on[..., 0] < 100) & (on[..., 1] > 150) & (on[..., 2] > 150)
+    magenta = changed & (on[..., 0] > 150) & (on[..., 1] < 100) & (on[..., 2] > 150)
+    yellow = changed & (on[..., 0] > 150) & (on[..., 1] > 150) & (on[..., 2] < 100)
+    assert changed.sum() > 500
+    # every changed pixel is a line of one of the three layer colours (edges blend a little)
+    assert (cyan | magenta | yellow).sum() > 0.8 * changed.sum()
+    # the fine cells' inner borders: 5 vertical and 5 horizontal cyan lines, evenly
+    # spaced (one may lie under a coarse line drawn over it)
+    rows, cols = np.nonzero(cyan)
+    height = rows.max() - rows.min()
+    width = cols.max() - cols.min()
+    vertical = _line_positions(cyan, 0, int(0.5 * height))
+    horizontal = _line_positions(cyan, 1, int(0.5 * width))
+    assert len(vertical) >= 4 and len(horizontal) >= 4, (vertical, horizontal)
+    for lines in (vertical, horizontal):
+        gaps = np.diff(lines)
+        assert gaps.max() - gaps.min() <= max(3, 0.15 * gaps.mean()), lines
+    # the coarse grid reaches beyond the robot box, which the fine grid tiles
+    assert magenta.sum() > 0 and np.nonzero(magenta)[1].max() > cols.max()
