@@ -458,10 +458,6 @@ class CheckpointMeta:
             out["best_val"] = self.resume.best_val
         return out
 
-    def __getitem__(self, key: str) -> Any:
-        """The JSON record's value under ``key``, for code written against the plain record."""
-        return self.to_json()[key]
-
 
 def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
     """A checkpoint file, or the ``model.safetensors`` of a run folder."""

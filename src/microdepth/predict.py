@@ -145,11 +145,11 @@ class DepthEstimator:
     device : str
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
     check_frames : bool
-        Judge each raw frame with `microdepth.quality.assess_frame` (about
-        1.5 ms per 256x256 frame and 2 ms per 488x678 frame on one CPU core,
-        on a second thread while the frame is prepared, its robot located and
-        its physics features computed); False reports every frame ``ok``
-        unless its depth is out of range.
+        Judge each raw frame with `microdepth.quality.assess_frame` (on a
+        second thread while the frame is prepared, its robot located and its
+        physics features computed, when torch runs on more than one thread;
+        timings in ``benchmarks/bench_latency.py``); False reports every
+        frame ``ok`` unless its depth is out of range.
     range_sigmas : float
         A depth is ``out_of_range`` when ``depth -+ range_sigmas * sigma``
         leaves the training depth range.
@@ -157,10 +157,9 @@ class DepthEstimator:
         Predict with `microdepth.models.inference_form` of the model: batch
         norms folded into the convolutions, max pools over channels-last
         memory and, on CPU, the faster of the two memory layouts for one
-        frame, timed once here (0.5-0.7 s for a ResNet18 at 224 px on a
-        2-core Xeon). The same depths to float32 rounding, in about 0.8x a
-        ResNet18's time at 224 px there; the form is a copy, so the weights
-        are held twice. False runs the model as given.
+        frame, timed once here. The same depths to float32 rounding, in less
+        time (``benchmarks/bench_latency.py``); the form is a copy, so the
+        weights are held twice. False runs the model as given.
 
     Attributes
     ----------
@@ -169,6 +168,11 @@ class DepthEstimator:
     layout : str
         Memory layout the predictions run in (``"contiguous"`` or
         ``"channels_last"``).
+    meta : CheckpointMeta
+        The checkpoint's metadata.
+    preprocessing : Preprocessing
+        How frames are prepared (`microdepth.data.prepare_frame`);
+        ``image_size``, ``roi_size`` and ``preprocess`` are its fields.
 
     Examples
     --------
@@ -213,6 +217,16 @@ class DepthEstimator:
             rng if rng is not None and rng[0] < rng[1] else None
         )
         self.robot_span_px: float | None = meta.robot_span_px
+
+    @property
+    def roi_size(self) -> int:
+        """Side of the ROI cropped around the robot, frame px."""
+        return self.preprocessing.roi_size
+
+    @property
+    def preprocess(self) -> bool:
+        """Whether frames go through the preprocessing chain (else only a resize)."""
+        return self.preprocessing.enabled
 
     @property
     def inference_model(self) -> nn.Module:

@@ -26,7 +26,9 @@ COMMANDS = (
     "_evaluate",
     "_predict",
     "_watch",
+    "_lock",
     "_simulate",
+    "_limit",
     "_reproduce",
 )
 
