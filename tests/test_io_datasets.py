@@ -11,7 +11,14 @@ import pytest
 import tifffile
 
 from microdepth._errors import ConfigError, DatasetError, FrameError
-from microdepth.io import DatasetIndex, read_dataset, read_stack, read_tiff_page
+from microdepth.io import (
+    DatasetIndex,
+    looks_like_number,
+    parse_number,
+    read_dataset,
+    read_stack,
+    read_tiff_page,
+)
 
 
 def write_png(path: Path, value: int, shape: tuple[int, int] = (12, 16)) -> Path:
@@ -117,10 +124,10 @@ class TestOtmrFolder:
             read_dataset(tmp_path)
         message = problems_of(excinfo)
         assert len(excinfo.value.problems) == 5
-        assert "labels.txt line 2: depth '1.5um' is not a finite number" in message
+        assert "labels.txt line 2: depth '1.5um' is not a plain number" in message
         assert "labels.txt line 3: names frame 'zzz.png', which is not in the folder" in message
         assert "labels.txt line 4: frame 'a.png' is labelled twice (first on line 1)" in message
-        assert "labels.txt line 5: depth 'nan'" in message
+        assert "labels.txt line 5: depth 'nan' is not a finite number" in message
         assert "2 frame(s) without a label in labels.txt: d.png, e.png" in message
         assert excinfo.value.source == str(tmp_path)
 
@@ -272,7 +279,7 @@ class TestCsvManifest:
             read_dataset(tmp_path / "m.csv")
         message = problems_of(excinfo)
         assert f"line 3: path 'missing.png' does not exist (looked for {tmp_path}" in message
-        assert "line 4: depth_um 'deep' is not a finite number" in message
+        assert "line 4: depth_um 'deep' is not a plain number" in message
         assert "line 5: 2 field(s) but the header has 3" in message
         assert "line 6: empty path" in message
         assert "line 7: scan 'first' is not an integer" in message
@@ -418,6 +425,173 @@ class TestTiffStack:
         np.testing.assert_allclose(stack[:, 0, 0], np.array([1, 2, 3]) * 1000 / 65535, rtol=1e-6)
         with pytest.raises(FrameError, match=r"plain.tif \[page 3\]: page out of range"):
             read_tiff_page(path, 3)
+
+
+# --------------------------------------------------------------------------- plain numbers
+
+
+class TestPlainNumbers:
+    @pytest.mark.parametrize(
+        ("text", "value"),
+        [
+            ("1e-3", 0.001),
+            ("-0.5", -0.5),
+            ("+2", 2.0),
+            ("3.", 3.0),
+            (".5", 0.5),
+            ("2.5E+4", 25000.0),
+        ],
+    )
+    def test_plain_numbers_read(self, text: str, value: float) -> None:
+        assert parse_number(text) == value
+
+    @pytest.mark.parametrize(
+        ("text", "why"),
+        [
+            ("1,5", "decimal commas are not accepted (write 1.5)"),
+            ("-1,25", "decimal commas are not accepted (write -1.25)"),
+            ("1.000,5", "decimal commas are not accepted"),
+            ("nan", "is not a finite number"),
+            ("-Infinity", "is not a finite number"),
+            ("1e999", "too large"),
+            ("0x10", "is not a plain number"),
+            ("1_000", "is not a plain number"),
+            (" ", "is empty"),
+            ("", "is empty"),
+            (" 2", "has spaces around it"),
+            ("١٢", "is not a plain number"),  # digits of another script: float() reads 12
+        ],
+    )
+    def test_what_float_accepts_is_refused_with_the_reason(self, text: str, why: str) -> None:
+        with pytest.raises(ValueError) as excinfo:
+            parse_number(text)
+        message = str(excinfo.value)
+        assert message.startswith(repr(text)) and why in message
+
+    def test_integers(self) -> None:
+        assert parse_number("-3", integer=True) == -3
+        assert parse_number("+7", integer=True) == 7
+        for text, why in (("2.0", "is not an integer"), ("1e3", "is not an integer"),
+                          ("1,5", "decimal commas"), ("0x1", "is not an integer")):  # fmt: skip
+            with pytest.raises(ValueError, match=why):
+                parse_number(text, integer=True)
+
+    def test_number_like_words(self) -> None:
+        assert all(map(looks_like_number, ["1,5", "nan", "-inf", "1e3", "1_0", "+2"]))
+        assert not any(map(looks_like_number, ["P10", "img_001.png", "depth_um", "e"]))
+
+
+class TestDecimalCommas:
+    """Every numeric field of every reader refuses a decimal comma, naming file and line."""
+
+    def test_labels_with_names_are_not_split_at_the_comma(self, tmp_path: Path) -> None:
+        for name in ("a.png", "b.png", "c.png"):
+            write_png(tmp_path / name, 10)
+        # main read line 1 as scan -1, depth 25 and line 3 as scan 1, depth 5
+        (tmp_path / "labels.txt").write_text("a.png -1,25\nb.png 2.0\nc.png 1,5 0.5\n")
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(tmp_path)
+        message = problems_of(excinfo)
+        assert len(excinfo.value.problems) == 2
+        assert (
+            "labels.txt line 1: depth '-1,25' is not a plain number: decimal commas are not "
+            "accepted (write -1.25)" in message
+        )
+        assert "labels.txt line 3: scan id '1,5' is not an integer: decimal commas" in message
+
+    def test_depth_only_labels(self, tmp_path: Path) -> None:
+        write_png(tmp_path / "f1.png", 10)
+        write_png(tmp_path / "f2.png", 20)
+        (tmp_path / "z.txt").write_text("0,5\n1.5\n")  # main read 0,5 as 5.0
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(tmp_path)
+        assert excinfo.value.problems == [
+            "z.txt line 1: depth '0,5' is not a plain number: decimal commas are not accepted "
+            "(write 0.5); a comma between two digits does not separate values"
+        ]
+
+    def test_other_non_plain_label_numbers(self, tmp_path: Path) -> None:
+        for k in range(5):
+            write_png(tmp_path / f"f{k}.png", 10)
+        (tmp_path / "z.txt").write_text("1_000\n0x10\ninf\n+2\n3.\n")
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(tmp_path)
+        message = problems_of(excinfo)
+        assert len(excinfo.value.problems) == 3
+        assert "line 1: depth '1_000' is not a plain number" in message
+        assert "line 2: depth '0x10' is not a plain number" in message
+        assert "line 3: depth 'inf' is not a finite number" in message
+        (tmp_path / "z.txt").write_text("1e-3\n-0.5\n+2\n3.\n.5\n")
+        np.testing.assert_array_equal(read_dataset(tmp_path).depth_um, [1e-3, -0.5, 2, 3, 0.5])
+
+    def test_word_in_the_middle_is_not_a_scan(self, tmp_path: Path) -> None:
+        write_png(tmp_path / "a.png", 10)
+        (tmp_path / "labels.txt").write_text("a.png P10 0.5\n")
+        index = read_dataset(tmp_path)
+        np.testing.assert_array_equal(index.scan, [0])
+        np.testing.assert_array_equal(index.depth_um, [0.5])
+
+    def test_csv_cells(self, tmp_path: Path) -> None:
+        write_png(tmp_path / "a.png", 10)
+        write_png(tmp_path / "b.png", 20)
+        (tmp_path / "m.csv").write_text(
+            "path,depth_um,scan,page\n"
+            'a.png,"-1,25",0,\n'  # line 2
+            'b.png,1_000,"1,5",\n'  # line 3: main read the depth as 1000.0
+            "a.png,0.5,0,0x0\n"  # line 4
+            "b.png,-1,25,0,\n"  # line 5: one field too many
+        )
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(tmp_path / "m.csv")
+        message = problems_of(excinfo)
+        assert "line 2: depth_um '-1,25' is not a plain number: decimal commas are not" in message
+        assert "line 3: depth_um '1_000' is not a plain number" in message
+        assert "line 3: scan '1,5' is not an integer: decimal commas are not accepted" in message
+        assert "line 4: page '0x0' is not an integer" in message
+        assert "line 5: 5 field(s) but the header has 4 (decimal commas are not accepted" in message
+        assert len(excinfo.value.problems) == 5
+
+    def test_csv_extra_column_of_plain_numbers_only(self, tmp_path: Path) -> None:
+        write_png(tmp_path / "a.png", 10)
+        write_png(tmp_path / "b.png", 20)
+        (tmp_path / "m.csv").write_text('path,depth_um,gain\na.png,1,"1,5"\nb.png,2,2\n')
+        assert read_dataset(tmp_path / "m.csv").extra["gain"] == ["1,5", "2"]
+
+    def test_imagej_spacing(self, tmp_path: Path) -> None:
+        path = tmp_path / "ij.tif"
+        tifffile.imwrite(path, stack_data(3), imagej=True, metadata={"spacing": "0,5"})
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(path)
+        assert excinfo.value.problems == [
+            "ImageJ spacing '0,5' is not a plain number: decimal commas are not accepted "
+            "(write 0.5)"
+        ]
+
+    @pytest.mark.parametrize(
+        ("old", "new", "problem"),
+        [
+            ('PositionZ="1.5"', 'PositionZ="1,5"', "OME-XML PositionZ of plane 1 '1,5' is not"),
+            ('PhysicalSizeZ="0.2"', 'PhysicalSizeZ="0,2"', "OME-XML PhysicalSizeZ '0,2' is not"),
+            ('PhysicalSizeZ="0.2"', 'PhysicalSizeZ="1_0"', "OME-XML PhysicalSizeZ '1_0' is not"),
+            ('SizeZ="3"', 'SizeZ="3.0"', "OME-XML SizeZ '3.0' is not an integer"),
+        ],
+    )
+    def test_ome_values(self, tmp_path: Path, old: str, new: str, problem: str) -> None:
+        path = tmp_path / "s.ome.tif"
+        plane = {"PositionZ": [0.0, 1.5, 3.0]} if "PositionZ" in old else {}
+        meta = {"axes": "ZYX", "PhysicalSizeZ": 0.2, "Plane": plane}
+        tifffile.imwrite(path, stack_data(3), ome=True, metadata=meta)
+        with tifffile.TiffFile(path) as tif:
+            xml = tif.ome_metadata
+        assert old in xml
+        tifffile.imwrite(
+            path, stack_data(3), photometric="minisblack", description=xml.replace(old, new),
+            metadata=None,
+        )  # fmt: skip
+        with pytest.raises(DatasetError) as excinfo:
+            read_dataset(path)
+        assert len(excinfo.value.problems) == 1
+        assert excinfo.value.problems[0].startswith(problem)
 
 
 # --------------------------------------------------------------------------- index and dispatch

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 
 import cv2
@@ -10,7 +14,10 @@ import pytest
 import tifffile
 
 from microdepth._errors import FrameError
-from microdepth.io import list_frames, read_frame, stack_frames, to_gray
+from microdepth.io import list_frames, quiet_opencv, read_frame, stack_frames, to_gray
+
+#: A PNG signature followed by junk: OpenCV logs a warning and an error for it.
+BROKEN_PNG = b"\x89PNG\r\n\x1a\n" + b"0" * 30
 
 
 @pytest.fixture
@@ -132,3 +139,68 @@ def test_to_gray_integer_scale_is_exact_for_every_level(dtype: type) -> None:
     assert got.dtype == np.float32
     np.testing.assert_array_equal(got, expected)
     assert got.max() == 1.0 and got.min() == 0.0
+
+
+@pytest.fixture
+def opencv_level() -> Iterator[None]:
+    """Put OpenCV's log level back as it was after the test."""
+    level = cv2.utils.logging.getLogLevel()
+    yield
+    cv2.utils.logging.setLogLevel(level)
+
+
+def test_importing_io_leaves_opencv_logging_alone() -> None:
+    # A fresh interpreter (this one imported microdepth.io long ago), at a level
+    # that is neither OpenCV's default nor silent.
+    info = cv2.utils.logging.LOG_LEVEL_INFO
+    code = (
+        f"import cv2; cv2.utils.logging.setLogLevel({info}); import microdepth.io; "
+        "print(cv2.utils.logging.getLogLevel())"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    )
+    assert out.stdout.split() == [str(info)]
+
+
+@pytest.mark.usefixtures("opencv_level")
+def test_damaged_file_is_one_error_and_no_opencv_log(
+    tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    path = tmp_path / "broken.png"
+    path.write_bytes(BROKEN_PNG)
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_WARNING)
+    with pytest.raises(FrameError, match=r"broken\.png: PNG data is truncated or damaged"):
+        read_frame(path)
+    assert capfd.readouterr().err == ""
+    assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_WARNING
+    # outside the read, OpenCV still speaks: the level was restored, not just read back
+    cv2.imdecode(np.frombuffer(BROKEN_PNG, np.uint8), cv2.IMREAD_UNCHANGED)
+    assert "IHDR" in capfd.readouterr().err
+
+
+@pytest.mark.usefixtures("opencv_level")
+def test_quiet_opencv_restores_the_level_after_errors_nesting_and_threads() -> None:
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_INFO)
+    silent = cv2.utils.logging.LOG_LEVEL_SILENT
+    with pytest.raises(RuntimeError), quiet_opencv():
+        assert cv2.utils.logging.getLogLevel() == silent
+        raise RuntimeError
+    assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_INFO
+    with quiet_opencv():
+        with quiet_opencv():
+            pass
+        assert cv2.utils.logging.getLogLevel() == silent  # the outer block is still open
+
+    inside = threading.Barrier(4)
+
+    def decode() -> None:
+        with quiet_opencv():
+            inside.wait(timeout=10)  # all four blocks open at once, then left in any order
+
+    threads = [threading.Thread(target=decode) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert cv2.utils.logging.getLogLevel() == cv2.utils.logging.LOG_LEVEL_INFO

@@ -1,9 +1,11 @@
-"""Reading single frames from disk and turning any image array into float gray."""
+"""Reading frames from disk (single files, pages of TIFF stacks) as float gray."""
 
 from __future__ import annotations
 
+import contextlib
 import os
-from collections.abc import Iterable, Sequence
+import threading
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -12,13 +14,10 @@ import tifffile
 
 from microdepth._errors import FrameError
 
-# Decoding problems are reported as FrameError; OpenCV's own log lines would
-# only repeat them on stderr.
-cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
-
 #: File suffixes read as frames (lower case, with the dot).
 FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-_TIFF_SUFFIXES = (".tif", ".tiff")
+#: Suffixes of files read with tifffile.
+TIFF_SUFFIXES = (".tif", ".tiff")
 
 
 def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
@@ -92,7 +91,7 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
         raise FrameError(p, "no such file" if not p.exists() else "not a regular file")
     if p.stat().st_size == 0:
         raise FrameError(p, "file is empty (0 bytes)")
-    if p.suffix.lower() in _TIFF_SUFFIXES:
+    if p.suffix.lower() in TIFF_SUFFIXES:
         try:
             with tifffile.TiffFile(p) as tif:
                 if not tif.pages:
@@ -104,7 +103,8 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
             raise FrameError(p, f"unreadable TIFF ({exc})") from None
         return np.asarray(arr)
     data = np.fromfile(p, dtype=np.uint8)
-    decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
+    with quiet_opencv():
+        decoded = cv2.imdecode(data, cv2.IMREAD_UNCHANGED)
     if decoded is None:
         head = bytes(data[:8])
         kind = "JPEG" if head[:2] == b"\xff\xd8" else "PNG" if head[:4] == b"\x89PNG" else ""
@@ -119,6 +119,43 @@ def read_image(path: str | os.PathLike[str]) -> np.ndarray:
     if _looks_truncated(p, data):
         raise FrameError(p, "file is truncated (image data ends early)")
     return image
+
+
+class _OpenCvLog:
+    """OpenCV's log level, silenced while at least one `quiet_opencv` block runs."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.depth = 0
+        self.saved = 0
+
+
+_OPENCV_LOG = _OpenCvLog()
+
+
+@contextlib.contextmanager
+def quiet_opencv() -> Iterator[None]:
+    """Silence OpenCV's log lines inside the block; restore the level found before it.
+
+    OpenCV logs warnings of its own for damaged files (``IHDR chunk shall be
+    first``), which would only repeat on stderr the `FrameError` that names
+    the file. The log level is process-wide, so nested or concurrent blocks
+    share one silent period: the first to enter saves the level, the last to
+    leave restores it, and nothing outside a block is changed.
+    """
+    log = _OPENCV_LOG
+    with log.lock:
+        if log.depth == 0:
+            log.saved = cv2.utils.logging.getLogLevel()
+            cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)
+        log.depth += 1
+    try:
+        yield
+    finally:
+        with log.lock:
+            log.depth -= 1
+            if log.depth == 0:
+                cv2.utils.logging.setLogLevel(log.saved)
 
 
 def _looks_truncated(path: Path, data: np.ndarray) -> bool:
@@ -144,7 +181,7 @@ def read_frame(path: str | os.PathLike[str]) -> np.ndarray:
         non-image, too small, NaN/Inf, or not a single 2-D frame.
     """
     p = Path(path)
-    if p.suffix.lower() in _TIFF_SUFFIXES:
+    if p.suffix.lower() in TIFF_SUFFIXES:
         arr = _read_tiff_single(p)
     else:
         arr = read_image(p)
@@ -168,6 +205,48 @@ def _read_tiff_single(p: Path) -> np.ndarray:
     except Exception as exc:
         raise FrameError(p, f"unreadable TIFF ({exc})") from None
     return arr
+
+
+def read_tiff_page(path: str | os.PathLike[str], page: int) -> np.ndarray:
+    """Read one page of a (multi-page) TIFF as a float32 (H, W) gray image in [0, 1]."""
+    p = Path(path)
+    name = f"{p} [page {page}]"
+    if not p.is_file():
+        raise FrameError(p, "no such file" if not p.exists() else "not a regular file")
+    try:
+        with tifffile.TiffFile(p) as tif:
+            n_pages = len(tif.pages)
+            if not 0 <= page < n_pages:
+                raise FrameError(name, f"page out of range; the file holds {n_pages} page(s)")
+            arr = np.asarray(tif.pages[page].asarray())
+    except FrameError:
+        raise
+    except Exception as exc:  # tifffile raises many types for damaged files
+        raise FrameError(name, f"unreadable TIFF ({exc})") from None
+    return to_gray(arr, source=name)
+
+
+def read_stack(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read every page of a TIFF z-stack as a float32 (N, H, W) array in [0, 1].
+
+    Each page is converted on its own with `to_gray`; pages must share one size.
+    """
+    p = Path(path)
+    try:
+        with tifffile.TiffFile(p) as tif:
+            n_pages = len(tif.pages)
+    except Exception as exc:
+        if not p.is_file():
+            problem = "no such file" if not p.exists() else "not a regular file"
+            raise FrameError(p, problem) from None
+        raise FrameError(p, f"unreadable TIFF ({exc})") from None
+    if n_pages == 0:
+        raise FrameError(p, "TIFF file holds no image")
+    frames = [read_tiff_page(p, i) for i in range(n_pages)]
+    shapes = sorted({f.shape for f in frames})
+    if len(shapes) != 1:
+        raise FrameError(p, f"pages differ in size: {shapes}; a z-stack needs one size")
+    return np.stack(frames)
 
 
 def list_frames(paths: Iterable[str | os.PathLike[str]]) -> list[Path]:
