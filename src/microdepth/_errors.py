@@ -7,6 +7,29 @@ CLI can print it as one line without a traceback.
 from __future__ import annotations
 
 
+def with_source(source: object, problem: str) -> str:
+    """``"<source>: <problem>"``, naming `source` once even when `problem` already does.
+
+    A problem that already begins with the source, as the text of a
+    `FrameError` does (``"a.png: file is empty"``, or ``"s.tif [page 3]:
+    ..."`` for a page of ``s.tif``), is returned as it is, so that a line built
+    from a file name and an error names the file once.
+
+    Examples
+    --------
+    >>> with_source("a.png", "file is empty")
+    'a.png: file is empty'
+    >>> with_source("a.png", "a.png: file is empty")
+    'a.png: file is empty'
+    """
+    name = str(source)
+    if problem == name or (
+        problem.startswith(name) and problem[len(name) : len(name) + 1] in ": ["
+    ):
+        return problem
+    return f"{name}: {problem}"
+
+
 class MicrodepthError(Exception):
     """Base class of every error microdepth raises on purpose."""
 
@@ -20,8 +43,9 @@ class FrameError(InputError):
 
     def __init__(self, source: object, problem: str) -> None:
         self.source = str(source)
-        self.problem = problem
-        super().__init__(f"{self.source}: {problem}")
+        # the problem alone, also when it was given with the source in front
+        self.problem = problem.removeprefix(f"{self.source}: ")
+        super().__init__(with_source(self.source, problem))
 
 
 class DatasetError(InputError):

@@ -3,7 +3,9 @@
 Each sub-command lives in its own ``_<name>.py`` module exposing
 ``add_parser(subparsers)``; the parser it adds sets ``func`` to a function
 taking the parsed namespace and returning an exit status. Errors raised on
-purpose by the library (``MicrodepthError``) are printed as one line.
+purpose by the library (``MicrodepthError``) are printed as one line, and
+commands that go on past bad files list them with `print_failures`; either
+way each file is named once.
 """
 
 from __future__ import annotations
@@ -11,10 +13,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
+from collections.abc import Iterable, Sequence
 
 from microdepth import __version__
-from microdepth._errors import MicrodepthError
+from microdepth._errors import MicrodepthError, with_source
 
 #: Sub-command modules, in the order ``microdepth --help`` lists them.
 COMMANDS = (
@@ -43,6 +45,16 @@ def build_parser() -> argparse.ArgumentParser:
     for name in COMMANDS:
         importlib.import_module(f"microdepth.cli.{name}").add_parser(sub)
     return parser
+
+
+def print_failures(what: str, failures: Iterable[tuple[object, str]]) -> None:
+    """Print ``<n> <what>:`` and one line per (file, problem) to stderr.
+
+    The problem may be an error's whole text, which already names the file
+    (``"a.png: file is empty"``); the file is then not named again.
+    """
+    lines = [f"  {with_source(name, problem)}" for name, problem in failures]
+    print(f"{len(lines)} {what}:", *lines, sep="\n", file=sys.stderr)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

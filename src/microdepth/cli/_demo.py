@@ -9,7 +9,15 @@ from microdepth.experiments import run_demo
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
-        "demo", help="run the main job on the built-in data", description=run_demo.__doc__
+        "demo",
+        help="run the main job on the built-in data",
+        description=(
+            "Run the main job on the built-in data: the physics features (features.csv) and "
+            "grid overlays of the six real sample frames, then a small version of the paper's "
+            "experiment on one simulated robot (ResNet-18 with and without the physics branch "
+            "and the physics branch alone, both splits; a few minutes on two CPU cores) with "
+            "its report.md, all in --out."
+        ),
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
     p.set_defaults(func=run)

@@ -6,6 +6,8 @@ import argparse
 import json
 import math
 
+from microdepth.cli._args import add_device_option, nonzero_float, positive_int
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -22,15 +24,26 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
     p.add_argument("--data", help="dataset to evaluate on, all frames (default: run's test split)")
     p.add_argument(
-        "--z-step", type=float, help="z step (um) of a TIFF z-stack whose metadata gives none"
+        "--z-step",
+        type=nonzero_float,
+        help="z step (um) of a TIFF z-stack whose metadata gives none",
     )
     p.add_argument("--out", help="folder for plots and evaluation.json (default <run>/eval)")
-    p.add_argument("--batch-size", type=int, default=64)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
-    p.add_argument("--bands", type=int, default=5, help="number of depth bands (default 5)")
-    p.add_argument("--no-plots", action="store_true")
+    p.add_argument(
+        "--batch-size", type=positive_int, default=64, help="frames per forward pass (default 64)"
+    )
+    add_device_option(p)
+    p.add_argument(
+        "--bands", type=positive_int, default=5, help="number of depth bands (default 5)"
+    )
+    p.add_argument("--no-plots", action="store_true", help="write no PNG plots")
     p.add_argument("--cost", action="store_true", help="also time throughput and latency")
-    p.add_argument("--cost-batch-size", type=int, default=128)
+    p.add_argument(
+        "--cost-batch-size",
+        type=positive_int,
+        default=128,
+        help="batch size of the --cost throughput timing (default 128)",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import sys
 
+from microdepth.cli import print_failures
+from microdepth.cli._args import MIN_IMAGE_SIZE, image_size
 from microdepth.io import list_frames, write_csv
 from microdepth.physics import feature_names, features_for_files
 
@@ -13,7 +15,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "features",
         help="six focus measures per grid cell of each frame, as CSV",
-        description="Write one row per frame: `file`, then c{cell:02d}_{metric} columns.",
+        description=(
+            "Compute the six focus measures on every grid cell of each frame and write one "
+            "CSV row per frame: the file, then one c<cell>_<measure> column per cell and "
+            "measure. Bad files are listed at the end and make the exit status non-zero."
+        ),
     )
     p.add_argument(
         "paths", nargs="+", metavar="FRAME_OR_DIR", help="frame files or folders of frames"
@@ -28,7 +34,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run the preprocessing chain (Wiener, robot-centred ROI, resize) first (default: yes)",
     )
     p.add_argument(
-        "--image-size", type=int, default=224, help="side after preprocessing (default 224)"
+        "--image-size",
+        type=image_size,
+        default=224,
+        help=f"side after preprocessing, >= {MIN_IMAGE_SIZE} px (default 224)",
     )
     p.add_argument("--out", required=True, help="CSV file to write")
     p.set_defaults(func=run)
@@ -56,8 +65,6 @@ def run(args: argparse.Namespace) -> int:
         listed = ", ".join(missed)
         print(f"note: no robot found in {len(missed)} frame(s), whole-frame box used: {listed}")
     if table.failures:
-        print(f"{len(table.failures)} bad file(s) skipped:", file=sys.stderr)
-        for path, problem in table.failures:
-            print(f"  {path}: {problem}", file=sys.stderr)
+        print_failures("bad file(s) skipped", table.failures)
         return 1
     return 0

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 import json
 
+from microdepth.cli._args import image_size
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
@@ -16,7 +18,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "as thop counts them, the convention of the paper's Table I."
         ),
     )
-    parser.add_argument("--image-size", type=int, default=224, help="input side (default 224)")
+    parser.add_argument(
+        "--image-size", type=image_size, default=224, help="input side in px (default 224)"
+    )
     parser.add_argument("--grid", default="adaptive", help="physics grid (default adaptive)")
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     parser.set_defaults(func=run)

@@ -5,6 +5,9 @@ from __future__ import annotations
 import argparse
 import sys
 
+from microdepth.cli import print_failures
+from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,11 +22,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "the exit status non-zero; good rows are kept. --onnx PATH also exports the model."
         ),
     )
-    p.add_argument("inputs", nargs="*", metavar="FRAME_OR_DIR_OR_TIFF")
+    p.add_argument(
+        "inputs",
+        nargs="*",
+        metavar="FRAME_OR_DIR_OR_TIFF",
+        help="frame files, folders of frames or multi-page TIFF stacks",
+    )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
     p.add_argument("--out", help="CSV to write (default: print to stdout)")
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument(
+        "--batch-size", type=positive_int, default=32, help="frames per forward pass (default 32)"
+    )
+    add_device_option(p)
     p.add_argument("--onnx", help="also export the model to this .onnx file")
     p.add_argument(
         "--track",
@@ -31,10 +41,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="Kalman-filter the depths over the frames, in the order given (adds time_s, "
         "filtered_depth_um, filtered_sigma_um)",
     )
-    p.add_argument("--fps", type=float, default=1.0, help="frame rate for --track (default 1)")
+    p.add_argument(
+        "--fps", type=positive_float, default=1.0, help="frame rate for --track (default 1)"
+    )
     p.add_argument(
         "--process-noise",
-        type=float,
+        type=nonnegative_float,
         default=10.0,
         help="--track: acceleration noise density q in um^2/s^3 (default 10; larger follows "
         "fast moves more closely, smaller smooths more)",
@@ -44,7 +56,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip the frame checks (no_robot, multiple, cut_by_edge); out_of_range stays",
     )
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
@@ -84,8 +96,6 @@ def run(args: argparse.Namespace) -> int:
     if refused:
         print(f"{refused} frame(s) with a status other than ok", file=sys.stderr)
     if table.failed:
-        print(f"{len(table.failed)} file(s) failed:", file=sys.stderr)
-        for name, problem in table.failed:
-            print(f"  {name}: {problem}", file=sys.stderr)
+        print_failures("file(s) failed", table.failed)
         return 1
     return 0

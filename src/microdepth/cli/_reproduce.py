@@ -6,6 +6,7 @@ import argparse
 import shlex
 from typing import Any
 
+from microdepth.cli._args import add_device_option, image_size, nonnegative_int, positive_int
 from microdepth.experiments import PRESETS, ReproduceConfig, reproduce
 
 STUDIES = ("table", "ablation", "datasize")
@@ -34,7 +35,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "default: simulate spring, cross4 and dumbbell",
     )
     p.add_argument("--out", help="output folder (default runs/reproduce-<preset>)")
-    p.add_argument("--seeds", type=int, nargs="+", help="seeds of every study (override)")
+    p.add_argument(
+        "--seeds", type=nonnegative_int, nargs="+", help="seeds of every study (override)"
+    )
     p.add_argument("--methods", nargs="+", metavar="MODEL", help="Table I rows (override)")
     p.add_argument(
         "--robots", nargs="+", metavar="ROBOT", help="robots to simulate, robot 1 first (override)"
@@ -48,15 +51,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         choices=STUDIES,
         help="which studies to run (default all: table ablation datasize)",
     )
-    p.add_argument("--epochs", type=int, help="epochs of every run (override)")
-    p.add_argument("--image-size", type=int, help="network input side (override)")
-    p.add_argument("--frames", type=int, help="simulated frames per robot (override)")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), help="default auto")
+    p.add_argument("--epochs", type=positive_int, help="epochs of every run (override)")
+    p.add_argument("--image-size", type=image_size, help="network input side (override)")
     p.add_argument(
-        "--jobs", type=int, help="training runs in parallel processes (default: the preset's)"
+        "--frames", type=positive_int, help="simulated frames per robot, 8 or more (override)"
+    )
+    add_device_option(p, default=None, what="the models run")
+    p.add_argument(
+        "--jobs",
+        type=positive_int,
+        help="training runs in parallel processes (default: the preset's)",
     )
     p.add_argument(
-        "--threads", type=int, help="torch threads per run (default: cores divided by jobs)"
+        "--threads",
+        type=nonnegative_int,
+        help="torch threads per run; 0 or none: cores divided by jobs",
     )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     p.set_defaults(func=run)

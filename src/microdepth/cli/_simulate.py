@@ -4,7 +4,16 @@ from __future__ import annotations
 
 import argparse
 
+from microdepth.cli._args import (
+    IncreasingPair,
+    finite_float,
+    int_at_least,
+    nonnegative_int,
+    positive_float,
+    positive_int,
+)
 from microdepth.simulate import list_robots, simulate_dataset
+from microdepth.simulate._render import MIN_SIZE
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -17,18 +26,25 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
-    p.add_argument("--n", type=int, required=True, help="number of frames")
+    p.add_argument("--n", type=positive_int, required=True, help="number of frames")
     p.add_argument("--out", required=True, help="output folder (empty or a previous output)")
     p.add_argument(
-        "--z-range", type=float, nargs=2, default=(-8.0, 8.0), metavar=("LO", "HI"),
-        help="depth range in um (default -8 8)",
+        "--z-range", type=finite_float, nargs=2, action=IncreasingPair, default=(-8.0, 8.0),
+        metavar=("LO", "HI"), help="depth range in um, LO < HI (default -8 8)",
     )  # fmt: skip
-    p.add_argument("--z-step", type=float, default=None, help="piezo step in um (default: uniform)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
-    p.add_argument("--size", type=int, default=256, help="frame side in pixels (default 256)")
+    p.add_argument(
+        "--z-step", type=positive_float, default=None, help="piezo step in um (default: uniform)"
+    )
+    p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
+    p.add_argument(
+        "--size",
+        type=int_at_least(MIN_SIZE),
+        default=256,
+        help=f"frame side in pixels, >= {MIN_SIZE} (default 256)",
+    )
     p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
     p.add_argument(
-        "--frames-per-scan", type=int, default=None,
+        "--frames-per-scan", type=positive_int, default=None,
         help="frames per pose (default 20, or every step with --z-step)",
     )  # fmt: skip
     p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")

@@ -7,6 +7,17 @@ import json
 import sys
 from typing import Any
 
+from microdepth.cli._args import (
+    add_device_option,
+    fraction,
+    image_size,
+    nonnegative_float,
+    nonnegative_int,
+    nonzero_float,
+    positive_float,
+    positive_int,
+)
+
 # option name on the command line -> TrainConfig field
 _FLAGS = {
     "data": "data",
@@ -52,21 +63,34 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--data", help="dataset: OTMR folder, CSV manifest or TIFF stack")
     p.add_argument(
-        "--z-step", type=float, help="z step (um) of a TIFF z-stack whose metadata gives none"
+        "--z-step",
+        type=nonzero_float,
+        help="z step (um) of a TIFF z-stack whose metadata gives none",
     )
     p.add_argument("--model", help="model name (microdepth models); default physics-resnet50")
     p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
     p.add_argument("--out", help="run folder (default runs/train)")
     p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--image-size", type=int, help="network input side (default 224)")
-    p.add_argument("--batch-size", type=int, help="global batch size (default 16)")
-    p.add_argument("--lr", type=float, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--weight-decay", type=float)
-    p.add_argument("--split", choices=("random", "blocked"), help="default random")
-    p.add_argument("--fraction", type=float, help="share of the training split used (default 1)")
-    p.add_argument("--seed", type=int, help="default 42")
+    p.add_argument("--epochs", type=positive_int, help="training epochs (default 20)")
+    p.add_argument("--image-size", type=image_size, help="network input side (default 224)")
+    p.add_argument("--batch-size", type=positive_int, help="global batch size (default 16)")
+    p.add_argument("--lr", type=positive_float, help="Adam learning rate (default 1e-3)")
+    p.add_argument("--weight-decay", type=nonnegative_float, help="Adam weight decay (default 0)")
+    p.add_argument(
+        "--split",
+        choices=("random", "blocked"),
+        help="random frames, or blocks (whole z-scans, or runs of consecutive frames) that go "
+        "to one split whole (default random)",
+    )
+    p.add_argument(
+        "--fraction", type=fraction, help="share of the training split used, (0, 1] (default 1)"
+    )
+    p.add_argument(
+        "--seed",
+        type=nonnegative_int,
+        help="seed of the split, initialisation and shuffling (default 42)",
+    )
     p.add_argument(
         "--head",
         choices=("point", "gaussian"),
@@ -74,17 +98,21 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--ensemble",
-        type=int,
+        type=positive_int,
         metavar="K",
         help="train K members (seeds S, S+1, ...) stored as one checkpoint; sigma from their "
         "spread (and their own variances with --head gaussian)",
     )
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"))
+    add_device_option(p, default=None, what="training runs")
     p.add_argument("--amp", action="store_const", const=True, help="mixed precision on CUDA")
-    p.add_argument("--num-workers", type=int, help="DataLoader workers (default 0)")
+    p.add_argument("--num-workers", type=nonnegative_int, help="DataLoader workers (default 0)")
     p.add_argument("--robot", help="robot to simulate when --data is not given")
-    p.add_argument("--n-simulated", type=int, help="frames to simulate without --data")
-    p.add_argument("--roi-size", type=int, help="ROI cropped around the robot (default 256)")
+    p.add_argument(
+        "--n-simulated", type=positive_int, help="frames to simulate without --data, 2 or more"
+    )
+    p.add_argument(
+        "--roi-size", type=image_size, help="ROI cropped around the robot, px (default 256)"
+    )
     p.add_argument(
         "--no-preprocess", action="store_const", const=False, help="only resize the frames"
     )

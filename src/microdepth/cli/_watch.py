@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -28,39 +30,39 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--no-track", action="store_true", help="no temporal filtering")
     p.add_argument(
         "--process-noise",
-        type=float,
+        type=nonnegative_float,
         default=10.0,
         help="Kalman acceleration noise density q in um^2/s^3 (default 10; larger follows "
         "fast moves more closely, smaller smooths more)",
     )
     p.add_argument(
         "--sigma",
-        type=float,
+        type=positive_float,
         help="measurement sigma in um for models without one (default: the checkpoint's "
         "validation RMSE)",
     )
     p.add_argument(
         "--gate",
-        type=float,
+        type=positive_float,
         help="reject depths more than this many sigmas from the prediction (default: off)",
     )
-    p.add_argument("--fps", type=float, help="frame rate of a video or TIFF stack")
+    p.add_argument("--fps", type=positive_float, help="frame rate of a video or TIFF stack")
     p.add_argument(
         "--idle-timeout",
-        type=float,
+        type=nonnegative_float,
         help="folder, mmcore: or mm: stop after this many seconds without a new frame "
         "(default 10; 0 waits for Ctrl-C)",
     )
     p.add_argument(
         "--give-up",
-        type=float,
+        type=positive_float,
         metavar="S",
         help="folder: a file still undecodable or empty S seconds after its last change is a "
         "bad_frame (default 2)",
     )
     p.add_argument("--new-only", action="store_true", help="folder: skip the files already there")
-    p.add_argument("--max-frames", type=int, help="stop after this many frames")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    p.add_argument("--max-frames", type=positive_int, help="stop after this many frames")
+    add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     p.set_defaults(func=run)
 
