@@ -478,7 +478,8 @@ class TestPlainNumbers:
 
     def test_number_like_words(self) -> None:
         assert all(map(looks_like_number, ["1,5", "nan", "-inf", "1e3", "1_0", "+2"]))
-        assert not any(map(looks_like_number, ["P10", "img_001.png", "depth_um", "e"]))
+        assert all(map(looks_like_number, [".5", "-0.5e-3", "1.000,5", "0x1f"]))
+        assert not any(map(looks_like_number, ["P10", "E1", "img_001.png", "depth_um", "e", "."]))
 
 
 class TestDecimalCommas:

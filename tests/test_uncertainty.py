@@ -300,5 +300,5 @@ def test_train_cli_head_and_ensemble_flags() -> None:
     add_parser(parser.add_subparsers(dest="command"))
     cfg = config_from_args(parser.parse_args(["train", "--head", "gaussian", "--ensemble", "3"]))
     assert (cfg.head, cfg.ensemble) == ("gaussian", 3)
-    with pytest.raises(ConfigError, match="ensemble"):
-        config_from_args(parser.parse_args(["train", "--ensemble", "0"])).validate()
+    with pytest.raises(SystemExit):  # refused by the option's type before any config
+        parser.parse_args(["train", "--ensemble", "0"])

@@ -23,9 +23,10 @@ _PLAIN_FLOAT = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)
 #: A decimal comma, possibly after thousands points: 1,5  -1,25  1.000,5
 _DECIMAL_COMMA = re.compile(r"[+-]?[0-9][0-9.]*,[0-9]+")
 _NOT_FINITE = re.compile(r"[+-]?(?:nan|inf|infinity)", re.IGNORECASE)
-#: Written as a number, plain or not: digits with signs, points, commas,
-#: exponents or underscores, or a spelling of NaN or infinity.
-_NUMBER_LIKE = re.compile(r"[-+0-9.,_eE]*[0-9][-+0-9.,_eE]*")
+#: Written as a number, plain or not: a sign, digit or point first, then digits
+#: with points, commas, exponents or underscores; hexadecimal; or a spelling of
+#: NaN or infinity (`_NOT_FINITE`).
+_NUMBER_LIKE = re.compile(r"(?=.*[0-9])[-+]?[0-9.][-+0-9.,_eE]*|[-+]?0[xX][0-9a-fA-F_]+")
 
 
 @overload
