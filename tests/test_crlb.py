@@ -354,8 +354,8 @@ def test_limit_cli_writes_csv_and_png(tmp_path, capsys):
 
 @pytest.mark.parametrize(
     ("option", "value", "message"),
-    [("--photons", "-3", "positive"), ("--photons", "nan", "positive"),
-     ("--n-depths", "0", "positive"), ("--image-size", "x", "whole number")],
+    [("--photons", "-3", "expected a number > 0"), ("--photons", "nan", "not a finite number"),
+     ("--n-depths", "0", "expected an integer >= 1"), ("--image-size", "x", "not an integer")],
 )  # fmt: skip
 def test_limit_cli_rejects_bad_numbers(tmp_path, capsys, option, value, message):
     with pytest.raises(SystemExit):

@@ -3,50 +3,19 @@
 from __future__ import annotations
 
 import argparse
-import math
 
 import numpy as np
 
+from microdepth.cli._args import (
+    IncreasingPair,
+    finite_float,
+    image_size,
+    int_at_least,
+    positive_float,
+    positive_int,
+)
 from microdepth.simulate import depth_crlb, list_robots, write_bound
-
-
-def _number(text: str, *, positive: bool) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not math.isfinite(value) or (positive and value <= 0):
-        kind = "a positive finite" if positive else "a finite"
-        raise argparse.ArgumentTypeError(f"expected {kind} number, got {text!r}")
-    return value
-
-
-def _positive_float(text: str) -> float:
-    return _number(text, positive=True)
-
-
-def _finite_float(text: str) -> float:
-    return _number(text, positive=False)
-
-
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a whole number, got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected a positive whole number, got {text!r}")
-    return value
-
-
-class _DepthRange(argparse.Action):
-    """Two finite depths LO < HI."""
-
-    def __call__(self, parser, namespace, values, option_string=None):
-        lo, hi = values
-        if not lo < hi:
-            parser.error(f"argument {option_string}: expected LO < HI, got {lo:g} {hi:g}")
-        setattr(namespace, self.dest, (lo, hi))
+from microdepth.simulate._render import MIN_SIZE
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -62,20 +31,24 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
     p.add_argument(
-        "--z-range", type=_finite_float, nargs=2, action=_DepthRange, default=(-8.0, 8.0),
-        metavar=("LO", "HI"),
-        help="depth range in um (default -8 8)",
+        "--z-range", type=finite_float, nargs=2, action=IncreasingPair, default=(-8.0, 8.0),
+        metavar=("LO", "HI"), help="depth range in um, LO < HI (default -8 8)",
     )  # fmt: skip
-    p.add_argument("--n-depths", type=_positive_int, default=20, help="depths (default 20)")
+    p.add_argument("--n-depths", type=positive_int, default=20, help="depths (default 20)")
     p.add_argument(
-        "--photons", type=_positive_float, default=None,
+        "--photons", type=positive_float, default=None,
         help="photo-electrons per pixel at the background level (default: the camera's, 790)",
     )  # fmt: skip
     p.add_argument(
-        "--image-size", type=_positive_int, default=224,
+        "--image-size", type=image_size, default=224,
         help="network input side after the 256 px ROI (default 224)",
     )  # fmt: skip
-    p.add_argument("--size", type=_positive_int, default=256, help="frame side (default 256)")
+    p.add_argument(
+        "--size",
+        type=int_at_least(MIN_SIZE),
+        default=256,
+        help=f"frame side in pixels, >= {MIN_SIZE} (default 256)",
+    )
     p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
     p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")
     p.add_argument("--out", required=True, help="output folder")

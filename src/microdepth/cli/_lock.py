@@ -5,6 +5,20 @@ from __future__ import annotations
 
 import argparse
 
+from microdepth.cli._args import (
+    IncreasingPair,
+    add_device_option,
+    finite_float,
+    fraction,
+    int_at_least,
+    nonnegative_float,
+    nonnegative_int,
+    nonzero_float,
+    positive_float,
+    positive_int,
+)
+from microdepth.simulate._render import MIN_SIZE
+
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -21,38 +35,68 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
-    p.add_argument("--target", type=float, default=0.0, help="depth to hold, um (default 0)")
+    p.add_argument("--target", type=finite_float, default=0.0, help="depth to hold, um (default 0)")
     p.add_argument("--source", help="mmcore:[CONFIG] (default: the simulated microscope)")
     p.add_argument("--csv", help="CSV file to append one row per frame to")
-    p.add_argument("--gain", type=float, default=0.6, help="proportional gain, 0..1 (0.6)")
-    p.add_argument("--integral-gain", type=float, default=0.2, help="integral gain, 1/s (0.2)")
-    p.add_argument("--max-step", type=float, default=1.0, help="largest move per frame, um (1)")
+    p.add_argument("--gain", type=fraction, default=0.6, help="proportional gain, (0, 1] (0.6)")
     p.add_argument(
-        "--stage-limits", type=float, nargs=2, metavar=("LO", "HI"), help="stage range, um"
+        "--integral-gain", type=nonnegative_float, default=0.2, help="integral gain, 1/s (0.2)"
+    )
+    p.add_argument(
+        "--max-step", type=positive_float, default=1.0, help="largest move per frame, um (1)"
+    )
+    p.add_argument(
+        "--stage-limits",
+        type=finite_float,
+        nargs=2,
+        action=IncreasingPair,
+        metavar=("LO", "HI"),
+        help="stage range, um, LO < HI",
     )
     p.add_argument(
         "--depth-per-stage",
-        type=float,
+        type=nonzero_float,
         default=1.0,
         help="depth change per um of stage motion (1; -1 for a drive moving the other way)",
     )
-    p.add_argument("--dead-frames", type=int, default=1, help="frames of loop delay (1)")
-    p.add_argument("--max-missing", type=int, default=25, help="stop after N unusable frames")
-    p.add_argument("--process-noise", type=float, default=2.0, help="Kalman q, um^2/s^3 (2)")
-    p.add_argument("--frames", type=int, default=200, help="stop after this many frames (200)")
+    p.add_argument(
+        "--dead-frames", type=nonnegative_int, default=1, help="frames of loop delay (1)"
+    )
+    p.add_argument(
+        "--max-missing", type=positive_int, default=25, help="stop after N unusable frames"
+    )
+    p.add_argument(
+        "--process-noise", type=nonnegative_float, default=2.0, help="Kalman q, um^2/s^3 (2)"
+    )
+    p.add_argument(
+        "--frames", type=positive_int, default=200, help="stop after this many frames (200)"
+    )
     p.add_argument("--off", action="store_true", help="run the loop without moving (reference)")
     sim = p.add_argument_group("simulated microscope (without --source)")
     sim.add_argument("--robot", default="dumbbell", help="robot to simulate (dumbbell)")
-    sim.add_argument("--robot-scale", type=float, default=1.0, help="robot size factor (1)")
-    sim.add_argument("--size", type=int, default=256, help="frame side, px (256)")
-    sim.add_argument("--fps", type=float, default=20.0, help="simulated frame rate (20)")
-    sim.add_argument("--start-depth", type=float, help="robot depth at the start (--target)")
-    sim.add_argument("--drift", type=float, default=1.0, help="z drift ramp, um/s (1)")
-    sim.add_argument("--walk", type=float, default=0.2, help="z random walk, um/sqrt(s) (0.2)")
-    sim.add_argument("--xy-walk", type=float, default=0.05, help="lateral walk, um/sqrt(s)")
+    sim.add_argument(
+        "--robot-scale", type=positive_float, default=1.0, help="robot size factor (1)"
+    )
+    sim.add_argument(
+        "--size",
+        type=int_at_least(MIN_SIZE),
+        default=256,
+        help=f"frame side, >= {MIN_SIZE} px (256)",
+    )
+    sim.add_argument("--fps", type=positive_float, default=20.0, help="simulated frame rate (20)")
+    sim.add_argument("--start-depth", type=finite_float, help="robot depth at the start (--target)")
+    sim.add_argument("--drift", type=finite_float, default=1.0, help="z drift ramp, um/s (1)")
+    sim.add_argument(
+        "--walk", type=nonnegative_float, default=0.2, help="z random walk, um/sqrt(s) (0.2)"
+    )
+    sim.add_argument(
+        "--xy-walk", type=nonnegative_float, default=0.05, help="lateral walk, um/sqrt(s)"
+    )
     sim.add_argument("--realtime", action="store_true", help="pace frames by the wall clock")
-    sim.add_argument("--seed", type=int, default=0, help="seed of the camera noise and drift")
-    p.add_argument("--device", choices=("auto", "cpu", "cuda"), default="auto")
+    sim.add_argument(
+        "--seed", type=nonnegative_int, default=0, help="seed of the camera noise and drift"
+    )
+    add_device_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     p.set_defaults(func=run)
 
