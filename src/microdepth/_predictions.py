@@ -159,9 +159,13 @@ class FailedInput:
     frame: int | None
     problem: str
 
+    @property
+    def where(self) -> str:
+        """The file, and the frame within it when there is one."""
+        return self.file if self.frame is None else f"{self.file} frame {self.frame}"
+
     def __str__(self) -> str:
-        where = self.file if self.frame is None else f"{self.file} frame {self.frame}"
-        return f"{where}: {self.problem}"
+        return f"{self.where}: {self.problem}"
 
 
 @dataclass
