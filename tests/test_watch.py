@@ -49,7 +49,8 @@ def read_rows(path: Path) -> list[dict[str, str]]:
 
 
 def fallback_sigma(est: DepthEstimator) -> float:
-    return math.sqrt(est.meta["metrics"]["best_val_mse"])
+    assert est.meta.metrics is not None and est.meta.metrics.best_val_mse is not None
+    return math.sqrt(est.meta.metrics.best_val_mse)
 
 
 def test_watch_a_tiff_stack(run_dir: Path, tmp_path: Path) -> None:

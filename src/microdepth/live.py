@@ -216,8 +216,8 @@ def _warm_up(estimator: Any) -> None:
 
 
 def _model_name(estimator: Any) -> str:
-    spec = (getattr(estimator, "meta", None) or {}).get("model") or {}
-    return str(spec.get("name", type(estimator).__name__)) if isinstance(spec, dict) else "?"
+    spec = getattr(getattr(estimator, "meta", None), "model", None)
+    return str(getattr(spec, "name", type(estimator).__name__))
 
 
 def open_live_source(
@@ -382,9 +382,9 @@ def watch(
     """
     src, est = _prepared(source, estimator, device, max_frames, log, label)
     if track and kalman is None:
-        kalman = DepthKalman(measurement_sigma_um=fallback_sigma(est.meta))
+        kalman = DepthKalman(measurement_sigma_um=fallback_sigma(est.meta.uncertainty))
     if track and kalman is not None and kalman.measurement_sigma_um is None:
-        kalman.measurement_sigma_um = fallback_sigma(est.meta)
+        kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     writer = _CsvAppender(Path(csv_path)) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)
     last_t = [-math.inf]
@@ -667,7 +667,7 @@ def lock(
     """
     src, est = _prepared(source, estimator, device, max_frames, log, label)
     if focus_lock.kalman.measurement_sigma_um is None:
-        focus_lock.kalman.measurement_sigma_um = fallback_sigma(est.meta)
+        focus_lock.kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     writer = _CsvAppender(Path(csv_path), LOCK_COLUMNS) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)
 

@@ -4,7 +4,11 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
+import numpy as np
+
+from microdepth._errors import ConfigError
 from microdepth.cli._args import (
     IncreasingPair,
     add_device_option,
@@ -17,7 +21,13 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
+from microdepth.live import CoreZStage, FocusLock, lock
+from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.predict import DepthEstimator
+from microdepth.simulate import create_robot
 from microdepth.simulate._render import MIN_SIZE
+from microdepth.sources import MMCoreSource, open_source, source_kind
+from microdepth.tracking import DepthKalman
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -103,12 +113,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, float]]:
     """A simulated microscope installed in a core: (core, source, stage limits)."""
-    import numpy as np
-
-    from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
-    from microdepth.simulate import create_robot
-    from microdepth.sources import MMCoreSource
-
     limits = tuple(args.stage_limits) if args.stage_limits else (-100.0, 100.0)
     start = args.target if args.start_depth is None else args.start_depth
     scope = SimulatedMicroscope(
@@ -126,14 +130,6 @@ def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, f
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from microdepth._errors import ConfigError
-    from microdepth.live import CoreZStage, FocusLock, lock
-    from microdepth.predict import DepthEstimator
-    from microdepth.sources import MMCoreSource, open_source, source_kind
-    from microdepth.tracking import DepthKalman
-
     estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
     limits: tuple[float, float] | None
     if args.source is None:

@@ -5,8 +5,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+from microdepth._errors import ConfigError
 from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.export import export_onnx
+from microdepth.predict import DepthEstimator, predict_files
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -61,11 +64,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import csv
-
-    from microdepth._errors import ConfigError
-    from microdepth.predict import DepthEstimator, export_onnx, predict_files
-
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
     if args.onnx:
@@ -89,13 +87,12 @@ def run(args: argparse.Namespace) -> int:
         table.write_csv(args.out)
         print(f"{len(table.rows)} frame(s) -> {args.out}", file=sys.stderr)
     else:
-        writer = csv.DictWriter(sys.stdout, fieldnames=table.columns)
-        writer.writeheader()
-        writer.writerows(table.rows)
+        table.write(sys.stdout)
     refused = sum(r["status"] != "ok" for r in table.rows)
     if refused:
         print(f"{refused} frame(s) with a status other than ok", file=sys.stderr)
     if table.failed:
-        print_failures("file(s) failed", table.failed)
+        where = [(failure.where, failure.problem) for failure in table.failed]
+        print_failures("file(s) or page(s) failed", where)
         return 1
     return 0

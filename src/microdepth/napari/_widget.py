@@ -161,7 +161,7 @@ class DepthWidget(QWidget):
         text = os.fspath(path) if path is not None else self.checkpoint.text().strip()
         self.checkpoint.setText(text)
         self.estimator = DepthEstimator.from_checkpoint(text)
-        name = (self.estimator.meta.get("model") or {}).get("name", "model")
+        name = self.estimator.meta.model.name
         self.message.setText(f"loaded {name} from {Path(text).name}")
         return self.estimator
 
