@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
+from microdepth._errors import InputError
 from microdepth.cli import main
 from microdepth.preprocess import resize
 from microdepth.simulate import (
@@ -24,15 +25,24 @@ from microdepth.simulate import (
     Microscope,
     Optics,
     PixelNoise,
+    Pose,
     Sample,
+    bin_depths,
     binned_fisher,
     bound_per_bin,
     create_robot,
     crlb,
     depth_crlb,
+    depths_in_bins,
     fisher_information,
     fisher_matrix,
+    frame_shape,
+    nearest_setup,
+    recorded_setup,
+    render_scan,
     resize_weights,
+    setup_bound,
+    simulate_dataset,
 )
 
 ROBOT = create_robot("dumbbell", scale=0.4)
@@ -326,6 +336,116 @@ def test_bound_per_bin_is_the_rms_of_the_bound(small_bound):
     assert binned.known_um[1] == pytest.approx(small_bound.crlb_known_um[2])
     assert np.isnan(binned.full_um[3])
     np.testing.assert_allclose(binned.centres_um, [-2.5, 0.5, 3.0, 4.5])
+
+
+def test_bins_of_depths_and_depths_in_bins():
+    edges = [0.0, 1.0, 2.0]
+    np.testing.assert_array_equal(
+        bin_depths([0.0, 0.5, 1.0, 2.0, 2.5, -0.1], edges), [0, 0, 1, 1, -1, -1]
+    )
+    np.testing.assert_allclose(depths_in_bins([0.0, 2.0, 4.0], 2), [0.5, 1.5, 2.5, 3.5])
+    # depths in bins sit inside their bins, evenly
+    inner = depths_in_bins(edges, 3)
+    np.testing.assert_array_equal(bin_depths(inner, edges), [0, 0, 0, 1, 1, 1])
+
+
+def test_whole_frame_input_at_full_size_keeps_the_information():
+    # without the ROI crop and with the input as large as the frame, the network's
+    # input is the frame itself: the same bound (the resize is the identity)
+    b = depth_crlb(ROBOT, [-2.0, 2.5], size=SIZE, image_size=SIZE, crop=False, camera=CAMERA)
+    np.testing.assert_allclose(b.input_full_um, b.crlb_full_um, rtol=1e-4)
+    assert b.settings.crop is False and b.settings.roi_size == SIZE
+    cropped = depth_crlb(ROBOT, [-2.0], size=SIZE, image_size=16, roi_size=32, camera=CAMERA)
+    # a 32 px ROI around the robot of a 64 px frame and a 16 px input lose information
+    assert cropped.input_full_um[0] > cropped.crlb_full_um[0] * 1.05
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory):
+    """Three scans of one frame each, every parameter drawn anew per scan."""
+    out = tmp_path_factory.mktemp("recorded") / "data"
+    simulate_dataset(out, robot="dumbbell", n=3, frames_per_scan=1, size=48, seed=4,
+                     progress=False)  # fmt: skip
+    return out
+
+
+def test_recorded_setup_is_the_median_of_the_scans(recorded):
+    scans = json.loads((recorded / "simulation.json").read_text())["scans"]
+    setup = recorded_setup(recorded)
+    assert setup.origin == "simulation" and setup.n_scans == 3 and setup.size == 48
+    assert setup.robot.name == "dumbbell"
+    assert setup.scale == pytest.approx(np.median([s["robot"]["scale"] for s in scans]))
+    assert setup.pose.rotation_deg == pytest.approx(
+        np.median([s["pose"]["rotation_deg"] for s in scans])
+    )
+    assert setup.optics.na == pytest.approx(np.median([s["optics"]["na"] for s in scans]))
+    assert setup.camera.gain_e_per_dn == pytest.approx(
+        np.median([s["camera"]["gain_e_per_dn"] for s in scans])
+    )
+    assert isinstance(setup.camera.n_dust, int)
+    assert "simulation.json" in setup.label and "3 of its 3 scan(s)" in setup.label
+    # one scan: exactly its own parameters; photons per gray level given
+    one = recorded_setup(recorded / "simulation.json", scans=[1], photons_per_dn=5.0)
+    assert one.pose.offset_um == pytest.approx(tuple(scans[1]["pose"]["offset_um"]))
+    assert one.optics.pixel_um == pytest.approx(scans[1]["optics"]["pixel_um"])
+    assert one.camera.background_dn == pytest.approx(scans[1]["camera"]["background_dn"])
+    assert one.camera.gain_e_per_dn == 5.0 and "(given)" in one.label
+    assert one.photons_per_pixel == pytest.approx(5.0 * scans[1]["camera"]["background_dn"])
+    with pytest.raises(InputError, match="none of the scans"):
+        recorded_setup(recorded, scans=[7])
+    bound = setup_bound(one, [2.0], image_size=None)
+    assert bound.settings.robot == "dumbbell" and bound.settings.size == 48
+    assert bound.settings.photons_per_pixel == pytest.approx(one.photons_per_pixel)
+    assert 0 < bound.crlb_full_um[0] < 0.1
+
+
+def test_a_broken_simulation_record_is_named(tmp_path):
+    (tmp_path / "simulation.json").write_text('{"generator": "someone else"}')
+    with pytest.raises(InputError, match=r"simulation\.json: not a record of microdepth"):
+        recorded_setup(tmp_path)
+    (tmp_path / "simulation.json").write_text("{")
+    with pytest.raises(InputError, match="cannot read"):
+        recorded_setup(tmp_path)
+
+
+def test_frame_shape_is_the_robots_size_elongation_and_contrast():
+    rng = np.random.default_rng(0)
+    frame = np.full((96, 96), 80.0) + rng.normal(0, 1.0, (96, 96))
+    frame[40:56, 20:76] = 120.0  # a bright bar, 56 x 16 px
+    shape = frame_shape(np.clip(frame, 0, 255).astype(np.uint8))
+    assert shape is not None
+    # a uniform bar a x b has second moments a^2 / 12 and b^2 / 12 (blur widens it a bit)
+    assert shape.radius_px == pytest.approx(math.sqrt((56**2 + 16**2) / 12), rel=0.1)
+    assert shape.elongation == pytest.approx(16 / 56, rel=0.25)
+    # |I / background - 1| is 0.5 on the bar, less on its blurred rim
+    assert 0.3 < shape.contrast <= 0.5
+    # the same shape turned by 90 degrees
+    turned = frame_shape(np.clip(frame.T, 0, 255).astype(np.uint8))
+    assert turned is not None and turned.distance(shape) < 0.02
+    assert frame_shape(np.full((64, 64), 80, np.uint8)) is None
+
+
+@pytest.mark.parametrize("robot", ["dumbbell", "cross4"])
+def test_nearest_robot_of_simulated_frames_is_their_own(robot):
+    # frames of a turned, shifted robot from another camera: the rule still finds it
+    depths = [-4.0, 1.0, 5.0]
+    camera = Camera(background_dn=90.0, gain_e_per_dn=6.0)
+    pose = Pose(rotation_deg=40.0, offset_um=(0.3, -0.5))
+    frames = render_scan(robot, depths, seed=3, size=256, camera=camera, pose=pose).images
+    setup = nearest_setup(list(frames), depths, photons_per_dn=6.0)
+    assert setup.robot.name == robot and setup.origin == "nearest"
+    assert setup.matches[0].robot == robot and len(setup.matches) == 3
+    assert setup.matches[0].distance <= setup.matches[1].distance <= setup.matches[2].distance
+    assert setup.camera.gain_e_per_dn == 6.0
+    assert setup.camera.background_dn == pytest.approx(90.0, abs=3.0)
+    assert f"simulated {robot}, nearest to this data" in setup.label
+
+
+def test_nearest_without_a_robot_says_so():
+    rng = np.random.default_rng(1)
+    frames = [np.clip(80 + rng.normal(0, 1, (64, 64)), 0, 255).astype(np.uint8)] * 2
+    setup = nearest_setup(frames, [0.0, 1.0])
+    assert setup.robot.name == "spring" and "no robot stood out" in setup.label
 
 
 def test_limit_cli_writes_csv_and_png(tmp_path, capsys):

@@ -6,7 +6,9 @@ illumination field, noise, quantisation) are separate objects; a `Microscope`
 combines them. `render` and `render_scan` make frames; `simulate_dataset`
 writes z-scans in the OTMR layout. `depth_crlb` gives the physical limit of
 depth precision, the Cramer-Rao lower bound on z of a simulated setup, built
-on the generic Fisher machinery of `fisher_information`.
+on the generic Fisher machinery of `fisher_information`; `dataset_setup`
+says which simulated setup a dataset's bound is for (its `simulation.json`,
+or the nearest simulated robot to real frames) and `setup_bound` computes it.
 """
 
 from microdepth.simulate._camera import Camera, IlluminationField
@@ -16,8 +18,10 @@ from microdepth.simulate._crlb import (
     BoundSettings,
     DepthBound,
     DerivativeSteps,
+    bin_depths,
     bound_per_bin,
     depth_crlb,
+    depths_in_bins,
     plot_bound,
     write_bound,
 )
@@ -46,11 +50,23 @@ from microdepth.simulate._sample import (
     occupancy_slices,
     register_robot,
 )
+from microdepth.simulate._setups import (
+    SIMULATION_RECORD,
+    FrameShape,
+    RobotMatch,
+    SimulatedSetup,
+    dataset_setup,
+    frame_shape,
+    nearest_setup,
+    recorded_setup,
+    setup_bound,
+)
 
 __all__ = [
     "NUISANCE",
     "PRESETS",
     "RANGES",
+    "SIMULATION_RECORD",
     "BinnedBound",
     "BoundSettings",
     "Box",
@@ -60,6 +76,7 @@ __all__ = [
     "DatasetSummary",
     "DepthBound",
     "DerivativeSteps",
+    "FrameShape",
     "Helix",
     "IlluminationField",
     "Imager",
@@ -68,25 +85,34 @@ __all__ = [
     "PixelNoise",
     "Pose",
     "Robot",
+    "RobotMatch",
     "Sample",
     "Scan",
+    "SimulatedSetup",
     "Sphere",
+    "bin_depths",
     "binned_fisher",
     "bound_per_bin",
     "central_jacobian",
     "create_robot",
     "crlb",
+    "dataset_setup",
     "depth_crlb",
+    "depths_in_bins",
     "exit_spectrum",
     "fisher_information",
     "fisher_matrix",
+    "frame_shape",
     "list_robots",
+    "nearest_setup",
     "occupancy_slices",
     "plot_bound",
+    "recorded_setup",
     "register_robot",
     "render",
     "render_scan",
     "resize_weights",
+    "setup_bound",
     "simulate_dataset",
     "source_points",
     "write_bound",

@@ -7,8 +7,9 @@ and the nuisance parameters (lateral shift, in-plane rotation, lamp
 brightness), at full resolution and at the network's input (the ROI around
 the robot, area-resized to the input side as `microdepth.preprocess` does).
 `bound_per_bin` summarises a bound over depth bins, to print beside the RMSE
-of an estimator; `write_bound` writes the CSV, JSON and PNG of `microdepth
-limit`.
+of an estimator (`depths_in_bins` gives depths dense in every bin,
+`bin_depths` the rule that puts a depth in a bin); `write_bound` writes the
+CSV, JSON and PNG of `microdepth limit`.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from matplotlib.figure import Figure
+from matplotlib.ticker import FormatStrFormatter
 from tqdm import tqdm
 
 from microdepth._errors import ConfigError
@@ -44,8 +47,10 @@ __all__ = [
     "BoundSettings",
     "DepthBound",
     "DerivativeSteps",
+    "bin_depths",
     "bound_per_bin",
     "depth_crlb",
+    "depths_in_bins",
     "plot_bound",
     "write_bound",
 ]
@@ -92,6 +97,8 @@ class BoundSettings:
     ``photons_per_pixel / background_dn``. ``illumination`` is ``"flat"``
     (gain 1 everywhere: no shading, vignetting or dust) or ``"given"``.
     ``image_size`` is None when no network-input bound was asked for.
+    ``crop``: the network's input is the ``roi_size`` ROI around the robot
+    (True) or the whole frame (False, ``roi_size`` = ``size``).
     """
 
     robot: str
@@ -105,6 +112,7 @@ class BoundSettings:
     camera: Camera
     pose: Pose
     steps: DerivativeSteps
+    crop: bool = True
 
     def to_dict(self) -> dict[str, object]:
         """Plain types only (JSON)."""
@@ -258,6 +266,7 @@ def depth_crlb(
     photons_per_pixel: float | None = None,
     image_size: int | None = 224,
     roi_size: int = ROI_SIZE,
+    crop: bool = True,
     size: int = 256,
     preset: str = "fast",
     optics: Optics | None = None,
@@ -299,6 +308,10 @@ def depth_crlb(
         the Wiener filter is left out). None: full resolution only.
     roi_size : int
         Side of the ROI, pixels (256 in the OTMR protocol).
+    crop : bool
+        False: the network's input is the whole frame area-resized to
+        ``image_size`` (a model trained without preprocessing), and
+        ``roi_size`` is ignored.
     size : int
         Side of the simulated frame, pixels.
     preset, optics, camera, pose : optional
@@ -348,7 +361,8 @@ def depth_crlb(
             f"chunk, roi_size and image_size must be >= 1, got {chunk}, {roi_size}, {image_size}"
         )
     render = _PoseJacobian(scope, sample, steps, names)
-    centre = _robot_centre(scope, sample)
+    centre = _robot_centre(scope, sample) if crop else (size / 2.0, size / 2.0)
+    roi_size = roi_size if crop else size
     p = 1 + len(names)
     fisher = np.zeros((depths.size, p, p))
     fisher_in = np.full((depths.size, p, p), np.nan)
@@ -361,7 +375,10 @@ def depth_crlb(
             jac = d_k * scale
             if "gain" in names:  # d mu / d gain = mu
                 jac = np.concatenate([jac, mean[None]])
-            fisher[k0 + k] = fisher_matrix(jac, noise.effective_variance(mean))
+            # a pixel saturated far beyond its noise has an infinite effective variance
+            with np.errstate(over="ignore"):
+                variance = noise.effective_variance(mean)
+            fisher[k0 + k] = fisher_matrix(jac, variance)
             if image_size is not None:
                 fisher_in[k0 + k] = _input_fisher(jac, mean, noise, centre, roi_size, image_size)
     known, full = crlb(fisher)
@@ -380,6 +397,7 @@ def depth_crlb(
         camera=cam,
         pose=sample.pose,
         steps=steps,
+        crop=crop,
     )
     return DepthBound(depths, known, full, known_in, full_in, fisher, fisher_in, settings)
 
@@ -407,6 +425,54 @@ class BinnedBound:
     input_full_um: np.ndarray
 
 
+def _check_edges(edges_um: Sequence[float] | np.ndarray) -> np.ndarray:
+    edges = np.asarray(edges_um, np.float64)
+    if edges.ndim != 1 or edges.size < 2 or not np.all(np.diff(edges) > 0):
+        raise ConfigError(f"edges_um must be increasing, with 2 or more edges, got {edges}")
+    return edges
+
+
+def bin_depths(
+    depths_um: Sequence[float] | np.ndarray, edges_um: Sequence[float] | np.ndarray
+) -> np.ndarray:
+    """The bin of each depth: bins ``[edges[i], edges[i + 1])``, the last one closed.
+
+    Parameters
+    ----------
+    depths_um : (N,) float
+    edges_um : (B + 1,) increasing float
+
+    Returns
+    -------
+    (N,) int64 ndarray
+        0 .. B - 1, or -1 for a depth outside ``[edges[0], edges[-1]]``.
+    """
+    edges = _check_edges(edges_um)
+    depths = np.asarray(depths_um, np.float64).ravel()
+    index = np.searchsorted(edges, depths, side="right") - 1
+    index[depths == edges[-1]] = edges.size - 2
+    index[(index < 0) | (index > edges.size - 2)] = -1
+    return index.astype(np.int64)
+
+
+def depths_in_bins(edges_um: Sequence[float] | np.ndarray, per_bin: int) -> np.ndarray:
+    """``per_bin`` depths inside each bin, evenly spaced: where to compute a bound for it.
+
+    Bin ``[a, b)`` gets the centres of its ``per_bin`` equal parts,
+    ``a + (k + 1/2) (b - a) / per_bin``, so `bound_per_bin` averages over the
+    bin evenly and no depth sits on an edge.
+
+    Returns
+    -------
+    (B * per_bin,) float64 ndarray, increasing, um.
+    """
+    edges = _check_edges(edges_um)
+    if per_bin < 1:
+        raise ConfigError(f"per_bin must be >= 1, got {per_bin}")
+    parts = (np.arange(per_bin) + 0.5) / per_bin
+    return (edges[:-1, None] + np.diff(edges)[:, None] * parts[None, :]).ravel()
+
+
 def bound_per_bin(bound: DepthBound, edges_um: Sequence[float] | np.ndarray) -> BinnedBound:
     """The bound over depth bins: the RMS of the bound at its depths inside each bin.
 
@@ -427,11 +493,8 @@ def bound_per_bin(bound: DepthBound, edges_um: Sequence[float] | np.ndarray) -> 
     -------
     BinnedBound
     """
-    edges = np.asarray(edges_um, np.float64)
-    if edges.ndim != 1 or edges.size < 2 or not np.all(np.diff(edges) > 0):
-        raise ConfigError(f"edges_um must be increasing, with 2 or more edges, got {edges}")
-    index = np.searchsorted(edges, bound.depths_um, side="right") - 1
-    index[bound.depths_um == edges[-1]] = edges.size - 2
+    edges = _check_edges(edges_um)
+    index = bin_depths(bound.depths_um, edges)
     n_bins = edges.size - 1
     counts = np.array([np.sum(index == b) for b in range(n_bins)], np.int64)
 
@@ -460,10 +523,6 @@ def plot_bound(bound: DepthBound, path: str | os.PathLike[str]) -> Path:
     full-resolution, pose-known one, which shows what the nuisance parameters
     and the network's input cost.
     """
-    # matplotlib's object API without pyplot: no backend is chosen for the caller
-    from matplotlib.figure import Figure
-    from matplotlib.ticker import FormatStrFormatter
-
     s = bound.settings
     fig = Figure(figsize=(6.4, 5.6), dpi=120)
     top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1.0))
