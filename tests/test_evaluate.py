@@ -1,20 +1,23 @@
-"""Tests for microdepth.evaluate: metrics against hand values, the command, cost."""
+"""Tests for microdepth.evaluate: metrics against hand values, the command, cost, the bound."""
 
 from __future__ import annotations
 
 import json
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 import torch
 
 from microdepth._errors import InputError
 from microdepth.cost import measure_cost
-from microdepth.evaluate import evaluate
+from microdepth.evaluate import BAND_BOUND_COLUMNS, EvalResult, evaluate
 from microdepth.metrics import depth_bands, regression_metrics
 from microdepth.models import create_model
+from microdepth.simulate import list_robots, simulate_dataset
 from microdepth.train import TrainConfig, train
 
 
@@ -65,8 +68,10 @@ def test_evaluate_on_the_runs_test_split(
     run_dir: Path, capsys: pytest.CaptureFixture[str], run_cli: Callable[[str, list[str]], int]
 ) -> None:
     argv = ["evaluate", "--checkpoint", str(run_dir / "run"), "--device", "cpu", "--json"]
-    assert run_cli("_evaluate", argv) == 0
+    assert run_cli("_evaluate", [*argv, "--no-bound"]) == 0
     out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert out["bound"] is None
+    assert not (run_dir / "run" / "eval" / "rmse_vs_bound.png").exists()
     run = json.loads((run_dir / "run" / "run.json").read_text())
     assert out["n"] == run["n_test"] == len(run["split"]["test"])
     assert {"mse", "rmse", "mae", "r2", "n", "bands"} <= set(out)
@@ -77,7 +82,9 @@ def test_evaluate_on_the_runs_test_split(
 
 
 def test_evaluate_on_a_whole_dataset(run_dir: Path, tmp_path: Path) -> None:
-    res = evaluate(run_dir / "run", run_dir / "data", out_dir=tmp_path, device="cpu", plots=False)
+    res = evaluate(
+        run_dir / "run", run_dir / "data", out_dir=tmp_path, device="cpu", plots=False, bound=False
+    )
     assert res.metrics["n"] == 48
     assert sum(b["n"] for b in res.bands) == 48
     assert res.plots == []
@@ -153,7 +160,7 @@ def test_results_are_strict_json(
     gapped.write_text("\n".join(rows) + "\n")
     argv = ["evaluate", "--checkpoint", str(run_dir / "run"), "--data", str(gapped)]
     argv += ["--device", "cpu", "--json", "--out", str(tmp_path / "eval"), "--no-plots"]
-    assert run_cli("_evaluate", argv) == 0
+    assert run_cli("_evaluate", [*argv, "--bound-depths", "2"]) == 0
     printed = _strict(capsys.readouterr().out.strip().splitlines()[-1])
     written = _strict((tmp_path / "eval" / "evaluation.json").read_text())
     assert printed == written
@@ -161,5 +168,129 @@ def test_results_are_strict_json(
     empty = [b for b in written["bands"] if b["n"] == 0]
     assert empty and all(b["mse"] is None for b in empty)
     assert written["sign_error_rate_near_focus"] is None
+    # no band of the bound has frames in the gap: no RMSE, no ratio, but a bound
+    bound = written["bound"]
+    gap = [b for b in bound["bands"] if b["n"] == 0]
+    assert len(gap) == len(empty)
+    assert all(b["rmse_um"] is None and b["ratio"] is None and b["bound_full_um"] > 0 for b in gap)
+    # a CSV manifest of frames the simulator did not write: the nearest simulated robot
+    assert bound["origin"] == "nearest" and bound["robot"] in list_robots()
+    assert bound["label"].startswith(f"bound computed for the simulated {bound['robot']}, nearest")
     run = _strict((run_dir / "run" / "run.json").read_text())
     assert isinstance(run, dict) and run["finished"]
+
+
+# ---------------------------------------------------------------------------
+# against the bound of the same simulated setup
+# ---------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ``cnn`` trained on a dataset written by `simulate_dataset` (three scans)."""
+    root = tmp_path_factory.mktemp("simulated")
+    simulate_dataset(root / "data", robot="dumbbell", n=24, frames_per_scan=8, size=96,
+                     z_range=(1.0, 5.0), seed=2, progress=False)  # fmt: skip
+    cfg = TrainConfig(
+        out=str(root / "run"), data=str(root / "data"), model="cnn", image_size=32, epochs=2,
+        batch_size=8, preprocess=False, fractions=(0.5, 0.25, 0.25), device="cpu",
+        progress=False,
+    )  # fmt: skip
+    train(cfg)
+    return root
+
+
+@pytest.fixture(scope="module")
+def against(simulated_run: Path) -> EvalResult:
+    """The tiny model on all 24 frames, in two depth bands, the bound at four depths."""
+    return evaluate(
+        simulated_run / "run", simulated_run / "data", out_dir=simulated_run / "eval",
+        device="cpu", n_bands=2, bound_depths=4,
+    )  # fmt: skip
+
+
+def test_each_band_has_its_rmse_beside_the_bound(against: EvalResult) -> None:
+    comparison = against.bound
+    assert comparison is not None
+    bands = comparison.bands
+    assert len(bands) == 2 and sum(b.n for b in bands) == 24
+    for band, plain in zip(bands, against.bands, strict=True):
+        assert (band.lo_um, band.hi_um, band.n) == (plain["lo_um"], plain["hi_um"], plain["n"])
+        inside = (against.true >= band.lo_um) & (against.true <= band.hi_um)
+        err = against.predicted[inside] - against.true[inside]
+        assert band.rmse_um == pytest.approx(float(np.sqrt(np.mean(err**2))), rel=1e-9)
+        assert band.rmse_um == pytest.approx(np.sqrt(plain["mse"]), rel=1e-9)
+        for value in (band.bound_known_um, band.bound_full_um, band.full_res_full_um):
+            assert np.isfinite(value) and 0 < value < 0.1  # nanometres, where a robot shows
+        # pose unknown never lowers the bound, nor does the smaller network input
+        assert band.bound_full_um >= band.bound_known_um
+        assert band.bound_full_um >= band.full_res_full_um * (1 - 1e-9)
+        assert band.ratio == pytest.approx(band.rmse_um / band.bound_full_um)
+        # no estimator beats the bound; this one misses it by orders of magnitude
+        assert band.rmse_um >= band.bound_full_um and band.ratio > 10
+    s = comparison.bound.settings
+    assert comparison.bound.depths_um.size == 4 and s.robot == "dumbbell"
+    # the checkpoint's input: the whole 96 px frame resized to 32 px (no preprocessing)
+    assert (s.size, s.image_size, s.crop, s.roi_size) == (96, 32, False, 96)
+
+
+def test_the_bound_is_for_the_recorded_setup(against: EvalResult, simulated_run: Path) -> None:
+    comparison = against.bound
+    assert comparison is not None
+    scans = json.loads((simulated_run / "data" / "simulation.json").read_text())["scans"]
+    camera = comparison.setup.camera
+    assert camera.gain_e_per_dn == pytest.approx(
+        np.median([sc["camera"]["gain_e_per_dn"] for sc in scans])
+    )
+    assert comparison.setup.scale == pytest.approx(
+        np.median([sc["robot"]["scale"] for sc in scans])
+    )
+    assert comparison.bound.settings.photons_per_pixel == pytest.approx(
+        camera.gain_e_per_dn * camera.background_dn
+    )
+    assert comparison.label.startswith("bound computed for this dataset's simulated setup")
+    assert "dumbbell" in comparison.label and "3 of its 3 scan(s)" in comparison.label
+
+
+def test_bound_in_the_json_summary_and_plot(
+    against: EvalResult, simulated_run: Path, capsys: pytest.CaptureFixture[str],
+    run_cli: Callable[[str, list[str]], int],
+) -> None:  # fmt: skip
+    written = _strict((simulated_run / "eval" / "evaluation.json").read_text())
+    assert isinstance(written, dict)
+    bound = written["bound"]
+    assert bound["origin"] == "simulation" and bound["robot"] == "dumbbell"
+    assert [list(b) for b in bound["bands"]] == [list(BAND_BOUND_COLUMNS)] * 2
+    assert bound["network_input"] == {"image_size": 32, "roi_size": 96, "crop": False}
+    assert len(bound["depths"]) == 4 and bound["label"] == against.bound.label  # type: ignore[union-attr]
+    png = cv2.imread(str(simulated_run / "eval" / "rmse_vs_bound.png"))
+    assert png is not None and png.shape[0] > 300 and png.std() > 10
+    # the printed summary: one row per band, the label first
+    argv = ["evaluate", "--checkpoint", str(simulated_run / "run"), "--device", "cpu",
+            "--bands", "1", "--bound-depths", "2", "--no-plots", "--photons-per-dn", "50",
+            "--out", str(simulated_run / "eval1")]  # fmt: skip
+    assert run_cli("_evaluate", argv) == 0
+    out = capsys.readouterr().out
+    assert "bound computed for this dataset's simulated setup" in out
+    assert "50 photons per gray level (given)" in out
+    head = next(i for i, line in enumerate(out.splitlines()) if "RMSE/bound" in line)
+    row = out.splitlines()[head + 1].split()
+    assert len(row) == 8 and row[-1].endswith("x") and float(row[-1][:-1]) > 10
+
+
+def test_recordings_get_the_nearest_simulated_robot(simulated_run: Path, tmp_path: Path) -> None:
+    # the same frames without the simulator's record: they count as a recording
+    data = tmp_path / "recording"
+    shutil.copytree(simulated_run / "data", data)
+    (data / "simulation.json").unlink()
+    res = evaluate(
+        simulated_run / "run", data, out_dir=tmp_path / "eval", device="cpu", n_bands=1,
+        bound_depths=2, plots=False, photons_per_dn=7.0,
+    )  # fmt: skip
+    comparison = res.bound
+    assert comparison is not None and comparison.setup.origin == "nearest"
+    name = comparison.setup.robot.name
+    assert comparison.setup.matches[0].robot == name
+    assert comparison.label.startswith(f"bound computed for the simulated {name}, nearest")
+    assert "7 photons per gray level" in comparison.label
+    assert comparison.setup.camera.gain_e_per_dn == 7.0
+    band = comparison.bands[0]
+    assert band.n == 24 and 0 < band.bound_full_um <= band.rmse_um

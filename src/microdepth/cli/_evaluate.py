@@ -6,8 +6,15 @@ import argparse
 import math
 
 from microdepth import _json
-from microdepth.cli._args import add_device_option, nonzero_float, positive_int
-from microdepth.evaluate import evaluate
+from microdepth.cli._args import (
+    add_device_option,
+    int_at_least,
+    nonzero_float,
+    positive_float,
+    positive_int,
+)
+from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, evaluate, format_ratio
+from microdepth.simulate import Camera
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -19,7 +26,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "MSE (um^2), RMSE, MAE (um), R^2, errors by depth band, predicted-vs-true and "
             "residual-vs-depth plots; the calibration of sigma (share of true depths inside "
             "the 68 % and 95 % intervals, their mean widths) and the sign error rate overall "
-            "and near focus (|z| < 1 um); --cost adds params, GFLOPs, throughput and latency."
+            "and near focus (|z| < 1 um); the RMSE of each depth band beside the Cramer-Rao "
+            "bound of the same simulated setup (the dataset's simulation.json, or the simulated "
+            "robot nearest to real frames) and their ratio, with rmse_vs_bound.png; --cost adds "
+            "params, GFLOPs, throughput and latency."
         ),
     )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
@@ -44,6 +54,22 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=positive_int,
         default=128,
         help="batch size of the --cost throughput timing (default 128)",
+    )
+    p.add_argument(
+        "--no-bound", action="store_true", help="skip the Cramer-Rao bound (it takes seconds)"
+    )
+    p.add_argument(
+        "--photons-per-dn",
+        type=positive_float,
+        default=None,
+        help="photo-electrons per gray level of the camera, for the bound (default: the "
+        f"recorded cameras' for simulated data, else the simulator's {Camera().gain_e_per_dn:g})",
+    )
+    p.add_argument(
+        "--bound-depths",
+        type=int_at_least(2),
+        default=BOUND_DEPTHS,
+        help=f"about how many depths the bound is computed at (default {BOUND_DEPTHS})",
     )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
@@ -70,6 +96,9 @@ def run(args: argparse.Namespace) -> int:
         cost_batch_size=args.cost_batch_size,
         progress=not args.json,
         z_step_um=args.z_step,
+        bound=not args.no_bound,
+        photons_per_dn=args.photons_per_dn,
+        bound_depths=args.bound_depths,
     )
     if args.json:
         print(_json.dumps(res.to_dict()))
@@ -108,6 +137,8 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{band}  {b['n']:5d} {_fmt(b['mse']):>10} {_fmt(b['mae']):>10} {_fmt(b['bias']):>10}"
         )
+    if res.bound is not None:
+        _print_bound(res.bound)
     if res.cost:
         c = res.cost
         print(
@@ -119,3 +150,31 @@ def run(args: argparse.Namespace) -> int:
     for p in res.plots:
         print(f"plot: {p}")
     return 0
+
+
+def _nm(x: float) -> str:
+    return "-" if not math.isfinite(x) else f"{1e3 * x:.3g}"
+
+
+def _print_bound(comparison: BoundComparison) -> None:
+    """The RMSE per depth band beside the bound, one row per band."""
+    s = comparison.bound.settings
+    print(comparison.label)
+    print(
+        f"Cramer-Rao bound at the {s.image_size} px network input "
+        f"({'ROI ' + str(s.roi_size) + ' px' if s.crop else 'whole frame'}), "
+        f"{s.photons_per_pixel:.0f} photons per background pixel:"
+    )
+    print("depth band (um)        n  RMSE (um)  bound known (nm)  bound unknown (nm)  RMSE/bound")
+    for b in comparison.bands:
+        band = f"{b.lo_um:8.3f} .. {b.hi_um:8.3f}"
+        ratio = format_ratio(b.ratio)
+        print(
+            f"{band}  {b.n:5d} {_fmt(b.rmse_um):>10} {_nm(b.bound_known_um):>17} "
+            f"{_nm(b.bound_full_um):>19} {ratio:>11}"
+        )
+    full = [b.full_res_full_um for b in comparison.bands if math.isfinite(b.full_res_full_um)]
+    if full:
+        print(
+            f"at full resolution ({s.size} px), pose unknown: {_nm(min(full))}-{_nm(max(full))} nm"
+        )

@@ -137,7 +137,8 @@ def train_one(spec: RunSpec, cfg: ReproduceConfig, data: Path, folder: Path) -> 
     if state == "stale":
         shutil.rmtree(folder)
     train(tcfg)
-    result = evaluate(folder, plots=False, out_dir=folder / "eval", device=tcfg.device)
+    # the bound is computed once per robot for the report (`experiments.bound`), not per run
+    result = evaluate(folder, plots=False, out_dir=folder / "eval", device=tcfg.device, bound=False)
     record = json.loads((folder / RUN_RECORD).read_text())
     index = read_dataset(record["data"])
     split = Split.from_dict(record["split"], n=len(index))
