@@ -30,6 +30,7 @@ from microdepth.experiments.diagnostics import PROBE_PENALTIES, ridge_fit
 from microdepth.experiments.plan import resolve_weights, run_dir, run_state, train_config
 from microdepth.experiments.runner import Predictions, RunRecord, train_all
 from microdepth.experiments.summary import per_seed, summarise
+from microdepth.report.records import BOUND_COLUMNS
 from microdepth.train import TrainConfig
 
 
@@ -312,6 +313,39 @@ class TestReproduce:
         claim = next(c for c in smoke.claims if c.claim.startswith("adaptive grid"))
         assert claim.seeds == f"{int(mse['adaptive'] < mse['uniform:2'])} of 1"
         assert claim.holds == (mse["adaptive"] < mse["uniform:2"])
+
+    def test_bound_rows_follow_from_saved_predictions(self, smoke: ReproduceResult) -> None:
+        path = smoke.out_dir / "bound.csv"
+        with open(path, newline="") as fh:
+            assert tuple(next(csv.reader(fh))) == BOUND_COLUMNS
+        rows = read_csv(path)
+        assert len(rows) == 2 * 2 * 5  # methods x splits x bands, one robot
+        preds = read_csv(smoke.out_dir / "predictions.csv")
+        runs = {r["run"] for r in read_csv(smoke.out_dir / "runs.csv") if "table" in r["studies"]}
+        bound_of_band: dict[str, float] = {}
+        for row in rows:
+            mine = [p for p in preds if p["run"] in runs and p["method"] == row["method"]
+                    and p["split"] == row["split"]]  # fmt: skip
+            t = np.array([float(p["true_um"]) for p in mine])
+            e = np.array([float(p["predicted_um"]) for p in mine]) - t
+            lo, hi = float(row["lo_um"]), float(row["hi_um"])
+            inside = (t >= lo - 1e-6) & (t < hi - 1e-6)
+            if int(row["n"]) != inside.sum():  # the last band is closed
+                inside = (t >= lo - 1e-6) & (t <= hi + 1e-6)
+            assert int(row["n"]) == inside.sum()
+            bound = float(row["bound_full_um"])
+            assert 0 < float(row["bound_known_um"]) <= bound < 0.1
+            # one bound per band, whichever cell it sits beside
+            assert bound_of_band.setdefault(row["lo_um"], bound) == bound
+            if inside.any():
+                rmse = float(np.sqrt(np.mean(e[inside] ** 2)))
+                assert float(row["rmse_um"]) == pytest.approx(rmse, rel=1e-6)
+                assert float(row["ratio"]) == pytest.approx(rmse / bound, rel=1e-6)
+                assert rmse >= bound  # no estimator beats the bound
+        assert (smoke.out_dir / "figures" / "bound.png").stat().st_size > 1000
+        report = smoke.report.read_text()
+        assert "## Against the physical limit" in report and "figures/bound.png" in report
+        assert "bound computed for this dataset's simulated setup" in report
 
     def test_rerun_skips_finished_runs(self, smoke: ReproduceResult) -> None:
         again = reproduce(_config_of(smoke))

@@ -8,9 +8,19 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from microdepth.report import markdown_table, plot_metric_bars
-from microdepth.report.records import SeedSummary
-from microdepth.report.text import settings_section, table1_section
+from microdepth.evaluate import BandBound
+from microdepth.report import markdown_table, plot_bound_panels, plot_metric_bars
+from microdepth.report.records import BoundRow, RobotBound, SeedSummary
+from microdepth.report.text import bound_section, settings_section, table1_section
+from microdepth.simulate import (
+    NUISANCE,
+    BoundSettings,
+    Camera,
+    DepthBound,
+    DerivativeSteps,
+    Optics,
+    Pose,
+)
 from microdepth.train import TrainConfig
 
 
@@ -70,3 +80,46 @@ def test_metric_bars_are_drawn_per_series(tmp_path: Path) -> None:
     # matplotlib's first two colours (C0 blue, C1 orange) are both filled in
     for colour in ((31, 119, 180), (255, 127, 14)):
         assert (np.abs(image - colour).sum(axis=1) < 10).sum() > 100, colour
+
+
+def _bound(depths: np.ndarray, full_um: np.ndarray) -> DepthBound:
+    settings = BoundSettings(
+        robot="spring", size=64, roi_size=64, image_size=32, photons_per_pixel=790.0,
+        nuisance=NUISANCE, illumination="flat", optics=Optics(), camera=Camera(), pose=Pose(),
+        steps=DerivativeSteps(),
+    )  # fmt: skip
+    nan = np.full((depths.size, 5, 5), np.nan)
+    return DepthBound(depths, full_um * 0.9, full_um, full_um * 0.95, full_um, nan, nan, settings)
+
+
+def _band(lo: float, rmse: float, bound: float, n: int = 3) -> BandBound:
+    return BandBound(lo, lo + 2.0, n, rmse, bound * 0.95, bound, rmse / bound, bound * 0.9, bound)
+
+
+def test_bound_section_sets_each_cell_against_its_robots_bound(tmp_path: Path) -> None:
+    depths = np.array([-1.5, -0.5, 0.5, 1.5])
+    bound = _bound(depths, depths**2 * 1e-3 + 1e-3)
+    label = "bound computed for the simulated spring"
+    rb = RobotBound("spring", label, bound, np.array([-2.0, 0.0, 2.0]))
+    rows = [
+        BoundRow("spring", "random", "cnn", 2, _band(-2.0, 1.5, 0.002)),
+        BoundRow("spring", "random", "cnn", 2, _band(0.0, float("nan"), 0.002, n=0)),
+        BoundRow("spring", "random", "resnet18", 1, _band(-2.0, 0.03, 0.002)),
+        BoundRow("spring", "random", "resnet18", 1, _band(0.0, 0.5, 0.002)),
+    ]  # fmt: skip
+    text = "\n".join(bound_section([rb], rows))
+    assert "## Against the physical limit" in text and "32 px input" in text
+    assert "bound computed for the simulated spring." in text
+    assert "| method | split | -2.0..0.0 um | 0.0..2.0 um |" in text
+    assert "| bound (nm) |  | 2 | 2 |" in text
+    # RMSE (RMSE / bound, frames); a band without frames is a dash
+    assert "| cnn (2 seed(s)) | random | 1.5 (750x, 3) | - |" in text
+    assert "| resnet18 (1 seed(s)) | random | 0.03 (15x, 3) | 0.5 (250x, 3) |" in text
+    assert "The smallest ratio is 15x (resnet18, random split, spring, -2.0..0.0 um)" in text
+    assert bound_section([rb], []) == []
+    series = [("cnn", [r.band for r in rows[:2]]), ("resnet18", [r.band for r in rows[2:]])]
+    path = plot_bound_panels({"spring": (rb.bound, series)}, tmp_path / "bound.png")
+    image = np.asarray(Image.open(path).convert("RGB")).reshape(-1, 3).astype(int)
+    # the bound in black, the two estimators in matplotlib's first two colours
+    for colour in ((0, 0, 0), (31, 119, 180), (255, 127, 14)):
+        assert (np.abs(image - colour).sum(axis=1) < 30).sum() > 50, colour

@@ -16,6 +16,8 @@ the user's own recordings:
 4. **Diagnostics** (`diagnostics`): how each of the six focus measures varies
    with depth z and with |z|, a linear probe of the physics features, and the
    fused models' physics features knocked out.
+5. **Against the physical limit** (`bound`): each Table I cell's test RMSE
+   per depth band beside the Cramer-Rao bound of its robot's simulated setup.
 
 The modules, in the order a reproduction uses them: `config` (the config and
 presets), `datasets` (the robots' data), `plan` (the runs, their configs and
@@ -33,7 +35,7 @@ where it stopped. Runs shared by several studies are trained once.
 The outputs (``<out>``): ``report.md``; ``table1.csv``, ``ablation.csv``,
 ``datasize.csv``, ``runs.csv`` (one row per run), ``predictions.csv`` (every
 test prediction of every run), ``cost.csv``, ``focus_correlation.csv``,
-``physics_probe.csv``, ``fusion_knockout.csv``; figures under ``figures/``;
+``physics_probe.csv``, ``fusion_knockout.csv``, ``bound.csv``; figures under ``figures/``;
 ``config.json``; ``invocations.jsonl``.
 """
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from microdepth._errors import ConfigError
+from microdepth.evaluate import BOUND_DEPTHS
 from microdepth.grids import parse_grid
 from microdepth.models import resolve_model_name
 from microdepth.train import TrainConfig
@@ -149,6 +150,9 @@ class ReproduceConfig:
     probe_sizes : tuple of int
         Input sides at which the physics-feature probe runs; empty: the
         recipe's side and the paper's 224 px.
+    bound_depths : int
+        About how many depths each robot's Cramer-Rao bound is computed at
+        (`microdepth.experiments.bound`); 0: no comparison with the bound.
     jobs : int
         Training runs in parallel, each in its own process (CPU): on a
         machine with few cores, several one-thread runs keep the cores busier
@@ -178,6 +182,7 @@ class ReproduceConfig:
     datasize: DataSizeSettings = DataSizeSettings()
     cost: CostSettings = CostSettings()
     probe_sizes: tuple[int, ...] = ()
+    bound_depths: int = BOUND_DEPTHS
     jobs: int = 1
     threads: int = 0
     keep_checkpoints: bool = True
@@ -232,6 +237,7 @@ class ReproduceConfig:
             (self.cost.batch_size >= 1, "cost batch_size", "at least 1", self.cost.batch_size),
             (self.cost.repeats >= 1, "cost repeats", "at least 1", self.cost.repeats),
             (self.jobs >= 1, "jobs", "at least 1", self.jobs),
+            (self.bound_depths >= 0, "bound_depths", "0 (no bound) or more", self.bound_depths),
             (self.threads >= 0, "threads", "0 (automatic) or more", self.threads),
         ]
         for ok, name, expected, got in checks:
@@ -375,6 +381,7 @@ def _smoke() -> ReproduceConfig:
         datasize=DataSizeSettings(methods=("physics-only",), fractions=(1.0, 0.5), seeds=(0,)),
         cost=CostSettings(batch_size=4, repeats=1),
         probe_sizes=(32,),
+        bound_depths=5,
         keep_checkpoints=False,
     )
 

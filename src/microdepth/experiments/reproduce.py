@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from microdepth.experiments import ablation, datasize, diagnostics, table1
+from microdepth.experiments import ablation, bound, datasize, diagnostics, table1
 from microdepth.experiments.config import ABLATION_GRIDS, ReproduceConfig
 from microdepth.experiments.cost_table import model_costs, write_costs
 from microdepth.experiments.datasets import robot_datasets
@@ -30,11 +30,13 @@ from microdepth.preprocess import preprocess_frame
 from microdepth.report import plot_grid_comparison
 from microdepth.report import text as md
 from microdepth.report.records import (
+    BoundRow,
     Claim,
     Invocation,
     KnockoutSummary,
     ModelCost,
     ProbeScore,
+    RobotBound,
     SeedSummary,
 )
 from microdepth.samples import real_frame_paths
@@ -52,7 +54,8 @@ class ReproduceResult:
     """What `reproduce` produced.
 
     ``runs``: every planned run; ``table``, ``ablation``, ``datasize``: the
-    studies' summaries over seeds; ``claims``: the paper's claims checked;
+    studies' summaries over seeds; ``bound``: the Table I cells' test RMSE per
+    depth band beside each robot's bound; ``claims``: the paper's claims checked;
     ``files``: name -> path of every file written; ``trained`` and
     ``skipped``: runs trained by this call and found done; ``invocations``:
     this call and the earlier ones on the same output folder.
@@ -65,6 +68,7 @@ class ReproduceResult:
     table: list[SeedSummary] = field(default_factory=list)
     ablation: list[SeedSummary] = field(default_factory=list)
     datasize: list[SeedSummary] = field(default_factory=list)
+    bound: list[BoundRow] = field(default_factory=list)
     claims: list[Claim] = field(default_factory=list)
     seconds: float = 0.0
     trained: int = 0
@@ -77,6 +81,7 @@ class _Diagnostics:
     focus: diagnostics.FocusStudy
     probe: list[ProbeScore]
     knockout: list[KnockoutSummary]
+    bounds: dict[str, RobotBound]
 
 
 def reproduce(config: ReproduceConfig, *, command: str | None = None) -> ReproduceResult:
@@ -128,12 +133,17 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
         focus=diagnostics.focus_study(cfg.recipe.image_size, datasets),
         probe=diagnostics.physics_probe(cfg, datasets),
         knockout=diagnostics.fusion_knockout(result.runs, out, datasets),
+        bounds=bound.robot_bounds(cfg, datasets),
     )
     result.table = table1.table_rows(result.runs)
+    result.bound = bound.bound_rows(result.runs, diag.bounds)
     result.ablation = ablation.ablation_rows(cfg.ablation, result.runs)
     result.datasize = datasize.datasize_rows(cfg.datasize, result.runs)
     result.files.update(_write_tables(out, result, costs, diag))
     result.files.update(_figures(cfg, out, result, datasets))
+    bound_png = bound.bound_figure(result.bound, diag.bounds, out / "figures" / "bound.png")
+    if bound_png is not None:
+        result.files["bound_figure"] = bound_png
     result.claims = _claims(cfg, robots[0], result)
     result.seconds = time.perf_counter() - t0
     result.invocations = _log_invocation(out, result, command)
@@ -153,6 +163,7 @@ def _write_tables(
         "ablation": ablation.write_ablation(out / "ablation.csv", result.ablation),
         "datasize": datasize.write_datasize(out / "datasize.csv", result.datasize),
         "cost": write_costs(out / "cost.csv", list(costs.values())),
+        "bound": bound.write_bound_table(out / "bound.csv", result.bound),
         **diagnostics.write_diagnostics(out, diag.focus, diag.probe, diag.knockout),
     }
 
@@ -326,6 +337,7 @@ def _write_report(
         md.ablation_section(cfg.ablation.model, robots[0], result.ablation),
         md.datasize_section(robots[0], result.datasize),
         md.claims_section(result.claims),
+        md.bound_section(list(diag.bounds.values()), result.bound),
         md.focus_section(diag.focus.correlations),
         md.probe_section(diag.probe),
         md.knockout_section(diag.knockout),

@@ -1,7 +1,8 @@
 """Figures and written reports: what people would rather look at than read.
 
 - `microdepth.report.figures`: PNG figures (grid overlays, prediction
-  panels, metric bars and curves, focus measures against depth).
+  panels, metric bars and curves, focus measures against depth, test RMSE
+  against the depth bound).
 - `microdepth.report.records`: the results the reproduction report shows,
   one frozen dataclass per kind of row (also the rows of its CSV files).
 - `microdepth.report.text`: the reproduction report's markdown, one function
@@ -10,6 +11,7 @@
 
 from microdepth.report.figures import (
     grid_overlay_for_file,
+    plot_bound_panels,
     plot_focus_vs_depth,
     plot_grid_comparison,
     plot_grid_overlay,
@@ -22,6 +24,7 @@ from microdepth.report.text import markdown_table
 __all__ = [
     "grid_overlay_for_file",
     "markdown_table",
+    "plot_bound_panels",
     "plot_focus_vs_depth",
     "plot_grid_comparison",
     "plot_grid_overlay",

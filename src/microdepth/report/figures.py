@@ -1,4 +1,4 @@
-"""Figures: grid overlays, prediction panels, metric bars and curves, focus curves.
+"""Figures: grid overlays, prediction panels, metric bars and curves, focus curves, the bound.
 
 Every figure is a `matplotlib.figure.Figure` written straight to a PNG file
 (no pyplot, no backend switch), so plotting works on machines without a
@@ -17,12 +17,15 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from microdepth._errors import ConfigError
+from microdepth.evaluate import BandBound, draw_against_bound
 from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
 from microdepth.io import read_frame
 from microdepth.preprocess import preprocess_frame
+from microdepth.simulate import DepthBound
 
 __all__ = [
     "grid_overlay_for_file",
+    "plot_bound_panels",
     "plot_focus_vs_depth",
     "plot_grid_comparison",
     "plot_grid_overlay",
@@ -351,4 +354,26 @@ def plot_focus_vs_depth(
     for k in range(len(names), n_rows * n_cols):
         axes[k // n_cols][k % n_cols].set_axis_off()
     axes[0][0].legend(fontsize=6, markerscale=3)
+    return _finish(fig, path, title)
+
+
+def plot_bound_panels(
+    panels: Mapping[str, tuple[DepthBound, Sequence[tuple[str, Sequence[BandBound]]]]],
+    path: str | os.PathLike[str],
+    *,
+    title: str = "",
+) -> Path:
+    """RMSE per depth band of several estimators and the bound, one panel per robot (log y).
+
+    Parameters
+    ----------
+    panels : mapping robot -> (bound, [(series label, BandBound rows), ...])
+        Each panel as `microdepth.evaluate.draw_against_bound` draws it.
+    """
+    fig, axes = _metric_panels(max(len(panels), 1))
+    fig.set_size_inches(5.0 * max(len(panels), 1), 4.2)
+    for k, (robot, (bound, series)) in enumerate(panels.items()):
+        ax = axes[0][k]
+        draw_against_bound(ax, bound, series)
+        ax.set_title(robot, fontsize=8)
     return _finish(fig, path, title)

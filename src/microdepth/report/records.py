@@ -13,14 +13,22 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+
+from microdepth.evaluate import BAND_BOUND_COLUMNS, BandBound
+from microdepth.simulate import DepthBound
+
 __all__ = [
+    "BOUND_COLUMNS",
     "STAT_COLUMNS",
+    "BoundRow",
     "Claim",
     "FocusCorrelation",
     "Invocation",
     "KnockoutSummary",
     "ModelCost",
     "ProbeScore",
+    "RobotBound",
     "SeedSummary",
     "record_columns",
 ]
@@ -183,3 +191,40 @@ class Invocation:
     skipped: int
     load_average_15min: float
     command: str
+
+
+@dataclass(frozen=True)
+class RobotBound:
+    """The Cramer-Rao bound of one robot's simulated setup, as the runs' input sees it.
+
+    ``label`` says what it was computed for (`microdepth.simulate.SimulatedSetup`);
+    ``edges_um`` are the depth bands (B + 1,) of equal width over the robot's
+    depths, on which the bound was computed densely.
+    """
+
+    robot: str
+    label: str
+    bound: DepthBound
+    edges_um: np.ndarray
+
+
+#: Columns of ``bound.csv``: the Table I cell, then its `BandBound` fields.
+BOUND_COLUMNS = ("robot", "split", "method", "n_seeds", *BAND_BOUND_COLUMNS)
+
+
+@dataclass(frozen=True)
+class BoundRow:
+    """A Table I cell's test RMSE in one depth band beside its robot's bound (``bound.csv``).
+
+    The cell's test predictions are pooled over its ``n_seeds`` seeds.
+    """
+
+    robot: str
+    split: str
+    method: str
+    n_seeds: int
+    band: BandBound
+
+    def values(self) -> list[object]:
+        """The row of ``bound.csv``, in the order of `BOUND_COLUMNS`."""
+        return [self.robot, self.split, self.method, self.n_seeds, *dataclasses.astuple(self.band)]

@@ -17,20 +17,24 @@ from pathlib import Path
 import torch
 
 from microdepth.cost import versions
+from microdepth.evaluate import BandBound, format_ratio
 from microdepth.io import atomic_write_text
 from microdepth.report.records import (
+    BoundRow,
     Claim,
     FocusCorrelation,
     Invocation,
     KnockoutSummary,
     ModelCost,
     ProbeScore,
+    RobotBound,
     SeedSummary,
 )
 from microdepth.train import TrainConfig
 
 __all__ = [
     "ablation_section",
+    "bound_section",
     "claims_section",
     "cost_section",
     "datasize_section",
@@ -302,6 +306,68 @@ def prediction_figures_section(splits: Sequence[str]) -> Lines:
     return lines
 
 
+def bound_section(bounds: Sequence[RobotBound], rows: Sequence[BoundRow]) -> Lines:
+    """Test RMSE per depth band of every Table I cell against its robot's Cramer-Rao bound.
+
+    Empty without rows. Per robot: what the bound was computed for, then a
+    table with the bound (pose unknown, at the runs' input) and each cell's
+    RMSE and RMSE / bound per band.
+    """
+    if not rows:
+        return []
+    s = bounds[0].bound.settings
+    lines = [
+        "## Against the physical limit",
+        "",
+        "The Cramer-Rao lower bound on z (`docs/crlb.md`) of each robot's simulated setup, "
+        f"at the runs' {s.image_size} px input with the pose and lamp gain unknown: no "
+        "unbiased estimator of the depth from one frame has a smaller RMSE. Each cell's test "
+        "predictions are pooled over its seeds; the bands cut the robot's depths into equal "
+        "parts; a cell reads: RMSE in um (RMSE / bound, frames in the band)."
+        + _smallest_ratio(rows),
+        "",
+    ]
+    for rb in bounds:
+        cells = [r for r in rows if r.robot == rb.robot]
+        if not cells:
+            continue
+        bands = [c.band for c in cells[: len(rb.edges_um) - 1]]
+        header = ["method", "split", *(f"{b.lo_um:.1f}..{b.hi_um:.1f} um" for b in bands)]
+        table = [["bound (nm)", "", *(_nm(b.bound_full_um) for b in bands)]]
+        keys = list(dict.fromkeys((c.method, c.split, c.n_seeds) for c in cells))
+        for method, split, n_seeds in keys:
+            mine = [c.band for c in cells if (c.method, c.split) == (method, split)]
+            table.append([f"{method} ({n_seeds} seed(s))", split, *(_ratio(b) for b in mine)])
+        lines += [f"### {rb.robot}", "", rb.label + ".", "", markdown_table(header, table), ""]
+    return [*lines, "![test RMSE against the bound](figures/bound.png)", ""]
+
+
+def _nm(um: float) -> str:
+    return f"{1e3 * um:.3g}" if math.isfinite(um) else "-"
+
+
+def _ratio(band: BandBound) -> str:
+    """``RMSE (RMSE / bound, n)`` of a band, ``-`` for a band without frames."""
+    if not math.isfinite(band.rmse_um):
+        return "-"
+    return f"{band.rmse_um:.3g} ({format_ratio(band.ratio)}, {band.n})"
+
+
+def _smallest_ratio(rows: Sequence[BoundRow]) -> str:
+    """The sentence on the smallest RMSE / bound of any band (empty when none is finite)."""
+    ratios = [r.band.ratio for r in rows if math.isfinite(r.band.ratio)]
+    if not ratios:
+        return ""
+    best = min(rows, key=lambda r: r.band.ratio if math.isfinite(r.band.ratio) else math.inf)
+    return (
+        f" The smallest ratio is {format_ratio(min(ratios))} ({best.method}, {best.split} split, "
+        f"{best.robot}, {best.band.lo_um:.1f}..{best.band.hi_um:.1f} um): a ratio of 1 would "
+        "be an estimator that uses every photon; a large one says that the error comes from "
+        "elsewhere (the variation of robots, poses, optics and cameras between scans, and "
+        "what the model makes of it), not from the camera's noise."
+    )
+
+
 # ----------------------------------------------------------------------------
 # grid ablation, data size, claims
 # ----------------------------------------------------------------------------
@@ -472,7 +538,8 @@ def files_section() -> Lines:
         "",
         "`table1.csv`, `ablation.csv`, `datasize.csv` (aggregates), `runs.csv` (one row per "
         "run), `predictions.csv` (every test prediction), `cost.csv`, `focus_correlation.csv`, "
-        "`physics_probe.csv`, `fusion_knockout.csv`, `config.json`, `invocations.jsonl`; every "
+        "`physics_probe.csv`, `fusion_knockout.csv`, `bound.csv` (test RMSE per depth band "
+        "beside the bound), `config.json`, `invocations.jsonl`; every "
         "run's folder (config, split, history, checkpoint) under `runs/`.",
         "",
     ]
