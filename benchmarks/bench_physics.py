@@ -32,16 +32,14 @@ import numpy as np
 import torch
 
 import microdepth
-from microdepth import _kernels, focus
+from microdepth import focus
 from microdepth.cost import cpu_name
 from microdepth.focus import as_float_frames, focus_features, focus_maps
 from microdepth.grids import _hysteresis, adaptive_cells, expand_box, grid_partition
 from microdepth.io import read_frame
 from microdepth.physics import extract_features, locate_robots
 from microdepth.preprocess import (
-    _gaussian_taps,
-    _ring,
-    deviation_front_end_opencv,
+    deviation_front_end,
     preprocess_frame,
     shrink,
     to_uint8,
@@ -112,17 +110,10 @@ def localise_stages(frames: np.ndarray, repeats: int) -> dict[str, float]:
         )
 
     closed = [close(m) for m in masks]
-    taps = _gaussian_taps(0.75)
-
-    def front_end(s: np.ndarray) -> object:
-        if _kernels.AVAILABLE:
-            return _kernels.deviation_front_end(s, taps, _ring(s.shape))
-        return deviation_front_end_opencv(s, 0.75)
-
     otsu = cv2.THRESH_BINARY | cv2.THRESH_OTSU
     steps: dict[str, Callable[[], object]] = {
         "shrink": lambda: [shrink(f, 2) for f in frames],
-        "front_end": lambda: [front_end(s) for s in small],
+        "front_end": lambda: [deviation_front_end(s, 0.75) for s in small],
         "otsu": lambda: [cv2.threshold(t.deviation, 0, 255, otsu) for t in thr],
         "hysteresis": lambda: [_hysteresis(t, 0.4) for t in thr],
         "closing": lambda: [close(m) for m in masks],
@@ -229,7 +220,7 @@ def main() -> None:
         "torch_threads": torch.get_num_threads(),
         "opencv_threads": cv2.getNumThreads(),
         "affinity": pinning,
-        "engine": "fused" if focus._kernels.AVAILABLE else "torch",
+        "engine": "fused",
         "branch_fps": round(fps_branch, 1),
         "branch_torch_engine_fps": round(args.batch / t_branch_torch, 1),
         "branch_single_frame_ms": round(t_single * 1e3, 3),

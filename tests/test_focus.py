@@ -2,12 +2,19 @@
 
 from __future__ import annotations
 
+import multiprocessing
+import os
+import threading
+import time
+from collections.abc import Iterator
+
 import cv2
 import numpy as np
 import pytest
 import torch
 
 from _reference import reference_features
+from microdepth import _kernels
 from microdepth.focus import (
     CPU_CHUNK,
     METRICS,
@@ -207,6 +214,14 @@ class TestInput:
         assert isinstance(part, Partition) and part.num_cells == 4
 
 
+@pytest.fixture
+def torch_threads() -> Iterator[None]:
+    """Puts torch's thread count back after a test that changes it."""
+    threads = torch.get_num_threads()
+    yield
+    torch.set_num_threads(threads)
+
+
 class TestFusedKernel:
     """The compiled one-pass CPU kernel against the torch implementation."""
 
@@ -241,27 +256,60 @@ class TestFusedKernel:
             atol=1e-4,
         )
 
-    def test_threads_split_the_batch_without_changing_it(self, real_224: np.ndarray) -> None:
+    def test_threads_split_the_batch_without_changing_it(
+        self, real_224: np.ndarray, torch_threads: None
+    ) -> None:
         frames = np.concatenate([real_224] * 3)
-        threads = torch.get_num_threads()
-        try:
-            torch.set_num_threads(1)
-            one = extract_features(frames, engine="fused")
-            torch.set_num_threads(3)
-            three = extract_features(frames, engine="fused")
-        finally:
-            torch.set_num_threads(threads)
+        torch.set_num_threads(1)
+        one = extract_features(frames, engine="fused")
+        torch.set_num_threads(3)
+        three = extract_features(frames, engine="fused")
         assert torch.equal(one, three)
 
-    def test_auto_falls_back_to_torch_without_the_kernel(
-        self, real_224: np.ndarray, monkeypatch: pytest.MonkeyPatch
+    @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+    def test_auto_takes_the_kernel_on_the_cpu_and_torch_while_tracing(
+        self, real_224: np.ndarray
     ) -> None:
-        from microdepth import _kernels
+        x = torch.from_numpy(real_224[:2]).float()[:, None] / 255.0
+        part = grid_partition("uniform:3", (224, 224), batch=2)
+        fused = focus_features(x, part, engine="fused")
+        reference = focus_features(x, part, engine="torch")
+        assert torch.equal(focus_features(x, part), fused)
+        assert not torch.equal(fused, reference)  # the two differ in float rounding
+        traced = torch.jit.trace(lambda frames: focus_features(frames, part), (x,))
+        assert torch.equal(traced(x), reference)
 
-        monkeypatch.setattr(_kernels, "AVAILABLE", False)
-        assert torch.equal(extract_features(real_224), extract_features(real_224, engine="torch"))
-        with pytest.raises(RuntimeError, match="numba"):
-            extract_features(real_224, engine="fused")
+    def test_worker_threads_follow_torchs_thread_count(self, torch_threads: None) -> None:
+        # Each chunk of a batch but the last goes to the kernel's pool, whose
+        # size is torch's thread count less the calling thread, read when used.
+        seen: set[str] = set()
+
+        def band(k: int, start: int, stop: int) -> int:
+            time.sleep(0.02)  # long enough for every worker to take a band
+            seen.add(threading.current_thread().name)
+            return k
+
+        for n in (3, 2, 4):
+            torch.set_num_threads(n)
+            seen.clear()
+            assert _kernels.in_bands(band, list(range(9))) == list(range(8))
+            workers = seen - {threading.current_thread().name}
+            assert len(workers) == n - 1, (n, sorted(workers))
+
+    @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
+    def test_kernel_threads_work_in_a_forked_child(
+        self, real_224: np.ndarray, torch_threads: None
+    ) -> None:
+        # A data-loading worker forked after the parent used the kernel's
+        # threads gets threads of its own instead of waiting on the parent's,
+        # which do not exist in the child.
+        frames = np.concatenate([real_224] * 2)
+        torch.set_num_threads(2)
+        expected = extract_features(frames, engine="fused")
+        with multiprocessing.get_context("fork").Pool(1) as pool:
+            job = pool.apply_async(extract_features, (frames,), {"engine": "fused"})
+            got = job.get(timeout=120)
+        assert torch.equal(got, expected)
 
     def test_engine_names_and_small_frames_are_checked(self) -> None:
         with pytest.raises(ValueError, match="engine"):

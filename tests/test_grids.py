@@ -6,16 +6,21 @@ from collections.abc import Callable
 
 import numpy as np
 import pytest
+import scipy.ndimage
 import torch
 
 from microdepth._errors import ConfigError
+from microdepth.focus import Partition
 from microdepth.grids import (
     GridSpec,
     adaptive_cells,
     adaptive_grid,
     expand_box,
+    grid_partition,
+    hysteresis,
     localise,
     parse_grid,
+    partition_from_cells,
     uniform_cells,
 )
 from microdepth.io import read_frame
@@ -202,38 +207,63 @@ class TestGrids:
         assert GridSpec("uniform", n=4).name == "uniform:4"
 
 
-def test_compiled_adaptive_partition_equals_torch(monkeypatch: pytest.MonkeyPatch) -> None:
-    from microdepth import _kernels
-    from microdepth.grids import _adaptive_partition_torch, grid_partition
+def _cell_of_each_pixel(part: Partition, shape: tuple[int, int]) -> np.ndarray:
+    """(B, H, W) cell of each pixel under a partition (``num_cells`` for none)."""
+    h, w = shape
+    rows, cols, cell = (t.numpy() for t in part[:3])
+    out = np.empty((len(cell), h, w), np.int64)
+    for b in range(len(cell)):
+        r = np.searchsorted(rows[b], np.arange(h), side="right") - 1
+        c = np.searchsorted(cols[b], np.arange(w), side="right") - 1
+        out[b] = cell[b][np.clip(r, 0, cell.shape[1] - 1)][:, np.clip(c, 0, cell.shape[2] - 1)]
+    return out
 
-    if not _kernels.AVAILABLE:
-        pytest.skip("needs numba")
+
+def test_adaptive_partition_pools_each_pixel_into_its_first_cell() -> None:
+    # The partition built from the boxes against painting each box's cells
+    # (adaptive_cells) in reverse slot order, so that each pixel keeps the
+    # first cell holding it: random boxes, the whole-frame fallback, box
+    # edges on coarse edges, one-pixel boxes, a frame that is not square.
     rng = np.random.default_rng(4)
-    r0, c0 = rng.integers(0, 150, (2, 40))
-    boxes = np.stack((r0, c0, r0 + rng.integers(1, 74, 40), c0 + rng.integers(1, 74, 40)), 1)
-    boxes[0] = (0, 0, 224, 224)  # the whole-frame fallback
-    boxes[1] = (56, 56, 112, 112)  # box edges on coarse edges
-    compiled = grid_partition("adaptive:5x3", (224, 224), boxes)
-    traced_form = _adaptive_partition_torch(
-        parse_grid("adaptive:5x3"), (224, 224), torch.from_numpy(boxes), "cpu"
-    )
-    monkeypatch.setattr(_kernels, "AVAILABLE", False)  # without numba: the torch builder
-    plain = grid_partition("adaptive:5x3", (224, 224), boxes)
-    for a, b, c in zip(compiled[:3], plain[:3], traced_form[:3], strict=True):
-        assert torch.equal(a, b) and torch.equal(a, c)
+    for (fine, coarse), (h, w) in [((5, 3), (224, 224)), ((6, 4), (224, 224)), ((3, 7), (61, 100))]:
+        r0, c0 = rng.integers(0, h - 1, 40), rng.integers(0, w - 1, 40)
+        r1 = np.minimum(h, r0 + rng.integers(1, h, 40))
+        c1 = np.minimum(w, c0 + rng.integers(1, w, 40))
+        boxes = np.stack((r0, c0, r1, c1), 1)
+        boxes[0] = (0, 0, h, w)  # the whole-frame fallback
+        boxes[1] = (h // 4, w // 4, h // 2, w // 2)  # box edges on coarse edges
+        boxes[2] = (5, 7, 6, 8)  # one pixel
+        part = grid_partition(f"adaptive:{fine}x{coarse}", (h, w), boxes)
+        assert part.num_cells == fine * fine + coarse * coarse
+        got = _cell_of_each_pixel(part, (h, w))
+        for b, box in enumerate(boxes):
+            paint = np.empty((h, w), np.int64)
+            cells = adaptive_cells(tuple(box), (h, w), fine, coarse)
+            for k in range(len(cells) - 1, -1, -1):
+                y0, x0, y1, x1 = cells[k]
+                paint[y0:y1, x0:x1] = k
+            np.testing.assert_array_equal(got[b], paint)
+        # the same from a tensor of boxes, and the same as the general builder's
+        same = grid_partition(f"adaptive:{fine}x{coarse}", (h, w), torch.from_numpy(boxes))
+        assert all(torch.equal(x, y) for x, y in zip(part[:3], same[:3], strict=True))
+        cells = np.stack([adaptive_cells(tuple(bx), (h, w), fine, coarse) for bx in boxes[:5]])
+        general = partition_from_cells(cells, (h, w))
+        np.testing.assert_array_equal(_cell_of_each_pixel(general, (h, w)), got[:5])
 
 
-def test_compiled_region_growing_equals_component_labelling() -> None:
-    # The hysteresis of `localise`: runs joined by union-find against OpenCV's
-    # labelled components, on the real frames' deviations at several low
-    # levels, noise, a checkerboard (the most runs and diagonal joins) and
-    # frames of one row or column.
-    from microdepth import _kernels
-    from microdepth.grids import hysteresis_opencv
+def _hysteresis_reference(dev: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray:
+    """scipy's 8-connected labelling of dev >= low, the labels under strong pixels kept."""
+    labels, _ = scipy.ndimage.label(dev >= low, structure=np.ones((3, 3), int))
+    keep = np.unique(labels[(strong != 0) & (labels > 0)])
+    return np.where(np.isin(labels, keep) & (labels > 0), 255, 0).astype(np.uint8)
+
+
+def test_hysteresis_equals_scipy_component_labelling() -> None:
+    # The hysteresis of `localise` against scipy.ndimage's labelling, on the
+    # real frames' deviations at several low levels, noise, a checkerboard
+    # (diagonal joins only) and frames of one row or column.
     from microdepth.preprocess import deviation_threshold, shrink, to_uint8
 
-    if not _kernels.AVAILABLE:
-        pytest.skip("needs numba")
     rng = np.random.default_rng(11)
     cases = []
     for p in real_frame_paths():
@@ -249,9 +279,10 @@ def test_compiled_region_growing_equals_component_labelling() -> None:
     cases += [(board, board, 100), (board, seed_one, 100), (board, seed_one, 201)]
     grown = 0
     for dev, strong, low in cases:
-        got = _kernels.grow_mask(dev, strong, low)
-        np.testing.assert_array_equal(got, hysteresis_opencv(dev, strong, low))
+        got = hysteresis(dev, strong, low)
+        np.testing.assert_array_equal(got, _hysteresis_reference(dev, strong, low))
         grown += int(np.count_nonzero(got) > np.count_nonzero(strong & (dev >= low)))
     assert grown >= 6  # the regions did grow beyond their seeds in many cases
     # one diagonal seed reaches the whole checkerboard's squares of its colour
-    assert np.count_nonzero(_kernels.grow_mask(board, seed_one, 100)) == np.count_nonzero(board)
+    assert np.count_nonzero(hysteresis(board, seed_one, 100)) == np.count_nonzero(board)
+    assert np.count_nonzero(hysteresis(board, seed_one, 201)) == 0  # the seed is below low

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import multiprocessing
-import os
 import warnings
 from collections.abc import Callable
 
@@ -12,18 +10,19 @@ import numpy as np
 import pytest
 import scipy.signal
 
-from microdepth import _kernels
 from microdepth._errors import FrameError
 from microdepth.io import read_frame
 from microdepth.preprocess import (
-    _gaussian_taps,
     _ring,
+    _wiener,
+    background_level,
     background_plane,
     canny_edges,
     centroid,
     crop_roi,
-    deviation_front_end_opencv,
+    deviation_front_end,
     deviation_threshold,
+    gaussian_blur_u8,
     grayscale,
     noise_level,
     preprocess_frame,
@@ -81,18 +80,12 @@ def test_wiener_lowers_noise_keeps_mean_and_edges() -> None:
     assert out[:, 52:].mean() - out[:, :44].mean() == pytest.approx(0.4, abs=5e-3)
 
 
-@pytest.mark.parametrize("compiled", [True, False], ids=["compiled", "opencv"])
 @pytest.mark.parametrize("shape", [(61, 90), (256, 256), (488, 678), (3, 7)])
 @pytest.mark.parametrize("size", [3, 4, 5, 7])
-def test_wiener_equals_scipy_on_the_reflected_frame(
-    shape: tuple[int, int], size: int, compiled: bool, monkeypatch: pytest.MonkeyPatch
-) -> None:
+def test_wiener_equals_scipy_on_the_reflected_frame(shape: tuple[int, int], size: int) -> None:
     # The filter is scipy.signal.wiener applied to the frame with its borders
-    # reflected, whichever way the local moments are summed: the compiled
-    # kernel, or OpenCV box filters (without numba).
-    if compiled and not _kernels.AVAILABLE:
-        pytest.skip("needs numba")
-    monkeypatch.setattr(_kernels, "AVAILABLE", compiled)
+    # reflected (an independent reference: scipy sums each window directly,
+    # OpenCV's box filters keep running sums); clipped, it is np.clip of it.
     size = min(size, *shape)
     rng = np.random.default_rng(size)
     frame = (0.5 + 0.1 * rng.standard_normal(shape)).astype(np.float32)
@@ -100,34 +93,16 @@ def test_wiener_equals_scipy_on_the_reflected_frame(
     r = size // 2
     with np.errstate(divide="ignore", invalid="ignore"):
         expected = scipy.signal.wiener(np.pad(frame.astype(np.float64), r, mode="reflect"), size)
-    np.testing.assert_allclose(wiener(frame, size), expected[r:-r, r:-r], rtol=0, atol=1e-6)
+    expected = expected[r:-r, r:-r] if r else expected
+    got = wiener(frame, size)
+    assert got.dtype == np.float32 and got.shape == shape
+    np.testing.assert_allclose(got, expected, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(_wiener(frame, size, clip=True), np.clip(expected, 0, 1), atol=1e-6)
     if shape == (61, 90):  # float64 and integer frames too
         for other in (frame.astype(np.float64), np.round(frame * 1000).astype(np.int32)):
             with np.errstate(divide="ignore", invalid="ignore"):
                 ref = scipy.signal.wiener(np.pad(other.astype(np.float64), r, mode="reflect"), size)
             np.testing.assert_allclose(wiener(other, size), ref[r:-r, r:-r], rtol=1e-6, atol=1e-6)
-
-
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-@pytest.mark.parametrize("size", [3, 5, 7])
-def test_compiled_wiener_in_bands_clipped_and_8_bit(
-    size: int, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    # Bands of rows on threads change no bit; the clipped float and the 8-bit
-    # levels are np.clip and to_uint8 of the plain result; and the kernel
-    # gives the same numbers as the OpenCV path.
-    rng = np.random.default_rng(size)
-    frame = (0.5 + 0.3 * rng.standard_normal((203, 157))).astype(np.float32)  # spills over [0, 1]
-    plain, none = _kernels.wiener(frame, size)
-    assert none is None
-    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 1000)  # several bands even here
-    for threads in (2, 3, 7):
-        assert np.array_equal(_kernels.wiener(frame, size, threads)[0], plain)
-    clipped, levels = _kernels.wiener(frame, size, 3, clip=True, with_u8=True)
-    assert np.array_equal(clipped, np.clip(plain, 0.0, 1.0))
-    assert levels is not None and np.array_equal(levels, to_uint8(clipped))
-    monkeypatch.setattr(_kernels, "AVAILABLE", False)
-    np.testing.assert_allclose(wiener(frame, size), plain, rtol=0, atol=1e-7)
 
 
 def test_wiener_constant_and_flat_regions_give_no_nan() -> None:
@@ -157,25 +132,28 @@ def test_noise_level_measures_pixel_noise() -> None:
     assert noise_level(frame) == pytest.approx(3.0, rel=0.15)
 
 
-@pytest.mark.parametrize("sigma", [0.3, 0.375, 0.5, 0.75, 1.0, 1.5, 2.2])
-def test_gaussian_taps_reproduce_opencv_8_bit_blur(sigma: float) -> None:
+def test_gaussian_blur_is_opencvs_8_bit_blur() -> None:
+    # One float sepFilter2D call plus a half, truncated, gives cv2.GaussianBlur's
+    # fixed-point levels: every sigma from 0.05 to 6 px in steps of 0.01 (the
+    # working threshold's 1.5 / f among them), on noise, a thin frame and the
+    # extremes of the range.
     rng = np.random.default_rng(5)
-    frame = rng.integers(0, 256, (41, 57), dtype=np.uint8)
-    taps = _gaussian_taps(sigma).astype(np.int64)
-    assert taps.sum() == 256 and len(taps) % 2 == 1
-    r = len(taps) // 2
-    p = cv2.copyMakeBorder(frame, r, r, r, r, cv2.BORDER_REFLECT_101).astype(np.int64)
-    rows = sum(taps[k] * p[:, k : k + 57] for k in range(len(taps)))
-    both = sum(taps[k] * rows[k : k + 41] for k in range(len(taps)))
-    expected = cv2.GaussianBlur(frame, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
-    np.testing.assert_array_equal(np.clip((both + 32768) >> 16, 0, 255), expected)
+    frames = [rng.integers(0, 256, (41, 57), dtype=np.uint8)]
+    frames += [rng.integers(0, 256, (5, 90), dtype=np.uint8), np.full((20, 20), 255, np.uint8)]
+    sigmas = [*np.arange(0.05, 6.0, 0.01).tolist(), *(1.5 / f for f in range(1, 9))]
+    for sigma in sigmas:
+        for frame in frames:
+            expected = cv2.GaussianBlur(frame, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
+            np.testing.assert_array_equal(gaussian_blur_u8(frame, sigma), expected, str(sigma))
 
 
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-@pytest.mark.parametrize("sigma", [0.375, 0.75, 1.5])
-def test_compiled_threshold_front_end_equals_opencv_steps(
+@pytest.mark.parametrize("sigma", [0.3, 0.75, 1.5])
+def test_threshold_front_end_equals_its_definition(
     sigma: float, synthetic_robot: Callable[..., np.ndarray]
 ) -> None:
+    # Against the plain steps: OpenCV's blur, np.median of the border strips,
+    # |blurred - plane| rounded, and the noise from the float residual after
+    # a 3x3 box mean, on the real frames, noise and a synthetic robot.
     rng = np.random.default_rng(9)
     frames = [to_uint8(grayscale(read_frame(p))) for p in real_frame_paths()]
     frames += [
@@ -183,40 +161,21 @@ def test_compiled_threshold_front_end_equals_opencv_steps(
         synthetic_robot((96, 128), (40, 70), 12),
     ]
     for frame in frames:
-        frame = to_uint8(frame)
-        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
-            frame, _gaussian_taps(sigma), _ring(frame.shape)
-        )
-        ref_dev, ref_blurred, ref_medians, ref_background, ref_noise = deviation_front_end_opencv(
-            frame, sigma
-        )
+        dev, blurred, medians, background, noise = deviation_front_end(frame, sigma)
+        ref_blurred = cv2.GaussianBlur(frame, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)
         np.testing.assert_array_equal(blurred, ref_blurred)
-        assert medians == ref_medians
-        assert noise == ref_noise
-        assert background == pytest.approx(ref_background, abs=1e-4)
-        # the plane is the same float32 sum, up to a fused multiply-add: a
-        # deviation may round the other way where it sits on .5 DN
-        diff = np.abs(dev.astype(int) - ref_dev)
-        assert diff.max() <= 1 and np.count_nonzero(diff) <= max(1, diff.size // 10_000)
-
-
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-def test_compiled_threshold_front_end_in_bands(
-    monkeypatch: pytest.MonkeyPatch, synthetic_robot: Callable[..., np.ndarray]
-) -> None:
-    frame = synthetic_robot((301, 420), (140, 250), 30)
-    taps, ring = _gaussian_taps(1.5), _ring(frame.shape)
-    whole = _kernels.deviation_front_end(frame, taps, ring)
-    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 1000)
-    for threads in (2, 5):
-        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
-            frame, taps, ring, threads
-        )
-        assert np.array_equal(dev, whole[0]) and np.array_equal(blurred, whole[1])
-        assert (medians, noise) == (whole[2], whole[4])
-        assert background == pytest.approx(whole[3], rel=1e-12)  # the plane's sum, in parts
-    with pytest.raises(ValueError, match="symmetric"):
-        _kernels.deviation_front_end(frame, np.array([1, 255], np.int32), ring)
+        k = _ring(frame.shape)
+        strips = (blurred[:k], blurred[-k:], blurred[:, :k], blurred[:, -k:])
+        assert medians == tuple(float(np.median(s)) for s in strips)
+        plane = background_plane(blurred)
+        assert background == pytest.approx(float(plane.mean(dtype=np.float64)), rel=1e-9)
+        ref_dev = np.clip(np.rint(np.abs(blurred.astype(np.float32) - plane)), 0, 255)
+        np.testing.assert_array_equal(dev, ref_dev.astype(np.uint8))
+        f = frame.astype(np.float32)
+        residual = np.abs(f - cv2.blur(f, (3, 3), borderType=cv2.BORDER_REFLECT_101))
+        quarter = np.minimum(residual * 4.0 + 0.5, 255.0).astype(np.uint8)
+        assert noise == 1.4826 * np.sqrt(9.0 / 8.0) * background_level(quarter) / 4.0
+        assert noise == noise_level(frame)
 
 
 def test_robot_centroid_equals_the_edges_of_the_whole_frame() -> None:
@@ -362,42 +321,6 @@ class TestChain:
             preprocess_frame(frame, window_margin=-1)
 
 
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-def test_preprocess_frame_same_with_and_without_the_kernels(
-    monkeypatch: pytest.MonkeyPatch,
-    synthetic_robot: Callable[..., np.ndarray],
-) -> None:
-    # The compiled Wiener filter (clipped, with its 8-bit levels) and the
-    # compiled threshold front end give the chain the numbers of the plain
-    # scipy/OpenCV steps: raw-sized frames (on two threads) and the real ROIs.
-    frames = [synthetic_robot((488, 678), (300, 420), 40)]
-    frames += [read_frame(p) for p in real_frame_paths()[:3]]
-    margins = (None, 16)  # the whole camera frame (in bands of rows) and its window
-    compiled = [[preprocess_frame(f, window_margin=m) for m in margins] for f in frames]
-    monkeypatch.setattr(_kernels, "AVAILABLE", False)
-    for frame, results in zip(frames, compiled, strict=True):
-        for margin, got in zip(margins, results, strict=True):
-            ref = preprocess_frame(frame, window_margin=margin)
-            np.testing.assert_array_equal(got.image, ref.image)
-            assert got.roi == ref.roi and got.found == ref.found and got.window == ref.window
-            assert got.centroid == pytest.approx(ref.centroid, abs=1e-9)
-    assert compiled[0][1].window is not None  # the camera frame did go through a window
-
-
-@pytest.mark.skipif(not _kernels.AVAILABLE or not hasattr(os, "fork"), reason="numba, fork")
-def test_kernel_threads_work_in_a_forked_child(monkeypatch: pytest.MonkeyPatch) -> None:
-    # A data-loading worker forked after the parent used the kernels' threads
-    # gets threads of its own instead of waiting on the parent's, which do
-    # not exist in the child.
-    monkeypatch.setattr(_kernels, "MIN_BAND_PIXELS", 100)
-    frame = np.random.default_rng(0).random((60, 80)).astype(np.float32)
-    expected = _kernels.wiener(frame, 5, 2)[0]
-    ctx = multiprocessing.get_context("fork")
-    with ctx.Pool(1) as pool:
-        got = pool.apply_async(_kernels.wiener, (frame, 5, 2)).get(timeout=60)[0]
-    assert np.array_equal(got, expected)
-
-
 def test_shrink_is_the_block_mean_and_scale_box_reaches_the_border() -> None:
     rng = np.random.default_rng(6)
     frame = rng.integers(0, 256, (488, 678), dtype=np.uint8)
@@ -411,58 +334,51 @@ def test_shrink_is_the_block_mean_and_scale_box_reaches_the_border() -> None:
     assert scale_box((10, 20, 40, 60), 5, small.shape, frame.shape) == (50, 100, 200, 300)
 
 
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-def test_compiled_shrink_equals_opencv_area_resize() -> None:
-    # Bit for bit OpenCV's integer-factor area resize, ties (even block
-    # sides) rounded half to even as OpenCV does.
+def test_shrink_rounds_the_block_mean() -> None:
+    # Integer factors: each block's mean rounded half to even for factors of
+    # 3 and more, half up for 2 (OpenCV's own 2x2 path), on random frames
+    # and on blocks whose mean is exactly half a level.
     rng = np.random.default_rng(8)
-    for factor in range(3, 9):
+    for factor in range(2, 9):
         for shape in [(factor * 13 + factor - 1, factor * 7 + 1), (factor, factor), (488, 678)]:
             frame = rng.integers(0, 256, shape, dtype=np.uint8)
-            h, w = shape
-            ref = cv2.resize(
-                frame[: h - h % factor, : w - w % factor],
-                (w // factor, h // factor),
-                interpolation=cv2.INTER_AREA,
-            )
-            np.testing.assert_array_equal(_kernels.shrink_u8(frame, factor), ref)
+            h, w = (shape[0] // factor, shape[1] // factor)
+            blocks = frame[: h * factor, : w * factor].reshape(h, factor, w, factor)
+            mean = blocks.sum(axis=(1, 3)) / factor**2
+            expected = np.floor(mean + 0.5) if factor == 2 else np.rint(mean)
+            np.testing.assert_array_equal(shrink(frame, factor), expected.astype(np.uint8))
     ties = np.zeros((4, 4), np.uint8)
     ties[:2] = 1  # block mean 0.5 -> 0; with 3 of 16 more, 11/16 -> 1
-    assert _kernels.shrink_u8(ties, 4)[0, 0] == 0
+    assert shrink(ties, 4)[0, 0] == 0
     ties[2, :3] = 1
-    assert _kernels.shrink_u8(ties, 4)[0, 0] == 1
-    with pytest.raises(ValueError, match="factor"):
-        _kernels.shrink_u8(ties, 2)
+    assert shrink(ties, 4)[0, 0] == 1
 
 
-@pytest.mark.skipif(not _kernels.AVAILABLE, reason="needs numba")
-def test_compiled_area_resize_equals_opencv() -> None:
-    # Bit for bit OpenCV's INTER_AREA shrink by scales that are not both
-    # integers: random frames (negative levels and infinities included), odd
-    # shapes, and a real ROI to the network's two input sizes.
+def _area_matrix(src: int, dst: int) -> np.ndarray:
+    """(dst, src) weights of an area shrink: each output pixel the mean of the
+    source interval [d s, (d + 1) s) it covers, s = src / dst."""
+    scale = src / dst
+    edges = np.arange(dst + 1) * scale
+    lo, hi = edges[:-1, None], edges[1:, None]
+    pixel = np.arange(src)[None, :]
+    overlap = np.clip(np.minimum(hi, pixel + 1) - np.maximum(lo, pixel), 0, None)
+    return overlap / scale
+
+
+def test_resize_is_the_area_mean() -> None:
+    # The ROI's shrink to the network's input (256 -> 224 and 112, and a
+    # window's 288 -> 224) equals the overlap-weighted mean of the pixels
+    # each output pixel covers; a constant frame stays constant.
     rng = np.random.default_rng(11)
-    shapes = [(256, 256, 224, 224), (256, 256, 112, 112), (288, 300, 224, 224)]
-    shapes += [(257, 255, 224, 224), (256, 256, 128, 100), (300, 200, 150, 120), (7, 9, 3, 4)]
-    shapes += [(5, 7, 2, 3), (4, 9, 1, 2), (10, 3, 4, 3)]
-    for h, w, dh, dw in shapes:
-        for kind in ("uniform", "signed", "infinite"):
-            frame = rng.random((h, w), dtype=np.float32)
-            if kind == "signed":
-                frame -= 0.5
-            if kind == "infinite":
-                frame[rng.integers(0, h), rng.integers(0, w)] = np.inf
-                frame[0, 0] = -np.inf
-            ref = cv2.resize(frame, (dw, dh), interpolation=cv2.INTER_AREA)
-            np.testing.assert_array_equal(_kernels.resize_area(frame, (dh, dw)), ref)
     roi = read_frame(real_frame_paths()[0])
-    for size in (224, 112):
-        ref = cv2.resize(roi, (size, size), interpolation=cv2.INTER_AREA)
-        np.testing.assert_array_equal(resize(roi, size), ref)
-    # a constant frame stays constant: each output's weights sum to one
-    flat = _kernels.resize_area(np.full((256, 256), 0.25, np.float32), (224, 224))
+    for frame, size in [(roi, 224), (roi, 112), (rng.random((288, 288), np.float32), 224)]:
+        a = _area_matrix(frame.shape[0], size)
+        expected = a @ frame.astype(np.float64) @ a.T
+        got = resize(frame, size)
+        assert got.shape == (size, size) and got.dtype == np.float32
+        np.testing.assert_allclose(got, expected, rtol=0, atol=2e-6)
+    flat = resize(np.full((256, 256), 0.25, np.float32), 224)
     np.testing.assert_allclose(flat, 0.25, rtol=1e-6)
-    with pytest.raises(ValueError, match="not both integers"):
-        _kernels.resize_area(roi, (128, 128))
 
 
 def test_preprocess_frame_refuses_a_window_below_one() -> None:

@@ -243,9 +243,9 @@ def focus_features(
     engine : {"auto", "torch", "fused"}
         ``"torch"`` runs the batched torch code on the frames' device;
         ``"fused"`` the one-pass compiled CPU kernel (`microdepth._kernels`);
-        ``"auto"`` takes the kernel for CPU input when numba is installed,
-        torch otherwise (and while a model is traced or exported to ONNX).
-        Both give the same features (to float rounding).
+        ``"auto"`` takes the kernel for CPU input, torch otherwise (and while
+        a model is traced or exported to ONNX). Both give the same features
+        (to float rounding).
 
     Returns
     -------
@@ -267,9 +267,7 @@ def focus_features(
         raw = raw[:, 0] if raw.shape[1] == 1 else raw
     if engine not in ENGINES:
         raise ValueError(f"engine: expected one of {ENGINES}, got {engine!r}")
-    fused = engine == "fused" or (
-        engine == "auto" and raw.device.type == "cpu" and _kernels.AVAILABLE and not tracing()
-    )
+    fused = engine == "fused" or (engine == "auto" and raw.device.type == "cpu" and not tracing())
     if fused and raw.device.type != "cpu":
         raise ValueError(f"engine='fused' runs on the CPU; frames are on {raw.device}")
     levels = raw if raw.dtype == torch.uint8 else None
@@ -414,6 +412,5 @@ def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:
         partition.col_edges.cpu().numpy(),
         partition.block_cell.cpu().numpy(),
         partition.num_cells,
-        threads=torch.get_num_threads(),
     )
     return torch.from_numpy(features)

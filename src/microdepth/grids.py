@@ -27,9 +27,8 @@ import cv2
 import numpy as np
 import torch
 
-from microdepth import _kernels
 from microdepth._errors import ConfigError
-from microdepth.focus import Partition, tracing
+from microdepth.focus import Partition
 from microdepth.preprocess import Threshold, scale_box, working_threshold
 
 __all__ = [
@@ -189,15 +188,17 @@ def _hysteresis(thr: Threshold, low_fraction: float) -> np.ndarray:
     if low_fraction >= 1.0:
         return thr.mask
     low = max(low_fraction * thr.level, 3.0 * thr.noise, 2.0)
-    if _kernels.AVAILABLE:  # deviation >= low, on integer DN
-        return _kernels.grow_mask(thr.deviation, thr.mask, math.ceil(low))
-    return hysteresis_opencv(thr.deviation, thr.mask, math.ceil(low))
+    return hysteresis(thr.deviation, thr.mask, math.ceil(low))  # deviation >= low, integer DN
 
 
-def hysteresis_opencv(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray:
-    """The 8-connected regions of ``deviation >= low`` holding a pixel of ``strong``,
-    by OpenCV's component labelling (the compiled `microdepth._kernels.grow_mask`
-    gives the same mask without labels)."""
+def hysteresis(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarray:
+    """The 8-connected regions of ``deviation >= low`` that hold a pixel of ``strong``.
+
+    ``deviation`` and ``strong`` (non-zero on the strong pixels) are (H, W)
+    uint8; returns a (H, W) uint8 mask, 255 on the regions (a strong pixel
+    below ``low`` belongs to none). OpenCV labels the components of
+    ``deviation >= low``; those a strong pixel falls in are kept.
+    """
     # OpenCV's 8-bit threshold is a strict '>'.
     _, weak = cv2.threshold(deviation, low - 1, 255, cv2.THRESH_BINARY)
     n, labels = cv2.connectedComponents(weak, connectivity=8, ltype=cv2.CV_16U)
@@ -313,8 +314,7 @@ def grid_partition(
     Returns
     -------
     Partition equivalent to ``partition_from_cells`` of the grid's cells,
-    built without comparing cells against each other (by the compiled
-    builder on the CPU, then moved to ``device``).
+    built without comparing cells against each other.
     """
     spec = parse_grid(spec)
     h, w = shape
@@ -330,63 +330,47 @@ def grid_partition(
         return Partition(rows, cols, cell, n * n)
     if boxes is None:
         raise ValueError("grid_partition: the adaptive grid needs the robot boxes (B, 4)")
-    if not _kernels.AVAILABLE or (
-        isinstance(boxes, torch.Tensor)
-        and (tracing() or boxes.device.type != "cpu" or torch.device(device).type != "cpu")
-    ):
-        return _adaptive_partition_torch(spec, shape, boxes, device)
-    bx = (
-        boxes.detach().cpu().numpy() if isinstance(boxes, torch.Tensor) else np.asarray(boxes)
-    ).astype(np.int64, copy=False)
-    if bx.ndim != 2 or bx.shape[1] != 4:
-        raise ValueError(f"boxes: expected (B, 4) robot boxes, got shape {tuple(bx.shape)}")
-    k_rows, k_cols, k_cell = _kernels.adaptive_partition(bx, (h, w), spec.fine, spec.coarse)
-    return Partition(
-        _as_long(k_rows, device), _as_long(k_cols, device), _as_long(k_cell, device), spec.num_cells
-    )
+    return _adaptive_partition(spec, shape, boxes, device)
 
 
 def _split_t(start: torch.Tensor, stop: torch.Tensor, n: int) -> torch.Tensor:
-    """Torch twin of `_split` for a batch: (B,) starts and stops -> (B, n + 1) edges."""
+    """Torch twin of `_split` for a batch: starts and stops (..., ) -> (..., n + 1) edges."""
     k = torch.arange(n + 1, device=start.device, dtype=torch.float64) / n
     span = (stop - start).to(torch.float64)
-    return torch.floor(start[:, None] + span[:, None] * k + 0.5).to(torch.int64)
+    return torch.floor(start[..., None] + span[..., None] * k + 0.5).to(torch.int64)
 
 
-def _adaptive_partition_torch(
+def _adaptive_partition(
     spec: GridSpec,
     shape: tuple[int, int],
     boxes: np.ndarray | torch.Tensor,
     device: torch.device | str,
 ) -> Partition:
-    """The adaptive partition in torch operations: for traced and exported models
-    (the boxes stay an input of the graph), boxes on an accelerator, and
-    without numba."""
+    """The adaptive partition in batched torch operations (rows and columns
+    side by side), which also serve traced and exported models (the boxes
+    stay an input of the graph) and boxes on an accelerator."""
     h, w = shape
     bx = _as_long(boxes, device)
     if bx.ndim != 2 or bx.shape[1] != 4:
         raise ValueError(f"boxes: expected (B, 4) robot boxes, got shape {tuple(bx.shape)}")
     b = bx.shape[0]
     fine, coarse = spec.fine, spec.coarse
-    f_rows = _split_t(bx[:, 0], bx[:, 2], fine)
-    f_cols = _split_t(bx[:, 1], bx[:, 3], fine)
-    c_rows = _as_long(_split(0, h, coarse), device).expand(b, coarse + 1)
-    c_cols = _as_long(_split(0, w, coarse), device).expand(b, coarse + 1)
-    rows = torch.sort(torch.cat((f_rows, c_rows), 1), dim=1).values
-    cols = torch.sort(torch.cat((f_cols, c_cols), 1), dim=1).values
+    lo, hi = bx[:, :2], bx[:, 2:]  # (B, 2): the box's first and past-the-end row, column
+    f_edges = _split_t(lo, hi, fine)  # (B, 2, fine + 1)
+    c_edges = _as_long(np.stack((_split(0, h, coarse), _split(0, w, coarse))), device)
+    c_edges = c_edges.expand(b, 2, coarse + 1)
+    edges = torch.sort(torch.cat((f_edges, c_edges), 2), dim=2).values  # (B, 2, n + 1)
+    start = edges[:, :, :-1]  # first row (column) of each block
 
-    def bins(starts: torch.Tensor, edges: torch.Tensor) -> torch.Tensor:
-        return (starts[:, :, None] >= edges[:, None, 1:-1]).sum(-1)
+    def bins(edges: torch.Tensor) -> torch.Tensor:  # the segment of ``edges`` each start is in
+        return (start[..., None] >= edges[:, :, None, 1:-1]).sum(-1)
 
-    r_start, c_start = rows[:, :-1], cols[:, :-1]
-    in_rows = (r_start >= bx[:, 0:1]) & (r_start < bx[:, 2:3])
-    in_cols = (c_start >= bx[:, 1:2]) & (c_start < bx[:, 3:4])
-    fine_id = bins(r_start, f_rows)[:, :, None] * fine + bins(c_start, f_cols)[:, None, :]
-    coarse_id = (
-        fine * fine + bins(r_start, c_rows)[:, :, None] * coarse + bins(c_start, c_cols)[:, None, :]
-    )
-    cell = torch.where(in_rows[:, :, None] & in_cols[:, None, :], fine_id, coarse_id)
-    return Partition(rows, cols, cell, spec.num_cells)
+    inside = (start >= lo[:, :, None]) & (start < hi[:, :, None])  # (B, 2, n)
+    f_bin, c_bin = bins(f_edges), bins(c_edges)
+    fine_id = f_bin[:, 0, :, None] * fine + f_bin[:, 1, None, :]
+    coarse_id = fine * fine + c_bin[:, 0, :, None] * coarse + c_bin[:, 1, None, :]
+    cell = torch.where(inside[:, 0, :, None] & inside[:, 1, None, :], fine_id, coarse_id)
+    return Partition(edges[:, 0].contiguous(), edges[:, 1].contiguous(), cell, spec.num_cells)
 
 
 def partition_from_cells(

@@ -22,7 +22,6 @@ import cv2
 import numpy as np
 import scipy.signal
 
-from microdepth import _kernels
 from microdepth._errors import FrameError
 from microdepth.io import to_gray
 
@@ -89,10 +88,9 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     Borders are reflected (scipy itself zero-pads). The noise power is the
     mean of the local variances. A frame with no
     local variance anywhere (constant) is returned unchanged instead of
-    dividing zero by zero. An odd window goes through the compiled filter
-    (`microdepth._kernels.wiener`), or without numba through OpenCV box
-    filters (`_wiener_same`), both the same numbers as
-    ``scipy.signal.wiener``; an even window goes through scipy.
+    dividing zero by zero. An odd window takes its local moments from OpenCV
+    box filters (`_wiener_same`), the same numbers as ``scipy.signal.wiener``
+    on the reflected frame; an even window goes through scipy.
     """
     f = np.asarray(frame)
     if not np.issubdtype(f.dtype, np.floating):
@@ -102,7 +100,7 @@ def wiener(frame: np.ndarray, size: int = 5) -> np.ndarray:
     if float(f.max() - f.min()) == 0.0:
         _check_window(size)
         return f.astype(np.float32)
-    return _wiener(f, size)[0]
+    return _wiener(f, size)
 
 
 def _check_window(size: int) -> None:
@@ -110,89 +108,54 @@ def _check_window(size: int) -> None:
         raise ValueError(f"size: expected a window side >= 1, got {size}")
 
 
-def _wiener(
-    f: np.ndarray, size: int, *, clip: bool = False
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """`wiener` of a 2-D float frame that is not constant (the callers check):
-    (float32 result, clipped to [0, 1] with ``clip``; its 8-bit levels where
-    the compiled filter gives them in the same pass, else None)."""
+def _wiener(f: np.ndarray, size: int, *, clip: bool = False) -> np.ndarray:
+    """`wiener` of a 2-D float frame that is not constant (the callers check),
+    float32, clipped to [0, 1] with ``clip``."""
     _check_window(size)
     k = min(size, f.shape[0], f.shape[1])
     r = k // 2
-    if k % 2 and _kernels.AVAILABLE:
-        return _kernels.wiener(f, k, cv2.getNumThreads(), clip=clip, with_u8=clip)
-    # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
-    # border; reflect instead. Where the local variance is zero scipy divides
-    # by it, then replaces the result by the local mean: the warning is noise.
-    with np.errstate(divide="ignore", invalid="ignore"):
-        if k % 2:
-            out = _wiener_same(_reflect_into(f, r), k)
-        else:
-            f = f.astype(np.float64, copy=False)
+    if k % 2:
+        clean = _wiener_same(f if f.dtype in (np.float32, np.float64) else f.astype(np.float64), k)
+    else:
+        # scipy (like MATLAB's wiener2) zero-pads, which darkens a frame's
+        # border; reflect instead. Where the local variance is zero scipy divides
+        # by it, then replaces the result by the local mean: the warning is noise.
+        f = f.astype(np.float64, copy=False)
+        with np.errstate(divide="ignore", invalid="ignore"):
             padded = np.pad(f, r, mode="reflect") if r else f
             out = scipy.signal.wiener(padded, (k, k))
-    if r:
-        out = out[r:-r, r:-r]
-    clean = np.array(out, np.float32)  # a copy: the scratch arrays are reused
+        clean = np.array(out[r:-r, r:-r] if r else out, np.float32)
     if clip:
         np.clip(clean, 0.0, 1.0, out=clean)
-    return clean, None
+    return clean
 
 
-def _reflect_into(f: np.ndarray, r: int) -> np.ndarray:
-    """``np.pad(f, r, mode="reflect")`` in float64, written into a reused scratch array.
+def _wiener_same(f: np.ndarray, k: int) -> np.ndarray:
+    """``scipy.signal.wiener`` of the (H, W) float frame ``f`` reflected by
+    ``k // 2`` (odd ``k``), cropped back to (H, W), float32; local sums by
+    OpenCV box filters.
 
-    A camera frame's Wiener filter needs some 20 MB of temporaries, and fresh
-    pages cost more than the arithmetic (`microdepth._kernels.scratch`).
+    The same windows (zero outside the reflected frame, centred), the same
+    noise estimate (the mean local variance over the whole reflected frame),
+    the same replacement by the local mean where the local variance is
+    below the noise; the moments in float64.
     """
     h, w = f.shape
-    out = _kernels.scratch("wiener_padded", (h + 2 * r, w + 2 * r), np.float64)
-    if r == 0:
-        np.copyto(out, f)
-        return out
-    if r >= min(h, w):  # repeated reflection: leave it to NumPy
-        out[...] = np.pad(f, r, mode="reflect")
-        return out
-    out[r : r + h, r : r + w] = f
-    for i in range(1, r + 1):
-        out[r - i, r : r + w] = out[r + i, r : r + w]
-        out[r + h - 1 + i, r : r + w] = out[r + h - 1 - i, r : r + w]
-    for i in range(1, r + 1):
-        out[:, r - i] = out[:, r + i]
-        out[:, r + w - 1 + i] = out[:, r + w - 1 - i]
-    return out
-
-
-def _wiener_same(im: np.ndarray, k: int) -> np.ndarray:
-    """``scipy.signal.wiener(im, (k, k))`` for odd ``k``, local sums by OpenCV box filters.
-
-    Same windows (zero outside the array, centred), same noise estimate (the
-    mean local variance over the whole array), same replacement by the local
-    mean where the local variance is below the noise. ``im`` (float64) is
-    overwritten with the result; the local moments go to scratch arrays.
-    """
-    mean, var, tmp = (
-        _kernels.scratch(f"wiener_{name}", im.shape, np.float64) for name in ("mean", "var", "tmp")
-    )
-    out = im
-
-    def local_mean(a: np.ndarray, dst: np.ndarray) -> None:
-        cv2.boxFilter(
-            a, cv2.CV_64F, (k, k), dst=dst, normalize=True, borderType=cv2.BORDER_CONSTANT
-        )
-
-    local_mean(im, mean)
-    np.square(im, out=tmp)
-    local_mean(tmp, var)
-    np.square(mean, out=tmp)
-    var -= tmp
-    noise = var.mean()
-    gain = np.divide(noise, var, out=tmp)
+    r = k // 2
+    padded = cv2.copyMakeBorder(f, r, r, r, r, cv2.BORDER_REFLECT_101) if r else f
+    zero = cv2.BORDER_CONSTANT
+    mean = np.asarray(cv2.boxFilter(padded, cv2.CV_64F, (k, k), borderType=zero), np.float64)
+    var = np.asarray(cv2.sqrBoxFilter(padded, cv2.CV_64F, (k, k), borderType=zero), np.float64)
+    var -= mean * mean
+    noise = float(var.mean())
+    mean, var = mean[r : r + h, r : r + w], var[r : r + h, r : r + w]
+    gain = np.asarray(cv2.divide(noise, var), np.float64)  # no warning where var is 0
     np.subtract(1.0, gain, out=gain)
-    out -= mean
-    out *= gain
-    out += mean
-    np.copyto(out, mean, where=var < noise)
+    np.copyto(gain, 0.0, where=var < noise)  # the local mean there
+    diff = np.subtract(f, mean)
+    diff *= gain
+    out = np.empty((h, w), np.float32)
+    np.add(diff, mean, out=out, casting="same_kind")  # rounded once to float32
     return out
 
 
@@ -200,10 +163,6 @@ def background_level(frame_u8: np.ndarray) -> int:
     """Median intensity of a uint8 frame, through its histogram."""
     hist = cv2.calcHist([np.ascontiguousarray(frame_u8)], [0], None, [256], [0, 256]).ravel()
     return int(np.searchsorted(np.cumsum(hist), 0.5 * frame_u8.size))
-
-
-def _median(values: np.ndarray) -> float:
-    return float(np.median(values))
 
 
 def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
@@ -220,13 +179,31 @@ def background_plane(frame: np.ndarray, ring: int = 8) -> np.ndarray:
 
 
 def _strip_medians(f: np.ndarray, k: int) -> tuple[float, float, float, float]:
-    """Medians of the top, bottom, left and right border strips ``k`` pixels wide."""
+    """Medians (as ``np.median``) of the top, bottom, left and right border
+    strips ``k`` pixels wide: the mean of each strip's two middle values."""
     h, w = f.shape
-    if h == w:  # one call for the four strips
-        strips = np.stack((f[:k].ravel(), f[-k:].ravel(), f[:, :k].T.ravel(), f[:, -k:].T.ravel()))
-        top, bottom, left, right = (float(v) for v in np.median(strips, axis=1))
-        return top, bottom, left, right
-    return _median(f[:k]), _median(f[-k:]), _median(f[:, :k]), _median(f[:, -k:])
+    if h == w:  # the four strips in one array
+        groups = [np.stack((f[:k], f[-k:], f[:, :k].T, f[:, -k:].T)).reshape(4, -1)]
+    else:
+        groups = [s.reshape(1, -1) for s in (f[:k], f[-k:], np.ascontiguousarray(f[:, :k]))]
+        groups.append(np.ascontiguousarray(f[:, -k:]).reshape(1, -1))
+    medians: list[float] = []
+    for strips in groups:
+        n = strips.shape[1]
+        lo, hi = (n - 1) // 2, n // 2
+        part = np.partition(strips, (lo, hi), axis=1)
+        low = part[:, lo].astype(f.dtype if f.dtype.kind == "f" else np.float64)
+        medians += ((low + part[:, hi]) / 2).tolist()  # np.mean of the two, in its dtype
+    top, bottom, left, right = medians
+    return top, bottom, left, right
+
+
+@functools.lru_cache(maxsize=16)
+def _centred(n: int) -> np.ndarray:
+    """Pixel indices 0..n-1 minus their mean (n - 1) / 2, float32, shared between calls."""
+    out = np.arange(n, dtype=np.float32) - (n - 1) / 2.0
+    out.flags.writeable = False
+    return out
 
 
 def plane_through(
@@ -236,26 +213,35 @@ def plane_through(
     (top, bottom, left, right) and the strips' width ``ring``."""
     h, w = shape
     top, bottom, left, right = medians
-    rows = (np.arange(h, dtype=np.float32) - (h - 1) / 2.0) * np.float32(
-        (bottom - top) / max(h - ring, 1)
-    )
-    cols = (np.arange(w, dtype=np.float32) - (w - 1) / 2.0) * np.float32(
-        (right - left) / max(w - ring, 1)
-    )
+    rows = _centred(h) * np.float32((bottom - top) / max(h - ring, 1))
+    cols = _centred(w) * np.float32((right - left) / max(w - ring, 1))
     level = np.float32(0.25 * (top + bottom + left + right))
     return level + rows[:, None] + cols[None, :]
+
+
+#: 9 x the centre minus the 3x3 sum: nine times the residual after a 3x3 box mean.
+_RESIDUAL_9 = np.full((3, 3), -1.0, np.float32)
+_RESIDUAL_9[1, 1] = 8.0
+_RESIDUAL_9.flags.writeable = False
 
 
 def noise_level(frame_u8: np.ndarray) -> float:
     """Robust standard deviation of the pixel noise of a uint8 frame, in DN.
 
-    1.4826 times the median absolute residual after a 3x3 box mean, corrected
-    for the residual's own variance (factor sqrt(9/8)); robot edges cover too
-    few pixels to move the median. The residual is taken in quarter DN.
+    1.4826 times the median absolute residual after a 3x3 box mean
+    (reflect-101 borders), corrected for the residual's own variance (factor
+    sqrt(9/8)); robot edges cover too few pixels to move the median. The
+    residual is taken in quarter DN, rounded and saturated to uint8: from
+    the integer 9 x residual (one OpenCV filter), times 4/9, which never
+    falls within 1/18 of a tie.
     """
-    f = np.asarray(frame_u8, np.float32)
-    residual = cv2.absdiff(f, cv2.blur(f, (3, 3), borderType=cv2.BORDER_REFLECT_101))
-    quarter = np.minimum(residual * 4.0 + 0.5, 255.0).astype(np.uint8)
+    nine = cv2.filter2D(
+        np.ascontiguousarray(frame_u8, np.uint8),
+        cv2.CV_16S,
+        _RESIDUAL_9,
+        borderType=cv2.BORDER_REFLECT_101,
+    )
+    quarter = cv2.convertScaleAbs(nine, alpha=4.0 / 9.0)
     return 1.4826 * np.sqrt(9.0 / 8.0) * background_level(quarter) / 4.0
 
 
@@ -300,49 +286,71 @@ def deviation_threshold(
     Threshold
     """
     u8 = to_uint8(np.asarray(frame))
-    if _kernels.AVAILABLE:
-        dev, blurred, medians, background, noise = _kernels.deviation_front_end(
-            u8, _gaussian_taps(blur_sigma), _ring(u8.shape), threads=cv2.getNumThreads()
-        )
-    else:
-        dev, blurred, medians, background, noise = deviation_front_end_opencv(u8, blur_sigma)
+    dev, blurred, medians, background, noise = deviation_front_end(u8, blur_sigma)
     level, mask = cv2.threshold(dev, 0, 255, cv2.THRESH_BINARY | cv2.THRESH_OTSU)
     significant = bool(level >= max(min_level, min_contrast * noise))
     return Threshold(mask, dev, float(level), background, noise, significant, blurred, medians)
 
 
-def deviation_front_end_opencv(
+def deviation_front_end(
     u8: np.ndarray, blur_sigma: float
 ) -> tuple[np.ndarray, np.ndarray, tuple[float, float, float, float], float, float]:
-    """The per-pixel part of `deviation_threshold` with OpenCV calls, step by step.
+    """The per-pixel part of `deviation_threshold` of a (H, W) uint8 frame.
 
     Returns (deviation uint8, blurred uint8, the plane's strip medians, mean
-    background level, noise level). The compiled kernel
-    (`microdepth._kernels.deviation_front_end`, used when numba is installed)
-    does the same row by row, with OpenCV's fixed-point blur reproduced
-    exactly.
+    background level, noise level in DN): OpenCV's 8-bit Gaussian blur
+    (reflect-101 borders), the background plane through the medians of its
+    border strips (`plane_through`), the absolute deviation from it rounded
+    and saturated to uint8, and `noise_level` of the frame.
     """
-    blurred = cv2.GaussianBlur(u8, (0, 0), blur_sigma, borderType=cv2.BORDER_REFLECT_101)
+    blurred = gaussian_blur_u8(u8, blur_sigma)
     k = _ring(blurred.shape)
     medians = _strip_medians(blurred, k)
     plane = plane_through((int(u8.shape[0]), int(u8.shape[1])), k, medians)
-    dev = cv2.absdiff(blurred.astype(np.float32), plane)
-    dev = cv2.convertScaleAbs(dev)  # rounds and saturates to uint8
-    return dev, blurred, medians, float(plane.mean()), float(noise_level(u8))
+    # |blurred - plane|, rounded half to even and saturated to uint8
+    dev = cv2.convertScaleAbs(cv2.subtract(blurred, plane, dtype=cv2.CV_32F))
+    return dev, blurred, medians, float(cv2.mean(plane)[0]), float(noise_level(u8))
+
+
+def gaussian_blur_u8(u8: np.ndarray, sigma: float) -> np.ndarray:
+    """``cv2.GaussianBlur(u8, (0, 0), sigma)`` of a (H, W) uint8 frame, reflect-101
+    borders, the same levels through one ``cv2.sepFilter2D`` call.
+
+    OpenCV's 8-bit blur takes its taps in 1/256 (`_gaussian_taps`), sums
+    along rows, then columns, and rounds once, half up. In float32 every
+    partial sum of those products is exact (below 256 with 16 bits after
+    the point: 24 significant bits), so the float filter plus one half,
+    truncated, gives the same levels; it spares the fixed-point taps
+    ``GaussianBlur`` builds on every call, which cost more than the blur of
+    a small frame.
+    """
+    taps = _gaussian_taps(float(sigma))
+    out = cv2.sepFilter2D(u8, cv2.CV_32F, taps, taps, delta=0.5, borderType=cv2.BORDER_REFLECT_101)
+    return out.astype(np.uint8)  # truncation: rounds the sum half up
 
 
 @functools.lru_cache(maxsize=16)
 def _gaussian_taps(sigma: float) -> np.ndarray:
-    """Integer taps (in 1/256, summing to 256) of OpenCV's bit-exact 8-bit Gaussian blur.
+    """OpenCV's 8-bit Gaussian taps for ``sigma`` (1-D, in units of 1/256, as float32).
 
-    Its kernel size rule for 8-bit images, the sampled Gaussian rounded to
-    1/256, the rounding error put on the centre tap.
+    Read back from ``cv2.GaussianBlur`` itself, which rounds the sampled
+    Gaussian to 1/256 by its own rule: on one row holding a single 255, the
+    output beside the centre is round(255 t / 256) = t for each tap t
+    (all but the centre one are below 128), and the taps sum to 256. Taps
+    of zero at the ends are dropped.
     """
-    ksize = round(sigma * 3 * 2 + 1) | 1
-    taps = np.round(cv2.getGaussianKernel(ksize, sigma).ravel() * 256.0).astype(np.int32)
-    taps[ksize // 2] += 256 - int(taps.sum())
-    taps.flags.writeable = False  # shared between calls
-    return taps
+    r = int(3.0 * sigma) + 2  # beyond the kernel's radius, round(6 sigma + 1) // 2
+    probe = np.zeros((1, 2 * r + 1), np.uint8)
+    probe[0, r] = 255
+    taps = cv2.GaussianBlur(probe, (0, 0), sigma, borderType=cv2.BORDER_REFLECT_101)[0]
+    taps = taps.astype(np.int64)
+    taps[r] = 0
+    taps[r] = 256 - int(taps.sum())
+    nonzero = np.flatnonzero(taps)
+    side = min(int(nonzero[0]), 2 * r - int(nonzero[-1]))
+    out = (taps[side : 2 * r + 1 - side] / 256.0).astype(np.float32)
+    out.flags.writeable = False  # shared between calls
+    return out
 
 
 def _ring(shape: tuple[int, ...], ring: int = 8) -> int:
@@ -443,8 +451,6 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     factor = min(factor, h, w)
     if factor <= 1:
         return frame
-    if factor >= 3 and _kernels.AVAILABLE and frame.dtype == np.uint8 and frame.ndim == 2:
-        return _kernels.shrink_u8(frame, factor)  # the same numbers, 3x faster
     block = frame[: h - h % factor, : w - w % factor]
     return np.asarray(
         cv2.resize(block, (w // factor, h // factor), interpolation=cv2.INTER_AREA), frame.dtype
@@ -475,10 +481,6 @@ def resize(frame: np.ndarray, size: int = OUT_SIZE) -> np.ndarray:
     if frame.shape == (size, size):
         return frame
     shrinking = min(frame.shape) >= size
-    if shrinking and _kernels.AVAILABLE and frame.ndim == 2 and frame.dtype == np.float32:
-        h, w = frame.shape
-        if h % size or w % size:  # the same numbers as OpenCV, about twice as fast
-            return _kernels.resize_area(frame, (size, size))
     interp = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
     return cv2.resize(frame, (size, size), interpolation=interp)
 
@@ -585,12 +587,9 @@ def _chain(
     gray: np.ndarray, roi_size: int | None, out_size: int, wiener_size: int, denoise: bool
 ) -> PreprocessResult:
     """Wiener, threshold, Canny, centroid, ROI and resize of one gray frame."""
-    if denoise:  # `wiener`, clipped, with the 8-bit levels where it gives them
-        clean, levels = _wiener(gray, wiener_size, clip=True)
-    else:
-        clean, levels = np.clip(gray, 0.0, 1.0), None
+    clean = _wiener(gray, wiener_size, clip=True) if denoise else np.clip(gray, 0.0, 1.0)
     h, w = clean.shape
-    thr = deviation_threshold(clean if levels is None else levels)
+    thr = deviation_threshold(clean)
     centre = robot_centroid(thr.mask) if thr.significant else None
     found = centre is not None
     if centre is None:
