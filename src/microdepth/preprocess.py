@@ -210,13 +210,22 @@ def plane_through(
     shape: tuple[int, int], ring: int, medians: tuple[float, float, float, float]
 ) -> np.ndarray:
     """The (H, W) float32 plane of `background_plane` from its strips' medians
-    (top, bottom, left, right) and the strips' width ``ring``."""
+    (top, bottom, left, right) and the strips' width ``ring``.
+
+    Pixel (i, j) holds ``level + (i - (H - 1) / 2) * row_slope``, rounded once
+    to float32 (as a fused multiply-add does), plus the float32
+    ``(j - (W - 1) / 2) * col_slope``; the level and the slopes are float32.
+    """
     h, w = shape
     top, bottom, left, right = medians
-    rows = _centred(h) * np.float32((bottom - top) / max(h - ring, 1))
-    cols = _centred(w) * np.float32((right - left) / max(w - ring, 1))
+    row_slope = np.float32((bottom - top) / max(h - ring, 1))
+    col_slope = np.float32((right - left) / max(w - ring, 1))
     level = np.float32(0.25 * (top + bottom + left + right))
-    return level + rows[:, None] + cols[None, :]
+    # float32 products are exact in float64: one rounding, to float32
+    rows = (np.float64(level) + _centred(h).astype(np.float64) * np.float64(row_slope)).astype(
+        np.float32
+    )
+    return rows[:, None] + _centred(w) * col_slope
 
 
 #: 9 x the centre minus the 3x3 sum: nine times the residual after a 3x3 box mean.
