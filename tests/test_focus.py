@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 import threading
-import time
 from collections.abc import Iterator
 
 import cv2
@@ -214,6 +214,15 @@ class TestInput:
         assert isinstance(part, Partition) and part.num_cells == 4
 
 
+def _chunk(seen: set[str], barrier: threading.Barrier | None, k: int, start: int, stop: int) -> int:
+    """A chunk of `microdepth._kernels.in_bands` that notes its thread (after
+    the others at ``barrier``, if given)."""
+    if barrier is not None:
+        barrier.wait()
+    seen.add(threading.current_thread().name)
+    return k
+
+
 @pytest.fixture
 def torch_threads() -> Iterator[None]:
     """Puts torch's thread count back after a test that changes it."""
@@ -281,20 +290,20 @@ class TestFusedKernel:
 
     def test_worker_threads_follow_torchs_thread_count(self, torch_threads: None) -> None:
         # Each chunk of a batch but the last goes to the kernel's pool, whose
-        # size is torch's thread count less the calling thread, read when used.
-        seen: set[str] = set()
-
-        def band(k: int, start: int, stop: int) -> int:
-            time.sleep(0.02)  # long enough for every worker to take a band
-            seen.add(threading.current_thread().name)
-            return k
-
+        # size is torch's thread count less the calling thread, read when used:
+        # n chunks that wait for each other all run at once, and 3n chunks
+        # find no more than n - 1 workers.
+        here = threading.current_thread().name
         for n in (3, 2, 4):
             torch.set_num_threads(n)
-            seen.clear()
-            assert _kernels.in_bands(band, list(range(9))) == list(range(8))
-            workers = seen - {threading.current_thread().name}
-            assert len(workers) == n - 1, (n, sorted(workers))
+            seen: set[str] = set()
+            together = functools.partial(_chunk, seen, threading.Barrier(n, timeout=30))
+            chunks = list(range(n + 1))
+            assert _kernels.in_bands(together, chunks) == chunks[:-1]
+            assert len(seen - {here}) == n - 1
+            chunks = list(range(3 * n + 1))
+            assert _kernels.in_bands(functools.partial(_chunk, seen, None), chunks) == chunks[:-1]
+            assert len(seen - {here}) == n - 1, (n, sorted(seen))
 
     @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
     def test_kernel_threads_work_in_a_forked_child(

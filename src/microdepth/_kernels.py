@@ -402,6 +402,12 @@ def pooled_features(
     variance, the entropy and the largest gradient (`_finish_kernel`); a cell
     with no pixels gives zeros.
 
+    Measured speed (``benchmarks/bench_physics.py``, 2026-12-17, Intel Xeon
+    @ 2.60 GHz, 2 logical CPUs shared with other jobs, one core, 256 frames
+    of 224x224, median of 6 runs): the whole physics branch at 646 frames/s
+    with this kernel, 144 frames/s with the torch engine (4.9x, the runs'
+    ratios 3.9-6.6x); the 52 x 6 features alone 14x.
+
     Parameters
     ----------
     frames : (B, H, W) uint8, or float32 in [0, 1]
