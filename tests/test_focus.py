@@ -276,6 +276,7 @@ class TestFusedKernel:
         assert torch.equal(one, three)
 
     @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+    @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")
     def test_auto_takes_the_kernel_on_the_cpu_and_torch_while_tracing(
         self, real_224: np.ndarray
     ) -> None:
