@@ -37,10 +37,13 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+import cv2
 import numpy as np
+import tifffile
 
 from microdepth._errors import ConfigError, FrameError, InputError
 from microdepth._mmcore import PycromanagerCore, metadata_number, new_core, pycromanager_core
+from microdepth.io import FRAME_SUFFIXES, read_image
 
 __all__ = [
     "VIDEO_SUFFIXES",
@@ -137,8 +140,6 @@ class VideoSource(FrameSource):
     """
 
     def __init__(self, path: str | os.PathLike[str], *, fps: float | None = None) -> None:
-        import cv2
-
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such video file")
@@ -153,8 +154,6 @@ class VideoSource(FrameSource):
         self.fps = self._fps or (container_fps if container_fps > 0 else 1.0)
 
     def __iter__(self) -> Iterator[Frame]:
-        import cv2
-
         index = 0
         last_t = -math.inf
         while self._capture is not None and self._capture.isOpened():
@@ -212,8 +211,6 @@ class TiffStackSource(FrameSource):
     """
 
     def __init__(self, path: str | os.PathLike[str], *, interval_s: float | None = None) -> None:
-        import tifffile
-
         self.path = Path(path)
         if not self.path.is_file():
             raise InputError(f"{self.path}: no such TIFF file")
@@ -260,8 +257,6 @@ class SingleImageSource(FrameSource):
             raise InputError(f"{self.path}: no such file")
 
     def __iter__(self) -> Iterator[Frame]:
-        from microdepth.io import read_image
-
         yield Frame(0, 0.0, read_image(self.path), self.path.name)
 
 
@@ -317,8 +312,6 @@ class FolderSource(FrameSource):
         give_up_s: float = 2.0,
         clock: str = "mtime",
     ) -> None:
-        from microdepth.io import FRAME_SUFFIXES
-
         self.path = Path(path)
         if not self.path.is_dir():
             raise InputError(f"{self.path}: no such folder to watch")
@@ -378,8 +371,6 @@ class FolderSource(FrameSource):
         self, path: Path, size: int, mtime_ns: int, quiet_s: float, *, final: bool = False
     ) -> Frame | None:
         """The file's frame once it decodes or is given up (``final``: now); else None."""
-        from microdepth.io import read_image
-
         give_up = final or quiet_s >= self.give_up_s
         when = "when the watch ended" if final else f"{quiet_s:.1f} s after its last change"
         if size == 0:
@@ -646,8 +637,6 @@ def open_source(spec: str | os.PathLike[str], **options: Any) -> FrameSource:
         For ``mm:`` / ``mmcore:`` without their optional package, or options
         the source does not take.
     """
-    from microdepth.io import FRAME_SUFFIXES
-
     text = os.fspath(spec)
     kind = source_kind(text)
     if kind is MMCoreSource:

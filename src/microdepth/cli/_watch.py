@@ -3,8 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.live import open_live_source, watch
+from microdepth.predict import DepthEstimator
+from microdepth.tracking import DepthKalman
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -68,12 +72,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import sys
-
-    from microdepth.live import open_live_source, watch
-    from microdepth.predict import DepthEstimator
-    from microdepth.tracking import DepthKalman
-
     kalman = None
     if not args.no_track:
         kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)
