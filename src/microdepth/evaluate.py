@@ -64,7 +64,7 @@ __all__ = [
     "plot_predictions",
 ]
 
-#: Depths at which `evaluate` computes the bound, spread over the depth bands.
+#: About how many depths `evaluate` computes the bound at, spread over the depth bands.
 BOUND_DEPTHS = 20
 
 
