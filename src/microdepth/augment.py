@@ -1,0 +1,265 @@
+"""Depth-preserving augmentation of training batches.
+
+A frame's depth label is set by the defocus of the robot: how far, and on
+which side, the focal plane sits from it. Every transform here changes the
+frame in a way a real recording of the same robot at the same depth could
+also show, and none of them blurs, sharpens or rescales the image, which
+would mimic a change of defocus and make the label wrong:
+
+* flips and 90-degree rotations: the objective's pupil and the condenser
+  disc are round, so the defocus blur of a rotated or mirrored robot is the
+  rotated or mirrored blur; depth is a scalar that does not care about the
+  robot's in-plane orientation. Pixels are permuted, never resampled.
+* integer shifts: the robot anywhere in the field is at the same depth; the
+  rows or columns uncovered are filled by repeating the frame's edge pixels
+  (a flat background strip, no wrap-around seam), and no pixel is resampled.
+* gain (lamp brightness, exposure): ``I -> g I`` keeps the relative
+  contrast ``I / background - 1`` of every pixel, the quantity defocus sets.
+* offset (camera black level): ``I -> I + o``, small.
+* gamma (the camera's tone curve): ``I -> I ** gamma`` with gamma near 1 is
+  monotonic, so bright stays bright and dark stays dark: the sign of the
+  contrast, which flips across focus, is kept.
+* camera noise: Gaussian noise of a given standard deviation and
+  neighbour correlation (white noise smoothed by a Gaussian whose lag-1
+  correlation is the one asked for, then rescaled to the asked standard
+  deviation). Only the noise is smoothed; the image is not.
+
+All randomness comes from an explicit `torch.Generator`, one draw per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from microdepth._errors import ConfigError, InputError
+
+__all__ = [
+    "AugmentConfig",
+    "augment_batch",
+    "correlated_noise",
+    "flip_rotate",
+    "noise_kernel",
+    "shift_batch",
+]
+
+
+@dataclass(frozen=True)
+class AugmentConfig:
+    """Which depth-preserving transforms to apply, and how strongly.
+
+    Attributes
+    ----------
+    flips : bool
+        Random horizontal and vertical flips.
+    rot90 : bool
+        Random rotation by 0, 90, 180 or 270 degrees.
+    shift_px : int
+        Largest integer shift along each axis, pixels of the batch.
+    gain : (float, float)
+        Range of the multiplicative gain (uniform); (1, 1) for none.
+    offset : float
+        Largest additive offset, in units of full scale (1.0 = 255 DN).
+    gamma : (float, float)
+        Range of the tone-curve exponent (log-uniform); (1, 1) for none.
+    noise_std : (float, float)
+        Range of the added noise's standard deviation, full-scale units
+        (1.2 DN of an 8-bit frame is 1.2 / 255); (0, 0) for none.
+    noise_corr : float
+        Correlation of the added noise between horizontal (and vertical)
+        neighbours, in [0, 0.95].
+    noise_p : float
+        Probability that a frame gets noise at all.
+    """
+
+    flips: bool = True
+    rot90: bool = True
+    shift_px: int = 4
+    gain: tuple[float, float] = (0.85, 1.15)
+    offset: float = 0.02
+    gamma: tuple[float, float] = (0.9, 1.1)
+    noise_std: tuple[float, float] = (0.0, 1.5 / 255.0)
+    noise_corr: float = 0.65
+    noise_p: float = 0.5
+
+    def __post_init__(self) -> None:
+        checks = [
+            (self.shift_px >= 0, "shift_px", "0 or more", self.shift_px),
+            (0 < self.gain[0] <= self.gain[1], "gain", "0 < low <= high", self.gain),
+            (self.offset >= 0, "offset", "0 or more", self.offset),
+            (0 < self.gamma[0] <= self.gamma[1], "gamma", "0 < low <= high", self.gamma),
+            (0 <= self.noise_std[0] <= self.noise_std[1], "noise_std", "0 <= low <= high",
+             self.noise_std),
+            (0 <= self.noise_corr <= 0.95, "noise_corr", "in [0, 0.95]", self.noise_corr),
+            (0 <= self.noise_p <= 1, "noise_p", "in [0, 1]", self.noise_p),
+        ]  # fmt: skip
+        for ok, name, expected, got in checks:
+            if not ok:
+                raise ConfigError(f"AugmentConfig.{name} must be {expected}, got {got!r}")
+
+
+def _check_batch(images: torch.Tensor) -> None:
+    if not isinstance(images, torch.Tensor) or images.ndim != 4 or images.shape[1] != 1:
+        shape = tuple(images.shape) if isinstance(images, torch.Tensor) else type(images).__name__
+        raise InputError(f"images must be a (B, 1, S, S) tensor, got {shape}")
+    if images.shape[2] != images.shape[3]:
+        raise InputError(
+            f"images must be square for 90-degree rotations, got {tuple(images.shape)}"
+        )
+    if not images.is_floating_point():
+        raise InputError(f"images must be float in [0, 1], got dtype {images.dtype}")
+
+
+def _uniform(
+    n: int, lo: float, hi: float, g: torch.Generator, device: torch.device
+) -> torch.Tensor:
+    return lo + (hi - lo) * torch.rand(n, generator=g, device=device)
+
+
+def flip_rotate(
+    images: torch.Tensor, generator: torch.Generator, *, flips: bool = True, rot90: bool = True
+) -> torch.Tensor:
+    """Random flips and quarter turns of each frame of ``(B, 1, S, S)``; pixels permuted only.
+
+    Each frame independently: a horizontal flip and a vertical flip with
+    probability 1/2 each (``flips``), then ``k`` quarter turns, ``k``
+    uniform in 0..3 (``rot90``). Together they reach all eight symmetries
+    of the square.
+    """
+    _check_batch(images)
+    b, dev = images.shape[0], images.device
+    out = images.clone()
+    if flips:
+        h = torch.rand(b, generator=generator, device=dev) < 0.5
+        v = torch.rand(b, generator=generator, device=dev) < 0.5
+        out[h] = out[h].flip(-1)
+        out[v] = out[v].flip(-2)
+    if rot90:
+        k = torch.randint(0, 4, (b,), generator=generator, device=dev)
+        for turns in (1, 2, 3):
+            sel = k == turns
+            if bool(sel.any()):
+                out[sel] = torch.rot90(out[sel], turns, dims=(-2, -1))
+    return out
+
+
+def shift_batch(images: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
+    """Shift each frame by whole pixels, filling with repeated edge pixels.
+
+    Parameters
+    ----------
+    images : (B, 1, S, S) float tensor
+    shifts : (B, 2) int tensor
+        (rows, cols) to move each frame by; positive moves down / right.
+
+    Returns
+    -------
+    (B, 1, S, S) tensor: ``out[r, c] = images[clamp(r - dr), clamp(c - dc)]``.
+    """
+    _check_batch(images)
+    b, _, s, _ = images.shape
+    if shifts.shape != (b, 2):
+        raise InputError(f"shifts must have shape ({b}, 2), got {tuple(shifts.shape)}")
+    ar = torch.arange(s, device=images.device)
+    rows = (ar[None, :] - shifts[:, :1].to(images.device)).clamp(0, s - 1)  # (B, S)
+    cols = (ar[None, :] - shifts[:, 1:].to(images.device)).clamp(0, s - 1)
+    gathered = torch.gather(images[:, 0], 1, rows[:, :, None].expand(b, s, s))
+    return torch.gather(gathered, 2, cols[:, None, :].expand(b, s, s))[:, None]
+
+
+def _lag1(taps: np.ndarray) -> float:
+    return float((taps[1:] * taps[:-1]).sum() / (taps * taps).sum())
+
+
+def _sampled_gaussian(sigma: float) -> np.ndarray:
+    radius = max(1, math.ceil(4 * sigma))
+    x = np.arange(-radius, radius + 1, dtype=np.float64)
+    return np.exp(-(x**2) / (2 * sigma**2))
+
+
+def noise_kernel(corr: float) -> torch.Tensor:
+    """1-D Gaussian taps whose separable smoothing of white noise gives lag-1 correlation ``corr``.
+
+    White noise smoothed along rows and columns by taps ``t`` has, between
+    horizontal (or vertical) neighbours, the correlation ``sum t_i t_{i+1} /
+    sum t_i^2``. For a continuous Gaussian of standard deviation ``s`` px this
+    is ``exp(-1 / (4 s^2))``; at the small ``s`` that real frames need (0.76
+    px for 0.65) the sampled taps differ, so ``s`` is found by bisection on
+    the sampled kernel itself. The taps are scaled to a sum of squares of 1,
+    so the smoothed noise keeps unit variance. ``corr = 0`` gives the identity.
+    """
+    if not 0 <= corr < 1:
+        raise ConfigError(f"corr must be in [0, 1), got {corr}")
+    if corr == 0:
+        return torch.ones(1, dtype=torch.float64)
+    lo, hi = 0.05, 50.0  # lag-1 correlation grows with sigma from ~0 to ~1
+    for _ in range(80):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _lag1(_sampled_gaussian(mid)) < corr else (lo, mid)
+    taps = _sampled_gaussian(0.5 * (lo + hi))
+    return torch.from_numpy(taps / np.sqrt((taps * taps).sum()))
+
+
+def correlated_noise(
+    shape: tuple[int, int, int, int],
+    corr: float,
+    generator: torch.Generator,
+    *,
+    device: torch.device | str = "cpu",
+) -> torch.Tensor:
+    """Unit-variance Gaussian noise ``(B, 1, H, W)`` with lag-1 neighbour correlation ``corr``.
+
+    White noise through `noise_kernel` along rows and columns; borders
+    reflected, so the statistics hold to the edge. Exact for the infinite
+    Gaussian (`noise_kernel`).
+    """
+    taps = noise_kernel(corr).to(device=device, dtype=torch.float32)
+    r = (taps.numel() - 1) // 2
+    white = torch.randn(shape, generator=generator, device=device)
+    if r == 0:
+        return white
+    padded = F.pad(white, (r, r, r, r), mode="reflect")
+    out = F.conv2d(padded, taps.view(1, 1, 1, -1))
+    return F.conv2d(out, taps.view(1, 1, -1, 1))
+
+
+def augment_batch(
+    images: torch.Tensor, generator: torch.Generator, config: AugmentConfig | None = None
+) -> torch.Tensor:
+    """Apply the transforms of ``config`` to a ``(B, 1, S, S)`` batch in [0, 1].
+
+    Order: flips and quarter turns, integer shift, gain, offset, gamma,
+    noise, then clipping to [0, 1]. Labels are unchanged by construction
+    (see the module text); the caller keeps them as they are.
+
+    Examples
+    --------
+    >>> g = torch.Generator().manual_seed(0)
+    >>> augment_batch(torch.full((2, 1, 8, 8), 0.3), g, AugmentConfig(noise_p=0.0)).shape
+    torch.Size([2, 1, 8, 8])
+    """
+    cfg = config or AugmentConfig()
+    _check_batch(images)
+    b, dev = images.shape[0], images.device
+    out = flip_rotate(images, generator, flips=cfg.flips, rot90=cfg.rot90)
+    if cfg.shift_px > 0:
+        shifts = torch.randint(-cfg.shift_px, cfg.shift_px + 1, (b, 2), generator=generator,
+                               device=dev)  # fmt: skip
+        out = shift_batch(out, shifts)
+    view = (b, 1, 1, 1)
+    gain = _uniform(b, *cfg.gain, generator, dev).view(view)
+    offset = _uniform(b, -cfg.offset, cfg.offset, generator, dev).view(view)
+    log_lo, log_hi = math.log(cfg.gamma[0]), math.log(cfg.gamma[1])
+    gamma = torch.exp(_uniform(b, log_lo, log_hi, generator, dev)).view(view)
+    out = (out * gain + offset).clamp(0.0, 1.0) ** gamma
+    if cfg.noise_p > 0 and cfg.noise_std[1] > 0:
+        std = _uniform(b, *cfg.noise_std, generator, dev)
+        std = torch.where(torch.rand(b, generator=generator, device=dev) < cfg.noise_p, std, 0.0)
+        n, c, h, w = out.shape
+        noise = correlated_noise((n, c, h, w), cfg.noise_corr, generator, device=dev)
+        out = out + std.view(view) * noise
+    return out.clamp(0.0, 1.0)
