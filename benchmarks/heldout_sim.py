@@ -45,7 +45,7 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 import cv2
@@ -234,6 +234,20 @@ def draw_params(rng: np.random.Generator) -> ScanParams:
     )
 
 
+#: What changes from scan to scan when the microscope is fixed (``--microscope-seed``):
+#: the pose, the drift, the lamp's flicker. Everything else belongs to the microscope,
+#: the camera or the robot itself and is drawn once per dataset.
+SCAN_FIELDS = ("rotation_deg", "tilt_deg", "tilt_azimuth_deg", "offset_um", "drift_um", "flicker")
+
+
+def scan_params(rng: np.random.Generator, microscope: ScanParams | None) -> ScanParams:
+    """One scan's parameters: all drawn, or the pose drawn on a fixed ``microscope``."""
+    p = draw_params(rng)
+    if microscope is None:
+        return p
+    return replace(microscope, **{k: getattr(p, k) for k in SCAN_FIELDS})
+
+
 def _freq_grid(pixel_um: float) -> tuple[torch.Tensor, torch.Tensor]:
     f = torch.fft.fftfreq(PAD_SIZE, d=pixel_um, dtype=torch.float64)
     return torch.meshgrid(f, f, indexing="ij")
@@ -357,21 +371,38 @@ def expose(
 
 # --------------------------------------------------------------------------- dataset
 def write_dataset(
-    shape: str, n: int, out: Path, *, seed: int, frames_per_scan: int, jpeg_quality: int
+    shape: str,
+    n: int,
+    out: Path,
+    *,
+    seed: int,
+    frames_per_scan: int,
+    jpeg_quality: int,
+    microscope_seed: int | None = None,
 ) -> dict[str, object]:
-    """Render ``n`` frames in z-scans of ``frames_per_scan`` into ``out`` (OTMR layout)."""
+    """Render ``n`` frames in z-scans of ``frames_per_scan`` into ``out`` (OTMR layout).
+
+    With ``microscope_seed`` the optics, camera and robot are drawn once from
+    that seed (a training and a test set made with the same one share them,
+    as two recordings on one microscope do) and only the pose changes per scan.
+    """
     out.mkdir(parents=True, exist_ok=True)
     if any(out.iterdir()):
         raise SystemExit(f"{out}: folder is not empty")
     rng = np.random.default_rng(seed)
     sensor = make_sensor(rng, jpeg_quality)
+    scope = None
+    if microscope_seed is not None:
+        scope_rng = np.random.default_rng(microscope_seed)
+        sensor = make_sensor(scope_rng, jpeg_quality)
+        scope = draw_params(scope_rng)
     lines, scans = [], []
     n_scans = math.ceil(n / frames_per_scan)
     t0 = time.perf_counter()
     for s in tqdm(range(n_scans), desc=f"{shape} scans", unit="scan"):
         count = min(frames_per_scan, n - s * frames_per_scan)
         depths = np.sort(rng.uniform(-5.0, 5.0, count))
-        p = draw_params(rng)
+        p = scan_params(rng, scope)
         frames = expose(render_intensity(p, shape, depths), p, sensor, rng)
         for f, (img, z) in enumerate(zip(frames, depths, strict=True)):
             name = f"h{s:04d}_{f:04d}.png"
@@ -385,6 +416,7 @@ def write_dataset(
         "n_frames": n,
         "seed": seed,
         "jpeg_quality": jpeg_quality,
+        "microscope_seed": microscope_seed,
         "seconds": round(time.perf_counter() - t0, 1),
         "scans": scans,
     }
@@ -411,6 +443,12 @@ def main() -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--frames-per-scan", type=int, default=20)
     parser.add_argument("--jpeg", type=int, default=95, help="JPEG quality; 0: none")
+    parser.add_argument(
+        "--microscope-seed",
+        type=int,
+        default=None,
+        help="draw optics, camera and robot once from this seed (only the pose varies per scan)",
+    )
     parser.add_argument("--preview", type=Path, help="write one scan as a tiled PNG instead")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -427,6 +465,7 @@ def main() -> None:
         seed=args.seed,
         frames_per_scan=args.frames_per_scan,
         jpeg_quality=args.jpeg,
+        microscope_seed=args.microscope_seed,
     )
     print(f"wrote {args.n} frames of {args.robot} to {args.out} in {rec['seconds']} s")
 
