@@ -44,7 +44,7 @@ from microdepth.models import (
     PhysicsFusionRegressor,
     PhysicsOnlyRegressor,
 )
-from microdepth.physics import locate_robots
+from microdepth.physics import PhysicsBranch, locate_robots
 from microdepth.samples import real_frame_paths
 
 __all__ = ["export_onnx"]
@@ -74,7 +74,7 @@ class _OnnxGraph(nn.Module):
     def _features(self, m: Any, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
         if isinstance(m, PhysicsFusionRegressor):
             deep = m.backbone.forward_features(images)
-            return torch.cat([deep, self._physics(m.physics, images, boxes).to(deep.dtype)], 1)
+            return m.join(deep, self._physics(m.physics, images, boxes))  # type: ignore[no-any-return]
         if isinstance(m, PhysicsOnlyRegressor):
             out: torch.Tensor = m.mlp(self._physics(m.physics, images, boxes))
             return out
@@ -139,7 +139,8 @@ def export_onnx(
     Raises
     ------
     ConfigError
-        Without the ``onnx`` package.
+        Without the ``onnx`` package, or for a physics branch with the
+        ``signed`` measures (not exportable).
     """
     if importlib.util.find_spec("onnx") is None:
         raise ConfigError(
@@ -156,6 +157,12 @@ def export_onnx(
         if meta.uncertainty.kind == "model":
             scale = meta.uncertainty.scale
     model = model.cpu().float().eval()
+    signed = [m.measures for m in model.modules() if isinstance(m, PhysicsBranch)]
+    if any(measures != "paper" for measures in signed):
+        raise ConfigError(
+            f"ONNX export covers the paper's focus measures only; this model's physics branch "
+            f"uses measures={signed[0]!r} (its background median has no ONNX form here)"
+        )
     graph = _OnnxGraph(model, sigma_scale=scale).eval()
     images, boxes = _example_inputs(preprocessing)
     out = Path(path)

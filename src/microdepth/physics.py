@@ -24,21 +24,38 @@ from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, check_frames
 from microdepth.grids import GridSpec, grid_partition, localise, parse_grid
 from microdepth.io import read_frame
 from microdepth.preprocess import OUT_SIZE, ROI_SIZE, preprocess_frame, to_uint8
+from microdepth.signed import SIGNED_METRICS, signed_features
 
 __all__ = [
+    "MEASURES",
     "FeatureTable",
     "PhysicsBranch",
     "extract_features",
     "feature_names",
     "features_for_files",
     "locate_robots",
+    "measure_names",
 ]
 
 
-def feature_names(grid: str | GridSpec = "adaptive") -> list[str]:
+#: Measure sets per cell: ``paper`` (the six focus measures, even in z; the
+#: reproduction's default) and ``signed`` (those six, then the two odd in z of
+#: `microdepth.signed`).
+MEASURES: dict[str, tuple[str, ...]] = {"paper": METRICS, "signed": METRICS + SIGNED_METRICS}
+
+
+def measure_names(measures: str = "paper") -> tuple[str, ...]:
+    """The per-cell measure names of a measure set (a key of `MEASURES`)."""
+    if measures not in MEASURES:
+        raise InputError(f"measures must be one of {', '.join(MEASURES)}, got {measures!r}")
+    return MEASURES[measures]
+
+
+def feature_names(grid: str | GridSpec = "adaptive", measures: str = "paper") -> list[str]:
     """Column names ``c{cell:02d}_{metric}`` in feature order (cell-major)."""
     spec = parse_grid(grid)
-    return [f"c{cell:02d}_{metric}" for cell in range(spec.num_cells) for metric in METRICS]
+    names = measure_names(measures)
+    return [f"c{cell:02d}_{metric}" for cell in range(spec.num_cells) for metric in names]
 
 
 def locate_robots(
@@ -72,6 +89,7 @@ def extract_features(
     *,
     boxes: np.ndarray | torch.Tensor | None = None,
     engine: str = "auto",
+    measures: str = "paper",
 ) -> torch.Tensor:
     """Raw focus features of a batch of frames on a grid.
 
@@ -86,12 +104,16 @@ def extract_features(
         Robot boxes for the adaptive grid, if already known (skips localisation).
     engine : {"auto", "torch", "fused"}
         Implementation of the focus measures (see `microdepth.focus.focus_features`).
+    measures : {"paper", "signed"}
+        The measure set (`MEASURES`): the six focus measures, or those and the
+        two signed ones of `microdepth.signed` (the robot boxes then also give
+        the background level, for any grid).
 
     Returns
     -------
-    (B, cells, 6) float32 tensor on the frames' device, metrics in
-    `microdepth.focus.METRICS` order, cells in the grid's slot order, raw
-    scale (no log, no standardisation).
+    (B, cells, M) float32 tensor on the frames' device, M = 6 (``paper``) or
+    8 (``signed``), metrics in ``MEASURES[measures]`` order, cells in the
+    grid's slot order, raw scale (no log, no standardisation).
 
     Examples
     --------
@@ -100,37 +122,48 @@ def extract_features(
     torch.Size([2, 4, 6])
     """
     spec = parse_grid(grid)
+    signed = measure_names(measures) != METRICS
     raw = (
         torch.from_numpy(np.ascontiguousarray(frames)) if isinstance(frames, np.ndarray) else frames
     )
     x = check_frames(raw)  # (B, H, W), dtype kept: uint8 is never converted here
     b, h, w = x.shape
-    if spec.kind == "adaptive" and boxes is None:
+    if (spec.kind == "adaptive" or signed) and boxes is None:
         boxes, _ = locate_robots(x if x.dtype == torch.uint8 else as_float_frames(x))
     part = grid_partition(spec, (h, w), boxes, batch=b, device=x.device)
-    return focus_features(raw, part, engine=engine)
+    paper = focus_features(raw, part, engine=engine)
+    if not signed:
+        return paper
+    assert boxes is not None  # located above
+    odd = signed_features(as_float_frames(x), part, torch.as_tensor(boxes))
+    return torch.cat((paper, odd.to(paper.device)), dim=-1)
 
 
 class PhysicsBranch(nn.Module):
-    """Physics features as a network branch: (B, 1, H, W) frames -> (B, cells * 6).
+    """Physics features as a network branch: (B, 1, H, W) frames -> (B, cells * M).
 
     The features are computed without gradient (they are inputs, like the
-    image), passed through log1p and standardised with ``feature_mean`` and
-    ``feature_std``, buffers fitted on the training set (`fit_normalisation`)
-    and saved with the model.
+    image), transformed (log1p for the six focus measures, which span
+    1e-3..1e6; the signed measures, dimensionless and of either sign, as they
+    are) and standardised with ``feature_mean`` and ``feature_std``, buffers
+    fitted on the training set (`fit_normalisation`) and saved with the model.
 
     Parameters
     ----------
     grid : str
         Any grid `parse_grid` accepts.
+    measures : {"paper", "signed"}
+        The measure set (`MEASURES`): M = 6 or 8 per cell.
     """
 
-    def __init__(self, grid: str | GridSpec = "adaptive") -> None:
+    def __init__(self, grid: str | GridSpec = "adaptive", measures: str = "paper") -> None:
         super().__init__()
         self.spec = parse_grid(grid)
         self.grid = self.spec.name
+        self.measures = measures
+        self.num_metrics = len(measure_names(measures))
         self.num_cells = self.spec.num_cells
-        self.num_features = self.num_cells * NUM_METRICS
+        self.num_features = self.num_cells * self.num_metrics
         self.feature_mean: torch.Tensor
         self.feature_std: torch.Tensor
         self.register_buffer("feature_mean", torch.zeros(self.num_features))
@@ -138,23 +171,29 @@ class PhysicsBranch(nn.Module):
 
     @torch.no_grad()
     def raw_features(self, images: torch.Tensor, boxes: torch.Tensor | None = None) -> torch.Tensor:
-        """(B, 1, H, W) images in [0, 1] -> (B, cells, 6) raw features."""
-        return extract_features(images, self.spec, boxes=boxes)
+        """(B, 1, H, W) images in [0, 1] -> (B, cells, M) raw features."""
+        return extract_features(images, self.spec, boxes=boxes, measures=self.measures)
+
+    def transform(self, raw: torch.Tensor) -> torch.Tensor:
+        """(B, cells, M) raw features -> (B, cells * M): log1p of the six, the rest as they are."""
+        if self.num_metrics == NUM_METRICS:
+            return torch.log1p(raw.reshape(raw.shape[0], -1).clamp(min=0.0))
+        even = torch.log1p(raw[..., :NUM_METRICS].clamp(min=0.0))
+        return torch.cat((even, raw[..., NUM_METRICS:]), dim=-1).reshape(raw.shape[0], -1)
 
     def normalise(self, raw: torch.Tensor) -> torch.Tensor:
-        """(B, cells, 6) raw features -> (B, cells * 6) standardised log1p features."""
-        flat = torch.log1p(raw.reshape(raw.shape[0], -1).clamp(min=0.0))
-        return (flat - self.feature_mean) / self.feature_std
+        """(B, cells, M) raw features -> (B, cells * M) standardised features."""
+        return (self.transform(raw) - self.feature_mean) / self.feature_std
 
     @torch.no_grad()
     def fit_normalisation(self, raw: torch.Tensor) -> None:
-        """Set the standardisation buffers from (N, cells, 6) raw training features."""
-        if raw.ndim != 3 or raw.shape[1:] != (self.num_cells, NUM_METRICS):
+        """Set the standardisation buffers from (N, cells, M) raw training features."""
+        if raw.ndim != 3 or raw.shape[1:] != (self.num_cells, self.num_metrics):
             raise InputError(
-                f"raw: expected (N, {self.num_cells}, {NUM_METRICS}) features, "
+                f"raw: expected (N, {self.num_cells}, {self.num_metrics}) features, "
                 f"got {tuple(raw.shape)}"
             )
-        flat = torch.log1p(raw.reshape(raw.shape[0], -1).to(torch.float64).clamp(min=0.0))
+        flat = self.transform(raw.to(torch.float64))
         mean = flat.mean(0)
         std = flat.std(0, unbiased=False)
         # Features constant over the training set (e.g. a coarse cell always
@@ -167,7 +206,9 @@ class PhysicsBranch(nn.Module):
         return self.normalise(self.raw_features(images, boxes))
 
     def extra_repr(self) -> str:
-        return f"grid={self.grid!r}, num_features={self.num_features}"
+        return (
+            f"grid={self.grid!r}, measures={self.measures!r}, num_features={self.num_features}"
+        )
 
 
 @dataclass
@@ -175,7 +216,7 @@ class FeatureTable:
     """Result of `features_for_files`: good rows plus the files that failed."""
 
     files: list[Path] = field(default_factory=list)
-    features: list[np.ndarray] = field(default_factory=list)  # each (cells, 6)
+    features: list[np.ndarray] = field(default_factory=list)  # each (cells, M)
     found: list[bool] = field(default_factory=list)
     failures: list[tuple[Path, str]] = field(default_factory=list)
 
@@ -202,15 +243,17 @@ def features_for_files(
     roi_size: int | None = ROI_SIZE,
     batch_size: int = 64,
     progress: bool = False,
+    measures: str = "paper",
 ) -> FeatureTable:
     """Physics features of frame files; a bad file is recorded, never fatal.
 
     Frames of equal size are batched together. With ``preprocess`` each frame
     goes through `microdepth.preprocess.preprocess_frame` first (ROI and
     resize, so all frames end up ``out_size`` square); without it the frame
-    is used as read.
+    is used as read. ``measures`` picks the measure set (`MEASURES`).
     """
     spec = parse_grid(grid)
+    measure_names(measures)  # a bad name fails before any file is read
     table = FeatureTable()
     done: dict[int, tuple[Path, np.ndarray, bool]] = {}
     pending: list[tuple[int, Path, np.ndarray]] = []
@@ -223,9 +266,9 @@ def features_for_files(
             x = torch.from_numpy(np.stack([a for _, _, a in items]))
             found = torch.ones(len(items), dtype=torch.bool)
             boxes = None
-            if spec.kind == "adaptive":
+            if spec.kind == "adaptive" or measures != "paper":
                 boxes, found = locate_robots(x)
-            feats = extract_features(x, spec, boxes=boxes).numpy()
+            feats = extract_features(x, spec, boxes=boxes, measures=measures).numpy()
             for k, (i, p, _) in enumerate(items):
                 done[i] = (p, feats[k], bool(found[k]))
         pending.clear()

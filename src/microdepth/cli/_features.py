@@ -28,6 +28,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--grid", default="adaptive", help="adaptive (default), adaptive:FxC or uniform:N"
     )
     p.add_argument(
+        "--measures",
+        choices=("paper", "signed"),
+        default="paper",
+        help="paper (default: the six focus measures) or signed (those and contrast, curvature: "
+        "two measures odd in z)",
+    )
+    p.add_argument(
         "--preprocess",
         action=argparse.BooleanOptionalAction,
         default=True,
@@ -44,7 +51,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    names = feature_names(args.grid)
+    names = feature_names(args.grid, args.measures)
     paths = list_frames(args.paths)
     if not paths:
         print(
@@ -52,7 +59,12 @@ def run(args: argparse.Namespace) -> int:
         )
         return 2
     table = features_for_files(
-        paths, args.grid, preprocess=args.preprocess, out_size=args.image_size, progress=True
+        paths,
+        args.grid,
+        preprocess=args.preprocess,
+        out_size=args.image_size,
+        progress=True,
+        measures=args.measures,
     )
     rows = (
         [str(p), *(float(v) for v in f.ravel())]

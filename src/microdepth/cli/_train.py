@@ -25,6 +25,8 @@ _FLAGS = {
     "z_step": "z_step_um",
     "model": "model",
     "grid": "grid",
+    "measures": "measures",
+    "fusion": "fusion",
     "weights": "weights",
     "out": "out",
     "epochs": "epochs",
@@ -70,6 +72,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--model", help="model name (microdepth models); default physics-resnet50")
     p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
+    p.add_argument(
+        "--measures",
+        choices=("paper", "signed"),
+        help="physics measures per cell: paper (default: the six focus measures) or signed "
+        "(those and two odd in z, which tell the side of focus)",
+    )
+    p.add_argument(
+        "--fusion",
+        choices=("concat", "mlp"),
+        help="how a physics-<backbone> model joins its physics features: concat (default, the "
+        "paper's) or mlp (LayerNorm, Linear, GELU, Linear to 64 first)",
+    )
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
     p.add_argument("--out", help="run folder (default runs/train)")
     p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")

@@ -54,7 +54,12 @@ from microdepth.models._base import (
     DepthRegressor,
     GrayToImageNet,
 )
-from microdepth.models._fusion import DeepEnsemble, PhysicsFusionRegressor, PhysicsOnlyRegressor
+from microdepth.models._fusion import (
+    FUSIONS,
+    DeepEnsemble,
+    PhysicsFusionRegressor,
+    PhysicsOnlyRegressor,
+)
 from microdepth.models._inference import LAYOUTS, inference_form, inference_network
 from microdepth.models._registry import (
     ModelBuilder,
@@ -68,6 +73,7 @@ from microdepth.models._registry import (
 from microdepth.models._weights import imagenet_weights_path
 
 __all__ = [
+    "FUSIONS",
     "HEADS",
     "IMAGENET_MEAN",
     "IMAGENET_STD",

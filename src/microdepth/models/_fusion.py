@@ -13,14 +13,21 @@ from microdepth.models._base import DepthRegressor
 from microdepth.physics import PhysicsBranch, locate_robots
 
 
+#: How `PhysicsFusionRegressor` joins the physics features to the backbone's.
+FUSIONS = ("concat", "mlp")
+
+
 class PhysicsFusionRegressor(DepthRegressor):
-    """The paper's model: physics features concatenated before the final linear layer.
+    """The paper's model: physics features joined to the backbone's before the final linear layer.
 
     ``forward_features(images) = cat(backbone.forward_features(images),
-    physics(images))``, width ``backbone.num_features + physics.num_features``
-    (2048 + 312 for ``physics-resnet50`` on the adaptive grid); the head is a
-    new ``nn.Linear`` over that concatenation. The backbone's own head is
-    dropped.
+    fuse(physics(images)))``; the head is a new ``nn.Linear`` over that
+    concatenation. The backbone's own head is dropped. With ``fusion="concat"``
+    (the paper's) ``fuse`` is the identity, width ``backbone.num_features +
+    physics.num_features`` (2048 + 312 for ``physics-resnet50`` on the
+    adaptive grid); with ``"mlp"`` the physics features get layers of their
+    own, ``LayerNorm -> Linear -> GELU -> Linear`` to ``fusion_width``, width
+    ``backbone.num_features + fusion_width``.
 
     Parameters
     ----------
@@ -28,18 +35,48 @@ class PhysicsFusionRegressor(DepthRegressor):
         Any model of this module except another fusion model.
     grid : str
         ``"adaptive"`` or ``"uniform:N"``, passed to `PhysicsBranch`.
+    measures : {"paper", "signed"}
+        The physics branch's measure set (`microdepth.physics.MEASURES`).
+    fusion : {"concat", "mlp"}
+        See above (`FUSIONS`).
+    fusion_width : int
+        Output width of the ``mlp`` fusion (and of its hidden layer).
     """
 
-    def __init__(self, backbone: DepthRegressor, grid: str = "adaptive") -> None:
+    def __init__(
+        self,
+        backbone: DepthRegressor,
+        grid: str = "adaptive",
+        *,
+        measures: str = "paper",
+        fusion: str = "concat",
+        fusion_width: int = 64,
+    ) -> None:
+        if fusion not in FUSIONS:
+            raise ConfigError(f"fusion must be one of {', '.join(FUSIONS)}, got {fusion!r}")
         super().__init__(backbone.image_size)
         backbone.head = nn.Identity()  # unused: the fused head replaces it
         self.backbone = backbone
-        self.physics = PhysicsBranch(grid=grid)
+        self.physics = PhysicsBranch(grid=grid, measures=measures)
         self.grid = grid
-        self.num_features = backbone.num_features + int(self.physics.num_features)
+        self.fusion = fusion
+        n_phys = int(self.physics.num_features)
+        self.fuse: nn.Module = nn.Identity()
+        if fusion == "mlp":
+            width = int(fusion_width)
+            self.fuse = nn.Sequential(
+                nn.LayerNorm(n_phys), nn.Linear(n_phys, width), nn.GELU(), nn.Linear(width, width)
+            )
+            n_phys = width
+        self.num_features = backbone.num_features + n_phys
         self.head = nn.Linear(self.num_features, 1)
 
     uses_boxes = True
+
+    def join(self, deep: torch.Tensor, phys: torch.Tensor) -> torch.Tensor:
+        """(B, D) backbone and (B, P) normalised physics features -> (B, num_features)."""
+        fused: torch.Tensor = self.fuse(phys.to(deep.dtype))
+        return torch.cat([deep, fused], dim=1)
 
     def forward_features(
         self, images: torch.Tensor, boxes: torch.Tensor | None = None
@@ -51,17 +88,21 @@ class PhysicsFusionRegressor(DepthRegressor):
         with torch.autocast(device_type=images.device.type, enabled=False):
             phys = self.physics(images.float(), boxes)
         deep = self.backbone.forward_features(images)
-        return torch.cat([deep, phys.to(deep.dtype)], dim=1)
+        return self.join(deep, phys)
 
 
 class PhysicsOnlyRegressor(DepthRegressor):
     """Physics features alone through a small MLP (``312 -> 256 -> 64 -> 1`` by default)."""
 
     def __init__(
-        self, image_size: int = 224, grid: str = "adaptive", hidden: tuple[int, ...] = (256, 64)
+        self,
+        image_size: int = 224,
+        grid: str = "adaptive",
+        hidden: tuple[int, ...] = (256, 64),
+        measures: str = "paper",
     ) -> None:
         super().__init__(image_size)
-        self.physics = PhysicsBranch(grid=grid)
+        self.physics = PhysicsBranch(grid=grid, measures=measures)
         self.grid = grid
         layers: list[nn.Module] = []
         width = int(self.physics.num_features)

@@ -71,7 +71,10 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
     **kwargs
         ``image_size`` (default 224) for all; ``weights`` (``"none"``,
         ``"imagenet"`` or a path) for torchvision backbones; ``grid``
-        (``"adaptive"`` or ``"uniform:N"``) for physics models; ``head``
+        (``"adaptive"`` or ``"uniform:N"``), ``measures`` (``"paper"``, the
+        default, or ``"signed"``; `microdepth.physics.MEASURES`) for physics
+        models; ``fusion`` (``"concat"``, the default, or ``"mlp"``; see
+        `PhysicsFusionRegressor`) and ``fusion_width`` for fused ones; ``head``
         (``"point"``, the default, or ``"gaussian"``; see `HEADS`) for all.
 
     Returns
@@ -96,11 +99,13 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
             raise ConfigError(f"model {canonical!r}: bad keyword argument ({exc})") from None
     elif canonical.startswith("physics-"):
         grid = kwargs.pop("grid", "adaptive")
+        fused = {k: kwargs.pop(k) for k in _FUSED_KWARGS if k in kwargs}
         backbone = create_model(canonical[len("physics-") :], **kwargs)
         if isinstance(backbone, PhysicsFusionRegressor | PhysicsOnlyRegressor):
             raise ConfigError(f"{name!r}: the backbone of a physics model cannot be physics")
-        model = PhysicsFusionRegressor(backbone, grid=grid)
+        model = PhysicsFusionRegressor(backbone, grid=grid, **fused)
         kwargs["grid"] = grid
+        kwargs.update(fused)
     else:
         model = _build_torchvision(canonical[3:], **kwargs)
     if head != "point":
@@ -156,9 +161,14 @@ def _resnet50(image_size: int = 224, weights: str | None = "none") -> DepthRegre
     return TorchvisionRegressor("resnet50", image_size=image_size, weights=weights)
 
 
+#: Keyword arguments of `PhysicsFusionRegressor` beyond the grid (kept in ``model_kwargs``).
+_FUSED_KWARGS = ("measures", "fusion", "fusion_width")
+
+
 def _physics_builder(backbone: str) -> ModelBuilder:
     def build(grid: str = "adaptive", **kwargs: Any) -> DepthRegressor:
-        return PhysicsFusionRegressor(_REGISTRY[backbone](**kwargs), grid=grid)
+        fused = {k: kwargs.pop(k) for k in _FUSED_KWARGS if k in kwargs}
+        return PhysicsFusionRegressor(_REGISTRY[backbone](**kwargs), grid=grid, **fused)
 
     build.__doc__ = f"{backbone} fused with the physics branch."
     return build
@@ -170,8 +180,11 @@ for _backbone in ("cnn", "resnet18", "resnet50"):
 
 @register_model("physics-only")
 def _physics_only(
-    image_size: int = 224, grid: str = "adaptive", weights: str | None = "none"
+    image_size: int = 224,
+    grid: str = "adaptive",
+    weights: str | None = "none",
+    measures: str = "paper",
 ) -> DepthRegressor:
     if weights is not None and str(weights).lower() != "none":
         raise ConfigError("physics-only has no pretrained weights; use --weights none")
-    return PhysicsOnlyRegressor(image_size=image_size, grid=grid)
+    return PhysicsOnlyRegressor(image_size=image_size, grid=grid, measures=measures)

@@ -13,7 +13,8 @@ import torch
 import yaml
 
 from microdepth._errors import ConfigError
-from microdepth.models import HEADS, resolve_model_name
+from microdepth.models import FUSIONS, HEADS, resolve_model_name
+from microdepth.physics import MEASURES
 
 #: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
 _SAME_RUN = {"same_run": True}
@@ -36,6 +37,10 @@ class TrainConfig:
         `create_model` name; physics grid (``"adaptive"`` or ``"uniform:N"``,
         used by physics models only); ``"none"``, ``"imagenet"`` (local
         torch cache only) or a weights file.
+    measures, fusion
+        Physics models only: the measure set (``"paper"`` or ``"signed"``,
+        `microdepth.physics.MEASURES`); how a fused model joins them to the
+        backbone (``"concat"``, the paper's, or ``"mlp"``; fusion models only).
     epochs, batch_size, lr, weight_decay
         Adam with a constant learning rate; ``batch_size`` is global.
     image_size, preprocess, roi_size
@@ -60,6 +65,8 @@ class TrainConfig:
     z_step_um: float | None = field(default=None, metadata=_SAME_RUN)
     model: str = field(default="physics-resnet50", metadata=_SAME_RUN)
     grid: str = field(default="adaptive", metadata=_SAME_RUN)
+    measures: str = field(default="paper", metadata=_SAME_RUN)
+    fusion: str = field(default="concat", metadata=_SAME_RUN)
     weights: str = field(default="none", metadata=_SAME_RUN)
     epochs: int = 20
     batch_size: int = field(default=16, metadata=_SAME_RUN)
@@ -115,6 +122,8 @@ class TrainConfig:
             (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
             (self.head in HEADS, "head", " or ".join(HEADS), self.head),
             (self.ensemble >= 1, "ensemble", "at least 1 member", self.ensemble),
+            (self.measures in MEASURES, "measures", " or ".join(MEASURES), self.measures),
+            (self.fusion in FUSIONS, "fusion", " or ".join(FUSIONS), self.fusion),
         ]
         for ok, name, expected, got in checks:
             if not ok:

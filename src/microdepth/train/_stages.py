@@ -300,6 +300,10 @@ def make_model(cfg: TrainConfig) -> DepthRegressor:
     name = resolve_model_name(cfg.model)
     if name.startswith("physics"):
         kwargs["grid"] = cfg.grid
+        if cfg.measures != "paper":
+            kwargs["measures"] = cfg.measures
+        if cfg.fusion != "concat":
+            kwargs["fusion"] = cfg.fusion
     if cfg.weights.lower() != "none":
         kwargs["weights"] = cfg.weights
     if cfg.head != "point":
