@@ -74,7 +74,7 @@ class _OnnxGraph(nn.Module):
     def _features(self, m: Any, images: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
         if isinstance(m, PhysicsFusionRegressor):
             deep = m.backbone.forward_features(images)
-            return m.join(deep, self._physics(m.physics, images, boxes))  # type: ignore[no-any-return]
+            return m.join(deep, self._physics(m.physics, images, boxes))
         if isinstance(m, PhysicsOnlyRegressor):
             out: torch.Tensor = m.mlp(self._physics(m.physics, images, boxes))
             return out

@@ -206,9 +206,7 @@ class PhysicsBranch(nn.Module):
         return self.normalise(self.raw_features(images, boxes))
 
     def extra_repr(self) -> str:
-        return (
-            f"grid={self.grid!r}, measures={self.measures!r}, num_features={self.num_features}"
-        )
+        return f"grid={self.grid!r}, measures={self.measures!r}, num_features={self.num_features}"
 
 
 @dataclass

@@ -43,7 +43,7 @@ _MIN_BACKGROUND = 1e-3  # a background darker than this (in [0, 1]) is taken as 
 
 def _blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur of (B, H, W), radius 4 sigma, borders reflected (reflect-101)."""
-    radius = min(int(math.ceil(4.0 * sigma)), x.shape[-1] - 1, x.shape[-2] - 1)
+    radius = min(math.ceil(4.0 * sigma), x.shape[-1] - 1, x.shape[-2] - 1)
     k = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
     taps = torch.exp(-0.5 * (k / sigma) ** 2)
     taps = taps / taps.sum()
@@ -106,7 +106,7 @@ def cell_means(maps: torch.Tensor, partition: Partition) -> torch.Tensor:
     Block sums come from an integral image (float64) read at the block
     edges, then are summed into cells.
     """
-    b, k, h, w = maps.shape
+    b, k, _, w = maps.shape
     re = partition.row_edges.to(maps.device)
     ce = partition.col_edges.to(maps.device)
     cells = partition.block_cell.to(maps.device)
@@ -123,7 +123,9 @@ def cell_means(maps: torch.Tensor, partition: Partition) -> torch.Tensor:
     return means.transpose(1, 2).to(torch.float32)
 
 
-def signed_features(frames: torch.Tensor, partition: Partition, boxes: torch.Tensor) -> torch.Tensor:
+def signed_features(
+    frames: torch.Tensor, partition: Partition, boxes: torch.Tensor
+) -> torch.Tensor:
     """Signed measures pooled per cell: (B, H, W) frames in [0, 1] -> (B, N, 2) float32.
 
     ``boxes`` (B, 4) are the robot boxes the background is estimated around;

@@ -12,7 +12,6 @@ from microdepth._errors import ConfigError
 from microdepth.models._base import DepthRegressor
 from microdepth.physics import PhysicsBranch, locate_robots
 
-
 #: How `PhysicsFusionRegressor` joins the physics features to the backbone's.
 FUSIONS = ("concat", "mlp")
 
