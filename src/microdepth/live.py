@@ -457,7 +457,7 @@ class CoreZStage:
 
 
 @dataclass(frozen=True)
-class LockRow:
+class LockRow(LiveRow):
     """One frame of a focus lock: the `LiveRow` fields and what the lock did.
 
     ``filtered_depth_um``: the lock's filtered depth at ``stage_um``, the stage
@@ -465,22 +465,12 @@ class LockRow:
     it (NaN: none); ``action``: ``move``, ``rate_limit``, ``limit`` (moved;
     the step or the position clipped), ``hold`` (on target), ``no_track``,
     ``off`` (lock disabled), ``skip: STATUS`` (not ``ok``: no move) or
-    ``stop`` (the lock gave up).
+    ``stop`` (the lock gave up). The three lock fields are keyword-only.
     """
 
-    frame: int
-    time_s: float
-    name: str
-    depth_um: float
-    sigma_um: float
-    status: str
-    filtered_depth_um: float
-    filtered_sigma_um: float
-    stage_um: float
-    command_um: float
-    action: str
-    latency_ms: float
-    detail: str = ""
+    stage_um: float = field(kw_only=True)
+    command_um: float = field(kw_only=True)
+    action: str = field(kw_only=True)
 
 
 def format_lock_row(row: LockRow) -> str:
@@ -679,8 +669,8 @@ def lock(
             summary.stopped = f"no usable depth for {focus_lock.max_missing} frames in a row"
         latency = (time.perf_counter() - arrived) * 1e3
         return LockRow(
-            frame.index, float(frame.time_s), frame.name, depth, sigma, status, fd, fs, stage,
-            command, action, latency, detail,
+            frame.index, float(frame.time_s), frame.name, depth, sigma, status, fd, fs, latency,
+            detail, stage_um=stage, command_um=command, action=action,
         )  # fmt: skip
 
     _run(
