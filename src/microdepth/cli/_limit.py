@@ -6,16 +6,9 @@ import argparse
 
 import numpy as np
 
-from microdepth.cli._args import (
-    IncreasingPair,
-    finite_float,
-    image_size,
-    int_at_least,
-    positive_float,
-    positive_int,
-)
-from microdepth.simulate import depth_crlb, list_robots, write_bound
-from microdepth.simulate._render import MIN_SIZE
+from microdepth.cli._args import image_size, positive_float, positive_int
+from microdepth.cli._simulate import add_optics_options
+from microdepth.simulate import depth_crlb, write_bound
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -29,11 +22,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "and limit.png into --out."
         ),
     )
-    p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
-    p.add_argument(
-        "--z-range", type=finite_float, nargs=2, action=IncreasingPair, default=(-8.0, 8.0),
-        metavar=("LO", "HI"), help="depth range in um, LO < HI (default -8 8)",
-    )  # fmt: skip
+    add_optics_options(p)
     p.add_argument("--n-depths", type=positive_int, default=20, help="depths (default 20)")
     p.add_argument(
         "--photons", type=positive_float, default=None,
@@ -43,16 +32,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--image-size", type=image_size, default=224,
         help="network input side after the 256 px ROI (default 224)",
     )  # fmt: skip
-    p.add_argument(
-        "--size",
-        type=int_at_least(MIN_SIZE),
-        default=256,
-        help=f"frame side in pixels, >= {MIN_SIZE} (default 256)",
-    )
-    p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
-    p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 

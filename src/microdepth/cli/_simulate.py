@@ -16,6 +16,28 @@ from microdepth.simulate import list_robots, simulate_dataset
 from microdepth.simulate._render import MIN_SIZE
 
 
+def add_optics_options(p: argparse.ArgumentParser) -> None:
+    """Add the options of a simulated setup, shared by ``simulate`` and ``limit``.
+
+    They are ``--robot``, ``--z-range``, ``--size``, ``--preset``, ``--device``
+    (of the optics) and ``--quiet``.
+    """
+    p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
+    p.add_argument(
+        "--z-range", type=finite_float, nargs=2, action=IncreasingPair, default=(-8.0, 8.0),
+        metavar=("LO", "HI"), help="depth range in um, LO < HI (default -8 8)",
+    )  # fmt: skip
+    p.add_argument(
+        "--size",
+        type=int_at_least(MIN_SIZE),
+        default=256,
+        help=f"frame side in pixels, >= {MIN_SIZE} (default 256)",
+    )
+    p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
+    p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "simulate",
@@ -25,33 +47,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "write PNG frames, labels.txt and simulation.json into --out."
         ),
     )
-    p.add_argument("--robot", default="spring", help=f"robot type: {', '.join(list_robots())}")
+    add_optics_options(p)
     p.add_argument("--n", type=positive_int, required=True, help="number of frames")
     p.add_argument("--out", required=True, help="output folder (empty or a previous output)")
-    p.add_argument(
-        "--z-range", type=finite_float, nargs=2, action=IncreasingPair, default=(-8.0, 8.0),
-        metavar=("LO", "HI"), help="depth range in um, LO < HI (default -8 8)",
-    )  # fmt: skip
     p.add_argument(
         "--z-step", type=positive_float, default=None, help="piezo step in um (default: uniform)"
     )
     p.add_argument("--seed", type=nonnegative_int, default=0, help="random seed (default 0)")
     p.add_argument(
-        "--size",
-        type=int_at_least(MIN_SIZE),
-        default=256,
-        help=f"frame side in pixels, >= {MIN_SIZE} (default 256)",
-    )
-    p.add_argument("--preset", choices=("fast", "hifi"), default="fast", help="optics preset")
-    p.add_argument(
         "--frames-per-scan", type=positive_int, default=None,
         help="frames per pose (default 20, or every step with --z-step)",
     )  # fmt: skip
-    p.add_argument("--device", default="cpu", help="torch device for the optics (cpu, cuda)")
     p.add_argument(
         "--overwrite", action="store_true", help="allow a non-empty folder that is not an output"
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
