@@ -31,32 +31,17 @@ def autocast(device: torch.device, enabled: bool) -> Iterator[None]:
         yield
 
 
-def predict_arrays(
-    model: nn.Module,
-    dataset: Any,
-    *,
-    batch_size: int,
-    device: torch.device,
-    amp: bool = False,
-    progress: bool = False,
-    desc: str = "predict",
-) -> tuple[np.ndarray, np.ndarray]:
-    """Run ``model`` over a dataset of ``(image, depth_um)`` pairs.
+def predict_arrays(model: nn.Module, dataset: Any, **options: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Run ``model`` over a dataset of ``(image, depth_um)`` pairs: the depths only.
+
+    ``options`` are `predict_distribution`'s keywords (``batch_size`` and
+    ``device`` required; ``amp``, ``progress``, ``desc``), without ``with_sigma``.
 
     Returns
     -------
     predicted, true : (N,) float64 ndarrays, in dataset order.
     """
-    pred, _, true = predict_distribution(
-        model,
-        dataset,
-        batch_size=batch_size,
-        device=device,
-        amp=amp,
-        progress=progress,
-        desc=desc,
-        with_sigma=False,
-    )
+    pred, _, true = predict_distribution(model, dataset, with_sigma=False, **options)
     return pred, true
 
 
