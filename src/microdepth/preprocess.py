@@ -453,8 +453,8 @@ def shrink(frame: np.ndarray, factor: int) -> np.ndarray:
     """Shrink by an integer ``factor``: the mean of each ``factor`` x ``factor`` block.
 
     The last ``H % factor`` rows and ``W % factor`` columns, which fill no
-    block, are left out: OpenCV's area averaging is exact (and several times
-    faster) when the factor divides the size.
+    block, are left out: OpenCV's area averaging is exact when the factor
+    divides the size.
     """
     h, w = frame.shape[:2]
     factor = min(factor, h, w)
