@@ -9,13 +9,13 @@ from __future__ import annotations
 import csv
 import math
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
 
 pytest.importorskip("pymmcore_plus", reason="needs microdepth[mmcore]")
 
-from conftest import SmallModel
 from microdepth._errors import ConfigError
 from microdepth.live import (
     LOCK_COLUMNS,
@@ -30,6 +30,9 @@ from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
 from microdepth.predict import DepthEstimator
 from microdepth.simulate import create_robot
 from microdepth.sources import MMCoreSource
+
+if TYPE_CHECKING:  # the type of the `small_model` fixture
+    from conftest import SmallModel
 
 
 def scope_of(model: SmallModel, seed: int, **options: object) -> SimulatedMicroscope:

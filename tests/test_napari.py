@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import pytest
@@ -23,11 +24,13 @@ import pytest
 pytest.importorskip("napari", reason="needs microdepth[napari]")
 pytest.importorskip("pytestqt", reason="needs pytest-qt")
 
-from conftest import SmallModel
 from microdepth.napari._reader import get_reader, read_folder
 from microdepth.napari._widget import FINE_COLOUR, DepthWidget, frame_grid
 from microdepth.predict import CSV_COLUMNS
 from microdepth.samples import real_frame_paths
+
+if TYPE_CHECKING:  # the type of the `small_model` fixture
+    from conftest import SmallModel
 
 
 def test_the_manifest_names_real_commands() -> None:

@@ -9,18 +9,21 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 import pytest
 import tifffile
 
-from conftest import SmallModel
 from microdepth import DepthEstimator
 from microdepth._errors import ConfigError, InputError
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
 from microdepth.simulate import create_robot, render_scan
 from microdepth.tracking import DepthKalman, filter_series
+
+if TYPE_CHECKING:  # the type of the `small_model` fixture
+    from conftest import SmallModel
 
 RunCli = Callable[[str, list[str]], int]
 
