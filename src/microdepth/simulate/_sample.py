@@ -43,6 +43,14 @@ def _vec(values: tuple[float, float, float]) -> np.ndarray:
     return np.asarray(values, dtype=np.float64)
 
 
+def _axis_bounds(
+    a_um: tuple[float, float, float], b_um: tuple[float, float, float], radius_um: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """Box ``(lo, hi)`` around segment a-b grown by ``radius_um``: holds a solid of that axis."""
+    a, b = _vec(a_um), _vec(b_um)
+    return np.minimum(a, b) - radius_um, np.maximum(a, b) + radius_um
+
+
 class Primitive(Protocol):
     """A solid given by its signed distance function (negative inside), in um."""
 
@@ -88,8 +96,7 @@ class Capsule:
         return np.sqrt(np.sum(d * d, axis=-1)) - self.radius_um
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        a, b = _vec(self.a_um), _vec(self.b_um)
-        return np.minimum(a, b) - self.radius_um, np.maximum(a, b) + self.radius_um
+        return _axis_bounds(self.a_um, self.b_um, self.radius_um)
 
 
 @dataclass(frozen=True)
@@ -115,8 +122,7 @@ class Cylinder:
         return outside + np.minimum(np.maximum(d_rad, d_ax), 0.0)
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        a, b = _vec(self.a_um), _vec(self.b_um)
-        return np.minimum(a, b) - self.radius_um, np.maximum(a, b) + self.radius_um
+        return _axis_bounds(self.a_um, self.b_um, self.radius_um)
 
 
 @dataclass(frozen=True)
