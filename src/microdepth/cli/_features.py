@@ -11,6 +11,13 @@ from microdepth.io import list_frames, write_csv
 from microdepth.physics import feature_names, features_for_files
 
 
+def add_grid_option(p: argparse.ArgumentParser) -> None:
+    """Add ``--grid``: the grid spec `microdepth.grids.parse_grid` reads (shared with ``grid``)."""
+    p.add_argument(
+        "--grid", default="adaptive", help="adaptive (default), adaptive:FxC or uniform:N"
+    )
+
+
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "features",
@@ -24,9 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "paths", nargs="+", metavar="FRAME_OR_DIR", help="frame files or folders of frames"
     )
-    p.add_argument(
-        "--grid", default="adaptive", help="adaptive (default), adaptive:FxC or uniform:N"
-    )
+    add_grid_option(p)
     p.add_argument(
         "--preprocess",
         action=argparse.BooleanOptionalAction,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 
+from microdepth.cli._features import add_grid_option
 from microdepth.report import grid_overlay_for_file
 
 
@@ -14,9 +15,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Fine cells in cyan, coarse cells in amber (dashed), the robot box in red.",
     )
     p.add_argument("frame", metavar="FRAME", help="frame file")
-    p.add_argument(
-        "--grid", default="adaptive", help="adaptive (default), adaptive:FxC or uniform:N"
-    )
+    add_grid_option(p)
     p.add_argument(
         "--preprocess",
         action=argparse.BooleanOptionalAction,
