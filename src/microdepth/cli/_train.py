@@ -17,7 +17,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
-from microdepth.train import TrainConfig, load_config, train
+from microdepth.train import GAUSSIAN_LOSSES, TrainConfig, load_config, train
 
 # option name on the command line -> TrainConfig field
 _FLAGS = {
@@ -36,6 +36,7 @@ _FLAGS = {
     "fraction": "fraction",
     "seed": "seed",
     "head": "head",
+    "gaussian_loss": "gaussian_loss",
     "ensemble": "ensemble",
     "device": "device",
     "amp": "amp",
@@ -95,7 +96,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--head",
         choices=("point", "gaussian"),
-        help="point (default: depth, MSE) or gaussian (depth and log-variance, Gaussian NLL)",
+        help="point (default: depth, MSE) or gaussian (depth and log-variance)",
+    )
+    p.add_argument(
+        "--gaussian-loss",
+        choices=GAUSSIAN_LOSSES,
+        help="loss of --head gaussian: detached (default: the mean by MSE, the variance by the "
+        "Gaussian NLL with the mean held fixed), beta-nll (beta 0.5) or nll (plain)",
     )
     p.add_argument(
         "--ensemble",

@@ -16,9 +16,10 @@ A run folder holds
     the final config, the split, seed, library versions, device, per-epoch
     history and the test-split metrics of the best model.
 
-Uncertainty: ``head="gaussian"`` trains a mean and a log-variance with the
-Gaussian negative log-likelihood and keeps the epoch of lowest validation
-NLL; ``ensemble=K`` trains K members (initialisation and shuffling seeds
+Uncertainty: ``head="gaussian"`` trains a mean and a log-variance
+(`gaussian_loss`: by default the mean by the squared error and the
+variance by the Gaussian NLL with the mean held fixed, so the variance
+cannot stall the mean) and keeps the epoch of lowest validation NLL; ``ensemble=K`` trains K members (initialisation and shuffling seeds
 ``seed``, ``seed + 1``, ...; one split) into ``member<k>/`` and writes them
 as one checkpoint. After training the sigma is calibrated on the validation
 split (`fit_uncertainty`) and the record stored in the checkpoint, together
@@ -46,14 +47,17 @@ which this module switches on for multi-GPU runs).
 """
 
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig, load_config
-from microdepth.train._stages import RUN_FILE, RunResult, gaussian_nll, robot_span_px
+from microdepth.train._losses import GAUSSIAN_LOSSES, gaussian_loss, gaussian_nll
+from microdepth.train._stages import RUN_FILE, RunResult, robot_span_px
 from microdepth.train._trainer import train
 
 __all__ = [
+    "GAUSSIAN_LOSSES",
     "IDENTITY_FIELDS",
     "RUN_FILE",
     "RunResult",
     "TrainConfig",
+    "gaussian_loss",
     "gaussian_nll",
     "load_config",
     "robot_span_px",

@@ -14,6 +14,7 @@ import yaml
 
 from microdepth._errors import ConfigError
 from microdepth.models import HEADS, resolve_model_name
+from microdepth.train._losses import GAUSSIAN_LOSSES
 
 #: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
 _SAME_RUN = {"same_run": True}
@@ -45,9 +46,12 @@ class TrainConfig:
         ``"random"`` or ``"blocked"`` split with train/val/test fractions;
         the share of the training split used (data-size study); one seed for
         split, initialisation and shuffling.
-    head, ensemble, init_seed
-        Output head (``"point"``: MSE; ``"gaussian"``: mean and log-variance,
-        Gaussian NLL); number of ensemble members (1: a single model);
+    head, gaussian_loss, ensemble, init_seed
+        Output head (``"point"``: MSE; ``"gaussian"``: mean and log-variance);
+        the loss of a Gaussian head (`microdepth.train.GAUSSIAN_LOSSES`:
+        ``"detached"``, the default, trains the mean by the squared error and
+        the variance by the NLL with the mean held fixed; ``"beta-nll"``;
+        ``"nll"``, the plain NLL); number of ensemble members (1: a single model);
         seed of initialisation and shuffling when it should differ from
         ``seed`` (ensemble members; the split always follows ``seed``).
     device, amp
@@ -73,6 +77,7 @@ class TrainConfig:
     fraction: float = field(default=1.0, metadata=_SAME_RUN)
     seed: int = field(default=42, metadata=_SAME_RUN)
     head: str = field(default="point", metadata=_SAME_RUN)
+    gaussian_loss: str = field(default=GAUSSIAN_LOSSES[0], metadata=_SAME_RUN)
     ensemble: int = field(default=1, metadata=_SAME_RUN)
     init_seed: int | None = field(default=None, metadata=_SAME_RUN)
     device: str = "auto"
@@ -90,10 +95,12 @@ class TrainConfig:
         the fields marked ``same_run`` in their metadata. ``data`` is the
         absolute path. Fields a run can change between epochs (``out``,
         ``epochs``, ``device``, ``num_workers``, ``resume``, ``progress``)
-        are not part of it.
+        are not part of it, nor is ``gaussian_loss`` of a point head (None).
         """
         values = self.to_dict()
         ident = {name: values[name] for name in IDENTITY_FIELDS}
+        if self.head != "gaussian":
+            ident["gaussian_loss"] = None
         if ident["data"] is not None:
             ident["data"] = os.path.realpath(ident["data"])
         return ident
@@ -114,6 +121,12 @@ class TrainConfig:
             (self.simulate_n >= 2, "simulate_n", "at least 2", self.simulate_n),
             (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
             (self.head in HEADS, "head", " or ".join(HEADS), self.head),
+            (
+                self.gaussian_loss in GAUSSIAN_LOSSES,
+                "gaussian_loss",
+                " or ".join(GAUSSIAN_LOSSES),
+                self.gaussian_loss,
+            ),
             (self.ensemble >= 1, "ensemble", "at least 1 member", self.ensemble),
         ]
         for ok, name, expected, got in checks:

@@ -50,6 +50,7 @@ from microdepth.models import DepthRegressor, create_model, resolve_model_name
 from microdepth.quality import assess_frame
 from microdepth.simulate import simulate_dataset
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig
+from microdepth.train._losses import gaussian_loss
 
 RUN_FILE = "run.json"
 
@@ -117,14 +118,6 @@ def run_device(cfg: TrainConfig, dist: Dist) -> torch.device:
     return torch.device("cpu")
 
 
-def gaussian_nll(mean: torch.Tensor, log_var: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-    """Mean Gaussian negative log-likelihood, ``0.5 (log_var + (y - mu)^2 / exp(log_var))``.
-
-    The constant ``0.5 log(2 pi)`` is left out (it moves no gradient).
-    """
-    return 0.5 * torch.mean(log_var + (target - mean) ** 2 * torch.exp(-log_var))
-
-
 # ----------------------------------------------------------------------------
 # resume
 # ----------------------------------------------------------------------------
@@ -148,6 +141,8 @@ def saved_run(cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], ckpt.Checkpoin
     # Runs written before an option existed ran with its default.
     known = set(TrainConfig.__dataclass_fields__)
     before_cfg = {k: v for k, v in (saved.config or {}).items() if k in known}
+    # Gaussian heads were trained by the plain NLL before the choice existed.
+    before_cfg.setdefault("gaussian_loss", "nll")
     before, now = TrainConfig.from_dict(before_cfg).identity(), cfg.identity()
     diff = [k for k in IDENTITY_FIELDS if before[k] != now[k]]
     if diff:
@@ -283,6 +278,8 @@ class Fit:
     start_epoch: int = 0
     best_epoch: int = 0
     best_val: float = math.inf
+    #: The loss of a Gaussian head (`microdepth.train.GAUSSIAN_LOSSES`).
+    gaussian_loss: str = "detached"
 
     @property
     def gaussian(self) -> bool:
@@ -367,7 +364,7 @@ def build_or_resume(
     )
     model.to(device)
     optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
-    fit = Fit(model, optimizer, meta)
+    fit = Fit(model, optimizer, meta, gaussian_loss=cfg.gaussian_loss)
     if saved is None:
         train_ds = data.dataset(data.train_idx)
         _fit_physics(model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress)
@@ -429,7 +426,8 @@ def train_epoch(
     desc: str,
     progress: bool,
 ) -> dict[str, float]:
-    """One pass over the training batches: ``train_mse`` (and ``train_nll``)."""
+    """One pass over the training batches: ``train_mse`` (and, for a Gaussian head,
+    ``train_nll``, the mean of its training loss `microdepth.train.gaussian_loss`)."""
     gaussian = fit.gaussian
     loss_fn = nn.MSELoss()
     net.train()
@@ -443,7 +441,7 @@ def train_epoch(
             out = net(images, return_log_var=True) if gaussian else net(images)
         if gaussian:
             pred, log_var = out[0].float(), out[1].float()
-            loss = gaussian_nll(pred, log_var, depth)
+            loss = gaussian_loss(pred, log_var, depth, fit.gaussian_loss)
         else:
             pred = out.float()
             loss = loss_fn(pred, depth)
