@@ -16,8 +16,10 @@ frame. `assess_frame` looks at the frame before the model does and returns a
     the robot reaches a frame border and its centre (of the pixels above the
     Otsu level) is pulled towards that border.
 
-`out_of_range_status` adds ``out_of_range`` for a depth estimate whose
-uncertainty interval leaves the depth range the model was trained on.
+`out_of_range_status` adds ``out_of_range`` for a depth estimate that lies
+beyond the depth range the model was trained on by more than its sigma
+explains (`range_tail_probability` below a stated tail probability, 1 % by
+default).
 
 The regions are found the way `microdepth.grids.localise` finds the robot
 (at about 128 px, Gaussian blur, Otsu on the absolute deviation from a
@@ -56,17 +58,20 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy import special
 
 from microdepth._errors import ConfigError, FrameError
 from microdepth.preprocess import scale_box, working_threshold
 
 __all__ = [
     "FRAME_STATUSES",
+    "RANGE_TAIL",
     "STATUSES",
     "FrameQuality",
     "Region",
     "assess_frame",
     "out_of_range_status",
+    "range_tail_probability",
 ]
 
 #: Statuses `assess_frame` returns.
@@ -444,32 +449,89 @@ def assess_frame(
     return FrameQuality("ok", robots, regions, main.margin_px, level, noise, why)
 
 
+def range_tail_probability(
+    depth_um: float | Sequence[float] | np.ndarray,
+    sigma_um: float | Sequence[float] | np.ndarray,
+    trained_range: tuple[float, float],
+) -> float | np.ndarray:
+    """How likely a true depth on the trained side of the range's nearer end is, given a depth.
+
+    With ``z ~ N(depth, sigma^2)`` the true depth: ``min(P(z >= lo), P(z <= hi))``
+    ``= Phi(min(depth - lo, hi - depth) / sigma)``. At least 0.5 for a depth
+    inside the range; below 0.5, and falling with the distance in sigmas, for
+    a depth beyond it. A depth with no sigma (NaN, or 0) gives 1 inside the
+    range and 0 outside; a NaN depth gives 0.
+
+    Parameters
+    ----------
+    depth_um, sigma_um : float or (N,) array
+        Estimated depths and their standard deviations, um.
+    trained_range : (lo, hi)
+        Smallest and largest training depth, um.
+
+    Returns
+    -------
+    float or (N,) float64 array, shaped like ``depth_um``.
+    """
+    lo, hi = _trained_range(trained_range)
+    d = np.asarray(depth_um, np.float64)
+    s = np.abs(np.broadcast_to(np.asarray(sigma_um, np.float64), d.shape))
+    margin = np.minimum(d - lo, hi - d)  # um inside the range (negative: beyond it)
+    known = np.isfinite(s) & (s > 0)
+    with np.errstate(invalid="ignore"):
+        p = special.ndtr(margin / np.where(known, s, 1.0))
+    p = np.where(known, p, (margin >= 0).astype(np.float64))
+    p = np.where(np.isfinite(d), p, 0.0)
+    return float(p) if p.ndim == 0 else p
+
+
+def _trained_range(trained_range: tuple[float, float]) -> tuple[float, float]:
+    lo, hi = (float(v) for v in trained_range)
+    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+        raise ConfigError(
+            f"trained_range: expected finite (lo, hi) with lo < hi, got {trained_range}"
+        )
+    return lo, hi
+
+
+#: Default tail probability of `out_of_range_status`: the share of frames at an end of the
+#: trained range that a calibrated model has refused.
+RANGE_TAIL = 0.01
+
+
 def out_of_range_status(
     depth_um: float | Sequence[float] | np.ndarray,
     sigma_um: float | Sequence[float] | np.ndarray,
     trained_range: tuple[float, float],
     *,
-    k: float = 1.0,
+    tail: float = RANGE_TAIL,
 ) -> str | np.ndarray:
-    """``"out_of_range"`` where the k-sigma interval of a depth leaves the trained range.
+    """``"out_of_range"`` where a depth lies beyond the trained range by more than chance allows.
 
-    A regressor cannot report a depth beyond its training labels; a frame
-    from beyond them comes out near the range's end, usually with a larger
-    sigma. So a depth is refused when ``depth - k sigma < lo`` or
-    ``depth + k sigma > hi``: at that level the true depth may lie outside
-    what the model has seen.
+    A regressor reports depths near its training labels; a frame from far
+    beyond them comes out past the range's end, or near it with a large
+    sigma. A depth is refused when `range_tail_probability` is below
+    ``tail``: when it lies beyond the range by more than ``k`` sigmas,
+    ``k = Phi^-1(1 - tail)`` (2.33 for the default 1 %). For a frame whose
+    true depth lies inside the range and a calibrated sigma (the error is
+    ``N(0, sigma^2)``), that happens with probability at most ``tail`` at
+    either end of the range, exactly ``tail`` at the end itself (plus the
+    other end's share, negligible while sigma is small beside the range),
+    and less inside it: in-range frames are rarely refused. A depth inside
+    the range is never refused. With no sigma known (NaN) the depth alone is
+    checked against the range.
 
     Parameters
     ----------
     depth_um : float or (N,) array
         Estimated depths, um.
     sigma_um : float or (N,) array
-        Their standard deviations, um (NaN: no uncertainty known; only the
-        depth itself is checked).
+        Their standard deviations, um (NaN: no uncertainty known).
     trained_range : (lo, hi)
         Smallest and largest training depth, um.
-    k : float
-        Width of the interval in sigmas (1.0: the 68 % interval).
+    tail : float
+        The tail probability, in (0, 0.5]: 0.5 refuses every depth beyond
+        the range, smaller values allow more sigmas beyond it.
 
     Returns
     -------
@@ -479,21 +541,13 @@ def out_of_range_status(
 
     Examples
     --------
-    >>> out_of_range_status(9.5, 0.3, (-10.0, 10.0))
+    >>> out_of_range_status(10.5, 0.3, (-10.0, 10.0))  # 1.7 sigma beyond
     'ok'
-    >>> out_of_range_status(9.8, 0.3, (-10.0, 10.0))
+    >>> out_of_range_status(10.8, 0.3, (-10.0, 10.0))  # 2.7 sigma beyond
     'out_of_range'
     """
-    lo, hi = (float(v) for v in trained_range)
-    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
-        raise ConfigError(
-            f"trained_range: expected finite (lo, hi) with lo < hi, got {trained_range}"
-        )
-    if not (np.isfinite(k) and k >= 0):
-        raise ConfigError(f"k: expected a non-negative number of sigmas, got {k}")
-    d = np.asarray(depth_um, np.float64)
-    s = np.broadcast_to(np.asarray(sigma_um, np.float64), d.shape)
-    half = np.where(np.isfinite(s), k * np.abs(s), 0.0)
-    inside = np.isfinite(d) & (d - half >= lo) & (d + half <= hi)
-    out = np.where(inside, "ok", "out_of_range")
+    if not (np.isfinite(tail) and 0.0 < tail <= 0.5):
+        raise ConfigError(f"tail: expected a probability in (0, 0.5], got {tail}")
+    p = np.asarray(range_tail_probability(depth_um, sigma_um, trained_range))
+    out = np.where(p >= tail, "ok", "out_of_range")
     return str(out) if out.ndim == 0 else out
