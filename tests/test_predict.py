@@ -294,3 +294,40 @@ def test_the_frame_check_thread_follows_torchs_thread_count() -> None:
         assert pool._max_workers == 1
     finally:
         torch.set_num_threads(threads)
+
+
+def test_no_prediction_is_ok_without_a_robot_and_boxes_stay_in_the_frame(
+    sim_robot: Any, tmp_path: Path
+) -> None:
+    """60 simulated frames, -9..9 um, 96 px: far from focus and near it the physics
+    branch finds no robot on the 64 px network image of the 256 px ROI, though the
+    raw frame shows one. Such frames used to be ``ok``, with the whole ROI, most of
+    it outside the 96 px frame, as their box."""
+    from microdepth.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=64)
+    meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": 64}}
+    est = DepthEstimator(model, meta, device="cpu")
+    depths = np.linspace(-9.0, 9.0, 60)
+    frames = sim_robot.frames(depths, seed=3)
+    batch = est.predict_batch(list(frames))
+    found = np.asarray([p.found for p in batch])
+    checked = [est.assess(f)[0] for f in frames]
+    lost = [k for k in range(60) if checked[k] == "ok" and not found[k]]
+    assert len(lost) >= 5, found  # the case this test is about occurs
+    assert not np.any(batch.ok & ~found)
+    assert all(batch[k].status == "no_robot" for k in lost)
+    assert "network image" in batch[lost[0]].detail
+    assert sum(batch.ok) >= 20  # frames with a robot found stay ok
+    for p in batch:
+        r0, c0, r1, c1 = p.box
+        assert 0 <= r0 <= r1 <= 96 and 0 <= c0 <= c1 <= 96, p.box
+    # the CSV says the same, and so does a run without the raw-frame checks
+    for k, frame in enumerate(frames):
+        cv2.imwrite(str(tmp_path / f"f{k:02d}.png"), frame)
+    rows = predict_files(est, [tmp_path]).rows
+    assert not [r for r in rows if r["status"] == "ok" and r["robot_found"] == 0]
+    assert all(0 <= r["box_row0"] <= r["box_row1"] <= 96 for r in rows)
+    loose = DepthEstimator(model, meta, device="cpu", check_frames=False).predict_batch(frames)
+    assert [p.status for p in loose] == ["ok" if f else "no_robot" for f in found]

@@ -54,17 +54,36 @@ class FramePrediction:
     """Depth of one frame, its uncertainty and status, and where the robot was found.
 
     ``box`` is the robot's box (row0, col0, row1, col1) in the raw frame's
-    pixels: the physics branch's localisation on the network image, mapped
-    back through the ROI crop and resize. ``float(p)`` and ``np.asarray(p)``
-    give ``depth_um``, so code written for plain depths keeps working.
+    pixels, half-open: the physics branch's localisation on the network
+    image, mapped back through the ROI crop and resize and clipped to the
+    frame (the ROI may reach past the frame's edge, where the preprocessing
+    pads it), so ``0 <= row0 <= row1 <= H`` and ``0 <= col0 <= col1 <= W``.
+    ``found`` says whether that localisation found a robot; without one the
+    box is the whole network image (its part inside the frame). ``float(p)``
+    and ``np.asarray(p)`` give ``depth_um``, so code written for plain
+    depths keeps working.
+
+    Status and ``found`` agree one way: ``ok`` needs the raw frame to pass
+    `microdepth.quality.assess_frame` (unless the estimator skips it) *and*
+    the robot to be found on the network image, so an ``ok`` prediction
+    always has ``found``. A frame the raw-frame check passes but whose
+    network image shows no robot is ``no_robot``; a refused frame may still
+    have ``found`` (a robot cut by the edge is found, say).
 
     Attributes
     ----------
     depth_um, sigma_um : float
         Depth and its standard deviation, um (NaN for a frame that could not
         be used at all, status ``error``).
+    found : bool
+        Whether the physics branch's localisation found a robot on the
+        network image.
     status : str
-        ``ok`` or the reason for refusal (`microdepth.quality.STATUSES`).
+        ``ok`` or the reason for refusal (`microdepth.quality.STATUSES`):
+        ``no_robot``, ``multiple``, ``cut_by_edge`` from the raw frame;
+        ``no_robot`` when no robot is found on the network image;
+        ``out_of_range`` (`microdepth.quality.out_of_range_status`);
+        ``error``. The first that applies, in this order.
     detail : str
         One line saying why, for logs.
     filtered_depth_um, filtered_sigma_um, time_s : float

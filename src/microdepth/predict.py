@@ -16,12 +16,17 @@ rounding). Every prediction carries
     ensemble's own sigma calibrated on the validation split, or a point
     model's validation RMSE;
 ``status``
-    ``ok``, or why the depth should not steer a robot
-    (`microdepth.quality`): ``no_robot``, ``multiple``, ``cut_by_edge``
-    (judged on the raw frame before the model runs) or ``out_of_range``
-    (the depth's 1-sigma interval leaves the training depth range stored in
-    the checkpoint). The depth and sigma are reported either way, for
-    inspection; a controller reads them only when the status is ``ok``.
+    ``ok``, or why the depth should not steer a robot: ``no_robot``,
+    ``multiple``, ``cut_by_edge`` (`microdepth.quality.assess_frame`, judged
+    on the raw frame before the model runs); ``no_robot`` also when the
+    physics branch's localisation (`microdepth.physics.locate_robots`) finds
+    no robot on the network image, whatever the raw frame showed, so that
+    ``ok`` always comes with ``found``; or ``out_of_range`` (the depth lies
+    beyond the training depth range stored in the checkpoint by more than
+    its sigma explains: `microdepth.quality.out_of_range_status` at a tail
+    probability of 1 %). The checks apply in that order, the first refusal
+    wins. The depth and sigma are reported either way, for inspection; a
+    controller reads them only when the status is ``ok``.
 
 `DepthEstimator.track` runs a constant-velocity Kalman filter
 (`microdepth.tracking`) over a sequence of frames, refused frames only
@@ -65,7 +70,12 @@ from microdepth.data import PreparedFrame, prepare_frame
 from microdepth.io import list_frames, read_frame, read_tiff_page, to_gray
 from microdepth.models import DepthRegressor, inference_form, model_spec
 from microdepth.physics import locate_robots
-from microdepth.quality import assess_frame, out_of_range_status
+from microdepth.quality import (
+    RANGE_TAIL,
+    assess_frame,
+    out_of_range_status,
+    range_tail_probability,
+)
 from microdepth.tracking import filter_series
 
 __all__ = [
@@ -89,6 +99,7 @@ class _Prepared:
 
     image: np.ndarray
     roi: tuple[int, int, int, int]
+    shape: tuple[int, int]
     status: str = "ok"
     detail: str = ""
     check: Future[tuple[str, str]] | None = None
@@ -148,11 +159,15 @@ class DepthEstimator:
         Judge each raw frame with `microdepth.quality.assess_frame` (on a
         second thread while the frame is prepared, its robot located and its
         physics features computed, when torch runs on more than one thread;
-        timings in ``benchmarks/bench_latency.py``); False reports every
-        frame ``ok`` unless its depth is out of range.
-    range_sigmas : float
-        A depth is ``out_of_range`` when ``depth -+ range_sigmas * sigma``
-        leaves the training depth range.
+        timings in ``benchmarks/bench_latency.py``); False skips that check,
+        and a frame is ``ok`` unless no robot is found on its network image
+        or its depth is out of range.
+    range_tail : float
+        A depth is ``out_of_range`` when it lies beyond the training depth
+        range by more than ``Phi^-1(1 - range_tail)`` sigmas
+        (`microdepth.quality.out_of_range_status`): a frame whose true depth
+        is at an end of the range is refused with this probability when the
+        sigma is calibrated, one inside the range less often.
     optimise : bool
         Predict with `microdepth.models.inference_form` of the model: batch
         norms folded into the convolutions, max pools over channels-last
@@ -189,13 +204,13 @@ class DepthEstimator:
         device: str = "auto",
         *,
         check_frames: bool = True,
-        range_sigmas: float = 1.0,
+        range_tail: float = RANGE_TAIL,
         optimise: bool = True,
     ) -> None:
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
-        if not (math.isfinite(range_sigmas) and range_sigmas >= 0):
-            raise ConfigError(f"range_sigmas must be a number >= 0, got {range_sigmas!r}")
+        if not (math.isfinite(range_tail) and 0 < range_tail <= 0.5):
+            raise ConfigError(f"range_tail must be a probability in (0, 0.5], got {range_tail!r}")
         self.device = torch.device(device)
         self.model = model.to(self.device).eval()
         self._net: nn.Module = self.model
@@ -211,7 +226,7 @@ class DepthEstimator:
         self.preprocessing = meta.preprocessing
         self.image_size = self.preprocessing.image_size
         self.check_frames = bool(check_frames)
-        self.range_sigmas = float(range_sigmas)
+        self.range_tail = float(range_tail)
         rng = meta.depth_range_um
         self.depth_range_um: tuple[float, float] | None = (
             rng if rng is not None and rng[0] < rng[1] else None
@@ -240,7 +255,7 @@ class DepthEstimator:
     ) -> DepthEstimator:
         """Load a run folder or ``.safetensors`` checkpoint (no code is executed).
 
-        ``options`` go to the constructor (``check_frames``, ``range_sigmas``,
+        ``options`` go to the constructor (``check_frames``, ``range_tail``,
         ``optimise``).
         """
         model, meta = ckpt.load_model(path)
@@ -263,9 +278,10 @@ class DepthEstimator:
         return q.status, q.message
 
     def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
+        shape = (int(np.shape(frame)[0]), int(np.shape(frame)[1]))
         if not self.check_frames:
             ready = self.prepare(frame, source=source)
-            return _Prepared(ready.image, ready.roi, "ok", "")
+            return _Prepared(ready.image, ready.roi, shape, "ok", "")
         # The check and the preparation read the same raw frame and share
         # nothing: the check runs on a second thread meanwhile (their compiled
         # and OpenCV parts release the GIL), which takes it off the latency.
@@ -278,14 +294,14 @@ class DepthEstimator:
                 status, detail = self.assess(frame, source=source)
             except MicrodepthError as exc:
                 status, detail = "error", _problem(exc)
-            return _Prepared(ready.image, ready.roi, status, detail)
+            return _Prepared(ready.image, ready.roi, shape, status, detail)
         check = pool.submit(self.assess, frame, source=source)
         try:
             ready = self.prepare(frame, source=source)
         except BaseException:
             check.exception()  # let the check finish before the error goes up
             raise
-        return _Prepared(ready.image, ready.roi, check=check)
+        return _Prepared(ready.image, ready.roi, shape, check=check)
 
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
@@ -317,18 +333,19 @@ class DepthEstimator:
         out = []
         for p, d, s, box, ok in zip(prepared, depth, sigma, boxes, found, strict=True):
             status, detail = p.verdict()
-            if status == "ok" and self.depth_range_um is not None:
-                if out_of_range_status(d, s, self.depth_range_um, k=self.range_sigmas) != "ok":
-                    lo, hi = self.depth_range_um
-                    status = "out_of_range"
-                    detail = (
-                        f"{d:.3f} +- {self.range_sigmas:g} x {s:.3f} um leaves the trained "
-                        f"range {lo:.3f} .. {hi:.3f} um"
-                    )
+            if status == "ok" and not ok:
+                status = "no_robot"
+                detail = (
+                    "no robot found on the network image (the physics branch's localisation); "
+                    "the depth was computed on the whole image"
+                )
+            refused = self._range_refusal(float(d), float(s)) if status == "ok" else None
+            if refused is not None:
+                status, detail = "out_of_range", refused
             out.append(
                 FramePrediction(
                     float(d),
-                    self._to_frame(box, p.roi),
+                    self._to_frame(box, p.roi, p.shape),
                     bool(ok),
                     p.roi,
                     sigma_um=float(s),
@@ -460,17 +477,35 @@ class DepthEstimator:
         (`microdepth.calibration.fallback_sigma`)."""
         return fallback_sigma(self.meta.uncertainty)
 
+    def _range_refusal(self, depth: float, sigma: float) -> str | None:
+        """Why one depth is ``out_of_range`` of the trained range; None when it is not."""
+        rng = self.depth_range_um
+        if rng is None or out_of_range_status(depth, sigma, rng, tail=self.range_tail) == "ok":
+            return None
+        lo, hi = rng
+        p = range_tail_probability(depth, sigma, rng)
+        return (
+            f"{depth:.3f} +- {sigma:.3f} um lies beyond the trained range {lo:.3f} .. {hi:.3f} um "
+            f"(probability {p:.2g} of a true depth at or inside that end, below "
+            f"{self.range_tail:g})"
+        )
+
     def _to_frame(
-        self, box: np.ndarray, roi: tuple[int, int, int, int]
+        self, box: np.ndarray, roi: tuple[int, int, int, int], shape: tuple[int, int]
     ) -> tuple[int, int, int, int]:
+        """A box on the network image in frame pixels, clipped to the ``shape`` (H, W) frame.
+
+        The ROI may reach past the frame (the preprocessing pads it with the
+        background level); the part of the box there lies outside the frame.
+        """
         r0, c0, r1, c1 = roi
         sr, sc = (r1 - r0) / self.image_size, (c1 - c0) / self.image_size
-        return (
-            round(float(r0 + box[0] * sr)),
-            round(float(c0 + box[1] * sc)),
-            round(float(r0 + box[2] * sr)),
-            round(float(c0 + box[3] * sc)),
-        )
+        h, w = shape
+        rows = (round(float(r0 + box[0] * sr)), round(float(r0 + box[2] * sr)))
+        cols = (round(float(c0 + box[1] * sc)), round(float(c0 + box[3] * sc)))
+        row0, row1 = (min(max(v, 0), h) for v in rows)
+        col0, col1 = (min(max(v, 0), w) for v in cols)
+        return row0, col0, row1, col1
 
 
 def _tiff_pages(path: Path) -> int:
