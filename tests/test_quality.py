@@ -15,9 +15,15 @@ from typing import Any
 
 import numpy as np
 import pytest
+from scipy import stats
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.quality import assess_frame, out_of_range_status
+from microdepth.quality import (
+    RANGE_TAIL,
+    assess_frame,
+    out_of_range_status,
+    range_tail_probability,
+)
 from microdepth.simulate import Camera, Microscope, Optics, Pose, Sample, create_robot, render_scan
 
 DEPTHS = (-6.0, -3.0, 0.0, 3.0, 6.0)
@@ -152,18 +158,49 @@ def test_robot_seen_as_spots_is_one_robot_with_its_training_span() -> None:
 
 def test_out_of_range_status() -> None:
     rng = (-8.0, 8.0)
-    assert out_of_range_status(7.0, 0.5, rng) == "ok"
-    assert out_of_range_status(7.8, 0.5, rng) == "out_of_range"
-    assert out_of_range_status(-7.8, 0.5, rng, k=0.0) == "ok"
+    k = float(stats.norm.isf(RANGE_TAIL))  # 2.33 sigmas beyond an end at the default 1 %
+    assert out_of_range_status(7.8, 0.5, rng) == "ok"  # inside: never refused
+    assert out_of_range_status(8.0 + 0.99 * k * 0.5, 0.5, rng) == "ok"
+    assert out_of_range_status(8.0 + 1.01 * k * 0.5, 0.5, rng) == "out_of_range"
+    assert out_of_range_status(-8.0 - 1.01 * k * 0.5, 0.5, rng) == "out_of_range"
+    assert out_of_range_status(-8.1, 0.5, rng, tail=0.5) == "out_of_range"  # 0.5: any depth past
     assert out_of_range_status(9.0, float("nan"), rng) == "out_of_range"
+    assert out_of_range_status(7.9, float("nan"), rng) == "ok"
     got = out_of_range_status(
-        np.array([0.0, 7.8, -9.0, np.nan]), np.array([1.0, 0.3, 0.1, 0.1]), rng
+        np.array([0.0, 8.8, -9.0, np.nan]), np.array([1.0, 0.3, 0.1, 0.1]), rng
     )
     assert list(got) == ["ok", "out_of_range", "out_of_range", "out_of_range"]
+    p = range_tail_probability(np.array([8.0, 9.0, 0.0]), np.array([0.5, 1.0, 1.0]), rng)
+    np.testing.assert_allclose(p, [0.5, stats.norm.cdf(-1.0), stats.norm.cdf(8.0)])
     with pytest.raises(ConfigError, match="trained_range"):
         out_of_range_status(0.0, 1.0, (1.0, 1.0))
-    with pytest.raises(ConfigError, match="k:"):
-        out_of_range_status(0.0, 1.0, rng, k=-1.0)
+    with pytest.raises(ConfigError, match="tail:"):
+        out_of_range_status(0.0, 1.0, rng, tail=0.7)
+
+
+@pytest.mark.parametrize("tail", [0.5, 0.1, RANGE_TAIL])
+def test_calibrated_in_range_frames_are_refused_as_often_as_derived(tail: float) -> None:
+    """True depth uniform over a range of length L, estimate z + sigma N(0, 1): a frame is
+    refused when the estimate lies more than k = Phi^-1(1 - tail) sigmas past an end, so
+    at each end with probability (sigma / L) [G(k) - G(k + L / sigma)], where
+    G(a) = int_a^inf Q(t) dt = phi(a) - a Q(a) and Q the normal tail."""
+    lo, hi, sigma = -10.0, 10.0, 1.0
+    gen = np.random.default_rng(7)
+    n = 2_000_000
+    z = gen.uniform(lo, hi, n)
+    est = z + sigma * gen.standard_normal(n)
+    refused = np.mean(out_of_range_status(est, sigma, (lo, hi), tail=tail) == "out_of_range")
+
+    def g(a: float) -> float:
+        return float(stats.norm.pdf(a) - a * stats.norm.sf(a))
+
+    k, span = float(stats.norm.isf(tail)), (hi - lo) / sigma
+    expected = 2.0 / span * (g(k) - g(k + span))
+    assert refused == pytest.approx(expected, abs=5.0 * np.sqrt(expected / n))
+    # the former rule (refuse when depth -+ sigma leaves the range) refused 10.8 %
+    former = np.mean((est - sigma < lo) | (est + sigma > hi))
+    assert former == pytest.approx(2.0 / span * g(-1.0), rel=0.02)
+    assert refused < 0.4 * former
 
 
 def test_bad_input() -> None:
@@ -212,10 +249,12 @@ def test_prediction_status_of_each_case(sim_run: Path, sim_robot: Any) -> None:
     far = est.predict_batch(list(sim_robot.frames([5.5, 6.5], seed=10)))
     assert far.status == ["out_of_range"] * 2, (far.depth_um, far.sigma_um)
     assert np.all(far.depth_um + far.sigma_um > hi)
-    # the frame checks can be switched off; the range check stays
+    # the frame checks can be switched off; the range check stays, and so does
+    # the robot's localisation on the network image (the empty field has none)
     loose = DepthEstimator.from_checkpoint(sim_run, device="cpu", check_frames=False)
     unchecked = loose.predict_batch(cases)
-    assert set(unchecked.status) <= {"ok", "out_of_range"}
+    assert set(unchecked.status) <= {"ok", "out_of_range", "no_robot"}
+    assert [p.status == "no_robot" for p in unchecked] == [not p.found for p in unchecked]
     np.testing.assert_allclose(unchecked.depth_um, result.depth_um)
 
 
