@@ -19,20 +19,18 @@ from __future__ import annotations
 import importlib.util
 import os
 import warnings
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
-from torch.onnx import register_custom_op_symbolic
+from torch.onnx import register_custom_op_symbolic, unregister_custom_op_symbolic
 from torch.onnx import symbolic_helper as sym
 
 from microdepth import _checkpoint as ckpt
-from microdepth import focus
 from microdepth._errors import ConfigError, InputError
 from microdepth.data import Preprocessing, prepare_frame
 from microdepth.focus import focus_features
@@ -162,8 +160,7 @@ def export_onnx(
     out.parent.mkdir(parents=True, exist_ok=True)
     outputs = ["depth_um", "sigma_um"] if graph.with_sigma else ["depth_um"]
     axes = {"images": {0: "batch"}, "boxes": {0: "batch"}} | {o: {0: "batch"} for o in outputs}
-    _register_onnx_symbolics(opset)
-    with warnings.catch_warnings(), _traceable_focus_maps():
+    with warnings.catch_warnings(), _onnx_symbolics(opset):
         warnings.simplefilter("ignore")  # tracer warnings about constant sizes
         torch.onnx.export(
             graph,
@@ -179,32 +176,17 @@ def export_onnx(
 
 
 @contextmanager
-def _traceable_focus_maps() -> Iterator[None]:
-    """Swap in a Brenner map the tracer records (it drops ``torch.sub(..., out=view)``).
-
-    Same values: (I[r, c+2] - I[r, c])^2 for c < W - 2 and zero in the last
-    two columns, built with a pad instead of a write into a slice.
-    """
-    original = focus.focus_maps
-
-    def focus_maps(frames: torch.Tensor) -> Any:
-        maps = original(frames)
-        diff = frames[:, :, 2:] - frames[:, :, :-2]
-        return maps._replace(brenner=F.pad(diff * diff, (0, 2)))
-
-    focus.focus_maps = focus_maps
-    try:
-        yield
-    finally:
-        focus.focus_maps = original
-
-
-def _register_onnx_symbolics(opset: int) -> None:
-    """ONNX forms of the scatter-max the focus pooling uses (``index_reduce`` "amax").
+def _onnx_symbolics(opset: int) -> Iterator[None]:
+    """ONNX forms of the scatters the focus pooling uses, registered for one export.
 
     ``out.index_reduce_(0, index, src, "amax", include_self=True)`` with a 1-D
-    ``index`` is ScatterND(out, index[:, None], src, reduction="max")
-    (reductions need opset 18).
+    ``index`` is ScatterND(out, index[:, None], src, reduction="max");
+    ``index_add_`` the same with "add"; ``scatter_reduce_(dim, index, src,
+    "amax")`` is ScatterElements(reduction="max") (torch's own form wraps it
+    in an If whose declared output shape onnxruntime finds wrong at run time,
+    VerifyOutputSizes); ``bincount`` a ScatterElements add into zeros
+    (reductions need opset 18). They are torch's registrations for this
+    export only: on leaving, torch's own symbolics are back.
     """
     if opset < 18:
         raise InputError(f"ONNX export needs opset 18 or newer (scatter max), got {opset}")
@@ -246,6 +228,26 @@ def _register_onnx_symbolics(opset: int) -> None:
         idx = g.op("Unsqueeze", index, axis)
         return g.op("ScatterND", self, idx, source, reduction_s="add")
 
-    register_custom_op_symbolic("aten::index_reduce", index_reduce, opset)
-    register_custom_op_symbolic("aten::index_add", index_add, opset)
-    register_custom_op_symbolic("aten::bincount", bincount, opset)
+    def scatter_reduce(
+        g: Any, self: Any, dim: Any, index: Any, source: Any, reduce: Any, include_self: Any
+    ) -> Any:
+        d = sym._get_const(dim, "i", "dim")
+        how = sym._get_const(reduce, "s", "reduce")
+        keep = sym._get_const(include_self, "b", "include_self")
+        if how != "amax" or not keep:
+            raise InputError(f"ONNX export: scatter_reduce({how!r}) is not supported")
+        return g.op("ScatterElements", self, index, source, axis_i=d, reduction_s="max")
+
+    symbolics: dict[str, Callable[..., Any]] = {
+        "aten::index_reduce": index_reduce,
+        "aten::index_add": index_add,
+        "aten::bincount": bincount,
+        "aten::scatter_reduce": scatter_reduce,
+    }
+    for name, fn in symbolics.items():
+        register_custom_op_symbolic(name, fn, opset)
+    try:
+        yield
+    finally:
+        for name in symbolics:
+            unregister_custom_op_symbolic(name, opset)

@@ -124,6 +124,13 @@ def check_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
 def focus_maps(frames: torch.Tensor) -> FocusMaps:
     """Per-pixel maps of the LoG, Tenengrad, Brenner and gradient-magnitude measures.
 
+    Computed on the 0..255 scale in float32 with the operations in the order
+    of the compiled kernel (`microdepth._kernels`), so that the two agree to
+    the last bits before the maps are brought back to the [0, 1] scale: the
+    LoG cancels most of the smoothed intensity, and a different rounding of
+    the smoothed frame would show in it. Out-of-place operations only, so a
+    traced or exported graph records every step.
+
     Parameters
     ----------
     frames : (B, H, W) float32 tensor in [0, 1]
@@ -132,42 +139,36 @@ def focus_maps(frames: torch.Tensor) -> FocusMaps:
     -------
     FocusMaps of four (B, H, W) tensors on the [0, 1] scale.
     """
-    n, h, w = frames.shape
+    h, w = frames.shape[1:]
     if h <= _PAD or w <= _PAD:
         raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
-    p = F.pad(frames[:, None], (_PAD, _PAD, _PAD, _PAD), mode="reflect")[:, 0]
-    taps = gaussian_taps()
+    p = F.pad(frames[:, None] * _SCALE, (_PAD, _PAD, _PAD, _PAD), mode="reflect")[:, 0]
+    t = gaussian_taps()
     r = _GAUSS_RADIUS
     # Separable Gaussian over the padded frame; the result keeps a one-pixel
     # ring, which equals reflect-101 padding of the smoothed frame because the
-    # kernel is symmetric.
-    # Rows first: slices along rows are contiguous blocks.
-    vert = p[:, r : h + r + 2] * taps[r]
+    # kernel is symmetric. Rows first: slices along rows are contiguous blocks.
+    vert = p[:, r : h + r + 2] * t[r]
     for k in range(1, r + 1):
-        vert.add_(p[:, r - k : h + r + 2 - k], alpha=taps[r + k])
-        vert.add_(p[:, r + k : h + r + 2 + k], alpha=taps[r + k])
-    smooth = vert[:, :, r : w + r + 2] * taps[r]
+        vert = vert + (p[:, r - k : h + r + 2 - k] + p[:, r + k : h + r + 2 + k]) * t[r + k]
+    smooth = vert[:, :, r : w + r + 2] * t[r]
     for k in range(1, r + 1):
-        smooth.add_(vert[:, :, r - k : w + r + 2 - k], alpha=taps[r + k])
-        smooth.add_(vert[:, :, r + k : w + r + 2 + k], alpha=taps[r + k])
+        side = vert[:, :, r - k : w + r + 2 - k] + vert[:, :, r + k : w + r + 2 + k]
+        smooth = smooth + side * t[r + k]
     centre = smooth[:, 1:-1, 1:-1]
-    lap = smooth[:, :-2, 1:-1] + smooth[:, 2:, 1:-1]
-    lap.add_(smooth[:, 1:-1, :-2]).add_(smooth[:, 1:-1, 2:]).sub_(centre, alpha=4.0).abs_()
+    lap = smooth[:, :-2, 1:-1] + smooth[:, 2:, 1:-1] + smooth[:, 1:-1, :-2] + smooth[:, 1:-1, 2:]
+    lap = (lap - centre * 4.0).abs()
 
     q = p[:, r : h + r + 2, r : w + r + 2]  # frame with a one-pixel reflect-101 ring
     dcol = q[:, :, 2:] - q[:, :, :-2]
-    gx = dcol[:, :-2] + dcol[:, 2:]
-    gx.add_(dcol[:, 1:-1], alpha=2.0)
-    srow = q[:, :, :-2] + q[:, :, 2:]
-    srow.add_(q[:, :, 1:-1], alpha=2.0)
+    gx = dcol[:, :-2] + dcol[:, 1:-1] * 2.0 + dcol[:, 2:]
+    srow = q[:, :, :-2] + q[:, :, 1:-1] * 2.0 + q[:, :, 2:]
     gy = srow[:, 2:] - srow[:, :-2]
-    ten = gx.mul_(gx).addcmul_(gy, gy)
-    grad = ten.sqrt()
-
-    brenner = frames.new_zeros((n, h, w))
-    torch.sub(frames[:, :, 2:], frames[:, :, :-2], out=brenner[:, :, :-2])
-    brenner.mul_(brenner)
-    return FocusMaps(lap, ten, brenner, grad)
+    ten = gx * gx + gy * gy
+    diff = q[:, 1:-1, 3:-1] - q[:, 1:-1, 1:-3]  # I[r, c+2] - I[r, c] for c < W - 2
+    brenner = F.pad(diff * diff, (0, 2))
+    scale2 = _SCALE * _SCALE
+    return FocusMaps(lap / _SCALE, ten / scale2, brenner / scale2, ten.sqrt() / _SCALE)
 
 
 def whole_frame_partition(

@@ -1,0 +1,106 @@
+"""ONNX export: the graph agrees with torch, onnxruntime runs it without warnings, and the
+export leaves torch's ONNX registry and microdepth's modules as they were."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+from torch import nn
+
+from microdepth import focus
+from microdepth.data import Preprocessing, prepare_frame
+from microdepth.export import export_onnx
+from microdepth.io import read_image
+from microdepth.models import create_model
+from microdepth.physics import extract_features, locate_robots
+from microdepth.samples import real_frame_paths
+
+ort = pytest.importorskip("onnxruntime")
+onnx = pytest.importorskip("onnx")
+
+SIZE = 64
+
+
+def _prepared(frames: list[np.ndarray]) -> torch.Tensor:
+    pre = Preprocessing(image_size=SIZE)
+    return torch.from_numpy(np.stack([prepare_frame(f, pre).image for f in frames]))[:, None]
+
+
+@pytest.fixture(scope="module")
+def gaussian_model(trained_like: Callable[..., nn.Module], sim_robot: Any) -> nn.Module:
+    """A Gaussian-head ``physics-resnet18`` whose feature normalisation is fitted on 40
+    frames of one simulated robot and the shipped frames, as training leaves it: features
+    that barely vary over such a set get a small spread, so their rounding shows in the
+    depth."""
+    torch.manual_seed(0)
+    model: Any = trained_like(create_model("physics-resnet18", image_size=SIZE, head="gaussian"))
+    frames = list(sim_robot.frames(np.linspace(1.0, 5.0, 40), seed=11))
+    train = _prepared(frames + [read_image(p) for p in real_frame_paths()])
+    boxes, _ = locate_robots(train[:, 0])
+    model.physics.fit_normalisation(extract_features(train, model.physics.spec, boxes=boxes))
+    return model.eval()
+
+
+def test_onnx_agrees_with_torch_on_shipped_and_simulated_frames(
+    gaussian_model: Any, sim_robot: Any, tmp_path: Path, capfd: pytest.CaptureFixture[str]
+) -> None:
+    path = export_onnx(gaussian_model, tmp_path / "model.onnx")
+    frames = [read_image(p) for p in real_frame_paths()]
+    frames += list(sim_robot.frames(np.linspace(-6.0, 8.0, 54), seed=3))
+    x = _prepared(frames)
+    boxes, _ = locate_robots(x[:, 0])
+    capfd.readouterr()
+    options = ort.SessionOptions()
+    options.log_severity_level = 1  # info and up: VerifyOutputSizes is a warning
+    session = ort.InferenceSession(str(path), options, providers=["CPUExecutionProvider"])
+    depth, sigma = session.run(None, {"images": x.numpy(), "boxes": boxes.numpy()})
+    printed = capfd.readouterr()
+    assert "VerifyOutputSizes" not in printed.out + printed.err
+    with torch.no_grad():  # torch takes the compiled kernel on the CPU, the graph torch's ops
+        ref_depth, ref_sigma = gaussian_model.predict_with_sigma(x, boxes)
+    assert float(ref_depth.std()) > 0.05  # the depths vary over the frames
+    assert np.max(np.abs(depth - ref_depth.numpy())) < 1e-3
+    assert np.max(np.abs(sigma - ref_sigma.numpy())) < 1e-3
+
+
+def _scatter_graph(path: Path) -> list[tuple[str, list[bytes]]]:
+    """Nodes of a graph with an index_add and a scatter-max, exported by torch's own forms."""
+
+    class Scatters(nn.Module):
+        def forward(self, src: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+            added = torch.zeros(3).index_add(0, idx, src)
+            return torch.zeros(3).scatter_reduce(0, idx, src, "amax", include_self=True) + added
+
+    args = (torch.ones(3), torch.tensor([0, 0, 2]))
+    torch.onnx.export(Scatters(), args, str(path), opset_version=18, dynamo=False)
+    nodes = onnx.load(str(path)).graph.node
+    return [(n.op_type, [a.s for a in n.attribute if a.name == "reduction"]) for n in nodes]
+
+
+def test_export_leaves_torch_and_microdepth_as_they_were(
+    gaussian_model: Any, tmp_path: Path
+) -> None:
+    before = _scatter_graph(tmp_path / "before.onnx")
+    maps = focus.focus_maps
+    export_onnx(gaussian_model, tmp_path / "model.onnx")
+    assert focus.focus_maps is maps
+    assert _scatter_graph(tmp_path / "after.onnx") == before
+
+
+@pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
+@pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")
+def test_traced_focus_maps_equal_eager_ones() -> None:
+    """The graph records every step of the maps (the Brenner map included), so an export
+    needs no stand-in for them."""
+    frames = torch.rand(2, 40, 33, generator=torch.Generator().manual_seed(1))
+    traced = torch.jit.trace(lambda f: tuple(focus.focus_maps(f)), (frames,))
+    other = torch.rand(2, 40, 33, generator=torch.Generator().manual_seed(2))
+    for got, want in zip(traced(other), focus.focus_maps(other), strict=True):
+        assert torch.equal(got, want)
+    assert float(focus.focus_maps(other).brenner[:, :, :-2].min()) >= 0.0
+    assert torch.count_nonzero(focus.focus_maps(other).brenner[:, :, -2:]) == 0
