@@ -19,7 +19,8 @@ A run folder holds
 Uncertainty: ``head="gaussian"`` trains a mean and a log-variance
 (`gaussian_loss`: by default the mean by the squared error and the
 variance by the Gaussian NLL with the mean held fixed, so the variance
-cannot stall the mean) and keeps the epoch of lowest validation NLL; ``ensemble=K`` trains K members (initialisation and shuffling seeds
+cannot stall the mean) and keeps the epoch of lowest validation NLL;
+``ensemble=K`` trains K members (initialisation and shuffling seeds
 ``seed``, ``seed + 1``, ...; one split) into ``member<k>/`` and writes them
 as one checkpoint. After training the sigma is calibrated on the validation
 split (`fit_uncertainty`) and the record stored in the checkpoint, together
