@@ -191,14 +191,19 @@ def _onnx_symbolics(opset: int) -> Iterator[None]:
     if opset < 18:
         raise InputError(f"ONNX export needs opset 18 or newer (scatter max), got {opset}")
 
+    def max_axis(name: str, dim: Any, reduce: Any, include_self: Any) -> int:
+        # The axis of a scatter-max that keeps the target's values, else an error.
+        d = int(sym._get_const(dim, "i", "dim"))
+        how = sym._get_const(reduce, "s", "reduce")
+        if how != "amax" or not sym._get_const(include_self, "b", "include_self"):
+            raise InputError(f"ONNX export: {name}(dim={d}, {how!r}) is not supported")
+        return d
+
     def index_reduce(
         g: Any, self: Any, dim: Any, index: Any, source: Any, reduce: Any, include_self: Any
     ) -> Any:
-        d = sym._get_const(dim, "i", "dim")
-        how = sym._get_const(reduce, "s", "reduce")
-        keep = sym._get_const(include_self, "b", "include_self")
-        if d != 0 or how != "amax" or not keep:
-            raise InputError(f"ONNX export: index_reduce(dim={d}, {how!r}) is not supported")
+        if max_axis("index_reduce", dim, reduce, include_self) != 0:
+            raise InputError("ONNX export: index_reduce along a dim other than 0 is not supported")
         axis = g.op("Constant", value_t=torch.tensor([1], dtype=torch.int64))
         idx = g.op("Unsqueeze", index, axis)
         return g.op("ScatterND", self, idx, source, reduction_s="max")
@@ -231,11 +236,7 @@ def _onnx_symbolics(opset: int) -> Iterator[None]:
     def scatter_reduce(
         g: Any, self: Any, dim: Any, index: Any, source: Any, reduce: Any, include_self: Any
     ) -> Any:
-        d = sym._get_const(dim, "i", "dim")
-        how = sym._get_const(reduce, "s", "reduce")
-        keep = sym._get_const(include_self, "b", "include_self")
-        if how != "amax" or not keep:
-            raise InputError(f"ONNX export: scatter_reduce({how!r}) is not supported")
+        d = max_axis("scatter_reduce", dim, reduce, include_self)
         return g.op("ScatterElements", self, index, source, axis_i=d, reduction_s="max")
 
     symbolics: dict[str, Callable[..., Any]] = {
