@@ -297,6 +297,7 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory, sim_robot: SimulatedRobot)
         data=str(data),
         model="physics-cnn",
         head="gaussian",
+        gaussian_loss="nll",  # the tests' figures (tracking's gain among them) were set on it
         image_size=48,
         epochs=10,
         batch_size=16,

@@ -246,9 +246,18 @@ def test_prediction_status_of_each_case(sim_run: Path, sim_robot: Any) -> None:
     # but its interval reaches past it
     assert est.depth_range_um is not None
     hi = est.depth_range_um[1]
-    far = est.predict_batch(list(sim_robot.frames([5.5, 6.5], seed=10)))
-    assert far.status == ["out_of_range"] * 2, (far.depth_um, far.sigma_um)
-    assert np.all(far.depth_um + far.sigma_um > hi)
+    beyond = list(sim_robot.frames([5.5, 6.5], seed=10))
+    far = est.predict_batch(beyond)
+    assert np.all(far.depth_um > hi), far.depth_um
+    # refused when more than Phi^-1(1 - tail) sigmas past the end; at tail 0.5 whenever past it
+    k = stats.norm.isf(est.range_tail)
+    refused = [
+        "out_of_range" if d - hi > k * s else "ok"
+        for d, s in zip(far.depth_um, far.sigma_um, strict=True)
+    ]
+    assert far.status == refused, (far.depth_um, far.sigma_um)
+    strict = DepthEstimator.from_checkpoint(sim_run, device="cpu", range_tail=0.5)
+    assert strict.predict_batch(beyond).status == ["out_of_range"] * 2
     # the frame checks can be switched off; the range check stays, and so does
     # the robot's localisation on the network image (the empty field has none)
     loose = DepthEstimator.from_checkpoint(sim_run, device="cpu", check_frames=False)
