@@ -30,7 +30,9 @@ All randomness comes from an explicit `torch.Generator`, one draw per frame.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import torch
@@ -40,8 +42,11 @@ from microdepth._errors import ConfigError, InputError
 
 __all__ = [
     "AugmentConfig",
+    "DIHEDRAL_VARIANTS",
     "augment_batch",
     "correlated_noise",
+    "dihedral",
+    "estimate_camera_noise",
     "flip_rotate",
     "noise_kernel",
     "shift_batch",
@@ -120,19 +125,34 @@ def _uniform(
     return lo + (hi - lo) * torch.rand(n, generator=g, device=device)
 
 
-def flip_rotate(
-    images: torch.Tensor, generator: torch.Generator, *, flips: bool = True, rot90: bool = True
-) -> torch.Tensor:
-    """Random flips and quarter turns of each frame of ``(B, 1, S, S)``; pixels permuted only.
+#: The eight symmetries of the square: variant ``4 f + k`` is ``k`` quarter turns after
+#: ``f`` horizontal flips (`dihedral`).
+DIHEDRAL_VARIANTS = 8
 
-    Each frame independently: a horizontal flip and a vertical flip with
-    probability 1/2 each (``flips``), then ``k`` quarter turns, ``k``
-    uniform in 0..3 (``rot90``). Together they reach all eight symmetries
-    of the square.
+
+def dihedral(images: torch.Tensor, variant: int) -> torch.Tensor:
+    """Symmetry ``variant`` (0..7) of each frame of ``(B, 1, S, S)``.
+
+    ``variant = 4 f + k``: a horizontal flip when ``f = 1``, then ``k``
+    quarter turns (``torch.rot90`` over the last two axes). Variant 0 is the
+    frame itself. `augment_batch` reports the variant each frame got in this
+    numbering.
     """
-    _check_batch(images)
+    if not 0 <= int(variant) < DIHEDRAL_VARIANTS:
+        raise ConfigError(f"variant must be in 0..7, got {variant}")
+    f, k = divmod(int(variant), 4)
+    out = images.flip(-1) if f else images
+    return torch.rot90(out, k, dims=(-2, -1)) if k else out
+
+
+def _flip_rotate(
+    images: torch.Tensor, generator: torch.Generator, flips: bool, rot90: bool
+) -> tuple[torch.Tensor, torch.Tensor]:
     b, dev = images.shape[0], images.device
     out = images.clone()
+    h = torch.zeros(b, dtype=torch.bool, device=dev)
+    v = torch.zeros(b, dtype=torch.bool, device=dev)
+    k = torch.zeros(b, dtype=torch.int64, device=dev)
     if flips:
         h = torch.rand(b, generator=generator, device=dev) < 0.5
         v = torch.rand(b, generator=generator, device=dev) < 0.5
@@ -144,7 +164,23 @@ def flip_rotate(
             sel = k == turns
             if bool(sel.any()):
                 out[sel] = torch.rot90(out[sel], turns, dims=(-2, -1))
-    return out
+    # A vertical flip is a horizontal flip and a half turn: rot^k V H^h = rot^(k+2v) H^(h xor v).
+    variant = 4 * (h ^ v).long() + (k + 2 * v.long()) % 4
+    return out, variant
+
+
+def flip_rotate(
+    images: torch.Tensor, generator: torch.Generator, *, flips: bool = True, rot90: bool = True
+) -> torch.Tensor:
+    """Random flips and quarter turns of each frame of ``(B, 1, S, S)``; pixels permuted only.
+
+    Each frame independently: a horizontal flip and a vertical flip with
+    probability 1/2 each (``flips``), then ``k`` quarter turns, ``k``
+    uniform in 0..3 (``rot90``). Together they reach all eight symmetries
+    of the square.
+    """
+    _check_batch(images)
+    return _flip_rotate(images, generator, flips, rot90)[0]
 
 
 def shift_batch(images: torch.Tensor, shifts: torch.Tensor) -> torch.Tensor:
@@ -228,13 +264,21 @@ def correlated_noise(
 
 
 def augment_batch(
-    images: torch.Tensor, generator: torch.Generator, config: AugmentConfig | None = None
-) -> torch.Tensor:
+    images: torch.Tensor,
+    generator: torch.Generator,
+    config: AugmentConfig | None = None,
+    *,
+    return_variant: bool = False,
+) -> Any:
     """Apply the transforms of ``config`` to a ``(B, 1, S, S)`` batch in [0, 1].
 
     Order: flips and quarter turns, integer shift, gain, offset, gamma,
     noise, then clipping to [0, 1]. Labels are unchanged by construction
     (see the module text); the caller keeps them as they are.
+
+    With ``return_variant`` the result is the pair ``(images, variant)``:
+    ``variant`` ``(B,)`` int64 is the symmetry of the square each frame got
+    (`dihedral`'s numbering), the same random draws either way.
 
     Examples
     --------
@@ -245,7 +289,7 @@ def augment_batch(
     cfg = config or AugmentConfig()
     _check_batch(images)
     b, dev = images.shape[0], images.device
-    out = flip_rotate(images, generator, flips=cfg.flips, rot90=cfg.rot90)
+    out, variant = _flip_rotate(images, generator, cfg.flips, cfg.rot90)
     if cfg.shift_px > 0:
         shifts = torch.randint(-cfg.shift_px, cfg.shift_px + 1, (b, 2), generator=generator,
                                device=dev)  # fmt: skip
@@ -262,4 +306,70 @@ def augment_batch(
         n, c, h, w = out.shape
         noise = correlated_noise((n, c, h, w), cfg.noise_corr, generator, device=dev)
         out = out + std.view(view) * noise
-    return out.clamp(0.0, 1.0)
+    out = out.clamp(0.0, 1.0)
+    return (out, variant) if return_variant else out
+
+
+def _robust_var(d: np.ndarray) -> float:
+    # Variance of the Gaussian whose interquartile range d has: edges of the
+    # robot (a few large differences) do not move it.
+    q1, q3 = np.percentile(d, [25.0, 75.0])
+    return float(((q3 - q1) / 1.349) ** 2)
+
+
+def _lag2(corr: float) -> float:
+    taps = noise_kernel(corr).numpy()
+    if taps.size < 3:
+        return 0.0
+    return float((taps[2:] * taps[:-2]).sum() / (taps * taps).sum())
+
+
+def estimate_camera_noise(images: Sequence[np.ndarray]) -> tuple[float, float]:
+    """Standard deviation and neighbour correlation of the noise in ``images``.
+
+    For noise of variance ``s^2`` and correlation ``rho_k`` between pixels
+    ``k`` apart, the differences ``I[c + k] - I[c]`` of a smooth image have
+    variance ``2 s^2 (1 - rho_k)``. Their variances at lags 1 and 2 (rows and
+    columns pooled, each from its interquartile range so that the robot's
+    edges do not count) give the ratio ``(1 - rho_2) / (1 - rho_1)``; with
+    the noise model of `correlated_noise` (``rho_2`` a function of ``rho_1``
+    through `noise_kernel`) that ratio fixes ``rho_1`` (bisection), and then
+    ``s``. Smooth structure left in the image raises both slightly, so the
+    estimate is an upper bound of the camera's noise.
+
+    Parameters
+    ----------
+    images : sequence of (H, W) float arrays
+        Frames as the network sees them (full scale 1.0), at least 3x3.
+
+    Returns
+    -------
+    std : float
+        Noise standard deviation, full-scale units.
+    corr : float
+        Lag-1 correlation, in [0, 0.95] (`AugmentConfig.noise_corr`'s range).
+    """
+    if not images:
+        raise InputError("estimate_camera_noise needs at least one image")
+    var = []
+    for lag in (1, 2):
+        parts = []
+        for im in images:
+            a = np.asarray(im, np.float64)
+            if a.ndim != 2 or min(a.shape) < 3:
+                raise InputError(f"images must be (H, W) arrays of at least 3x3, got {a.shape}")
+            parts += [(a[:, lag:] - a[:, :-lag]).ravel(), (a[lag:] - a[:-lag]).ravel()]
+        var.append(_robust_var(np.concatenate(parts)))
+    if var[0] <= 0:
+        return 0.0, 0.0
+    ratio = var[1] / var[0]
+    lo, hi = 0.0, 0.95
+    if (1.0 - _lag2(hi)) / (1.0 - hi) <= ratio:
+        lo = hi
+    else:
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            # (1 - rho_2) / (1 - rho_1) grows with rho_1 from 1 (white noise).
+            lo, hi = (mid, hi) if (1.0 - _lag2(mid)) / (1.0 - mid) < ratio else (lo, mid)
+    corr = 0.5 * (lo + hi) if lo < 0.95 else 0.95
+    return float(np.sqrt(var[0] / (2.0 * (1.0 - corr)))), float(corr)

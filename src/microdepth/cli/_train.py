@@ -27,7 +27,9 @@ _FLAGS = {
     "grid": "grid",
     "weights": "weights",
     "out": "out",
+    "recipe": "recipe",
     "epochs": "epochs",
+    "time_limit": "time_limit_min",
     "image_size": "image_size",
     "batch_size": "batch_size",
     "lr": "lr",
@@ -54,8 +56,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "train",
         help="train a depth model; resumes an interrupted run in --out",
         description=(
-            "Train a depth regressor (paper defaults: Adam, lr 1e-3, 20 epochs, MSE, batch 16, "
-            "best model on the validation split). Without --data, frames are simulated first. "
+            "Train a depth regressor. --recipe accurate (default): AdamW, warm-up and cosine "
+            "learning rate, standardised targets, weight averaging, depth-preserving "
+            "augmentation; on a CPU physics-resnet-small at 96 px for at most 10 min. "
+            "--recipe paper: the paper's Adam, lr 1e-3, 20 epochs, physics-resnet50 at 224 px. "
+            "The model of the best validation MSE is kept. Without --data, frames are "
+            "simulated first. "
             "--head gaussian or --ensemble K give every prediction a sigma of its own, "
             "calibrated on the validation split. "
             "Running the same command again resumes after the last finished epoch. For "
@@ -68,16 +74,46 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=nonzero_float,
         help="z step (um) of a TIFF z-stack whose metadata gives none",
     )
-    p.add_argument("--model", help="model name (microdepth models); default physics-resnet50")
+    p.add_argument(
+        "--recipe",
+        choices=("accurate", "paper"),
+        help="optimisation settings: accurate (default) or paper (the paper's training)",
+    )
+    p.add_argument(
+        "--model",
+        help="model name (microdepth models); default: the recipe's (accurate on a CPU: "
+        "physics-resnet-small; otherwise physics-resnet50)",
+    )
     p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
     p.add_argument("--out", help="run folder (default runs/train)")
     p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")
-    p.add_argument("--epochs", type=positive_int, help="training epochs (default 20)")
-    p.add_argument("--image-size", type=image_size, help="network input side (default 224)")
+    p.add_argument(
+        "--epochs",
+        type=positive_int,
+        help="training epochs (default 20; accurate on a CPU: a 10 min budget instead)",
+    )
+    p.add_argument(
+        "--time-limit",
+        type=positive_float,
+        metavar="MINUTES",
+        help="train for this much wall-clock time (the epochs, not the set-up), the learning "
+        "rate schedule fitted to it; validated every epoch and at the end. Not resumed",
+    )
+    p.add_argument(
+        "--image-size",
+        type=image_size,
+        help="network input side (default: the recipe's; 96 for accurate on a CPU, else 224)",
+    )
     p.add_argument("--batch-size", type=positive_int, help="global batch size (default 16)")
-    p.add_argument("--lr", type=positive_float, help="Adam learning rate (default 1e-3)")
-    p.add_argument("--weight-decay", type=nonnegative_float, help="Adam weight decay (default 0)")
+    p.add_argument(
+        "--lr", type=positive_float, help="peak learning rate (default: accurate 2e-3, paper 1e-3)"
+    )
+    p.add_argument(
+        "--weight-decay",
+        type=nonnegative_float,
+        help="weight decay (default: accurate 0.05, none on norms and biases; paper 0)",
+    )
     p.add_argument(
         "--split",
         choices=("random", "blocked"),

@@ -44,7 +44,7 @@ def robot_bounds(cfg: ReproduceConfig, datasets: Mapping[str, Path]) -> dict[str
     if not cfg.bound_depths:
         return {}
     recipe = cfg.recipe
-    pre = Preprocessing(recipe.preprocess, recipe.roi_size, recipe.image_size)
+    pre = Preprocessing(recipe.preprocess, recipe.roi_size, recipe.input_size)
     out = {}
     for robot, path in datasets.items():
         index = read_dataset(path)

@@ -108,8 +108,9 @@ class CostSettings:
 
 
 def default_recipe() -> TrainConfig:
-    """The recipe a `ReproduceConfig` starts from: 64 px, 6 epochs, 70/15/15 splits."""
-    return TrainConfig(image_size=64, epochs=6, fractions=(0.7, 0.15, 0.15))
+    """The recipe a `ReproduceConfig` starts from: the paper's training (``recipe="paper"``,
+    so Table I reproductions train as the paper did), 64 px, 6 epochs, 70/15/15 splits."""
+    return TrainConfig(recipe="paper", image_size=64, epochs=6, fractions=(0.7, 0.15, 0.15))
 
 
 @dataclass

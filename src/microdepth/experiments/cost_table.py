@@ -95,7 +95,7 @@ def model_costs(
     cache: dict[str, dict[str, Any]] = {}
     if cache_path.is_file():
         cache = json.loads(cache_path.read_text())
-    size, device = cfg.recipe.image_size, _device(cfg.recipe.device)
+    size, device = cfg.recipe.input_size, _device(cfg.recipe.device)
     key_extra = f"{size}px-b{cfg.cost.batch_size}-r{cfg.cost.repeats}-{device}-frames"
     frames: torch.Tensor | None = None
     for method in methods:

@@ -171,7 +171,7 @@ def physics_probe(cfg: ReproduceConfig, datasets: Mapping[str, Path]) -> list[Pr
     (it peaks at focus), so a large gap between the |z| and the z scores means
     the features know the distance from focus but not the side.
     """
-    sizes = dict.fromkeys(cfg.probe_sizes or (cfg.recipe.image_size, PAPER_SIZE))
+    sizes = dict.fromkeys(cfg.probe_sizes or (cfg.recipe.input_size, PAPER_SIZE))
     rows: list[ProbeScore] = []
     for robot, path in datasets.items():
         index = read_dataset(path)

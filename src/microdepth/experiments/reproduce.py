@@ -130,7 +130,7 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     methods = list(dict.fromkeys(cfg.methods))
     costs = model_costs(cfg, methods, out, datasets[robots[0]]) if methods else {}
     diag = _Diagnostics(
-        focus=diagnostics.focus_study(cfg.recipe.image_size, datasets),
+        focus=diagnostics.focus_study(cfg.recipe.input_size, datasets),
         probe=diagnostics.physics_probe(cfg, datasets),
         knockout=diagnostics.fusion_knockout(result.runs, out, datasets),
         bounds=bound.robot_bounds(cfg, datasets),
@@ -329,7 +329,7 @@ def _write_report(
         ),
         md.table1_section(robots, cfg.splits, cfg.methods, result.table),
         md.cost_section(
-            costs, image_size=cfg.recipe.image_size, batch_size=cfg.cost.batch_size, robot=robots[0]
+            costs, image_size=cfg.recipe.input_size, batch_size=cfg.cost.batch_size, robot=robots[0]
         ),
         md.prediction_figures_section(
             [s for s in cfg.splits if f"pred_vs_true_{s}" in result.files]

@@ -45,7 +45,7 @@ resolves. `register_model` refuses a name that is already taken.
 
 from __future__ import annotations
 
-from microdepth.models._backbones import OTMRCNN, TorchvisionRegressor
+from microdepth.models._backbones import OTMRCNN, SmallResNet, TorchvisionRegressor
 from microdepth.models._base import (
     HEADS,
     IMAGENET_MEAN,
@@ -80,6 +80,7 @@ __all__ = [
     "ModelBuilder",
     "PhysicsFusionRegressor",
     "PhysicsOnlyRegressor",
+    "SmallResNet",
     "TorchvisionRegressor",
     "build_model",
     "create_model",

@@ -7,6 +7,7 @@ from typing import Any
 import torch
 import torchvision
 from torch import nn
+from torchvision.models.resnet import BasicBlock
 
 from microdepth._errors import ConfigError
 from microdepth.models._base import DepthRegressor, GrayToImageNet
@@ -51,6 +52,49 @@ class OTMRCNN(DepthRegressor):
 
     def forward_features(self, images: torch.Tensor) -> torch.Tensor:
         out: torch.Tensor = self.body(self.stem(images))
+        return out
+
+
+class SmallResNet(DepthRegressor):
+    """A narrow ResNet of torchvision ``BasicBlock`` s: one block per stage.
+
+    ResNet-18's stem (7x7 stride-2 convolution, batch norm, ReLU, 3x3
+    stride-2 max-pooling) with ``widths[0]`` channels, then one
+    ``BasicBlock`` per width (stride 2 from the second on, a 1x1 projection
+    where the shape changes), global average pooling. With the default
+    widths 32-64-128-256: 1.22 M parameters, ``num_features`` 256.
+
+    Parameters
+    ----------
+    image_size : int
+    widths : tuple of int
+        Channels of the stages.
+    """
+
+    def __init__(self, image_size: int = 96, widths: tuple[int, ...] = (32, 64, 128, 256)) -> None:
+        super().__init__(image_size)
+        w0 = int(widths[0])
+        self.stem = GrayToImageNet()
+        layers: list[nn.Module] = [
+            nn.Conv2d(3, w0, 7, 2, 3, bias=False),
+            nn.BatchNorm2d(w0),
+            nn.ReLU(inplace=True),
+            nn.MaxPool2d(3, 2, 1),
+        ]
+        cin = w0
+        for i, w in enumerate(int(v) for v in widths):
+            stride = 1 if i == 0 else 2
+            down = None
+            if stride != 1 or cin != w:
+                down = nn.Sequential(nn.Conv2d(cin, w, 1, stride, bias=False), nn.BatchNorm2d(w))
+            layers.append(BasicBlock(cin, w, stride, down))
+            cin = w
+        self.body = nn.Sequential(*layers)
+        self.num_features = cin
+        self.head = nn.Linear(cin, 1)
+
+    def forward_features(self, images: torch.Tensor) -> torch.Tensor:
+        out: torch.Tensor = self.body(self.stem(images)).mean((2, 3))
         return out
 
 

@@ -42,16 +42,41 @@ class PhysicsFusionRegressor(DepthRegressor):
     uses_boxes = True
 
     def forward_features(
-        self, images: torch.Tensor, boxes: torch.Tensor | None = None
+        self,
+        images: torch.Tensor,
+        boxes: torch.Tensor | None = None,
+        *,
+        physics: torch.Tensor | None = None,
     ) -> torch.Tensor:
-        # The physics branch first: one thread, like the localisation before
-        # it, so that work beside them (`microdepth.predict`'s frame check on
-        # a second thread) is done before the backbone takes every core.
-        # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
-        with torch.autocast(device_type=images.device.type, enabled=False):
-            phys = self.physics(images.float(), boxes)
+        """``(B, D + F)`` features; ``physics`` ``(B, F)``: the branch's output, if known.
+
+        Precomputed physics features (standardised, as `PhysicsBranch`
+        returns them) skip the branch: training feeds those of its cache.
+        """
+        if physics is None:
+            # The physics branch first: one thread, like the localisation before
+            # it, so that work beside them (`microdepth.predict`'s frame check on
+            # a second thread) is done before the backbone takes every core.
+            # Focus measures reach ~1e6 (Tenengrad in 8-bit units): keep them out of fp16.
+            with torch.autocast(device_type=images.device.type, enabled=False):
+                physics = self.physics(images.float(), boxes)
         deep = self.backbone.forward_features(images)
-        return torch.cat([deep, phys.to(deep.dtype)], dim=1)
+        return torch.cat([deep, physics.to(deep.dtype)], dim=1)
+
+    def forward(
+        self,
+        images: torch.Tensor,
+        boxes: torch.Tensor | None = None,
+        *,
+        return_log_var: bool = False,
+        physics: torch.Tensor | None = None,
+    ) -> Any:
+        """As `DepthRegressor.forward`; ``physics`` ``(B, F)``: precomputed branch output."""
+        if physics is None:
+            return super().forward(images, boxes, return_log_var=return_log_var)
+        self.check_input(images)
+        feats = self.forward_features(images, boxes, physics=physics)
+        return self.forward_head_dist(feats) if return_log_var else self.forward_head(feats)
 
 
 class PhysicsOnlyRegressor(DepthRegressor):

@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from microdepth._errors import ConfigError
-from microdepth.models._backbones import OTMRCNN, TorchvisionRegressor
+from microdepth.models._backbones import OTMRCNN, SmallResNet, TorchvisionRegressor
 from microdepth.models._base import HEADS, DepthRegressor
 from microdepth.models._fusion import DeepEnsemble, PhysicsFusionRegressor, PhysicsOnlyRegressor
 from microdepth.models._weights import _read_state_dict, _torchvision_models
@@ -146,6 +146,16 @@ def _cnn(image_size: int = 224, weights: str | None = "none") -> DepthRegressor:
     return model
 
 
+@register_model("resnet-small")
+def _resnet_small(image_size: int = 96, weights: str | None = "none") -> DepthRegressor:
+    if weights is not None and str(weights).lower() == "imagenet":
+        raise ConfigError("resnet-small has no ImageNet weights; use --weights none or a file")
+    model = SmallResNet(image_size=image_size)
+    if weights is not None and str(weights).lower() != "none":
+        model.load_state_dict(_read_state_dict(Path(weights)))
+    return model
+
+
 @register_model("resnet18")
 def _resnet18(image_size: int = 224, weights: str | None = "none") -> DepthRegressor:
     return TorchvisionRegressor("resnet18", image_size=image_size, weights=weights)
@@ -164,7 +174,7 @@ def _physics_builder(backbone: str) -> ModelBuilder:
     return build
 
 
-for _backbone in ("cnn", "resnet18", "resnet50"):
+for _backbone in ("cnn", "resnet-small", "resnet18", "resnet50"):
     register_model(f"physics-{_backbone}")(_physics_builder(_backbone))
 
 

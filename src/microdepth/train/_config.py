@@ -14,6 +14,7 @@ import yaml
 
 from microdepth._errors import ConfigError
 from microdepth.models import HEADS, resolve_model_name
+from microdepth.train._recipe import RECIPES
 
 #: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
 _SAME_RUN = {"same_run": True}
@@ -32,12 +33,23 @@ class TrainConfig:
         ``simulate_n`` frames of ``simulate_robot`` into ``<out>/simulated``.
     z_step_um : float or None
         z step of a TIFF z-stack whose metadata gives none (`read_dataset`).
+    recipe : str
+        ``"accurate"`` (the default) or ``"paper"``: the optimisation
+        settings (`microdepth.train._recipe.RECIPES`). ``model``,
+        ``image_size``, ``epochs``, ``lr`` and ``weight_decay`` left at None
+        take the recipe's values (`resolved`); set, they override them.
     model, grid, weights
         `create_model` name; physics grid (``"adaptive"`` or ``"uniform:N"``,
         used by physics models only); ``"none"``, ``"imagenet"`` (local
         torch cache only) or a weights file.
-    epochs, batch_size, lr, weight_decay
-        Adam with a constant learning rate; ``batch_size`` is global.
+    epochs, time_limit_min
+        Budget: a number of epochs, or minutes of wall-clock time for the
+        epochs (set-up before the first epoch not counted); with both, the
+        learning-rate schedule follows the time and training also stops
+        after ``epochs``. Neither on a CPU: the recipe's CPU budget.
+    batch_size, lr, weight_decay
+        ``batch_size`` is global; learning rate and weight decay of the
+        recipe's optimizer.
     image_size, preprocess, roi_size
         Network input side; whether frames go through
         `microdepth.preprocess.preprocess_frame` (ROI crop around the robot).
@@ -58,14 +70,16 @@ class TrainConfig:
     out: str = "runs/train"
     data: str | None = field(default=None, metadata=_SAME_RUN)
     z_step_um: float | None = field(default=None, metadata=_SAME_RUN)
-    model: str = field(default="physics-resnet50", metadata=_SAME_RUN)
+    recipe: str = field(default="accurate", metadata=_SAME_RUN)
+    model: str | None = field(default=None, metadata=_SAME_RUN)
     grid: str = field(default="adaptive", metadata=_SAME_RUN)
     weights: str = field(default="none", metadata=_SAME_RUN)
-    epochs: int = 20
+    epochs: int | None = None
+    time_limit_min: float | None = None
     batch_size: int = field(default=16, metadata=_SAME_RUN)
-    lr: float = field(default=1e-3, metadata=_SAME_RUN)
-    weight_decay: float = field(default=0.0, metadata=_SAME_RUN)
-    image_size: int = field(default=224, metadata=_SAME_RUN)
+    lr: float | None = field(default=None, metadata=_SAME_RUN)
+    weight_decay: float | None = field(default=None, metadata=_SAME_RUN)
+    image_size: int | None = field(default=None, metadata=_SAME_RUN)
     preprocess: bool = field(default=True, metadata=_SAME_RUN)
     roi_size: int = field(default=256, metadata=_SAME_RUN)
     split: str = field(default="random", metadata=_SAME_RUN)
@@ -87,26 +101,74 @@ class TrainConfig:
         """The settings that change what the epochs compute, JSON-ready.
 
         A run may be resumed only with the same identity (`IDENTITY_FIELDS`):
-        the fields marked ``same_run`` in their metadata. ``data`` is the
-        absolute path. Fields a run can change between epochs (``out``,
-        ``epochs``, ``device``, ``num_workers``, ``resume``, ``progress``)
-        are not part of it.
+        the fields marked ``same_run`` in their metadata, with the recipe's
+        values filled in (`resolved`). ``data`` is the absolute path. Fields
+        a run can change between epochs (``out``, ``epochs``,
+        ``time_limit_min``, ``device``, ``num_workers``, ``resume``,
+        ``progress``) are not part of it.
         """
-        values = self.to_dict()
+        values = self.resolved().to_dict()
         ident = {name: values[name] for name in IDENTITY_FIELDS}
         if ident["data"] is not None:
             ident["data"] = os.path.realpath(ident["data"])
         return ident
 
+    def resolved(self, *, cuda: bool | None = None) -> TrainConfig:
+        """This config with the recipe's values where a field is None.
+
+        ``cuda`` (default: ``device`` is ``"cuda"``, or ``"auto"`` with CUDA
+        available) picks the recipe's CUDA or CPU model and image size. On a
+        CPU with neither ``epochs`` nor ``time_limit_min`` the recipe's CPU
+        time limit applies (if it has one); otherwise ``epochs`` defaults
+        to the recipe's.
+        """
+        if self.recipe not in RECIPES:
+            raise ConfigError(f"recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
+        r = RECIPES[self.recipe]
+        if cuda is None:
+            cuda = self.device == "cuda" or (self.device == "auto" and torch.cuda.is_available())
+        values: dict[str, Any] = {
+            "model": r.model if cuda else r.cpu_model,
+            "image_size": r.image_size if cuda else r.cpu_image_size,
+            "lr": r.lr,
+            "weight_decay": r.weight_decay,
+        }
+        values = {k: v for k, v in values.items() if getattr(self, k) is None}
+        if self.epochs is None and self.time_limit_min is None:
+            if not cuda and r.cpu_time_limit_min is not None:
+                values["time_limit_min"] = r.cpu_time_limit_min
+            else:
+                values["epochs"] = r.epochs
+        return dataclasses.replace(self, **values)
+
+    @property
+    def input_size(self) -> int:
+        """The network input side: ``image_size``, or the recipe's (`resolved`)."""
+        size = self.resolved().image_size
+        assert size is not None
+        return size
+
+    def uses_default_budget(self) -> bool:
+        """Whether `resolved` gives this config the recipe's CPU time limit."""
+        return self.epochs is None and self.time_limit_min is None and (
+            self.resolved().time_limit_min is not None
+        )
+
     def validate(self) -> None:
-        """Raise `ConfigError` naming the first option outside its range."""
-        resolve_model_name(self.model)
+        """Raise `ConfigError` naming the first option outside its range (of `resolved`)."""
+        cfg = self.resolved()
+        assert cfg.model is not None and cfg.image_size is not None
+        assert cfg.lr is not None and cfg.weight_decay is not None
+        resolve_model_name(cfg.model)
+        limit = cfg.time_limit_min
         checks = [
-            (self.epochs >= 1, "epochs", "at least 1", self.epochs),
+            (cfg.epochs is None or cfg.epochs >= 1, "epochs", "at least 1", cfg.epochs),
+            (limit is None or (limit > 0 and math.isfinite(limit)), "time_limit_min",
+             "a positive number of minutes", limit),
             (self.batch_size >= 1, "batch_size", "at least 1", self.batch_size),
-            (self.lr > 0 and math.isfinite(self.lr), "lr", "a positive number", self.lr),
-            (self.weight_decay >= 0, "weight_decay", "0 or more", self.weight_decay),
-            (self.image_size >= 16, "image_size", "at least 16", self.image_size),
+            (cfg.lr > 0 and math.isfinite(cfg.lr), "lr", "a positive number", cfg.lr),
+            (cfg.weight_decay >= 0, "weight_decay", "0 or more", cfg.weight_decay),
+            (cfg.image_size >= 16, "image_size", "at least 16", cfg.image_size),
             (self.roi_size >= 16, "roi_size", "at least 16", self.roi_size),
             (self.split in ("random", "blocked"), "split", "'random' or 'blocked'", self.split),
             (0 < self.fraction <= 1, "fraction", "in (0, 1]", self.fraction),
@@ -115,7 +177,7 @@ class TrainConfig:
             (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
             (self.head in HEADS, "head", " or ".join(HEADS), self.head),
             (self.ensemble >= 1, "ensemble", "at least 1 member", self.ensemble),
-        ]
+        ]  # fmt: skip
         for ok, name, expected, got in checks:
             if not ok:
                 raise ConfigError(f"{name} must be {expected}, got {got!r}")

@@ -28,6 +28,7 @@ from tqdm import tqdm
 from microdepth import _checkpoint as ckpt
 from microdepth import _json
 from microdepth._errors import ConfigError, InputError
+from microdepth.augment import DIHEDRAL_VARIANTS
 from microdepth.calibration import (
     Uncertainty,
     calibrated_sigma,
@@ -50,6 +51,15 @@ from microdepth.models import DepthRegressor, create_model, resolve_model_name
 from microdepth.quality import assess_frame
 from microdepth.simulate import simulate_dataset
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig
+from microdepth.train._recipe import RECIPES, make_optimizer
+from microdepth.train._regime import (
+    Indexed,
+    Regime,
+    nll_in_um,
+    physics_cache,
+    scaled_mse,
+    target_scale,
+)
 
 RUN_FILE = "run.json"
 
@@ -142,12 +152,19 @@ def saved_run(cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], ckpt.Checkpoin
     last = Path(cfg.out) / ckpt.LAST_FILE
     if not cfg.resume or not last.is_file():
         return None
+    if cfg.time_limit_min is not None:
+        raise ConfigError(
+            f"{last}: a run with a time limit is not resumed (its learning-rate schedule is "
+            "fitted to one uninterrupted budget); use --no-resume to start it over, or another "
+            "--out"
+        )
     tensors, saved = ckpt.read_checkpoint(last)
     if saved.resume is None or saved.epoch is None:
         raise ckpt.CheckpointError(last, "holds no training state to resume from")
     # Runs written before an option existed ran with its default.
     known = set(TrainConfig.__dataclass_fields__)
     before_cfg = {k: v for k, v in (saved.config or {}).items() if k in known}
+    before_cfg.setdefault("recipe", "paper")  # runs from before recipes trained the paper's way
     before, now = TrainConfig.from_dict(before_cfg).identity(), cfg.identity()
     diff = [k for k in IDENTITY_FIELDS if before[k] != now[k]]
     if diff:
@@ -241,7 +258,7 @@ def setup_data(cfg: TrainConfig, dist: Dist) -> RunData:
             f"(of {len(index.depth_um)} in all), fewer than one batch of {cfg.batch_size}; "
             "add frames or lower --batch-size"
         )
-    preprocessing = Preprocessing(cfg.preprocess, cfg.roi_size, cfg.image_size)
+    preprocessing = Preprocessing(cfg.preprocess, cfg.roi_size, cfg.input_size)
     return RunData(
         path, index, split, train_idx, _indices(split.val), _indices(split.test), preprocessing
     )
@@ -283,6 +300,8 @@ class Fit:
     start_epoch: int = 0
     best_epoch: int = 0
     best_val: float = math.inf
+    saved_tensors: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
+    physics_raw: torch.Tensor | None = None
 
     @property
     def gaussian(self) -> bool:
@@ -296,6 +315,7 @@ class Fit:
 
 def make_model(cfg: TrainConfig) -> DepthRegressor:
     """A fresh model as ``cfg`` names it (initialised from torch's global RNG)."""
+    assert cfg.model is not None, "a resolved TrainConfig names its model"
     kwargs: dict[str, Any] = {"image_size": cfg.image_size}
     name = resolve_model_name(cfg.model)
     if name.startswith("physics"):
@@ -366,12 +386,30 @@ def build_or_resume(
         config=cfg.to_dict(),
     )
     model.to(device)
-    optimizer = torch.optim.Adam(model.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    recipe = RECIPES[cfg.recipe]
+    assert cfg.lr is not None and cfg.weight_decay is not None
+    optimizer = make_optimizer(model, recipe, lr=cfg.lr, weight_decay=cfg.weight_decay)
     fit = Fit(model, optimizer, meta)
+    physics = getattr(model, "physics", None)
+    train_ds = data.dataset(data.train_idx)
+    if recipe.physics_cache and physics is not None:
+        fit.physics_raw = physics_cache(
+            physics,
+            train_ds,
+            variants=1 if recipe.augment is None else DIHEDRAL_VARIANTS,
+            batch_size=cfg.batch_size,
+            device=device,
+            progress=progress,
+        )
     if saved is None:
-        train_ds = data.dataset(data.train_idx)
-        _fit_physics(model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress)
-        _start_at_the_mean(model, depths)
+        if fit.physics_raw is not None:
+            physics.fit_normalisation(fit.physics_raw[:, 0])  # type: ignore[union-attr]
+        else:
+            _fit_physics(
+                model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress
+            )
+        mean, std = target_scale(recipe, depths)
+        _start_at_the_mean(model, (depths - mean) / std if recipe.standardise else depths)
         return fit
     tensors, last = saved
     assert last.resume is not None and last.epoch is not None
@@ -381,6 +419,7 @@ def build_or_resume(
     fit.history = [dict(h) for h in last.resume.history]
     fit.start_epoch, fit.best_epoch = last.epoch, last.resume.best_epoch
     fit.best_val = last.resume.best_val
+    fit.saved_tensors = tensors
     return fit
 
 
@@ -395,10 +434,16 @@ def distribute(model: nn.Module, device: torch.device, dist: Dist) -> nn.Module:
 
 
 def train_loader(
-    cfg: TrainConfig, data: RunData, dist: Dist
+    cfg: TrainConfig, data: RunData, dist: Dist, *, indexed: bool = False
 ) -> tuple[DataLoader[Any], DistributedSampler[Any]]:
-    """The shuffled training batches of this process, and their sampler."""
-    train_ds = data.dataset(data.train_idx)
+    """The shuffled training batches of this process, and their sampler.
+
+    With ``indexed`` a batch also holds each frame's position in the
+    training split (`Indexed`).
+    """
+    train_ds: Any = data.dataset(data.train_idx)
+    if indexed:
+        train_ds = Indexed(train_ds)
     # A one-process run uses the same sampler (one replica) so that N processes
     # see, batch for batch, the frames one process would.
     init_seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
@@ -423,24 +468,33 @@ def train_epoch(
     loader: DataLoader[Any],
     fit: Fit,
     scaler: torch.amp.GradScaler,
+    regime: Regime,
     *,
     device: torch.device,
     amp: bool,
     desc: str,
     progress: bool,
 ) -> dict[str, float]:
-    """One pass over the training batches: ``train_mse`` (and ``train_nll``)."""
+    """One pass over the training batches: ``train_mse`` (and ``train_nll``), um.
+
+    ``regime`` augments the images, supplies cached physics features, sets
+    the learning rate before and averages the weights after each step, and
+    ends the pass early when a time budget is spent.
+    """
     gaussian = fit.gaussian
     loss_fn = nn.MSELoss()
     net.train()
     total, total_mse, count = 0.0, 0.0, 0
     bar = tqdm(loader, desc=desc, disable=not progress, leave=False)
-    for images, depth in bar:
+    for batch in bar:
+        images, phys = regime.batch(batch[0], batch[2] if len(batch) > 2 else None)
         images = images.to(device, non_blocking=True)
-        depth = depth.to(device, dtype=torch.float32, non_blocking=True)
+        depth = regime.target(batch[1].to(device, dtype=torch.float32, non_blocking=True))
+        extra = {} if phys is None else {"physics": phys.to(device)}
+        regime.before_step()
         fit.optimizer.zero_grad(set_to_none=True)
         with autocast(device, amp):
-            out = net(images, return_log_var=True) if gaussian else net(images)
+            out = net(images, return_log_var=True, **extra) if gaussian else net(images, **extra)
         if gaussian:
             pred, log_var = out[0].float(), out[1].float()
             loss = gaussian_nll(pred, log_var, depth)
@@ -450,13 +504,20 @@ def train_epoch(
         scaler.scale(loss).backward()
         scaler.step(fit.optimizer)
         scaler.update()
+        regime.after_step(fit.model)
         total += float(loss.detach()) * len(depth)
-        total_mse += float(torch.mean((pred.detach() - depth) ** 2)) * len(depth)
+        total_mse += scaled_mse(pred.detach(), depth, regime.std) * len(depth)
         count += len(depth)
         bar.set_postfix(loss=f"{total / count:.4g}")
+        if regime.spent():
+            break
     entry = {"train_mse": total_mse / max(count, 1)}
     if gaussian:
         entry["train_nll"] = total / max(count, 1)
+        if regime.recipe.standardise:
+            entry["train_nll"] = nll_in_um(entry["train_nll"], regime.std)
+    if regime.schedule is not None:
+        entry["lr_factor"] = regime.lr_factor()
     return entry
 
 
@@ -468,17 +529,20 @@ def validate(
     batch_size: int,
     device: torch.device,
     amp: bool,
+    model: nn.Module | None = None,
 ) -> dict[str, float]:
     """The selection scores of the epoch: ``val_mse`` (and ``val_nll``) on the validation
-    split, or the training scores for a run without one."""
+    split, or the training scores for a run without one. ``model``: the weights to score
+    (default ``fit.model``)."""
     if val_ds is None:
         out = {"val_mse": trained["train_mse"]}
         if "train_nll" in trained:
             out["val_nll"] = trained["train_nll"]
         return out
     pv, sv, tv = predict_distribution(
-        fit.model, val_ds, batch_size=batch_size, device=device, amp=amp
-    )
+        fit.model if model is None else model, val_ds, batch_size=batch_size, device=device,
+        amp=amp,
+    )  # fmt: skip
     out = {"val_mse": float(np.mean((pv - tv) ** 2))}
     if fit.gaussian:
         out["val_nll"] = gaussian_nll_um(pv, sv, tv)
@@ -498,33 +562,46 @@ def selection_metrics(fit: Fit) -> ckpt.RunMetrics:
 
 
 def save_epoch(
-    fit: Fit, epoch: int, improved: bool, run_dir: Path, record: Mapping[str, Any]
+    fit: Fit,
+    epoch: int,
+    improved: bool,
+    run_dir: Path,
+    record: Mapping[str, Any],
+    *,
+    deployed: nn.Module | None = None,
+    extra: Mapping[str, torch.Tensor] | None = None,
 ) -> ckpt.RunMetrics:
-    """Write the best checkpoint (when ``improved``), the last one and ``run.json``."""
+    """Write the best checkpoint (when ``improved``), the last one and ``run.json``.
+
+    ``deployed``: the weights of the best checkpoint (default ``fit.model``;
+    the EMA with its head in um for the ``accurate`` recipe); ``extra``:
+    tensors the last checkpoint keeps beside the model and optimizer.
+    """
     metrics = selection_metrics(fit)
     if improved:
         unfitted = unfitted_uncertainty(own_sigma=fit.gaussian, best_val_mse=metrics.best_val_mse)
         ckpt.write_checkpoint(
             run_dir / ckpt.MODEL_FILE,
-            ckpt.model_tensors(fit.model),
+            ckpt.model_tensors(fit.model if deployed is None else deployed),
             fit.meta.replace(metrics=metrics, epoch=epoch, uncertainty=unfitted),
         )
     opt_tensors, opt_meta = ckpt.optimizer_tensors(fit.optimizer)
     state = ckpt.ResumeState(opt_meta, tuple(fit.history), fit.best_epoch, fit.best_val)
     ckpt.write_checkpoint(
         run_dir / ckpt.LAST_FILE,
-        {**ckpt.model_tensors(fit.model), **opt_tensors},
+        {**ckpt.model_tensors(fit.model), **opt_tensors, **(extra or {})},
         fit.meta.replace(epoch=epoch, resume=state),
     )
     write_run(run_dir, {**record, **metrics.to_dict(), "finished": False})
     return metrics
 
 
-def epoch_line(epoch: int, epochs: int, entry: Mapping[str, float], improved: bool) -> str:
-    """The progress line of a finished epoch."""
+def epoch_line(epoch: int, epochs: int | None, entry: Mapping[str, float], improved: bool) -> str:
+    """The progress line of a finished epoch (``epochs`` None: a time budget)."""
     extra = f", val NLL {entry['val_nll']:.4g}" if "val_nll" in entry else ""
+    total = "" if epochs is None else f"/{epochs}"
     return (
-        f"epoch {epoch}/{epochs}: train MSE {entry['train_mse']:.4g}, "
+        f"epoch {epoch}{total}: train MSE {entry['train_mse']:.4g}, "
         f"val MSE {entry['val_mse']:.4g}{extra}{' (best)' if improved else ''}"
     )
 
@@ -565,6 +642,7 @@ def run_record(
     """The fields of ``run.json`` every run has, and ``extra``."""
     return {
         "config": cfg.to_dict(),
+        "recipe": RECIPES[cfg.recipe].to_dict(),
         "data": str(data.path),
         "n_frames": len(data.index.depth_um),
         "split": data.split.to_dict(),

@@ -17,6 +17,8 @@ from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError
 from microdepth.models import DeepEnsemble
 from microdepth.train._config import TrainConfig
+from microdepth.train._recipe import RECIPES, camera_noise
+from microdepth.train._regime import Clock, Regime, make_regime, standardised_cache
 from microdepth.train._stages import (
     Dist,
     Fit,
@@ -42,8 +44,13 @@ from microdepth.train._stages import (
 )
 
 
-def train(config: TrainConfig) -> RunResult:
+def train(config: TrainConfig, *, clock: Clock = time.perf_counter) -> RunResult:
     """Train a model as ``config`` says; resume the run in ``config.out`` if there is one.
+
+    The recipe's values fill the fields left at None (`TrainConfig.resolved`);
+    a CPU run given neither epochs nor a time limit trains for the recipe's
+    CPU budget and says so in one line. ``clock`` (seconds) measures a time
+    budget (a test passes its own).
 
     With ``config.ensemble = K > 1``, K members are trained one after the
     other into ``<out>/member<k>`` (each resumable on its own) and written
@@ -71,7 +78,13 @@ def train(config: TrainConfig) -> RunResult:
         one, or unreadable weights (no run folder is made for a run that
         cannot start).
     """
-    cfg = config
+    if config.uses_default_budget():
+        print(
+            f"training for at most {config.resolved().time_limit_min:g} min (CPU default; "
+            "--epochs or --time-limit to change)",
+            file=sys.stderr,
+        )
+    cfg = config.resolved()
     cfg.validate()
     if cfg.data is not None:
         cfg = dataclasses.replace(cfg, data=os.path.abspath(cfg.data))
@@ -81,14 +94,16 @@ def train(config: TrainConfig) -> RunResult:
     try:
         with torch.random.fork_rng(devices=devices):
             if cfg.ensemble > 1:
-                return _train_ensemble(cfg, dist)
-            return _train_one(cfg, dist)
+                return _train_ensemble(cfg, dist, clock)
+            return _train_one(cfg, dist, clock)
     finally:
         if dist.owns_group and torch.distributed.is_initialized():
             torch.distributed.destroy_process_group()
 
 
-def _train_one(cfg: TrainConfig, dist: Dist) -> RunResult:
+def _train_one(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
+    if cfg.time_limit_min is not None and dist.world > 1:
+        raise ConfigError("--time-limit trains in one process; leave it out under torchrun")
     if cfg.batch_size % dist.world:
         raise ConfigError(
             f"batch_size {cfg.batch_size} is the global batch and must divide evenly over "
@@ -104,7 +119,7 @@ def _train_one(cfg: TrainConfig, dist: Dist) -> RunResult:
     if saved is not None and dist.main:
         print(f"resuming {run_dir} after epoch {fit.start_epoch}/{cfg.epochs}", file=sys.stderr)
     resumed_from = fit.start_epoch
-    _epochs(cfg, data, fit, device=device, dist=dist, progress=progress)
+    _epochs(cfg, data, fit, device=device, dist=dist, progress=progress, clock=clock)
 
     # Calibrate the sigma on the validation split and test the best model.
     dist.barrier()
@@ -135,28 +150,79 @@ def _train_one(cfg: TrainConfig, dist: Dist) -> RunResult:
     )
 
 
+def _regime(
+    cfg: TrainConfig, data: RunData, fit: Fit, steps_per_epoch: int, clock: Clock
+) -> Regime:
+    """The recipe's `Regime` of the run, restored to ``fit.start_epoch`` on a resume."""
+    recipe = RECIPES[cfg.recipe]
+    augment = None
+    if recipe.augment is not None:
+        augment = recipe.augment.config(*camera_noise(data.preprocessing))
+    regime = make_regime(
+        recipe,
+        fit.model,
+        fit.optimizer,
+        data.train_depths,
+        epochs=cfg.epochs,
+        time_limit_min=cfg.time_limit_min,
+        steps_per_epoch=steps_per_epoch,
+        augment=augment,
+        clock=clock,
+    )
+    done = fit.start_epoch * steps_per_epoch
+    if regime.schedule is not None:
+        regime.schedule.steps = done
+    regime.load_ema(fit.saved_tensors, done)
+    physics = getattr(fit.model, "physics", None)
+    if fit.physics_raw is not None and physics is not None:
+        regime.cache = standardised_cache(physics, fit.physics_raw)
+    return regime
+
+
 def _epochs(
-    cfg: TrainConfig, data: RunData, fit: Fit, *, device: torch.device, dist: Dist, progress: bool
+    cfg: TrainConfig,
+    data: RunData,
+    fit: Fit,
+    *,
+    device: torch.device,
+    dist: Dist,
+    progress: bool,
+    clock: Clock,
 ) -> None:
-    """The epochs after ``fit.start_epoch``: train, validate, save, each in turn."""
+    """The epochs after ``fit.start_epoch``: train, validate, save, each in turn.
+
+    Until ``cfg.epochs`` are done or the time budget is spent (then the
+    epoch under way ends early and is validated like the others).
+    """
     net = distribute(fit.model, device, dist)
-    loader, sampler = train_loader(cfg, data, dist)
+    indexed = fit.physics_raw is not None
+    loader, sampler = train_loader(cfg, data, dist, indexed=indexed)
+    regime = _regime(cfg, data, fit, len(loader), clock)
     val_ds = data.dataset(data.val_idx) if data.val_idx else None
     amp = cfg.amp and device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
     record = run_record(cfg, data, device, dist, selection=fit.selection)
     run_dir = Path(cfg.out)
+    seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
+    budget = f" of {cfg.time_limit_min:g} min" if cfg.time_limit_min is not None else ""
+    if regime.budget is not None and hasattr(regime.budget, "start"):
+        regime.budget.start()
+    epoch = fit.start_epoch
     try:
-        for epoch in range(fit.start_epoch, cfg.epochs):
+        while (cfg.epochs is None or epoch < cfg.epochs) and not regime.spent():
             t0 = time.perf_counter()
             sampler.set_epoch(epoch)
-            desc = f"epoch {epoch + 1}/{cfg.epochs}"
+            regime.start_epoch(epoch, seed)
+            total = "" if cfg.epochs is None else f"/{cfg.epochs}"
             trained = train_epoch(
-                net, loader, fit, scaler, device=device, amp=amp, desc=desc, progress=progress
-            )
+                net, loader, fit, scaler, regime, device=device, amp=amp,
+                desc=f"epoch {epoch + 1}{total}{budget}", progress=progress,
+            )  # fmt: skip
+            deployed = regime.deployed(fit.model)
             scores = validate(
-                fit, val_ds, trained, batch_size=cfg.batch_size, device=device, amp=amp
-            )
+                fit, val_ds, trained, batch_size=cfg.batch_size, device=device, amp=amp,
+                model=deployed,
+            )  # fmt: skip
             entry = {"epoch": epoch + 1, **trained, **scores}
             entry["seconds"] = time.perf_counter() - t0
             fit.history.append(entry)
@@ -164,10 +230,14 @@ def _epochs(
             if improved:
                 fit.best_val, fit.best_epoch = entry[fit.selection], epoch + 1
             if dist.main:
-                save_epoch(fit, epoch + 1, improved, run_dir, record)
+                save_epoch(
+                    fit, epoch + 1, improved, run_dir, record, deployed=deployed,
+                    extra=regime.ema_tensors(),
+                )  # fmt: skip
                 if progress:
                     tqdm.write(epoch_line(epoch + 1, cfg.epochs, entry, improved), file=sys.stderr)
             dist.barrier()
+            epoch += 1
     except KeyboardInterrupt:
         if dist.main:
             print(
@@ -178,7 +248,7 @@ def _epochs(
         raise
 
 
-def _train_ensemble(cfg: TrainConfig, dist: Dist) -> RunResult:
+def _train_ensemble(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
     """K members with seeds ``s, s + 1, ...`` on one split, written as one checkpoint."""
     run_dir = Path(cfg.out)
     path = dataset_path(cfg, dist)
@@ -194,7 +264,7 @@ def _train_ensemble(cfg: TrainConfig, dist: Dist) -> RunResult:
         )
         if cfg.progress and dist.main:
             print(f"ensemble member {k + 1}/{cfg.ensemble}: {member.out}", file=sys.stderr)
-        results.append(_train_one(member, dist))
+        results.append(_train_one(member, dist, clock))
 
     device = run_device(cfg, dist)
     loaded = [ckpt.load_model(r.checkpoint) for r in results]

@@ -1,0 +1,242 @@
+"""What a recipe does during the epochs: budget, schedule, EMA, target scale, augmentation.
+
+`Regime` is the per-run state of a `microdepth.train._recipe.Recipe`; the
+epochs of `microdepth.train._stages` call it around every optimizer step.
+For the ``paper`` recipe every one of its steps is the identity, so that
+recipe trains exactly as the project always did.
+
+Physics features computed once
+------------------------------
+The physics branch's features depend on the frame only, not on the
+weights. With the recipe's ``physics_cache``, the features of every
+training frame are computed before the first epoch (`physics_cache`): of
+the eight symmetries of the square (`microdepth.augment.dihedral`) when
+the frames are augmented, of the frame itself otherwise. A training batch
+then takes, per frame, the cached vector of the flip and quarter turn the
+augmentation gave that frame. Shifts, gain, offset, gamma and noise change
+the CNN's image only: the physics features are those of the recorded frame
+under the same flip and rotation, as a camera with the robot at that
+orientation would record it.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset
+from tqdm import tqdm
+
+from microdepth.augment import AugmentConfig, augment_batch, dihedral
+from microdepth.physics import PhysicsBranch
+from microdepth.schedule import LRSchedule, ModelEMA, StepBudget, TimeBudget
+from microdepth.train._recipe import Recipe, fold_standardisation
+
+Clock = Callable[[], float]
+
+
+def target_scale(recipe: Recipe, depths: np.ndarray) -> tuple[float, float]:
+    """``(mean, std)`` of the training depths (um) when the recipe standardises, else (0, 1)."""
+    if not recipe.standardise:
+        return 0.0, 1.0
+    d = np.asarray(depths, np.float64)
+    return float(d.mean()), max(float(d.std()), 1e-6)
+
+
+class Indexed(Dataset[tuple[torch.Tensor, torch.Tensor, int]]):
+    """A dataset's ``(image, depth)`` items with their position ``k`` added."""
+
+    def __init__(self, dataset: Dataset[Any]) -> None:
+        self.dataset = dataset
+
+    def __len__(self) -> int:
+        return len(self.dataset)  # type: ignore[arg-type]
+
+    def __getitem__(self, k: int) -> tuple[torch.Tensor, torch.Tensor, int]:
+        image, depth = self.dataset[k]
+        return image, depth, k
+
+
+@torch.no_grad()
+def physics_cache(
+    physics: PhysicsBranch,
+    dataset: Dataset[Any],
+    *,
+    variants: int,
+    batch_size: int,
+    device: torch.device,
+    progress: bool,
+) -> torch.Tensor:
+    """Raw physics features ``(N, variants, cells, 6)`` of every frame of ``dataset``.
+
+    Variant ``v`` is `microdepth.augment.dihedral` ``v`` of the frame
+    (``variants`` is 1 or 8), in dataset order, computed by the branch's
+    `microdepth.physics.PhysicsBranch.raw_features`.
+    """
+    raws = []
+    loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
+    for images, *_ in tqdm(
+        loader, desc="physics features", disable=not progress, leave=False, unit="batch"
+    ):
+        images = images.to(device)
+        per = [physics.raw_features(dihedral(images, v)).float().cpu() for v in range(variants)]
+        raws.append(torch.stack(per, 1))
+    return torch.cat(raws)
+
+
+@dataclass
+class Regime:
+    """The recipe's work around each optimizer step of one run.
+
+    Attributes
+    ----------
+    recipe : Recipe
+    mean, std : float
+        Target scale (`target_scale`): the network is trained on
+        ``(z - mean) / std``.
+    schedule : LRSchedule or None
+        None: the optimizer's learning rate stays as it is.
+    budget : StepBudget or TimeBudget or None
+        The budget the schedule follows; a `TimeBudget` also ends the run.
+    ema : ModelEMA or None
+    augment : AugmentConfig or None
+    generator : torch.Generator
+        Draws of the augmentation.
+    cache : (N, V, F) tensor or None
+        Standardised physics features of the training frames per variant.
+    """
+
+    recipe: Recipe
+    mean: float = 0.0
+    std: float = 1.0
+    schedule: LRSchedule | None = None
+    budget: StepBudget | TimeBudget | None = None
+    ema: ModelEMA | None = None
+    augment: AugmentConfig | None = None
+    generator: torch.Generator = field(default_factory=torch.Generator)
+    cache: torch.Tensor | None = None
+
+    @property
+    def timed(self) -> bool:
+        return isinstance(self.budget, TimeBudget)
+
+    @property
+    def needs_index(self) -> bool:
+        """Whether the training batches must carry the frames' positions (the cache)."""
+        return self.cache is not None
+
+    def start_epoch(self, epoch: int, seed: int) -> None:
+        """Seed the augmentation's draws of ``epoch`` (a resumed run draws the same)."""
+        self.generator.manual_seed(seed * 100_003 + epoch)
+
+    def batch(
+        self, images: torch.Tensor, index: torch.Tensor | None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """The images the network sees and their physics features (None: computed in forward)."""
+        variant = torch.zeros(len(images), dtype=torch.int64)
+        if self.augment is not None:
+            images, variant = augment_batch(
+                images, self.generator, self.augment, return_variant=True
+            )
+        if self.cache is None or index is None:
+            return images, None
+        if self.cache.shape[1] == 1:
+            variant = torch.zeros_like(variant)
+        return images, self.cache[index, variant.cpu()]
+
+    def target(self, depth: torch.Tensor) -> torch.Tensor:
+        """Depths in um -> the training targets."""
+        if not self.recipe.standardise:
+            return depth
+        return (depth - self.mean) / self.std
+
+    def before_step(self) -> None:
+        if self.schedule is not None:
+            self.schedule.step()
+
+    def after_step(self, model: nn.Module) -> None:
+        if self.ema is not None:
+            self.ema.update(model)
+
+    def spent(self) -> bool:
+        """Whether a time budget is used up (a step budget ends with its epochs)."""
+        return isinstance(self.budget, TimeBudget) and self.budget.done(0)
+
+    def lr_factor(self) -> float:
+        return 1.0 if self.schedule is None else self.schedule.factor
+
+    def deployed(self, model: nn.Module) -> nn.Module:
+        """The model to validate and save: predicts um (the EMA weights, when averaged).
+
+        ``model`` itself for a recipe without EMA or standardisation; a copy
+        otherwise, with the head rescaled (`fold_standardisation`).
+        """
+        if self.ema is None and not self.recipe.standardise:
+            return model
+        out = copy.deepcopy(self.ema.module if self.ema is not None else model).eval()
+        if self.recipe.standardise:
+            fold_standardisation(out, self.mean, self.std)
+        return out
+
+    def ema_tensors(self) -> dict[str, torch.Tensor]:
+        """The EMA weights keyed ``ema.<name>``, for the resume checkpoint."""
+        if self.ema is None:
+            return {}
+        return {f"ema.{k}": v for k, v in self.ema.module.state_dict().items()}
+
+    def load_ema(self, tensors: dict[str, torch.Tensor], updates: int) -> None:
+        """Restore the EMA from ``ema.`` tensors of a resume checkpoint (if any)."""
+        state = {k[4:]: v for k, v in tensors.items() if k.startswith("ema.")}
+        if self.ema is not None and state:
+            self.ema.module.load_state_dict(state)
+            self.ema.updates = updates
+
+
+def make_regime(
+    recipe: Recipe,
+    model: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    depths: np.ndarray,
+    *,
+    epochs: int | None,
+    time_limit_min: float | None,
+    steps_per_epoch: int,
+    augment: AugmentConfig | None,
+    clock: Clock = time.perf_counter,
+) -> Regime:
+    """The `Regime` of a run: its budget (time when ``time_limit_min``, else steps)."""
+    mean, std = target_scale(recipe, depths)
+    budget: StepBudget | TimeBudget | None = None
+    if time_limit_min is not None:
+        budget = TimeBudget(60.0 * time_limit_min, clock=clock)
+    elif recipe.warmup_cosine:
+        assert epochs is not None
+        budget = StepBudget(max(1, epochs * steps_per_epoch))
+    schedule = None
+    if recipe.warmup_cosine and budget is not None:
+        schedule = LRSchedule(optimizer, budget, warmup=recipe.warmup, start=0.01)
+    ema = ModelEMA(model, recipe.ema_decay) if recipe.ema_decay is not None else None
+    return Regime(recipe, mean, std, schedule, budget, ema, augment)
+
+
+def standardised_cache(physics: PhysicsBranch, raw: torch.Tensor) -> torch.Tensor:
+    """``(N, V, cells, 6)`` raw features -> ``(N, V, F)`` as the branch feeds them."""
+    n, v = raw.shape[:2]
+    return physics.normalise(raw.reshape(n * v, *raw.shape[2:])).reshape(n, v, -1)
+
+
+def scaled_mse(pred: torch.Tensor, target: torch.Tensor, std: float) -> float:
+    """MSE in um^2 of predictions and targets in standardised units."""
+    return float(torch.mean((pred - target) ** 2)) * std * std
+
+
+def nll_in_um(nll: float, std: float) -> float:
+    """A mean Gaussian NLL of standardised targets, in um (adds ``log std``)."""
+    return nll + math.log(std)
