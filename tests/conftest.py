@@ -80,6 +80,7 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> SmallModel:
     (data / "labels.txt").write_text("\n".join(lines) + "\n")
     torch.set_num_threads(2)
     cfg = {"out": str(base / "run"), "data": str(data), "model": "physics-cnn", "head": "gaussian"}
+    cfg |= {"recipe": "paper"}
     cfg |= {"image_size": 64, "epochs": 5, "batch_size": 16, "preprocess": False}
     cfg |= {"fractions": (0.8, 0.1, 0.1), "device": "cpu", "progress": False}
     train(TrainConfig.from_dict(cfg))
@@ -154,6 +155,7 @@ def _tiny_config(data: Path, out: Path, **kw: object) -> TrainConfig:
     values: dict[str, object] = {
         "out": str(out),
         "data": str(data),
+        "recipe": "paper",
         "model": "cnn",
         "image_size": 32,
         "epochs": 2,
@@ -295,6 +297,7 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory, sim_robot: SimulatedRobot)
     cfg = TrainConfig(
         out=str(base / "run"),
         data=str(data),
+        recipe="paper",
         model="physics-cnn",
         head="gaussian",
         image_size=48,

@@ -190,7 +190,8 @@ def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     simulate_dataset(root / "data", robot="dumbbell", n=24, frames_per_scan=8, size=96,
                      z_range=(1.0, 5.0), seed=2, progress=False)  # fmt: skip
     cfg = TrainConfig(
-        out=str(root / "run"), data=str(root / "data"), model="cnn", image_size=32, epochs=2,
+        out=str(root / "run"), data=str(root / "data"), recipe="paper", model="cnn",
+        image_size=32, epochs=2,
         batch_size=8, preprocess=False, fractions=(0.5, 0.25, 0.25), device="cpu",
         progress=False,
     )  # fmt: skip

@@ -52,7 +52,7 @@ def test_table1_cells_are_mean_and_sd_and_missing_cells_a_dash() -> None:
 @pytest.mark.parametrize(("weights", "scratch"), [(["none"], True), (["imagenet", "none"], False)])
 def test_settings_say_what_the_runs_were_trained_with(weights: list[str], scratch: bool) -> None:
     recipe = TrainConfig(
-        image_size=48, epochs=4, lr=2e-4, batch_size=16, fractions=(0.7, 0.15, 0.15)
+        recipe="paper", image_size=48, epochs=4, lr=2e-4, batch_size=16, fractions=(0.7, 0.15, 0.15)
     )
     lines = settings_section(
         recipe,

@@ -12,11 +12,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "demo",
         help="run the main job on the built-in data",
         description=(
-            "Run the main job on the built-in data: the physics features (features.csv) and "
-            "grid overlays of the six real sample frames, then a small version of the paper's "
-            "experiment on one simulated robot (ResNet-18 with and without the physics branch "
-            "and the physics branch alone, both splits; a few minutes on two CPU cores) with "
-            "its report.md, all in --out."
+            "Run the main job on the built-in data: train the default CPU model (accurate "
+            "recipe, physics-resnet-small at 96 px) on simulated z-scans of one robot, measure "
+            "it on scans of other poses and optics (heldout/pred_vs_true.png, R^2), predict the "
+            "six real sample frames (real_depths.csv) and write their physics features and grid "
+            "overlays; about 3 minutes on two CPU cores, all in --out."
         ),
     )
     p.add_argument("--out", default="runs/demo", help="output folder (default runs/demo)")
@@ -27,6 +27,7 @@ def run(args: argparse.Namespace) -> int:
     result = run_demo(args.out)
     for name, path in result.files.items():
         print(f"{name:>24}: {path}")
+    print(f"held-out R^2: {result.heldout_r2:.4f}")
     for note in result.notes:
         print(f"note: {note}")
     return 0

@@ -1,57 +1,70 @@
-"""`run_demo`: the main job on the built-in data, then a small reproduction."""
+"""`run_demo`: the default training on simulated frames, judged on other simulated frames.
+
+The demo trains the default CPU model (the ``accurate`` recipe's
+physics-resnet-small at 96 px) on z-scans of one simulated robot, then
+measures it on z-scans of the same robot under other poses and optics
+(another simulation seed, so no held-out frame shares a scan with a
+training frame), draws the predicted against the true depth, and predicts
+the six shipped real frames. `DemoSettings` sizes it to a few minutes on
+two CPU cores.
+"""
 
 from __future__ import annotations
 
-import dataclasses
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from microdepth.experiments.config import ReproduceConfig
-from microdepth.experiments.reproduce import reproduce
+from microdepth.evaluate import evaluate
 from microdepth.io import write_csv
 from microdepth.physics import feature_names, features_for_files
+from microdepth.predict import DepthEstimator, predict_files
 from microdepth.report import grid_overlay_for_file
 from microdepth.samples import real_frame_paths
+from microdepth.simulate import simulate_dataset
+from microdepth.train import TrainConfig, train
 
-__all__ = ["DemoResult", "run_demo"]
+__all__ = ["DemoResult", "DemoSettings", "run_demo"]
+
+
+@dataclass(frozen=True)
+class DemoSettings:
+    """The size of the demo.
+
+    Attributes
+    ----------
+    robot : str
+        Simulated robot (`microdepth.simulate.list_robots`).
+    n_train, n_heldout : int
+        Frames simulated for training (90 % train, 10 % validation) and for
+        the held-out measurement.
+    train_seed, heldout_seed : int
+        Simulation seeds: each draws its own poses, optics and camera.
+    time_limit_min : float
+        Training budget (the epochs; simulation and set-up come on top).
+    """
+
+    robot: str = "spring"
+    n_train: int = 400
+    n_heldout: int = 120
+    train_seed: int = 0
+    heldout_seed: int = 1
+    time_limit_min: float = 1.5
 
 
 @dataclass
 class DemoResult:
-    """What `run_demo` wrote: name -> path, and notes worth printing."""
+    """What `run_demo` wrote: name -> path, the held-out R^2 and notes worth printing."""
 
     out_dir: Path
     files: dict[str, Path] = field(default_factory=dict)
     notes: list[str] = field(default_factory=list)
+    heldout_r2: float = float("nan")
+    heldout_mse: float = float("nan")
 
 
-def run_demo(
-    out_dir: str | os.PathLike[str],
-    *,
-    progress: bool = True,
-    experiment: ReproduceConfig | None = None,
-) -> DemoResult:
-    """The main job on the built-in data.
-
-    Physics branch on the six shipped real frames: preprocessing, adaptive
-    grid, 52 x 6 features to ``features.csv`` and one grid overlay per frame
-    under ``overlays/``. Then a small version of the paper's experiment
-    (`reproduce` with the ``demo`` preset: one simulated robot, ResNet-18
-    with and without the physics branch and the physics branch alone, both
-    splits, a few minutes on two CPU cores) under ``reproduce/``, with its
-    ``report.md``.
-
-    Parameters
-    ----------
-    out_dir : path
-    progress : bool
-    experiment : ReproduceConfig, optional
-        Replaces the demo preset (its ``out`` is set to ``<out_dir>/reproduce``).
-    """
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    result = DemoResult(out)
+def _real_frames(out: Path, result: DemoResult, progress: bool) -> None:
+    """Physics features (``features.csv``) and grid overlays of the six real frames."""
     frames = real_frame_paths()
     table = features_for_files(frames, "adaptive", progress=progress)
     rows = (
@@ -66,18 +79,63 @@ def run_demo(
         result.files[f"overlay:{p.stem}"] = path
         if not found:
             result.notes.append(f"{p.name}: no robot found")
-    cfg = experiment or ReproduceConfig.preset_config("demo")
-    cfg = dataclasses.replace(cfg, out=str(out / "reproduce"), progress=progress)
-    rep = reproduce(cfg, command=f"microdepth demo --out {out}")
-    result.files["report"] = rep.report
-    result.files["table1"] = rep.files["table1"]
-    for key in ("pred_vs_true_random", "pred_vs_true_blocked"):
-        if key in rep.files:
-            result.files[key] = rep.files[key]
-    for c in rep.claims:
-        result.notes.append(f"{c.claim} ({c.split}): {c.observed}")
-    for r in rep.table:
-        result.notes.append(
-            f"{r.robot} {r.split:>7} {r.method:>18}: MSE {r.mse_mean:.3f} um^2, R^2 {r.r2_mean:.3f}"
-        )
+
+
+def run_demo(
+    out_dir: str | os.PathLike[str],
+    *,
+    progress: bool = True,
+    settings: DemoSettings | None = None,
+) -> DemoResult:
+    """Train the default CPU model on simulated frames and measure it on held-out ones.
+
+    Writes, under ``out_dir``: ``data/train`` and ``data/heldout`` (the
+    simulated frames), ``train/`` (the run, `microdepth.train.train` with
+    the ``accurate`` recipe and ``settings.time_limit_min``),
+    ``heldout/pred_vs_true.png`` and ``heldout/evaluation.json`` (every
+    held-out frame), ``real_depths.csv`` (the six shipped real frames
+    predicted, with their status), ``features.csv`` and ``overlays/`` (the
+    real frames' physics features and grids).
+
+    Parameters
+    ----------
+    out_dir : path
+    progress : bool
+    settings : DemoSettings, optional
+    """
+    s = settings or DemoSettings()
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    result = DemoResult(out)
+    data = {}
+    for name, n, seed in (
+        ("train", s.n_train, s.train_seed),
+        ("heldout", s.n_heldout, s.heldout_seed),
+    ):
+        data[name] = out / "data" / name
+        if not (data[name] / "labels.txt").is_file():
+            simulate_dataset(data[name], robot=s.robot, n=n, seed=seed, progress=progress)
+    cfg = TrainConfig(
+        out=str(out / "train"),
+        data=str(data["train"]),
+        device="cpu",
+        time_limit_min=s.time_limit_min,
+        fractions=(0.9, 0.1, 0.0),
+        resume=False,
+        progress=progress,
+    )
+    run = train(cfg)
+    result.files["checkpoint"] = run.checkpoint
+    ev = evaluate(run.checkpoint, data["heldout"], out_dir=out / "heldout", bound=False)
+    result.heldout_r2, result.heldout_mse = float(ev.metrics["r2"]), float(ev.metrics["mse"])
+    for p in ev.plots:
+        result.files[p.stem] = p
+    result.notes.append(
+        f"held-out frames (seed {s.heldout_seed}, n={len(ev.true)}): "
+        f"MSE {result.heldout_mse:.3f} um^2, R^2 {result.heldout_r2:.4f}"
+    )
+    estimator = DepthEstimator.from_checkpoint(run.checkpoint, device="cpu")
+    table = predict_files(estimator, real_frame_paths())
+    result.files["real_depths"] = table.write_csv(out / "real_depths.csv")
+    _real_frames(out, result, progress)
     return result

@@ -181,13 +181,15 @@ def settings_section(
         Table I rows run with fewer seeds or robots than the others.
     """
     scratch = list(weights) == ["none"]
+    recipe = recipe.resolved()
+    optimiser = "Adam" if recipe.recipe == "paper" else f"the {recipe.recipe} recipe (AdamW)"
     lines = [
         "## Settings",
         "",
         f"- Data: {data}.",
         f"- Input: preprocessing chain (ROI around the robot) then {recipe.image_size}x"
         f"{recipe.image_size} px (paper: 224x224).",
-        f"- Training: Adam, lr {recipe.lr:g}, batch {recipe.batch_size}, {recipe.epochs} epochs "
+        f"- Training: {optimiser}, lr {recipe.lr:g}, batch {recipe.batch_size}, {recipe.epochs} epochs "
         "(paper: 20), model of the epoch with the lowest validation MSE kept; initial weights: "
         f"{', '.join(weights)}"
         + (

@@ -1,0 +1,251 @@
+"""Training recipes, the time budget, the physics cache and the target standardisation."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from microdepth import _checkpoint as ckpt
+from microdepth._errors import ConfigError
+from microdepth.augment import (
+    AugmentConfig,
+    augment_batch,
+    correlated_noise,
+    dihedral,
+    estimate_camera_noise,
+)
+from microdepth.cli import build_parser
+from microdepth.cli._train import config_from_args
+from microdepth.data import Preprocessing, frame_dataset
+from microdepth.inference import predict_distribution
+from microdepth.io import read_dataset
+from microdepth.models import create_model
+from microdepth.physics import PhysicsBranch
+from microdepth.schedule import warmup_cosine
+from microdepth.train import TrainConfig, train
+from microdepth.train._recipe import RECIPES, fold_standardisation, make_optimizer
+from microdepth.train._regime import physics_cache, standardised_cache
+
+
+class FakeClock:
+    """Seconds that advance by ``tick`` at every reading."""
+
+    def __init__(self, tick: float) -> None:
+        self.tick, self.now = tick, 0.0
+
+    def __call__(self) -> float:
+        self.now += self.tick
+        return self.now
+
+
+@pytest.fixture(scope="module")
+def blur_data(
+    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
+) -> Path:
+    folder = tmp_path_factory.mktemp("blur") / "data"
+    make_blur_dataset(folder, n=48, size=48)
+    return folder
+
+
+def _accurate(data: Path, out: Path, **kw: object) -> TrainConfig:
+    values: dict[str, object] = {
+        "out": str(out),
+        "data": str(data),
+        "model": "physics-resnet-small",
+        "image_size": 32,
+        "batch_size": 8,
+        "preprocess": False,
+        "fractions": (0.6, 0.2, 0.2),
+        "device": "cpu",
+        "progress": False,
+    }
+    values.update(kw)
+    return TrainConfig.from_dict(values)
+
+
+def test_the_recipe_table() -> None:
+    acc, paper = RECIPES["accurate"], RECIPES["paper"]
+    assert (acc.optimizer, acc.lr, acc.weight_decay, acc.warmup, acc.ema_decay) == (
+        "adamw", 2e-3, 0.05, 0.05, 0.998
+    )
+    assert acc.standardise and acc.warmup_cosine and not acc.decay_norms_and_biases
+    assert acc.augment is not None
+    aug = acc.augment.config(0.01, 0.5)
+    assert (aug.flips, aug.rot90, aug.shift_px, aug.gain, aug.offset, aug.gamma) == (
+        True, True, 4, (0.9, 1.1), 0.03, (0.9, 1.1)
+    )  # fmt: skip
+    assert (acc.cpu_model, acc.cpu_image_size, acc.cpu_time_limit_min) == (
+        "physics-resnet-small", 96, 10.0
+    )
+    assert (paper.optimizer, paper.lr, paper.weight_decay, paper.epochs) == ("adam", 1e-3, 0, 20)
+    assert paper.augment is None and paper.ema_decay is None and not paper.standardise
+    assert (paper.cpu_model, paper.cpu_image_size) == ("physics-resnet50", 224)
+    # the default is accurate; on a CPU a 10 min budget, on CUDA 20 epochs
+    cpu = TrainConfig().resolved(cuda=False)
+    assert (cpu.recipe, cpu.model, cpu.image_size, cpu.lr, cpu.weight_decay) == (
+        "accurate", "physics-resnet-small", 96, 2e-3, 0.05
+    )
+    assert (cpu.epochs, cpu.time_limit_min) == (None, 10.0)
+    gpu = TrainConfig().resolved(cuda=True)
+    assert (gpu.model, gpu.image_size, gpu.epochs, gpu.time_limit_min) == (
+        "physics-resnet50", 224, 20, None
+    )
+    # explicit settings override the recipe's
+    mine = TrainConfig(lr=5e-4, epochs=3, model="cnn").resolved(cuda=False)
+    assert (mine.lr, mine.epochs, mine.time_limit_min, mine.model) == (5e-4, 3, None, "cnn")
+    assert TrainConfig(recipe="paper").resolved(cuda=False).epochs == 20
+    with pytest.raises(ConfigError, match="recipe must be one of"):
+        TrainConfig(recipe="fast").validate()
+
+
+def test_adamw_leaves_norms_and_biases_undecayed() -> None:
+    model = create_model("resnet-small", image_size=32)
+    opt = make_optimizer(model, RECIPES["accurate"], lr=2e-3, weight_decay=0.05)
+    decayed, plain = opt.param_groups
+    assert isinstance(opt, torch.optim.AdamW)
+    assert decayed["weight_decay"] == 0.05 and plain["weight_decay"] == 0.0
+    assert all(p.ndim > 1 for p in decayed["params"]) and all(p.ndim == 1 for p in plain["params"])
+    n_bias_norm = sum(1 for name, p in model.named_parameters() if p.ndim == 1)
+    assert len(plain["params"]) == n_bias_norm
+    assert isinstance(
+        make_optimizer(model, RECIPES["paper"], lr=1e-3, weight_decay=0.0), torch.optim.Adam
+    )
+
+
+def test_resnet_small_is_one_basic_block_per_stage() -> None:
+    model = create_model("resnet-small", image_size=96)
+    widths = (32, 64, 128, 256)
+    expected = 3 * 32 * 49 + 2 * 32  # stem convolution and its norm
+    cin = 32
+    for w in widths:
+        expected += 9 * cin * w + 9 * w * w + 4 * w  # two 3x3 convolutions and two norms
+        if w != cin:
+            expected += cin * w + 2 * w  # the 1x1 projection and its norm
+        cin = w
+    expected += 256 + 1  # the head
+    assert sum(p.numel() for p in model.parameters()) == expected
+    assert 1.1e6 < expected < 1.3e6
+    fused = create_model("physics-resnet-small", image_size=96)
+    assert fused.num_features == 256 + 312
+    assert fused(torch.rand(2, 1, 96, 96)).shape == (2,)
+
+
+def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
+    # The history of this run as the trainer wrote it before recipes existed
+    # (same seed, data simulated with seed 42, one thread).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = train(
+            TrainConfig(
+                out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
+                epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
+                device="cpu", progress=False,
+            )  # fmt: skip
+        )
+    finally:
+        torch.set_num_threads(threads)
+    got = [(h["train_mse"], h["val_mse"]) for h in result.history]
+    assert got == [
+        (20.55706418355306, 24.117721685019387),
+        (19.160692935519748, 22.97644923295903),
+    ]
+    assert result.test_metrics["mse"] == 23.071690026663745
+
+
+def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(
+    blur_data: Path, tmp_path: Path
+) -> None:
+    clock = FakeClock(0.01)
+    cfg = _accurate(blur_data, tmp_path / "run", time_limit_min=0.01)  # 0.6 s of the fake clock
+    result = train(cfg, clock=clock)
+    hist = result.history
+    # two clock readings per step (the schedule's and the budget's), one per epoch: about
+    # 28 steps, 4 per epoch of 28 training frames
+    assert 6 <= len(hist) <= 8
+    factors = [h["lr_factor"] for h in hist]
+    # the last step ran within 4 % of the budget's end (or past it, at 0)
+    assert 0 <= factors[-1] <= warmup_cosine(1 - 0.04) < 5e-3
+    assert all(a >= b for a, b in zip(factors[1:], factors[2:], strict=False))
+    # the saved model is the best epoch's: its validation MSE, measured anew, is the best one
+    vals = [h["val_mse"] for h in hist]
+    assert result.best_epoch == int(np.argmin(vals)) + 1
+    model, meta = ckpt.load_model(result.checkpoint)
+    assert meta.epoch == result.best_epoch
+    index = read_dataset(blur_data)
+    assert meta.split is not None
+    val = frame_dataset(index, [int(i) for i in meta.split.val], meta)
+    pred, _, true = predict_distribution(model, val, batch_size=8, device=torch.device("cpu"))
+    assert float(np.mean((pred - true) ** 2)) == pytest.approx(min(vals), rel=1e-5)
+    # a time-limited run is not resumed
+    with pytest.raises(ConfigError, match="time limit is not resumed"):
+        train(cfg, clock=FakeClock(0.01))
+
+
+def test_cpu_default_budget_is_said(
+    blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    cfg = _accurate(blur_data, tmp_path / "run")
+    assert cfg.epochs is None and cfg.time_limit_min is None
+    result = train(cfg, clock=FakeClock(100.0))  # 600 s spent after three steps
+    err = capsys.readouterr().err
+    assert "training for at most 10 min (CPU default; --epochs or --time-limit to change)" in err
+    assert len(result.history) == 1
+
+
+def test_cached_physics_features_follow_the_flips_and_turns(blur_data: Path) -> None:
+    index = read_dataset(blur_data)
+    ds = frame_dataset(index, list(range(12)), Preprocessing(False, 256, 32))
+    images = torch.stack([ds[k][0] for k in range(len(ds))])
+    branch = PhysicsBranch("adaptive")
+    raw = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
+                        progress=False)  # fmt: skip
+    branch.fit_normalisation(raw[:, 0])
+    cache = standardised_cache(branch, raw)
+    assert cache.shape == (12, 8, 312)
+    only_geometry = AugmentConfig(shift_px=0, gain=(1, 1), offset=0, gamma=(1, 1), noise_p=0)
+    g = torch.Generator().manual_seed(3)
+    for _ in range(3):
+        out, variant = augment_batch(images, g, only_geometry, return_variant=True)
+        assert len(set(variant.tolist())) > 2
+        for k in range(len(images)):
+            assert torch.equal(out[k], dihedral(images[k : k + 1], int(variant[k]))[0])
+        assert torch.allclose(cache[torch.arange(12), variant], branch(out), atol=1e-5)
+    # the fusion model fed the cached features computes what it computes on its own
+    model = create_model("physics-resnet-small", image_size=32).eval()
+    model.physics.fit_normalisation(raw[:, 0])
+    with torch.no_grad():
+        assert torch.allclose(model(images, physics=cache[:, 0]), model(images), atol=1e-5)
+
+
+def test_standardised_head_folds_back_to_micrometres() -> None:
+    torch.manual_seed(0)
+    model = create_model("resnet-small", image_size=32, head="gaussian").eval()
+    x = torch.rand(4, 1, 32, 32)
+    with torch.no_grad():
+        mean_s, log_var_s = model(x, return_log_var=True)
+        fold_standardisation(model, mean=5.0, std=2.5)
+        mean_um, log_var_um = model(x, return_log_var=True)
+    assert torch.allclose(mean_um, 2.5 * mean_s + 5.0, atol=1e-5)
+    assert torch.allclose(log_var_um, log_var_s + 2 * math.log(2.5), atol=1e-5)
+
+
+def test_camera_noise_estimate_recovers_a_known_noise() -> None:
+    g = torch.Generator().manual_seed(1)
+    for corr in (0.0, 0.5, 0.8):
+        noise = 0.5 + 0.01 * correlated_noise((4, 1, 96, 96), corr, g)[:, 0].numpy()
+        std, est = estimate_camera_noise(list(noise))
+        assert std == pytest.approx(0.01, rel=0.05)
+        assert est == pytest.approx(corr, abs=0.03)
+
+
+def test_recipe_and_time_limit_on_the_command_line() -> None:
+    args = build_parser().parse_args(["train", "--recipe", "paper", "--time-limit", "2.5"])
+    cfg = config_from_args(args)
+    assert (cfg.recipe, cfg.time_limit_min, cfg.lr) == ("paper", 2.5, None)
+    assert config_from_args(build_parser().parse_args(["train"])).recipe == "accurate"
