@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +41,15 @@ class FakeClock:
     def __call__(self) -> float:
         self.now += self.tick
         return self.now
+
+
+@pytest.fixture(autouse=True)
+def one_thread() -> Iterator[None]:
+    # Small networks run fastest on one thread, and a shared machine's cores stay free.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
 
 
 @pytest.fixture(scope="module")
@@ -138,18 +147,13 @@ def test_resnet_small_is_one_basic_block_per_stage() -> None:
 def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
     # The history of this run as the trainer wrote it before recipes existed
     # (same seed, data simulated with seed 42, one thread).
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
-        result = train(
-            TrainConfig(
-                out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
-                epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
-                device="cpu", progress=False,
-            )  # fmt: skip
-        )
-    finally:
-        torch.set_num_threads(threads)
+    result = train(
+        TrainConfig(
+            out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
+            epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
+            device="cpu", progress=False,
+        )  # fmt: skip
+    )
     got = [(h["train_mse"], h["val_mse"]) for h in result.history]
     assert got == [
         (20.55706418355306, 24.117721685019387),
