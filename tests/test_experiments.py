@@ -15,9 +15,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from microdepth._errors import ConfigError
 from microdepth.experiments import (
+    DemoSettings,
     ReproduceConfig,
     ReproduceResult,
     RunSpec,
@@ -31,6 +33,7 @@ from microdepth.experiments.plan import resolve_weights, run_dir, run_state, tra
 from microdepth.experiments.runner import Predictions, RunRecord, train_all
 from microdepth.experiments.summary import per_seed, summarise
 from microdepth.report.records import BOUND_COLUMNS
+from microdepth.samples import real_frame_paths
 from microdepth.train import TrainConfig
 
 
@@ -457,25 +460,28 @@ def _config_of(result: ReproduceResult) -> ReproduceConfig:
     return ReproduceConfig.from_dict(json.loads((result.out_dir / "config.json").read_text()))
 
 
-def test_run_demo_writes_features_overlays_and_report(
-    smoke: ReproduceResult, tmp_path: Path
+def test_run_demo_trains_measures_held_out_frames_and_predicts_the_real_ones(
+    tmp_path: Path,
 ) -> None:
-    # the smoke run's simulated robot as the demo's data, so nothing is simulated twice
-    small = ReproduceConfig.preset_config(
-        "smoke",
-        data=(str(smoke.out_dir / "data" / "spring"),),
-        methods=("physics-only",),
-        splits=("random",),
-        ablation={"grids": ()},
-        datasize={"methods": ()},
-        progress=False,
+    small = DemoSettings(
+        n_train=40, n_heldout=12, frames_per_scan=4, image_size=32, time_limit_min=0.02
     )
-    result = run_demo(tmp_path / "demo", progress=False, experiment=small)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        result = run_demo(tmp_path / "demo", progress=False, settings=small)
+    finally:
+        torch.set_num_threads(threads)
     features = read_csv(result.files["features"])
     assert len(features) == 6 and len(features[0]) == 1 + 52 * 6
-    overlays = sorted((tmp_path / "demo" / "overlays").glob("*.png"))
-    assert len(overlays) == 6
-    assert result.files["report"].is_file()
-    table = read_csv(tmp_path / "demo" / "reproduce" / "table1.csv")
-    assert [(r["robot"], r["method"]) for r in table] == [("spring", "physics-only")]
-    assert result.files["pred_vs_true_random"].is_file()
+    assert len(sorted((tmp_path / "demo" / "overlays").glob("*.png"))) == 6
+    assert result.files["pred_vs_true"].is_file()
+    evaluation = json.loads((tmp_path / "demo" / "heldout" / "evaluation.json").read_text())
+    assert evaluation["n"] == 12 and evaluation["r2"] == pytest.approx(result.heldout_r2)
+    # the held-out scans are other poses: none of their frames is a training frame
+    train_files = {p.read_bytes() for p in (tmp_path / "demo" / "data" / "train").glob("*.png")}
+    held = list((tmp_path / "demo" / "data" / "heldout").glob("*.png"))
+    assert len(held) == 12 and not any(p.read_bytes() in train_files for p in held)
+    real = read_csv(result.files["real_depths"])
+    assert [Path(r["file"]).name for r in real] == [p.name for p in real_frame_paths()]
+    assert all(np.isfinite(float(r["depth_um"])) for r in real)

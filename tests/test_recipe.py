@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -80,7 +81,11 @@ def _accurate(data: Path, out: Path, **kw: object) -> TrainConfig:
 def test_the_recipe_table() -> None:
     acc, paper = RECIPES["accurate"], RECIPES["paper"]
     assert (acc.optimizer, acc.lr, acc.weight_decay, acc.warmup, acc.ema_decay) == (
-        "adamw", 2e-3, 0.05, 0.05, 0.998
+        "adamw",
+        2e-3,
+        0.05,
+        0.05,
+        0.998,
     )
     assert acc.standardise and acc.warmup_cosine and not acc.decay_norms_and_biases
     assert acc.augment is not None
@@ -89,7 +94,9 @@ def test_the_recipe_table() -> None:
         True, True, 4, (0.9, 1.1), 0.03, (0.9, 1.1)
     )  # fmt: skip
     assert (acc.cpu_model, acc.cpu_image_size, acc.cpu_time_limit_min) == (
-        "physics-resnet-small", 96, 10.0
+        "physics-resnet-small",
+        96,
+        10.0,
     )
     assert (paper.optimizer, paper.lr, paper.weight_decay, paper.epochs) == ("adam", 1e-3, 0, 20)
     assert paper.augment is None and paper.ema_decay is None and not paper.standardise
@@ -97,12 +104,19 @@ def test_the_recipe_table() -> None:
     # the default is accurate; on a CPU a 10 min budget, on CUDA 20 epochs
     cpu = TrainConfig().resolved(cuda=False)
     assert (cpu.recipe, cpu.model, cpu.image_size, cpu.lr, cpu.weight_decay) == (
-        "accurate", "physics-resnet-small", 96, 2e-3, 0.05
+        "accurate",
+        "physics-resnet-small",
+        96,
+        2e-3,
+        0.05,
     )
     assert (cpu.epochs, cpu.time_limit_min) == (None, 10.0)
     gpu = TrainConfig().resolved(cuda=True)
     assert (gpu.model, gpu.image_size, gpu.epochs, gpu.time_limit_min) == (
-        "physics-resnet50", 224, 20, None
+        "physics-resnet50",
+        224,
+        20,
+        None,
     )
     # explicit settings override the recipe's
     mine = TrainConfig(lr=5e-4, epochs=3, model="cnn").resolved(cuda=False)
@@ -147,13 +161,12 @@ def test_resnet_small_is_one_basic_block_per_stage() -> None:
 def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
     # The history of this run as the trainer wrote it before recipes existed
     # (same seed, data simulated with seed 42, one thread).
-    result = train(
-        TrainConfig(
-            out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
-            epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
-            device="cpu", progress=False,
-        )  # fmt: skip
-    )
+    cfg = TrainConfig(
+        out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
+        epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
+        device="cpu", progress=False,
+    )  # fmt: skip
+    result = train(cfg)
     got = [(h["train_mse"], h["val_mse"]) for h in result.history]
     assert got == [
         (20.55706418355306, 24.117721685019387),
@@ -175,7 +188,7 @@ def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(
     factors = [h["lr_factor"] for h in hist]
     # the last step ran within 4 % of the budget's end (or past it, at 0)
     assert 0 <= factors[-1] <= warmup_cosine(1 - 0.04) < 5e-3
-    assert all(a >= b for a, b in zip(factors[1:], factors[2:], strict=False))
+    assert all(a >= b for a, b in itertools.pairwise(factors[1:]))
     # the saved model is the best epoch's: its validation MSE, measured anew, is the best one
     vals = [h["val_mse"] for h in hist]
     assert result.best_epoch == int(np.argmin(vals)) + 1

@@ -41,8 +41,8 @@ import torch.nn.functional as F
 from microdepth._errors import ConfigError, InputError
 
 __all__ = [
-    "AugmentConfig",
     "DIHEDRAL_VARIANTS",
+    "AugmentConfig",
     "augment_batch",
     "correlated_noise",
     "dihedral",

@@ -40,7 +40,7 @@ test prediction of every run), ``cost.csv``, ``focus_correlation.csv``,
 """
 
 from microdepth.experiments.config import PRESETS, ReproduceConfig
-from microdepth.experiments.demo import DemoResult, run_demo
+from microdepth.experiments.demo import DemoResult, DemoSettings, run_demo
 from microdepth.experiments.plan import RunSpec, plan_runs
 from microdepth.experiments.reproduce import ReproduceResult, reproduce
 from microdepth.experiments.runner import RunRecord
@@ -48,6 +48,7 @@ from microdepth.experiments.runner import RunRecord
 __all__ = [
     "PRESETS",
     "DemoResult",
+    "DemoSettings",
     "ReproduceConfig",
     "ReproduceResult",
     "RunRecord",

@@ -38,6 +38,10 @@ class DemoSettings:
     n_train, n_heldout : int
         Frames simulated for training (90 % train, 10 % validation) and for
         the held-out measurement.
+    frames_per_scan : int
+        Frames per simulated z-scan (pose); fewer per scan, more poses.
+    image_size : int
+        Network input side, px.
     train_seed, heldout_seed : int
         Simulation seeds: each draws its own poses, optics and camera.
     time_limit_min : float
@@ -47,6 +51,8 @@ class DemoSettings:
     robot: str = "spring"
     n_train: int = 400
     n_heldout: int = 120
+    frames_per_scan: int = 5
+    image_size: int = 64
     train_seed: int = 0
     heldout_seed: int = 1
     time_limit_min: float = 1.5
@@ -114,11 +120,15 @@ def run_demo(
     ):
         data[name] = out / "data" / name
         if not (data[name] / "labels.txt").is_file():
-            simulate_dataset(data[name], robot=s.robot, n=n, seed=seed, progress=progress)
+            simulate_dataset(
+                data[name], robot=s.robot, n=n, seed=seed, frames_per_scan=s.frames_per_scan,
+                progress=progress,
+            )  # fmt: skip
     cfg = TrainConfig(
         out=str(out / "train"),
         data=str(data["train"]),
         device="cpu",
+        image_size=s.image_size,
         time_limit_min=s.time_limit_min,
         fractions=(0.9, 0.1, 0.0),
         resume=False,

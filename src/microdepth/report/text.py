@@ -189,8 +189,9 @@ def settings_section(
         f"- Data: {data}.",
         f"- Input: preprocessing chain (ROI around the robot) then {recipe.image_size}x"
         f"{recipe.image_size} px (paper: 224x224).",
-        f"- Training: {optimiser}, lr {recipe.lr:g}, batch {recipe.batch_size}, {recipe.epochs} epochs "
-        "(paper: 20), model of the epoch with the lowest validation MSE kept; initial weights: "
+        f"- Training: {optimiser}, lr {recipe.lr:g}, batch {recipe.batch_size}, "
+        f"{recipe.epochs} epochs (paper: 20), model of the epoch with the lowest validation MSE "
+        "kept; initial weights: "
         f"{', '.join(weights)}"
         + (
             " (everything trained from scratch: ImageNet weights are not used)." if scratch else "."

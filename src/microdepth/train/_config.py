@@ -150,8 +150,10 @@ class TrainConfig:
 
     def uses_default_budget(self) -> bool:
         """Whether `resolved` gives this config the recipe's CPU time limit."""
-        return self.epochs is None and self.time_limit_min is None and (
-            self.resolved().time_limit_min is not None
+        return (
+            self.epochs is None
+            and self.time_limit_min is None
+            and (self.resolved().time_limit_min is not None)
         )
 
     def validate(self) -> None:
