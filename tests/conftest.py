@@ -151,6 +151,16 @@ def make_blur_dataset() -> Callable[..., np.ndarray]:
     return _make_blur_dataset
 
 
+@pytest.fixture(scope="session")
+def blur_data(
+    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
+) -> Path:
+    """72 frames of 48 px written by ``make_blur_dataset`` (depths 0-10 um)."""
+    folder = tmp_path_factory.mktemp("blur") / "data"
+    make_blur_dataset(folder, n=72, size=48)
+    return folder
+
+
 def _tiny_config(data: Path, out: Path, **kw: object) -> TrainConfig:
     values: dict[str, object] = {
         "out": str(out),

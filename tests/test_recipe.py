@@ -53,29 +53,15 @@ def one_thread() -> Iterator[None]:
     torch.set_num_threads(threads)
 
 
-@pytest.fixture(scope="module")
-def blur_data(
-    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
-) -> Path:
-    folder = tmp_path_factory.mktemp("blur") / "data"
-    make_blur_dataset(folder, n=48, size=48)
-    return folder
+@pytest.fixture
+def accurate(tiny_config: Callable[..., TrainConfig]) -> Callable[..., TrainConfig]:
+    """A tiny config of the accurate recipe: physics-resnet-small at 32 px, no budget set."""
 
+    def make(data: Path, out: Path, **kw: object) -> TrainConfig:
+        values: dict[str, object] = {"recipe": "accurate", "model": "physics-resnet-small"}
+        return tiny_config(data, out, **{"epochs": None, **values, **kw})
 
-def _accurate(data: Path, out: Path, **kw: object) -> TrainConfig:
-    values: dict[str, object] = {
-        "out": str(out),
-        "data": str(data),
-        "model": "physics-resnet-small",
-        "image_size": 32,
-        "batch_size": 8,
-        "preprocess": False,
-        "fractions": (0.6, 0.2, 0.2),
-        "device": "cpu",
-        "progress": False,
-    }
-    values.update(kw)
-    return TrainConfig.from_dict(values)
+    return make
 
 
 def test_the_recipe_table() -> None:
@@ -176,15 +162,15 @@ def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
 
 
 def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(
-    blur_data: Path, tmp_path: Path
+    blur_data: Path, tmp_path: Path, accurate: Callable[..., TrainConfig]
 ) -> None:
     clock = FakeClock(0.01)
-    cfg = _accurate(blur_data, tmp_path / "run", time_limit_min=0.01)  # 0.6 s of the fake clock
+    cfg = accurate(blur_data, tmp_path / "run", time_limit_min=0.01)  # 0.6 s of the fake clock
     result = train(cfg, clock=clock)
     hist = result.history
     # two clock readings per step (the schedule's and the budget's), one per epoch: about
-    # 28 steps, 4 per epoch of 28 training frames
-    assert 6 <= len(hist) <= 8
+    # 28 steps, 6 per epoch of 43 training frames
+    assert 4 <= len(hist) <= 6
     factors = [h["lr_factor"] for h in hist]
     # the last step ran within 4 % of the budget's end (or past it, at 0)
     assert 0 <= factors[-1] <= warmup_cosine(1 - 0.04) < 5e-3
@@ -205,9 +191,12 @@ def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(
 
 
 def test_cpu_default_budget_is_said(
-    blur_data: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+    blur_data: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    accurate: Callable[..., TrainConfig],
 ) -> None:
-    cfg = _accurate(blur_data, tmp_path / "run")
+    cfg = accurate(blur_data, tmp_path / "run")
     assert cfg.epochs is None and cfg.time_limit_min is None
     result = train(cfg, clock=FakeClock(100.0))  # 600 s spent after three steps
     err = capsys.readouterr().err

@@ -23,15 +23,6 @@ from microdepth.models import create_model
 from microdepth.train import TrainConfig, load_config, train
 
 
-@pytest.fixture(scope="module")
-def blur_data(
-    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
-) -> Path:
-    folder = tmp_path_factory.mktemp("blur") / "data"
-    make_blur_dataset(folder, n=72, size=48)
-    return folder
-
-
 def _weights(path: Path) -> dict[str, torch.Tensor]:
     tensors, _ = ckpt.read_checkpoint(path)
     return {k: v for k, v in tensors.items() if k.startswith("model.")}
