@@ -255,3 +255,35 @@ def test_recipe_and_time_limit_on_the_command_line() -> None:
     cfg = config_from_args(args)
     assert (cfg.recipe, cfg.time_limit_min, cfg.lr) == ("paper", 2.5, None)
     assert config_from_args(build_parser().parse_args(["train"])).recipe == "accurate"
+
+
+def test_an_interrupted_accurate_run_resumes_to_the_same_weights(
+    blur_data: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    accurate: Callable[..., TrainConfig],
+) -> None:
+    # schedule position, EMA weights and augmentation draws are restored after epoch 1
+    straight = train(accurate(blur_data, tmp_path / "a", epochs=3))
+    calls = {"n": 0}
+    real_step = torch.optim.AdamW.step
+
+    def step_then_interrupt(self: torch.optim.AdamW, *a: object, **k: object) -> object:
+        calls["n"] += 1
+        if calls["n"] == 9:  # in epoch 2 (6 steps per epoch)
+            raise KeyboardInterrupt
+        return real_step(self, *a, **k)
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_interrupt)
+    with pytest.raises(KeyboardInterrupt):
+        train(accurate(blur_data, tmp_path / "b", epochs=3))
+    monkeypatch.setattr(torch.optim.AdamW, "step", real_step)
+    resumed = train(accurate(blur_data, tmp_path / "b", epochs=3))
+    assert resumed.resumed_from_epoch == 1
+    wa, _ = ckpt.read_checkpoint(tmp_path / "a" / "last.safetensors")
+    wb, _ = ckpt.read_checkpoint(tmp_path / "b" / "last.safetensors")
+    ema = sorted(k for k in wa if k.startswith("ema."))
+    assert ema and ema == sorted(k for k in wb if k.startswith("ema."))
+    for key in ema + [k for k in wa if k.startswith("model.")]:
+        torch.testing.assert_close(wa[key], wb[key], rtol=1e-5, atol=1e-6)
+    assert resumed.best_val_mse == pytest.approx(straight.best_val_mse, rel=1e-4)

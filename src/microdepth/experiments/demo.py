@@ -49,13 +49,13 @@ class DemoSettings:
     """
 
     robot: str = "spring"
-    n_train: int = 400
-    n_heldout: int = 120
-    frames_per_scan: int = 5
+    n_train: int = 320
+    n_heldout: int = 80
+    frames_per_scan: int = 4
     image_size: int = 64
     train_seed: int = 0
     heldout_seed: int = 1
-    time_limit_min: float = 1.5
+    time_limit_min: float = 2.0
 
 
 @dataclass

@@ -155,6 +155,9 @@ def _regime(
 ) -> Regime:
     """The recipe's `Regime` of the run, restored to ``fit.start_epoch`` on a resume."""
     recipe = RECIPES[cfg.recipe]
+    # A resumed optimizer holds the last scheduled rate; the schedule's base is the run's.
+    for group in fit.optimizer.param_groups:
+        group["lr"] = cfg.lr
     augment = None
     if recipe.augment is not None:
         augment = recipe.augment.config(*camera_noise(data.preprocessing))
