@@ -296,7 +296,7 @@ def test_resume_with_another_lr_is_refused_on_the_command_line(
     out = tmp_path / "run"
     argv = ["train", "--data", str(blur_data), "--model", "cnn", "--out", str(out)]
     argv += ["--image-size", "32", "--epochs", "2", "--batch-size", "8", "--no-preprocess"]
-    argv += ["--device", "cpu", "--no-progress"]
+    argv += ["--device", "cpu", "--no-progress", "--recipe", "paper"]
     assert run_cli("_train", argv) == 0
     files = {name: (out / name).read_bytes() for name in ("run.json", "last.safetensors")}
     capsys.readouterr()
