@@ -84,10 +84,12 @@ def test_train_config_passes_measures_and_fusion() -> None:
     cfg = TrainConfig(model="physics-cnn", image_size=32, measures="signed", fusion="mlp")
     model = make_model(cfg)
     assert model.physics.measures == "signed" and model.fusion == "mlp"  # type: ignore[union-attr]
-    assert make_model(TrainConfig(model="physics-cnn", image_size=32)).model_kwargs == {
-        "image_size": 32,
-        "grid": "adaptive",
-    }
+    paper = TrainConfig(model="physics-cnn", image_size=32, recipe="paper").resolved()
+    assert make_model(paper).model_kwargs == {"image_size": 32, "grid": "adaptive"}
+    accurate = TrainConfig(model="physics-cnn", image_size=32).resolved()
+    assert make_model(accurate).model_kwargs["fusion"] == "mlp"  # the accurate recipe's default
+    only = TrainConfig(model="physics-only", image_size=32).resolved()
+    assert "fusion" not in make_model(only).model_kwargs
     for bad in ({"measures": "odd"}, {"fusion": "sum"}):
         with pytest.raises(ConfigError, match=next(iter(bad))):
             TrainConfig(model="physics-cnn", **bad).validate()  # type: ignore[arg-type]
@@ -100,7 +102,11 @@ def test_train_command_line_sets_measures_and_fusion() -> None:
     cfg = config_from_args(args)
     assert (cfg.measures, cfg.fusion) == ("signed", "mlp")
     default = config_from_args(parser.parse_args(["train"]))
-    assert (default.measures, default.fusion) == ("paper", "concat")
+    assert (default.measures, default.fusion) == ("paper", None)
+    assert default.resolved().fusion == "mlp"
+    assert config_from_args(
+        parser.parse_args(["train", "--recipe", "paper"])
+    ).resolved().fusion == ("concat")
     assert {"measures", "fusion"} <= set(default.identity())
 
 

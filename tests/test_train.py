@@ -23,15 +23,6 @@ from microdepth.models import create_model
 from microdepth.train import TrainConfig, load_config, train
 
 
-@pytest.fixture(scope="module")
-def blur_data(
-    tmp_path_factory: pytest.TempPathFactory, make_blur_dataset: Callable[..., np.ndarray]
-) -> Path:
-    folder = tmp_path_factory.mktemp("blur") / "data"
-    make_blur_dataset(folder, n=72, size=48)
-    return folder
-
-
 def _weights(path: Path) -> dict[str, torch.Tensor]:
     tensors, _ = ckpt.read_checkpoint(path)
     return {k: v for k, v in tensors.items() if k.startswith("model.")}
@@ -305,7 +296,7 @@ def test_resume_with_another_lr_is_refused_on_the_command_line(
     out = tmp_path / "run"
     argv = ["train", "--data", str(blur_data), "--model", "cnn", "--out", str(out)]
     argv += ["--image-size", "32", "--epochs", "2", "--batch-size", "8", "--no-preprocess"]
-    argv += ["--device", "cpu", "--no-progress"]
+    argv += ["--device", "cpu", "--no-progress", "--recipe", "paper"]
     assert run_cli("_train", argv) == 0
     files = {name: (out / name).read_bytes() for name in ("run.json", "last.safetensors")}
     capsys.readouterr()
