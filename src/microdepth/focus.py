@@ -297,6 +297,50 @@ def focus_features(
     return torch.cat(parts)
 
 
+def _block_areas(row_edges: torch.Tensor, col_edges: torch.Tensor, width: int) -> torch.Tensor:
+    """Pixel counts of each block, ``(B, 2, R * C)`` float64: all its pixels, and
+    those whose Brenner difference is defined (two columns to the right inside
+    a frame ``width`` wide). ``row_edges`` (B, R + 1), ``col_edges`` (B, C + 1)."""
+    b = row_edges.shape[0]
+    heights = (row_edges[:, 1:] - row_edges[:, :-1]).to(torch.float64)  # (B, R)
+    widths = (col_edges[:, 1:] - col_edges[:, :-1]).to(torch.float64)  # (B, C)
+    last = width - 2
+    defined = (col_edges[:, 1:].clamp(max=last) - col_edges[:, :-1].clamp(max=last)).to(
+        torch.float64
+    )
+    areas = (heights[:, :, None] * widths[:, None, :], heights[:, :, None] * defined[:, None, :])
+    return torch.stack([a.reshape(b, -1) for a in areas], dim=1)
+
+
+def _cell_histograms(
+    lv: torch.Tensor,
+    rseg: torch.Tensor,
+    cseg: torch.Tensor,
+    flat_cells: torch.Tensor,
+    blocks: tuple[int, int],
+    slots: int,
+    n_cells: int,
+) -> torch.Tensor:
+    """Normalised 256-bin histograms of each cell, ``(B, n_cells, 256)`` float64.
+
+    ``lv`` (B, H, W) int32 gray levels 0-255; ``rseg`` (B, H) and ``cseg``
+    (B, W) the row and column block of each pixel; ``flat_cells`` the slot
+    of each of the (R, C) ``blocks`` of every frame, frame-major. One
+    histogram per block (a single bincount), then summed into cells.
+    """
+    b = lv.shape[0]
+    n_rb, n_cb = blocks
+    frame_ids = torch.arange(b, device=lv.device)[:, None]
+    row_off = ((frame_ids * n_rb + rseg) * (n_cb * 256)).to(torch.int32)  # (B, H)
+    col_off = (cseg * 256).to(torch.int32)  # (B, W)
+    bins = (row_off[:, :, None] + col_off[:, None, :]).add_(lv)
+    block_hist = torch.bincount(bins.reshape(-1), minlength=b * n_rb * n_cb * 256)
+    block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
+    hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
+    hist = hist.view(b, slots, 256)[:, :n_cells]
+    return hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+
+
 def _focus_features(
     x: torch.Tensor, levels: torch.Tensor | None, partition: Partition
 ) -> torch.Tensor:
@@ -329,20 +373,9 @@ def _focus_features(
         per_row += [_row_segments(m, flat_rows, n_rb, "sum") for m in (centred, centred * centred)]
     n_sums = len(per_row)
     sums = _col_sums(torch.stack(per_row, dim=1), col_edges)  # (B, n_sums, R, C)
-
-    heights = (row_edges[:, 1:] - row_edges[:, :-1]).to(torch.float64)  # (B, R)
-    widths = (col_edges[:, 1:] - col_edges[:, :-1]).to(torch.float64)  # (B, C)
-    defined = (col_edges[:, 1:].clamp(max=w - 2) - col_edges[:, :-1].clamp(max=w - 2)).to(
-        torch.float64
-    )
     per_block = torch.cat(
-        (
-            sums.reshape(b, n_sums, n_rb * n_cb),
-            (heights[:, :, None] * widths[:, None, :]).reshape(b, 1, n_rb * n_cb),
-            (heights[:, :, None] * defined[:, None, :]).reshape(b, 1, n_rb * n_cb),
-        ),
-        dim=1,
-    )  # (B, n_sums + 2, R*C)
+        (sums.reshape(b, n_sums, n_rb * n_cb), _block_areas(row_edges, col_edges, w)), 1
+    )
     flat_cells = (block_cell.reshape(b, n_rb * n_cb) + frame_ids * slots).reshape(-1)  # (B*R*C,)
     per_cell = per_block.new_zeros((b * slots, n_sums + 2))
     per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, n_sums + 2))
@@ -359,19 +392,11 @@ def _focus_features(
     cell_max.scatter_reduce_(0, flat_cells, block_max.reshape(-1), "amax")
     cell_max = cell_max.view(b, slots)[:, :n_cells]
 
-    # Entropy: one histogram per block, 256 bins, then summed into cells.
     if levels is None:
         lv = torch.round(x * _SCALE).clamp_(0, 255).to(torch.int32)
     else:
         lv = levels.reshape(b, h, w).to(torch.int32)
-    row_off = ((frame_ids * n_rb + rseg) * (n_cb * 256)).to(torch.int32)  # (B, H)
-    col_off = (cseg * 256).to(torch.int32)  # (B, W)
-    bins = (row_off[:, :, None] + col_off[:, None, :]).add_(lv)
-    block_hist = torch.bincount(bins.reshape(-1), minlength=b * n_rb * n_cb * 256)
-    block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
-    hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
-    hist = hist.view(b, slots, 256)[:, :n_cells]
-    prob = hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+    prob = _cell_histograms(lv, rseg, cseg, flat_cells, (n_rb, n_cb), slots, n_cells)
     entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
 
     if levels is None:

@@ -281,6 +281,42 @@ def _regions(
     return out, thr.level, thr.noise, True, f
 
 
+def _frame_regions(
+    found: Sequence[tuple[np.ndarray, np.ndarray]],
+    f: int,
+    shape: tuple[int, int],
+    min_area_fraction: float,
+) -> tuple[Region, ...]:
+    """The `Region` of each (mask, strong-pixel core) pair of the working frame.
+
+    ``f`` (an integer factor) is the working frame's pixel in frame pixels and ``shape`` the
+    frame's (H, W); boxes, areas, margins and centres are in frame pixels.
+    Regions under ``min_area_fraction`` of the frame are left out; the
+    order of ``found`` (largest first) is kept.
+    """
+    h, w = shape
+
+    def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
+        c0, r0, bw, bh = cv2.boundingRect(mask)  # of the non-zero pixels
+        return scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))
+
+    def region(mask: np.ndarray, core: np.ndarray, area: float) -> Region:
+        core_box = bbox(core)
+        box = bbox(mask)
+        margin = max(0, min(box[0], box[1], h - box[2], w - box[3]))
+        m = cv2.moments(core, binaryImage=True)  # centroid of the strong pixels
+        centre = ((m["m01"] / m["m00"] + 0.5) * f, (m["m10"] / m["m00"] + 0.5) * f)
+        return Region(box, area, area / (h * w), core_box, margin, centre)
+
+    masks = [(m.view(np.uint8), c.view(np.uint8)) for m, c in found]
+    areas = [float(cv2.countNonZero(m)) * f * f for m, _ in masks]  # frame pixels
+    return tuple(
+        region(m, c, area)
+        for (m, c), area in zip(masks, areas, strict=True)
+        if area >= min_area_fraction * h * w
+    )
+
+
 def assess_frame(
     frame: np.ndarray,
     *,
@@ -382,25 +418,7 @@ def assess_frame(
         working_size=working_size,
     )
 
-    def bbox(mask: np.ndarray) -> tuple[int, int, int, int]:
-        c0, r0, bw, bh = cv2.boundingRect(mask)  # of the non-zero pixels
-        return scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))
-
-    def region(mask: np.ndarray, core: np.ndarray, area: float) -> Region:
-        core_box = bbox(core)
-        box = bbox(mask)
-        margin = max(0, min(box[0], box[1], h - box[2], w - box[3]))
-        m = cv2.moments(core, binaryImage=True)  # centroid of the strong pixels
-        centre = ((m["m01"] / m["m00"] + 0.5) * f, (m["m10"] / m["m00"] + 0.5) * f)
-        return Region(box, area, area / (h * w), core_box, margin, centre)
-
-    masks = [(m.view(np.uint8), c.view(np.uint8)) for m, c in found]
-    areas = [float(cv2.countNonZero(m)) * f * f for m, _ in masks]  # frame pixels
-    regions = tuple(
-        region(m, c, area)
-        for (m, c), area in zip(masks, areas, strict=True)
-        if area >= min_area_fraction * h * w
-    )
+    regions = _frame_regions(found, f, (h, w), min_area_fraction)
     if not significant or not regions:
         why = (
             f"nothing stands out of the background (Otsu level {level:.1f} DN, "

@@ -54,23 +54,8 @@ _FLAGS = {
 }
 
 
-def add_parser(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
-        "train",
-        help="train a depth model; resumes an interrupted run in --out",
-        description=(
-            "Train a depth regressor. --recipe accurate (default): AdamW, warm-up and cosine "
-            "learning rate, standardised targets, weight averaging, depth-preserving "
-            "augmentation; on a CPU physics-resnet-small at 96 px for at most 10 min. "
-            "--recipe paper: the paper's Adam, lr 1e-3, 20 epochs, physics-resnet50 at 224 px. "
-            "The model of the best validation MSE is kept. Without --data, frames are "
-            "simulated first. "
-            "--head gaussian or --ensemble K give every prediction a sigma of its own, "
-            "calibrated on the validation split. "
-            "Running the same command again resumes after the last finished epoch. For "
-            "several GPUs or processes: torchrun --nproc-per-node N -m microdepth train ..."
-        ),
-    )
+def _data_options(p: argparse.ArgumentParser) -> None:
+    """Where the frames come from and how they are split and prepared."""
     p.add_argument("--data", help="dataset: OTMR folder, CSV manifest or TIFF stack")
     p.add_argument(
         "--z-step",
@@ -78,10 +63,33 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="z step (um) of a TIFF z-stack whose metadata gives none",
     )
     p.add_argument(
-        "--recipe",
-        choices=("accurate", "paper"),
-        help="optimisation settings: accurate (default) or paper (the paper's training)",
+        "--split",
+        choices=("random", "blocked"),
+        help="random frames, or blocks (whole z-scans, or runs of consecutive frames) that go "
+        "to one split whole (default random)",
     )
+    p.add_argument(
+        "--fraction", type=fraction, help="share of the training split used, (0, 1] (default 1)"
+    )
+    p.add_argument(
+        "--seed",
+        type=nonnegative_int,
+        help="seed of the split, initialisation and shuffling (default 42)",
+    )
+    p.add_argument("--robot", help="robot to simulate when --data is not given")
+    p.add_argument(
+        "--n-simulated", type=positive_int, help="frames to simulate without --data, 2 or more"
+    )
+    p.add_argument(
+        "--roi-size", type=image_size, help="ROI cropped around the robot, px (default 256)"
+    )
+    p.add_argument(
+        "--no-preprocess", action="store_const", const=False, help="only resize the frames"
+    )
+
+
+def _model_options(p: argparse.ArgumentParser) -> None:
+    """The model, its input and its physics branch."""
     p.add_argument(
         "--model",
         help="model name (microdepth models); default: the recipe's (accurate on a CPU: "
@@ -102,8 +110,20 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "default of --recipe accurate)",
     )
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")
-    p.add_argument("--out", help="run folder (default runs/train)")
-    p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")
+    p.add_argument(
+        "--image-size",
+        type=image_size,
+        help="network input side (default: the recipe's; 96 for accurate on a CPU, else 224)",
+    )
+
+
+def _recipe_options(p: argparse.ArgumentParser) -> None:
+    """How the run optimises and for how long."""
+    p.add_argument(
+        "--recipe",
+        choices=("accurate", "paper"),
+        help="optimisation settings: accurate (default) or paper (the paper's training)",
+    )
     p.add_argument(
         "--epochs",
         type=positive_int,
@@ -116,11 +136,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="train for this much wall-clock time (the epochs, not the set-up), the learning "
         "rate schedule fitted to it; validated every epoch and at the end. Not resumed",
     )
-    p.add_argument(
-        "--image-size",
-        type=image_size,
-        help="network input side (default: the recipe's; 96 for accurate on a CPU, else 224)",
-    )
     p.add_argument("--batch-size", type=positive_int, help="global batch size (default 16)")
     p.add_argument(
         "--lr", type=positive_float, help="peak learning rate (default: accurate 2e-3, paper 1e-3)"
@@ -130,20 +145,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         type=nonnegative_float,
         help="weight decay (default: accurate 0.05, none on norms and biases; paper 0)",
     )
-    p.add_argument(
-        "--split",
-        choices=("random", "blocked"),
-        help="random frames, or blocks (whole z-scans, or runs of consecutive frames) that go "
-        "to one split whole (default random)",
-    )
-    p.add_argument(
-        "--fraction", type=fraction, help="share of the training split used, (0, 1] (default 1)"
-    )
-    p.add_argument(
-        "--seed",
-        type=nonnegative_int,
-        help="seed of the split, initialisation and shuffling (default 42)",
-    )
+
+
+def _uncertainty_options(p: argparse.ArgumentParser) -> None:
+    """The head and the ensemble that give each prediction a sigma."""
     p.add_argument(
         "--head",
         choices=("point", "gaussian"),
@@ -162,19 +167,15 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="train K members (seeds S, S+1, ...) stored as one checkpoint; sigma from their "
         "spread (and their own variances with --head gaussian)",
     )
+
+
+def _run_options(p: argparse.ArgumentParser) -> None:
+    """The run folder, device, resuming and output."""
+    p.add_argument("--out", help="run folder (default runs/train)")
+    p.add_argument("-c", "--config", help="YAML file of options; flags given here override it")
     add_device_option(p, default=None, what="training runs")
     p.add_argument("--amp", action="store_const", const=True, help="mixed precision on CUDA")
     p.add_argument("--num-workers", type=nonnegative_int, help="DataLoader workers (default 0)")
-    p.add_argument("--robot", help="robot to simulate when --data is not given")
-    p.add_argument(
-        "--n-simulated", type=positive_int, help="frames to simulate without --data, 2 or more"
-    )
-    p.add_argument(
-        "--roi-size", type=image_size, help="ROI cropped around the robot, px (default 256)"
-    )
-    p.add_argument(
-        "--no-preprocess", action="store_const", const=False, help="only resize the frames"
-    )
     p.add_argument(
         "--no-resume",
         action="store_const",
@@ -184,6 +185,30 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--no-progress", action="store_const", const=False, help="no progress bars")
     p.add_argument("--json", action="store_true", help="print the result as one JSON object")
+
+
+def add_parser(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "train",
+        help="train a depth model; resumes an interrupted run in --out",
+        description=(
+            "Train a depth regressor. --recipe accurate (default): AdamW, warm-up and cosine "
+            "learning rate, standardised targets, weight averaging, depth-preserving "
+            "augmentation; on a CPU physics-resnet-small at 96 px for at most 10 min. "
+            "--recipe paper: the paper's Adam, lr 1e-3, 20 epochs, physics-resnet50 at 224 px. "
+            "The model of the best validation MSE is kept. Without --data, frames are "
+            "simulated first. "
+            "--head gaussian or --ensemble K give every prediction a sigma of its own, "
+            "calibrated on the validation split. "
+            "Running the same command again resumes after the last finished epoch. For "
+            "several GPUs or processes: torchrun --nproc-per-node N -m microdepth train ..."
+        ),
+    )
+    _data_options(p)
+    _model_options(p)
+    _recipe_options(p)
+    _uncertainty_options(p)
+    _run_options(p)
     p.set_defaults(func=run)
 
 

@@ -38,9 +38,9 @@ class _ChannelsLastPool(nn.Module):
     """A max pool taken over channels-last memory, returned in the input's layout.
 
     PyTorch's CPU max pool over one contiguous activation is several times
-    slower than over the same activation stored channels-last (a ResNet18's
-    stem pool on one 224 px frame: about 3 ms against 0.3 ms, 1 ms with the
-    two copies, on a 2-core Xeon). The maximum is the same either way, so the
+    slower than over the same activation stored channels-last, even with the
+    two layout copies counted (`benchmarks/bench_latency.py` times the
+    inference form). The maximum is the same either way, so the
     result is exact. Other devices, and inputs already channels-last, go
     straight to the pool.
     """
