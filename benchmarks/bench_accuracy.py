@@ -18,8 +18,12 @@ training time, and test RMSE per band against the bound.
         [--time-limit 15] [--model physics-resnet-small] [--data-root DIR] [--jobs 2]
 
 Missing datasets are rendered first into ``--data-root`` (minutes per
-robot). Finished runs are kept and reused, so an interrupted benchmark goes
-on where it stopped; results go to ``benchmarks/results/accuracy/``.
+robot): by default every z-scan has its own optics, camera and pose drawn;
+with ``--microscope-seed S`` one microscope (optics, camera, robot) serves
+both sets and only the pose changes from scan to scan, as in one lab's
+recordings. Finished runs are kept and reused, so an interrupted benchmark
+goes on where it stopped; results go to ``--results`` (default
+``benchmarks/results/accuracy/``).
 """
 
 from __future__ import annotations
@@ -49,12 +53,19 @@ TARGET_SIGN = 0.02
 TARGET_RATIO = 0.8
 
 
-def dataset(root: Path, robot: str, part: str) -> Path:
-    """The held-out set ``held_<robot>_<part>`` under ``root``, rendered if missing."""
+def dataset(root: Path, robot: str, part: str, microscope_seed: int | None = None) -> Path:
+    """The held-out set ``held_<robot>_<part>`` under ``root``, rendered if missing.
+
+    With ``microscope_seed`` the optics, camera and robot are drawn once for
+    both sets (one microscope, poses varying); without, per scan.
+    """
     path = root / f"held_{robot}_{part}"
     if not (path / "labels.txt").is_file():
         n, seed = (1000, 11) if part == "train" else (300, 12)
-        write_dataset(robot, n, path, seed=seed, frames_per_scan=20, jpeg_quality=95)
+        write_dataset(
+            robot, n, path, seed=seed, frames_per_scan=20, jpeg_quality=95,
+            microscope_seed=microscope_seed,
+        )  # fmt: skip
     return path
 
 
@@ -71,15 +82,16 @@ def _cli(*args: str, threads: int, log: Path) -> str:
 
 
 def one_run(
-    root: Path, robot: str, model: str, seed: int, minutes: float, extra: list[str], threads: int
+    a: argparse.Namespace, robot: str, model: str, seed: int, threads: int
 ) -> dict[str, Any]:
     """Train ``model`` on ``robot``'s training set and evaluate it on its test set."""
-    run = RESULTS / "runs" / f"{robot}-{model}-s{seed}"
+    root, minutes, extra = a.data_root, a.time_limit, a.train_args.split()
+    run = a.results / "runs" / f"{robot}-{model}-s{seed}"
     summary = run / "bench.json"
     if summary.is_file():
         return dict(json.loads(summary.read_text()))
     train, test = dataset(root, robot, "train"), dataset(root, robot, "test")
-    log = RESULTS / "runs" / f"{run.name}.log"
+    log = a.results / "runs" / f"{run.name}.log"
     _cli(
         "train", "--data", str(train), "--model", model, "--seed", str(seed),
         "--time-limit", str(minutes), "--out", str(run), "--no-resume", *extra,
@@ -192,22 +204,24 @@ def main() -> None:
         help="runs at once (the fused and plain model of a pair "
         "side by side with 2), each on cores/jobs threads",
     )
+    ap.add_argument(
+        "--microscope-seed", type=int, help="render missing sets on one microscope (this seed)"
+    )
+    ap.add_argument("--results", type=Path, default=RESULTS, help="folder for runs and JSON")
     ap.add_argument("--train-args", default="", help="more `microdepth train` options")
     a = ap.parse_args()
     fused, plain = a.model, a.model.removeprefix("physics-")
-    extra = a.train_args.split()
     machine = {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
     print(f"machine: {machine}\nversions: {versions()}", flush=True)
-    RESULTS.mkdir(parents=True, exist_ok=True)
+    a.results.mkdir(parents=True, exist_ok=True)
     for robot in a.robots:  # render missing datasets before any training starts
-        dataset(a.data_root, robot, "train"), dataset(a.data_root, robot, "test")
+        for part in ("train", "test"):
+            dataset(a.data_root, robot, part, a.microscope_seed)
     threads = max(1, (os.cpu_count() or 1) // a.jobs)
     jobs = [(r, s, m) for r in a.robots for s in a.seeds for m in (fused, plain)]
     runs = []
     with ThreadPoolExecutor(a.jobs) as pool:
-        done = pool.map(
-            lambda j: one_run(a.data_root, j[0], j[2], j[1], a.time_limit, extra, threads), jobs
-        )
+        done = pool.map(lambda j: one_run(a, j[0], j[2], j[1], threads), jobs)
         for (robot, seed, model), r in zip(jobs, done, strict=True):
             print(
                 f"{robot:7s} {model:22s} seed {seed}: MSE {r['mse_um2']:.4f} um^2, "
@@ -217,11 +231,11 @@ def main() -> None:
             )
             runs.append(r)
     summary = summarise(runs, fused, plain)
-    args = vars(a) | {"data_root": str(a.data_root)}
+    args = vars(a) | {"data_root": str(a.data_root), "results": str(a.results)}
     record = {"machine": machine, "versions": versions(), "args": args, "summary": summary}
     record["runs"] = runs
-    (RESULTS / "accuracy.json").write_text(json.dumps(record, indent=1))
-    plot(runs, RESULTS / "accuracy.png")
+    (a.results / "accuracy.json").write_text(json.dumps(record, indent=1))
+    plot(runs, a.results / "accuracy.png")
     print(json.dumps(summary, indent=1))
 
 

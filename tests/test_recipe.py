@@ -80,7 +80,7 @@ def test_the_recipe_table() -> None:
         True, True, 4, (0.9, 1.1), 0.03, (0.9, 1.1)
     )  # fmt: skip
     assert (acc.cpu_model, acc.cpu_image_size, acc.cpu_time_limit_min) == (
-        "physics-resnet-small",
+        "resnet-small",
         96,
         10.0,
     )
@@ -91,7 +91,7 @@ def test_the_recipe_table() -> None:
     cpu = TrainConfig().resolved(cuda=False)
     assert (cpu.recipe, cpu.model, cpu.image_size, cpu.lr, cpu.weight_decay) == (
         "accurate",
-        "physics-resnet-small",
+        "resnet-small",
         96,
         2e-3,
         0.05,
@@ -99,7 +99,7 @@ def test_the_recipe_table() -> None:
     assert (cpu.epochs, cpu.time_limit_min) == (None, 10.0)
     gpu = TrainConfig().resolved(cuda=True)
     assert (gpu.model, gpu.image_size, gpu.epochs, gpu.time_limit_min) == (
-        "physics-resnet50",
+        "resnet50",
         224,
         20,
         None,

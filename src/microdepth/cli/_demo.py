@@ -13,7 +13,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="run the main job on the built-in data",
         description=(
             "Run the main job on the built-in data: train the default CPU model (accurate "
-            "recipe, physics-resnet-small at 64 px) on simulated z-scans of one robot, measure "
+            "recipe, resnet-small at 64 px) on simulated z-scans of one robot, measure "
             "it on scans of other poses and optics (heldout/pred_vs_true.png, R^2), predict the "
             "six real sample frames (real_depths.csv) and write their physics features and grid "
             "overlays; about 3 minutes on two CPU cores, all in --out."

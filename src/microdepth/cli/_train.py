@@ -93,7 +93,7 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--model",
         help="model name (microdepth models); default: the recipe's (accurate on a CPU: "
-        "physics-resnet-small; otherwise physics-resnet50)",
+        "resnet-small; otherwise resnet50; paper: physics-resnet50)",
     )
     p.add_argument("--grid", help="physics grid: adaptive (default) or uniform:N")
     p.add_argument(
@@ -194,7 +194,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         description=(
             "Train a depth regressor. --recipe accurate (default): AdamW, warm-up and cosine "
             "learning rate, standardised targets, weight averaging, depth-preserving "
-            "augmentation; on a CPU physics-resnet-small at 96 px for at most 10 min. "
+            "augmentation; on a CPU resnet-small at 96 px for at most 10 min. "
             "--recipe paper: the paper's Adam, lr 1e-3, 20 epochs, physics-resnet50 at 224 px. "
             "The model of the best validation MSE is kept. Without --data, frames are "
             "simulated first. "

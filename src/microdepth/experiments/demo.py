@@ -1,7 +1,7 @@
 """`run_demo`: the default training on simulated frames, judged on other simulated frames.
 
 The demo trains the default CPU model (the ``accurate`` recipe's
-physics-resnet-small, here at 64 px to fit its few minutes) on z-scans of one simulated robot, then
+resnet-small, here at 64 px to fit its few minutes) on z-scans of one simulated robot, then
 measures it on z-scans of the same robot under other poses and optics
 (another simulation seed, so no held-out frame shares a scan with a
 training frame), draws the predicted against the true depth, and predicts

@@ -16,8 +16,10 @@
     0.9-1.1, offset 0.03, gamma 0.9-1.1, and camera noise whose level and
     neighbour correlation are measured on the six shipped real frames,
     `camera_noise`); fused models join their physics features through their
-    own small MLP (``fusion="mlp"``). On a CPU it trains physics-resnet-small at 96 px for at
-    most 10 minutes; on CUDA physics-resnet50 at 224 px for 20 epochs.
+    own small MLP (``fusion="mlp"``). On a CPU it trains resnet-small at 96 px for at most 10
+    minutes; on CUDA resnet50 at 224 px for 20 epochs. Its default models are plain
+    backbones: on held-out robots the fused ones were worse at every budget measured
+    long enough to converge (docs/accuracy.md); ``--model physics-...`` selects one.
 """
 
 from __future__ import annotations
@@ -168,10 +170,10 @@ RECIPES: dict[str, Recipe] = {
         augment=Augmentation(),
         physics_cache=True,
         fusion="mlp",
-        model="physics-resnet50",
+        model="resnet50",
         image_size=224,
         epochs=20,
-        cpu_model="physics-resnet-small",
+        cpu_model="resnet-small",
         cpu_image_size=96,
         cpu_time_limit_min=10.0,
     ),
