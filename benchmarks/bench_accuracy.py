@@ -177,9 +177,7 @@ def plot(runs: list[dict[str, Any]], path: Path) -> None:
         )
         if bands:
             mid = [(b["lo_um"] + b["hi_um"]) / 2 for b in bands]
-            bottom.plot(
-                mid, [b["bound_full_um"] for b in bands], "k--", label="CRLB (pose unknown)"
-            )
+            bottom.plot(mid, [b["bound_full_um"] for b in bands], "k--", label="CRLB, pose unknown")
         top.set(title=f"{robot}", xlabel="training time (min)", ylabel="validation RMSE (um)")
         top.set_yscale("log")
         bottom.set(xlabel="true depth (um)", ylabel="test RMSE per band (um)", yscale="log")
