@@ -123,14 +123,10 @@ class Regime:
     generator: torch.Generator = field(default_factory=torch.Generator)
     cache: torch.Tensor | None = None
 
-    @property
-    def timed(self) -> bool:
-        return isinstance(self.budget, TimeBudget)
-
-    @property
-    def needs_index(self) -> bool:
-        """Whether the training batches must carry the frames' positions (the cache)."""
-        return self.cache is not None
+    def start_budget(self) -> None:
+        """Start a time budget's clock now (set-up before the epochs does not count)."""
+        if isinstance(self.budget, TimeBudget):
+            self.budget.start()
 
     def start_epoch(self, epoch: int, seed: int) -> None:
         """Seed the augmentation's draws of ``epoch`` (a resumed run draws the same)."""

@@ -208,8 +208,7 @@ def _epochs(
     run_dir = Path(cfg.out)
     seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
     budget = f" of {cfg.time_limit_min:g} min" if cfg.time_limit_min is not None else ""
-    if regime.budget is not None and hasattr(regime.budget, "start"):
-        regime.budget.start()
+    regime.start_budget()
     epoch = fit.start_epoch
     try:
         while (cfg.epochs is None or epoch < cfg.epochs) and not regime.spent():
