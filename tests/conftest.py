@@ -17,7 +17,8 @@ from __future__ import annotations
 import argparse
 import importlib
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -184,6 +185,34 @@ def tiny_config() -> Callable[..., TrainConfig]:
     """``tiny_config(data, out, **changes)``: a CPU training config that runs in seconds
     (a 32 px ``cnn``, 2 epochs, batch 8, no preprocessing)."""
     return _tiny_config
+
+
+@pytest.fixture
+def interrupt_at_step(
+    monkeypatch: pytest.MonkeyPatch,
+) -> Callable[[type[torch.optim.Optimizer], int], AbstractContextManager[None]]:
+    """``with interrupt_at_step(torch.optim.Adam, 9): ...``: the 9th ``step`` of that
+    optimizer class raises KeyboardInterrupt (as Ctrl-C would); the real ``step`` is
+    back after the block."""
+
+    @contextmanager
+    def interrupted(optimizer: type[torch.optim.Optimizer], at: int) -> Iterator[None]:
+        calls = {"n": 0}
+        real_step: Callable[..., object] = optimizer.step
+
+        def step_then_interrupt(self: torch.optim.Optimizer, *a: object, **k: object) -> object:
+            calls["n"] += 1
+            if calls["n"] == at:
+                raise KeyboardInterrupt
+            return real_step(self, *a, **k)
+
+        monkeypatch.setattr(optimizer, "step", step_then_interrupt)
+        try:
+            yield
+        finally:
+            monkeypatch.setattr(optimizer, "step", real_step)
+
+    return interrupted
 
 
 def _trained_like(model: torch.nn.Module, seed: int = 0) -> torch.nn.Module:

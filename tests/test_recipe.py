@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import math
 from collections.abc import Callable, Iterator
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import numpy as np
@@ -260,24 +261,14 @@ def test_recipe_and_time_limit_on_the_command_line() -> None:
 def test_an_interrupted_accurate_run_resumes_to_the_same_weights(
     blur_data: Path,
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
+    interrupt_at_step: Callable[..., AbstractContextManager[None]],
     accurate: Callable[..., TrainConfig],
 ) -> None:
     # schedule position, EMA weights and augmentation draws are restored after epoch 1
     straight = train(accurate(blur_data, tmp_path / "a", epochs=3))
-    calls = {"n": 0}
-    real_step = torch.optim.AdamW.step
-
-    def step_then_interrupt(self: torch.optim.AdamW, *a: object, **k: object) -> object:
-        calls["n"] += 1
-        if calls["n"] == 9:  # in epoch 2 (6 steps per epoch)
-            raise KeyboardInterrupt
-        return real_step(self, *a, **k)
-
-    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
+    # step 9 is in epoch 2 (6 steps per epoch)
+    with interrupt_at_step(torch.optim.AdamW, 9), pytest.raises(KeyboardInterrupt):
         train(accurate(blur_data, tmp_path / "b", epochs=3))
-    monkeypatch.setattr(torch.optim.AdamW, "step", real_step)
     resumed = train(accurate(blur_data, tmp_path / "b", epochs=3))
     assert resumed.resumed_from_epoch == 1
     wa, _ = ckpt.read_checkpoint(tmp_path / "a" / "last.safetensors")

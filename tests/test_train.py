@@ -8,6 +8,7 @@ import subprocess
 import sys
 import textwrap
 from collections.abc import Callable
+from contextlib import AbstractContextManager
 from pathlib import Path
 
 import cv2
@@ -78,22 +79,12 @@ def test_resume_equals_an_uninterrupted_run(
 def test_interrupted_run_keeps_finished_epochs(
     blur_data: Path,
     tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
+    interrupt_at_step: Callable[..., AbstractContextManager[None]],
     tiny_config: Callable[..., TrainConfig],
 ) -> None:
-    calls = {"n": 0}
-    real_step = torch.optim.Adam.step
-
-    def step_then_interrupt(self: torch.optim.Adam, *a: object, **k: object) -> object:
-        calls["n"] += 1
-        if calls["n"] == 9:  # in epoch 2 (6 steps per epoch)
-            raise KeyboardInterrupt
-        return real_step(self, *a, **k)
-
-    monkeypatch.setattr(torch.optim.Adam, "step", step_then_interrupt)
-    with pytest.raises(KeyboardInterrupt):
+    # step 9 is in epoch 2 (6 steps per epoch)
+    with interrupt_at_step(torch.optim.Adam, 9), pytest.raises(KeyboardInterrupt):
         train(tiny_config(blur_data, tmp_path / "run", epochs=3))
-    monkeypatch.setattr(torch.optim.Adam, "step", real_step)
     _, meta = ckpt.read_checkpoint(tmp_path / "run" / "last.safetensors")
     assert meta.epoch == 1 and meta.resume is not None
     assert not list((tmp_path / "run").glob(".*tmp"))
