@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 
 from microdepth._errors import ConfigError, InputError
+from microdepth.focus import separable_filter
 
 __all__ = [
     "DIHEDRAL_VARIANTS",
@@ -254,13 +254,10 @@ def correlated_noise(
     Gaussian (`noise_kernel`).
     """
     taps = noise_kernel(corr).to(device=device, dtype=torch.float32)
-    r = (taps.numel() - 1) // 2
     white = torch.randn(shape, generator=generator, device=device)
-    if r == 0:
+    if taps.numel() == 1:
         return white
-    padded = F.pad(white, (r, r, r, r), mode="reflect")
-    out = F.conv2d(padded, taps.view(1, 1, 1, -1))
-    return F.conv2d(out, taps.view(1, 1, -1, 1))
+    return separable_filter(white, taps)
 
 
 def augment_batch(

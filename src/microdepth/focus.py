@@ -87,6 +87,16 @@ class Partition(NamedTuple):
     num_cells: int
 
 
+def separable_filter(images: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
+    """``(B, 1, H, W)`` images through 1-D ``taps`` (odd length, centred) along rows,
+    then columns; borders reflected (reflect-101). Same shape out; ``taps`` in the
+    images' dtype and device."""
+    r = (taps.numel() - 1) // 2
+    padded = F.pad(images, (r, r, r, r), mode="reflect")
+    out = F.conv2d(padded, taps.view(1, 1, 1, -1))
+    return F.conv2d(out, taps.view(1, 1, -1, 1))
+
+
 def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
     """Normalise input frames to a (B, H, W) float32 tensor in [0, 1].
 

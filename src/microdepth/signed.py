@@ -31,7 +31,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from microdepth.focus import Partition
+from microdepth.focus import Partition, separable_filter
 
 __all__ = ["SIGNED_METRICS", "signed_features", "signed_maps"]
 
@@ -46,10 +46,7 @@ def _blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     radius = min(math.ceil(4.0 * sigma), x.shape[-1] - 1, x.shape[-2] - 1)
     k = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
     taps = torch.exp(-0.5 * (k / sigma) ** 2)
-    taps = taps / taps.sum()
-    y = F.pad(x[:, None], (radius, radius, radius, radius), mode="reflect")
-    y = F.conv2d(y, taps.view(1, 1, 1, -1))
-    return F.conv2d(y, taps.view(1, 1, -1, 1))[:, 0]
+    return separable_filter(x[:, None], taps / taps.sum())[:, 0]
 
 
 def _laplacian(x: torch.Tensor) -> torch.Tensor:
