@@ -210,7 +210,7 @@ def hysteresis(deviation: np.ndarray, strong: np.ndarray, low: int) -> np.ndarra
         table = np.zeros(256, np.uint8)
         table[:n] = keep
         return cv2.LUT(labels.astype(np.uint8), table)
-    return keep[labels]
+    return keep[np.asarray(labels, np.intp)]
 
 
 def expand_box(

@@ -274,7 +274,7 @@ def _regions(
     joined = np.asarray(extent | strong.astype(np.uint8), np.uint8)
     n, labels = cv2.connectedComponents(joined, connectivity=8)
     seeded = np.zeros(n, bool)
-    seeded[labels[strong]] = True
+    seeded[np.asarray(labels, np.intp)[strong]] = True
     seeded[0] = False
     out = [(labels == lab, (labels == lab) & strong) for lab in np.flatnonzero(seeded)]
     out.sort(key=lambda item: -int(item[0].sum()))
