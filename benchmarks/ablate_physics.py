@@ -44,7 +44,7 @@ from microdepth.metrics import regression_metrics
 from microdepth.models import create_model
 from microdepth.physics import PhysicsBranch, extract_features
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent / "results" / "cache"
 RESULTS = Path(__file__).parent / "results" / "ablate_physics.json"
 VARIANTS = (
     ("resnet18", {}),

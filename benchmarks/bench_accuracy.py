@@ -53,6 +53,13 @@ TARGET_SIGN = 0.02
 TARGET_RATIO = 0.8
 
 
+def portable_path(path: Path) -> str:
+    """``path`` as a record stores it: relative to the repository when inside it, else its name."""
+    repo = Path(__file__).resolve().parent.parent
+    resolved = path.resolve()
+    return str(resolved.relative_to(repo)) if resolved.is_relative_to(repo) else resolved.name
+
+
 def dataset(root: Path, robot: str, part: str, microscope_seed: int | None = None) -> Path:
     """The held-out set ``held_<robot>_<part>`` under ``root``, rendered if missing.
 
@@ -229,7 +236,7 @@ def main() -> None:
             )
             runs.append(r)
     summary = summarise(runs, fused, plain)
-    args = vars(a) | {"data_root": str(a.data_root), "results": str(a.results)}
+    args = vars(a) | {"data_root": portable_path(a.data_root), "results": portable_path(a.results)}
     record = {"machine": machine, "versions": versions(), "args": args, "summary": summary}
     record["runs"] = runs
     (a.results / "accuracy.json").write_text(json.dumps(record, indent=1))

@@ -34,7 +34,7 @@ Output: PNG frames ``h<scan>_<frame>.png``, ``labels.txt`` with lines
 ``<frame name> <scan id> <depth um>`` (the OTMR layout that
 `microdepth.io.read_dataset` reads) and ``heldout.json`` with every parameter.
 
-    python benchmarks/heldout_sim.py --robot ring --n 1000 --out /work/data/ring_train --seed 1
+    python benchmarks/heldout_sim.py --robot ring --n 1000 --out data/ring_train --seed 1
     python benchmarks/heldout_sim.py --robot ring --n 12 --preview ring.png --seed 3
 """
 

@@ -28,7 +28,7 @@ from torch import nn
 
 from microdepth.augment import AugmentConfig, augment_batch
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def timed(fn: Callable[[], object], n: int) -> tuple[float, float]:
@@ -45,7 +45,11 @@ def main() -> None:
     ap.add_argument("--models", nargs="+", default=["resnet18"])
     ap.add_argument("--rounds", type=int, default=5)
     ap.add_argument("--steps", type=int, default=3)
-    ap.add_argument("--json", type=Path, default=Path("/work/data/results/branch_cost.json"))
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=Path(__file__).resolve().parent.parent / "results" / "branch_cost.json",
+    )
     a = ap.parse_args()
     torch.set_num_threads(1)
     z = np.load(CACHE_DIR / f"{a.cache}_s{a.size}.npz")

@@ -5,7 +5,7 @@ without the ROI preprocessing) at one input size, plus the raw physics
 features of the prepared image on the adaptive grid (what
 `PhysicsFusionRegressor` computes on its input), and the frame's labels.
 
-    python benchmarks/research/cache.py /work/data/tune_spring_train --size 112 [--no-preprocess]
+    python benchmarks/research/cache.py data/tune_spring_train --size 112 [--no-preprocess]
 
 Writes ``<cache dir>/<folder name>_s<size>[_raw].npz`` with arrays ``images``
 (N, S, S) float32, ``depth_um`` (N,), ``scan`` (N,), ``physics`` (N, 52, 6)
@@ -26,7 +26,7 @@ from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
 from microdepth.physics import extract_features, locate_robots
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def cache_path(folder: Path, size: int, preprocess: bool) -> Path:

@@ -20,7 +20,7 @@ import torch
 from microdepth.focus import METRICS
 from microdepth.physics import extract_features, locate_robots
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def cell_permutation(kind: str) -> np.ndarray:

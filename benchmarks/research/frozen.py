@@ -6,7 +6,7 @@ training frames) on the backbone features alone and with the paper's 312
 physics features, the 156 signed ones of `signed.py`, both, or 312 columns
 of noise; scores them on the test frames next to the model's own head.
 
-    python benchmarks/research/frozen.py /work/data/feats/F1.npz tune_spring --size 112
+    python benchmarks/research/frozen.py data/feats/F1.npz tune_spring --size 112
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 from probe import ridge
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def main() -> None:

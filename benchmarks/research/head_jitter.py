@@ -9,7 +9,7 @@ the optimum it started from. If the extra inputs leave the optimum alone
 but raise the constant-lr head's MSE, the harm of the paper's fusion is the
 optimizer's noise floor on a wide head, not the signal.
 
-    python benchmarks/research/head_jitter.py /work/data/feats/F1.npz tune_spring --size 112
+    python benchmarks/research/head_jitter.py data/feats/F1.npz tune_spring --size 112
 """
 
 from __future__ import annotations
@@ -25,7 +25,7 @@ from probe import _fit, ridge
 
 from microdepth.schedule import LRSchedule, StepBudget
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def train_head(

@@ -34,8 +34,8 @@ from microdepth.models import create_model
 from microdepth.physics import extract_features, locate_robots
 from microdepth.schedule import LRSchedule, ModelEMA, StepBudget, TimeBudget
 
-CACHE_DIR = Path("/work/data/cache")
-RESULTS = Path("/work/data/results/lab.jsonl")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
+RESULTS = Path(__file__).resolve().parent.parent / "results" / "lab.jsonl"
 
 
 @dataclass

@@ -22,7 +22,7 @@ from scipy.stats import spearmanr
 
 from microdepth.focus import METRICS
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 SIGNED = ("contrast", "curv_sign", "curv_corr")
 
 
@@ -74,7 +74,11 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("robots", nargs="+")
     ap.add_argument("--size", type=int, default=112)
-    ap.add_argument("--json", type=Path, default=Path("/work/data/results/probe.json"))
+    ap.add_argument(
+        "--json",
+        type=Path,
+        default=Path(__file__).resolve().parent.parent / "results" / "probe.json",
+    )
     a = ap.parse_args()
     report = {}
     for robot in a.robots:

@@ -28,7 +28,7 @@ import numpy as np
 
 from microdepth.grids import adaptive_cells
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 NAMES = ("contrast", "curv_sign", "curv_corr")
 
 

@@ -12,7 +12,7 @@ names the cell each block belongs to (``num_cells`` for none). Grids
 gives the one-cell partition. Sums are pooled per block through integral
 images, maxima and histograms through one scatter over the pixels.
 
-Definitions (DESIGN.md): intensities in [0, 255] (a float frame in [0, 1] is
+Definitions (docs/design.md): intensities in [0, 255] (a float frame in [0, 1] is
 scaled by 255); borders reflected without repeating the edge pixel (OpenCV's
 reflect-101); Gaussian 9 taps, sigma 1, normalised; Laplacian the 5-point
 stencil; Sobel 3x3.
@@ -63,7 +63,7 @@ class FocusMaps(NamedTuple):
 
     ``brenner`` has its last two columns zero (undefined there); multiply by
     255 (``log``, ``gradient``) or 255**2 (``tenengrad``, ``brenner``) for the
-    DESIGN.md scale.
+    docs/design.md scale.
     """
 
     log: torch.Tensor
@@ -260,7 +260,7 @@ def focus_features(
 
     Returns
     -------
-    (B, N, 6) float32 tensor, metrics in `METRICS` order, on the DESIGN.md
+    (B, N, 6) float32 tensor, metrics in `METRICS` order, on the docs/design.md
     scale (intensities 0..255). A cell with no pixels gives zeros.
 
     Examples
