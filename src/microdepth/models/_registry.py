@@ -84,6 +84,7 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
 
     Examples
     --------
+    >>> import torch
     >>> model = create_model("cnn", image_size=64)
     >>> model(torch.zeros(2, 1, 64, 64)).shape
     torch.Size([2])
