@@ -39,10 +39,10 @@ import torch
 from scipy.stats import spearmanr
 
 import microdepth
-from microdepth.focus import NUM_METRICS
 from microdepth.metrics import regression_metrics
 from microdepth.models import create_model
 from microdepth.physics import PhysicsBranch, extract_features
+from microdepth.physics.focus import NUM_METRICS
 
 CACHE_DIR = Path(__file__).resolve().parent / "results" / "cache"
 RESULTS = Path(__file__).parent / "results" / "ablate_physics.json"

@@ -30,7 +30,7 @@ Per stage (timed separately on the same frames): ``preprocess``
 boxes; these three in the inference form the estimator runs), ``filter``
 (one Kalman update); ``wiener`` is the part of
 ``preprocess`` spent in the Wiener filter (on the window around the robot
-that a camera frame is cut to first, `microdepth.preprocess.robot_window`),
+that a camera frame is cut to first, `microdepth.physics.preprocess.robot_window`),
 ``rest`` what the end-to-end time holds beyond preprocess + localise +
 model + filter.
 Medians of ``--repeats`` timed calls after ``--warmup``; wall-clock and the
@@ -63,8 +63,8 @@ from microdepth.cost import cpu_name
 from microdepth.io import read_image, to_gray
 from microdepth.models import create_model, inference_network
 from microdepth.physics import locate_robots
+from microdepth.physics.preprocess import grayscale, preprocess_frame, wiener
 from microdepth.predict import DepthEstimator
-from microdepth.preprocess import grayscale, preprocess_frame, wiener
 from microdepth.samples import real_frame_paths
 from microdepth.tracking import DepthKalman
 

@@ -32,13 +32,12 @@ import numpy as np
 import torch
 
 import microdepth
-from microdepth import focus
 from microdepth.cost import cpu_name
-from microdepth.focus import as_float_frames, focus_features, focus_maps
-from microdepth.grids import _hysteresis, adaptive_cells, expand_box, grid_partition
 from microdepth.io import read_frame
-from microdepth.physics import extract_features, locate_robots
-from microdepth.preprocess import (
+from microdepth.physics import extract_features, focus, locate_robots
+from microdepth.physics.focus import as_float_frames, focus_features, focus_maps
+from microdepth.physics.grids import _hysteresis, adaptive_cells, expand_box, grid_partition
+from microdepth.physics.preprocess import (
     deviation_front_end,
     preprocess_frame,
     shrink,

@@ -21,10 +21,10 @@ import numpy as np
 import torch
 
 from microdepth.live import CoreZStage, FocusLock, LockRow, lock
-from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.sources import MMCoreSource
 from microdepth.predict import DepthEstimator
 from microdepth.simulate import create_robot, render_scan
-from microdepth.sources import MMCoreSource
 from microdepth.train import TrainConfig, train
 
 ROBOT = create_robot("dumbbell", scale=0.4)

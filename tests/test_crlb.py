@@ -17,7 +17,7 @@ from scipy.special import ndtr
 
 from microdepth._errors import InputError
 from microdepth.cli import main
-from microdepth.preprocess import resize
+from microdepth.physics.preprocess import resize
 from microdepth.simulate import (
     Camera,
     DerivativeSteps,

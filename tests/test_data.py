@@ -28,7 +28,7 @@ from microdepth.data import (
     training_subset,
 )
 from microdepth.io import DatasetIndex, read_dataset, read_frame
-from microdepth.preprocess import preprocess_frame
+from microdepth.physics.preprocess import preprocess_frame
 from microdepth.samples import real_frame_paths
 
 

@@ -12,12 +12,11 @@ import pytest
 import torch
 from torch import nn
 
-from microdepth import focus
 from microdepth.data import Preprocessing, prepare_frame
 from microdepth.export import export_onnx
 from microdepth.io import read_image
 from microdepth.models import create_model
-from microdepth.physics import extract_features, locate_robots
+from microdepth.physics import extract_features, focus, locate_robots
 from microdepth.samples import real_frame_paths
 
 ort = pytest.importorskip("onnxruntime")

@@ -14,8 +14,9 @@ import pytest
 import torch
 
 from _reference import reference_features
-from microdepth import _kernels
-from microdepth.focus import (
+from microdepth.io import read_frame
+from microdepth.physics import _kernels, extract_features
+from microdepth.physics.focus import (
     CPU_CHUNK,
     METRICS,
     Partition,
@@ -24,10 +25,13 @@ from microdepth.focus import (
     focus_maps,
     gaussian_taps,
 )
-from microdepth.grids import adaptive_grid, grid_partition, partition_from_cells, uniform_cells
-from microdepth.io import read_frame
-from microdepth.physics import extract_features
-from microdepth.preprocess import preprocess_frame, to_uint8
+from microdepth.physics.grids import (
+    adaptive_grid,
+    grid_partition,
+    partition_from_cells,
+    uniform_cells,
+)
+from microdepth.physics.preprocess import preprocess_frame, to_uint8
 from microdepth.samples import real_frame_paths
 
 RTOL = 1e-4
@@ -215,7 +219,7 @@ class TestInput:
 
 
 def _chunk(seen: set[str], barrier: threading.Barrier | None, k: int, start: int, stop: int) -> int:
-    """A chunk of `microdepth._kernels.in_bands` that notes its thread (after
+    """A chunk of `microdepth.physics._kernels.in_bands` that notes its thread (after
     the others at ``barrier``, if given)."""
     if barrier is not None:
         barrier.wait()

@@ -10,8 +10,9 @@ import scipy.ndimage
 import torch
 
 from microdepth._errors import ConfigError
-from microdepth.focus import Partition
-from microdepth.grids import (
+from microdepth.io import read_frame
+from microdepth.physics.focus import Partition
+from microdepth.physics.grids import (
     GridSpec,
     adaptive_cells,
     adaptive_grid,
@@ -23,8 +24,7 @@ from microdepth.grids import (
     partition_from_cells,
     uniform_cells,
 )
-from microdepth.io import read_frame
-from microdepth.preprocess import preprocess_frame
+from microdepth.physics.preprocess import preprocess_frame
 from microdepth.samples import real_frame_paths
 
 # The whole robot in each real 256x256 frame, read by eye off 3x enlargements
@@ -262,7 +262,7 @@ def test_hysteresis_equals_scipy_component_labelling() -> None:
     # The hysteresis of `localise` against scipy.ndimage's labelling, on the
     # real frames' deviations at several low levels, noise, a checkerboard
     # (diagonal joins only) and frames of one row or column.
-    from microdepth.preprocess import deviation_threshold, shrink, to_uint8
+    from microdepth.physics.preprocess import deviation_threshold, shrink, to_uint8
 
     rng = np.random.default_rng(11)
     cases = []

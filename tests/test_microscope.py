@@ -1,4 +1,4 @@
-"""Tests for microdepth.microscope and the focus lock, through Micro-Manager's core.
+"""Tests for microdepth.live.microscope and the focus lock, through Micro-Manager's core.
 
 The simulated camera and Z stage run inside a real pymmcore-plus ``UniMMCore``;
 the depth model is the session's small trained model (tests/conftest.py).
@@ -26,10 +26,10 @@ from microdepth.live import (
     lock,
     watch,
 )
-from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.sources import MMCoreSource
 from microdepth.predict import DepthEstimator
 from microdepth.simulate import create_robot
-from microdepth.sources import MMCoreSource
 
 if TYPE_CHECKING:  # the type of the `small_model` fixture
     from conftest import SmallModel

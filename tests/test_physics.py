@@ -11,10 +11,10 @@ import torch
 
 import microdepth
 from microdepth._errors import InputError
-from microdepth.focus import METRICS
 from microdepth.io import read_frame
 from microdepth.physics import PhysicsBranch, extract_features, feature_names, features_for_files
-from microdepth.preprocess import preprocess_frame, to_uint8
+from microdepth.physics.focus import METRICS
+from microdepth.physics.preprocess import preprocess_frame, to_uint8
 from microdepth.samples import real_frame_paths
 
 

@@ -12,7 +12,7 @@ import scipy.signal
 
 from microdepth._errors import FrameError
 from microdepth.io import read_frame
-from microdepth.preprocess import (
+from microdepth.physics.preprocess import (
     _ring,
     _wiener,
     background_level,

@@ -1,4 +1,4 @@
-"""Tests for microdepth.quality and the status of predictions, on simulated frames.
+"""Tests for microdepth.physics.quality and the status of predictions, on simulated frames.
 
 Each refusal case is built with the simulator: an empty field of view, two
 robots side by side, a robot cut by the frame edge, a depth outside the
@@ -18,7 +18,7 @@ import pytest
 from scipy import stats
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.quality import (
+from microdepth.physics.quality import (
     RANGE_TAIL,
     assess_frame,
     out_of_range_status,

@@ -12,13 +12,13 @@ import torch
 
 from microdepth._errors import InputError
 from microdepth.cli import main
-from microdepth.focus import METRICS, NUM_METRICS
-from microdepth.grids import grid_partition, uniform_cells
 from microdepth.io import read_frame
 from microdepth.physics import PhysicsBranch, extract_features, feature_names, locate_robots
-from microdepth.preprocess import preprocess_frame, to_uint8
+from microdepth.physics.focus import METRICS, NUM_METRICS
+from microdepth.physics.grids import grid_partition, uniform_cells
+from microdepth.physics.preprocess import preprocess_frame, to_uint8
+from microdepth.physics.signed import SIGNED_METRICS, background_level, cell_means, signed_maps
 from microdepth.samples import real_frame_paths
-from microdepth.signed import SIGNED_METRICS, background_level, cell_means, signed_maps
 from microdepth.simulate import Pose, create_robot, render_scan
 
 ROBOTS = ("cross4", "dumbbell", "spring")

@@ -1,4 +1,4 @@
-"""Tests for microdepth.sources: TIFF stacks, video, a folder being written, Micro-Manager."""
+"""Tests for microdepth.live.sources: TIFF stacks, video, a folder being written, Micro-Manager."""
 
 from __future__ import annotations
 
@@ -13,8 +13,8 @@ import pytest
 import tifffile
 
 from microdepth._errors import ConfigError, InputError
-from microdepth._mmcore import optional_import
-from microdepth.sources import (
+from microdepth.live._mmcore import optional_import
+from microdepth.live.sources import (
     FolderSource,
     MicroManagerSource,
     MMCoreSource,
@@ -227,7 +227,7 @@ def test_mmcore_source_reads_a_core_with_python_devices() -> None:
     pytest.importorskip("pymmcore_plus", reason="needs microdepth[mmcore]")
     from pymmcore_plus.experimental.unicore import CameraDevice
 
-    from microdepth._mmcore import new_core
+    from microdepth.live._mmcore import new_core
 
     class Ramp(CameraDevice):  # type: ignore[misc]
         """Five frames, each of one value, 40 ms apart by its own clock."""

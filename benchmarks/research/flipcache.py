@@ -17,8 +17,8 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from microdepth.focus import METRICS
 from microdepth.physics import extract_features, locate_robots
+from microdepth.physics.focus import METRICS
 
 CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 from scipy.stats import spearmanr
 
-from microdepth.focus import METRICS
+from microdepth.physics.focus import METRICS
 
 CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 SIGNED = ("contrast", "curv_sign", "curv_corr")

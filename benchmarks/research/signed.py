@@ -26,7 +26,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from microdepth.grids import adaptive_cells
+from microdepth.physics.grids import adaptive_cells
 
 CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 NAMES = ("contrast", "curv_sign", "curv_corr")

@@ -14,7 +14,7 @@ __version__ = "0.1.0"
 # microdepth`` stays light.
 _LAZY = {
     "extract_features": "microdepth.physics",
-    "adaptive_grid": "microdepth.grids",
+    "adaptive_grid": "microdepth.physics.grids",
     "create_model": "microdepth.models",
     "list_models": "microdepth.models",
     "DepthEstimator": "microdepth.predict",

@@ -64,7 +64,7 @@ class FramePrediction:
     depths keeps working.
 
     Status and ``found`` agree one way: ``ok`` needs the raw frame to pass
-    `microdepth.quality.assess_frame` (unless the estimator skips it) *and*
+    `microdepth.physics.quality.assess_frame` (unless the estimator skips it) *and*
     the robot to be found on the network image, so an ``ok`` prediction
     always has ``found``. A frame the raw-frame check passes but whose
     network image shows no robot is ``no_robot``; a refused frame may still
@@ -79,10 +79,10 @@ class FramePrediction:
         Whether the physics branch's localisation found a robot on the
         network image.
     status : str
-        ``ok`` or the reason for refusal (`microdepth.quality.STATUSES`):
+        ``ok`` or the reason for refusal (`microdepth.physics.quality.STATUSES`):
         ``no_robot``, ``multiple``, ``cut_by_edge`` from the raw frame;
         ``no_robot`` when no robot is found on the network image;
-        ``out_of_range`` (`microdepth.quality.out_of_range_status`);
+        ``out_of_range`` (`microdepth.physics.quality.out_of_range_status`);
         ``error``. The first that applies, in this order.
     detail : str
         One line saying why, for logs.

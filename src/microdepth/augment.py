@@ -38,7 +38,7 @@ import numpy as np
 import torch
 
 from microdepth._errors import ConfigError, InputError
-from microdepth.focus import separable_filter
+from microdepth.physics.focus import separable_filter
 
 __all__ = [
     "DIHEDRAL_VARIANTS",

@@ -33,8 +33,6 @@ from torch.onnx import symbolic_helper as sym
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
 from microdepth.data import Preprocessing, prepare_frame
-from microdepth.focus import focus_features
-from microdepth.grids import grid_partition
 from microdepth.io import read_image
 from microdepth.models import (
     DeepEnsemble,
@@ -43,6 +41,8 @@ from microdepth.models import (
     PhysicsOnlyRegressor,
 )
 from microdepth.physics import PhysicsBranch, locate_robots
+from microdepth.physics.focus import focus_features
+from microdepth.physics.grids import grid_partition
 from microdepth.samples import real_frame_paths
 
 __all__ = ["export_onnx"]
@@ -131,7 +131,7 @@ def export_onnx(
     ``sigma_um`` ``(B,)`` (calibrated as the checkpoint's ``uncertainty``
     record says; a point model's constant sigma is the record's
     ``residual_um``). The batch is dynamic, the frame size fixed at the
-    model's ``image_size``. The frame checks of `microdepth.quality` are not
+    model's ``image_size``. The frame checks of `microdepth.physics.quality` are not
     part of the graph.
 
     Raises

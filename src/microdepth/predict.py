@@ -2,7 +2,7 @@
 
 `DepthEstimator` runs exactly the path of training: the frame goes through
 `microdepth.data.prepare_frame` with the preprocessing record the checkpoint
-holds (`microdepth.preprocess.preprocess_frame` with its ROI and output
+holds (`microdepth.physics.preprocess.preprocess_frame` with its ROI and output
 size, or a plain resize), then the model, physics branch included, in its
 inference form (`microdepth.models.inference_form`: batch norms folded into
 the convolutions, the faster memory layout; the same depths to float32
@@ -17,13 +17,13 @@ rounding). Every prediction carries
     model's validation RMSE;
 ``status``
     ``ok``, or why the depth should not steer a robot: ``no_robot``,
-    ``multiple``, ``cut_by_edge`` (`microdepth.quality.assess_frame`, judged
+    ``multiple``, ``cut_by_edge`` (`microdepth.physics.quality.assess_frame`, judged
     on the raw frame before the model runs); ``no_robot`` also when the
     physics branch's localisation (`microdepth.physics.locate_robots`) finds
     no robot on the network image, whatever the raw frame showed, so that
     ``ok`` always comes with ``found``; or ``out_of_range`` (the depth lies
     beyond the training depth range stored in the checkpoint by more than
-    its sigma explains: `microdepth.quality.out_of_range_status` at a tail
+    its sigma explains: `microdepth.physics.quality.out_of_range_status` at a tail
     probability of 1 %). The checks apply in that order, the first refusal
     wins. The depth and sigma are reported either way, for inspection; a
     controller reads them only when the status is ``ok``.
@@ -70,7 +70,7 @@ from microdepth.data import PreparedFrame, prepare_frame
 from microdepth.io import list_frames, read_frame, read_tiff_page, to_gray
 from microdepth.models import DepthRegressor, inference_form, model_spec
 from microdepth.physics import locate_robots
-from microdepth.quality import (
+from microdepth.physics.quality import (
     RANGE_TAIL,
     assess_frame,
     out_of_range_status,
@@ -156,7 +156,7 @@ class DepthEstimator:
     device : str
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``.
     check_frames : bool
-        Judge each raw frame with `microdepth.quality.assess_frame` (on a
+        Judge each raw frame with `microdepth.physics.quality.assess_frame` (on a
         second thread while the frame is prepared, its robot located and its
         physics features computed, when torch runs on more than one thread;
         timings in ``benchmarks/bench_latency.py``); False skips that check,
@@ -165,7 +165,7 @@ class DepthEstimator:
     range_tail : float
         A depth is ``out_of_range`` when it lies beyond the training depth
         range by more than ``Phi^-1(1 - range_tail)`` sigmas
-        (`microdepth.quality.out_of_range_status`): a frame whose true depth
+        (`microdepth.physics.quality.out_of_range_status`): a frame whose true depth
         is at an end of the range is refused with this probability when the
         sigma is calibrated, one inside the range less often.
     optimise : bool
@@ -270,7 +270,7 @@ class DepthEstimator:
         return prepare_frame(frame, self.preprocessing, source=source)
 
     def assess(self, frame: np.ndarray, *, source: object = "frame") -> tuple[str, str]:
-        """Status and reason of a raw frame before the model (`microdepth.quality.assess_frame`)."""
+        """Status and reason of a raw frame before the model (`physics.quality.assess_frame`)."""
         arr = np.asarray(frame)
         # 8-bit gray frames go as they are: the check works on 8-bit levels
         gray = arr if arr.ndim == 2 and arr.dtype == np.uint8 else to_gray(arr, source=source)

@@ -12,7 +12,7 @@ from microdepth.physics import feature_names, features_for_files
 
 
 def add_grid_option(p: argparse.ArgumentParser) -> None:
-    """Add ``--grid``: the grid spec `microdepth.grids.parse_grid` reads (shared with ``grid``)."""
+    """Add ``--grid``: the grid spec `physics.grids.parse_grid` reads (shared with ``grid``)."""
     p.add_argument(
         "--grid", default="adaptive", help="adaptive (default), adaptive:FxC or uniform:N"
     )

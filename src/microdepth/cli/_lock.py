@@ -22,11 +22,11 @@ from microdepth.cli._args import (
     positive_int,
 )
 from microdepth.live import CoreZStage, FocusLock, lock
-from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.microscope import TIME_TAG, Drift, SimulatedMicroscope
+from microdepth.live.sources import MMCoreSource, open_source, source_kind
 from microdepth.predict import DepthEstimator
 from microdepth.simulate import create_robot
 from microdepth.simulate._render import MIN_SIZE
-from microdepth.sources import MMCoreSource, open_source, source_kind
 from microdepth.tracking import DepthKalman
 
 

@@ -16,7 +16,7 @@ from tqdm import tqdm
 from microdepth._errors import ConfigError, FieldError, FrameError, InputError
 from microdepth.data._splits import Split, training_subset
 from microdepth.io import DatasetIndex, to_gray
-from microdepth.preprocess import PreprocessResult, preprocess_frame
+from microdepth.physics.preprocess import PreprocessResult, preprocess_frame
 
 #: The preprocessing chain `prepare_frame` runs: ``chain(frame, *, roi_size, out_size, source)``.
 PreprocessChain = Callable[..., PreprocessResult]
@@ -29,7 +29,7 @@ class Preprocessing:
     Attributes
     ----------
     enabled : bool
-        Run `microdepth.preprocess.preprocess_frame` (denoise, locate the
+        Run `microdepth.physics.preprocess.preprocess_frame` (denoise, locate the
         robot, crop a ``roi_size`` ROI around it, resize to ``image_size``).
         When False, frames are only resized (``cv2.INTER_AREA``) to
         ``image_size`` if they differ, aspect ratio not kept.
@@ -97,7 +97,7 @@ def prepare_frame(
     source : str
         Names the frame in error messages (a file, a page).
     chain : callable
-        The preprocessing chain (`microdepth.preprocess.preprocess_frame`).
+        The preprocessing chain (`microdepth.physics.preprocess.preprocess_frame`).
 
     Returns
     -------
@@ -160,7 +160,7 @@ class FrameDataset(Dataset[tuple[torch.Tensor, torch.Tensor]]):
         cache (augmentation).
     chain : callable
         The preprocessing chain `prepare_frame` runs
-        (`microdepth.preprocess.preprocess_frame`).
+        (`microdepth.physics.preprocess.preprocess_frame`).
 
     Returns (per item)
     ------------------

@@ -24,8 +24,8 @@ from typing import Any
 
 from microdepth._errors import ConfigError
 from microdepth.evaluate import BOUND_DEPTHS
-from microdepth.grids import parse_grid
 from microdepth.models import resolve_model_name
+from microdepth.physics.grids import parse_grid
 from microdepth.train import TrainConfig
 
 __all__ = [

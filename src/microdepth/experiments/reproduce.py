@@ -26,7 +26,7 @@ from microdepth.experiments.runner import (
     write_runs,
 )
 from microdepth.io import atomic_write_text, read_dataset, read_frame
-from microdepth.preprocess import preprocess_frame
+from microdepth.physics.preprocess import preprocess_frame
 from microdepth.report import plot_grid_comparison
 from microdepth.report import text as md
 from microdepth.report.records import (

@@ -29,7 +29,7 @@ from microdepth.live._watch import (
     _prepared,
     _run,
 )
-from microdepth.sources import (
+from microdepth.live.sources import (
     Frame,
     FrameSource,
 )

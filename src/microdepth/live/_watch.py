@@ -1,6 +1,6 @@
 """Watch: frames from a source, as they arrive, to filtered depths.
 
-`watch` takes each frame of a `microdepth.sources.FrameSource`, runs the
+`watch` takes each frame of a `microdepth.live.sources.FrameSource`, runs the
 `microdepth.predict.DepthEstimator` on it, passes the depth and its sigma
 through a `microdepth.tracking.DepthKalman` and hands on one `LiveRow` per
 frame: printed as a line, appended to a CSV (flushed row by row, so a crash
@@ -28,8 +28,7 @@ import numpy as np
 
 from microdepth._errors import ConfigError, InputError, MicrodepthError
 from microdepth.calibration import fallback_sigma
-from microdepth.predict import DepthEstimator
-from microdepth.sources import (
+from microdepth.live.sources import (
     FolderSource,
     Frame,
     FrameSource,
@@ -40,6 +39,7 @@ from microdepth.sources import (
     open_source,
     source_kind,
 )
+from microdepth.predict import DepthEstimator
 from microdepth.tracking import DepthKalman
 
 #: Columns of the CSV `watch` appends to, in order.
@@ -206,7 +206,7 @@ def open_live_source(
     new_only: bool = False,
     give_up_s: float | None = None,
 ) -> FrameSource:
-    """`microdepth.sources.open_source` with the command line's options mapped per source.
+    """`microdepth.live.sources.open_source` with the command line's options mapped per source.
 
     ``fps`` sets the frame times of a video or a TIFF stack; ``idle_timeout_s``
     when a folder or Micro-Manager is given up; ``new_only`` makes a folder
@@ -328,7 +328,7 @@ def watch(
     Parameters
     ----------
     source : FrameSource or str or path
-        A source, or a spec for `microdepth.sources.open_source`.
+        A source, or a spec for `microdepth.live.sources.open_source`.
     estimator : DepthEstimator or str or path
         A loaded estimator or a checkpoint; warmed up on `warm_frame` first.
     track : bool

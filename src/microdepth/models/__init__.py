@@ -31,7 +31,7 @@ Backbones see the gray frame repeated on three channels, normalised with the
 ImageNet mean and standard deviation *inside* the model
 (`GrayToImageNet`). ImageNet weights therefore apply unchanged, and a
 checkpoint needs no preprocessing outside the model beyond the ROI crop and
-resize of `microdepth.preprocess`. The OTMR CNN goes through the same step so
+resize of `microdepth.physics.preprocess`. The OTMR CNN goes through the same step so
 that every model is fed identically (this is also how the paper's 0.53
 GFLOPs come out: the first convolution has three input channels).
 

@@ -4,7 +4,7 @@
 estimates every frame of the chosen image layer (one frame, a time series or
 a z-stack: the leading axis is the frame index) on a worker thread (napari's
 ``thread_worker``) with a progress bar, then adds a shapes layer with each
-frame's robot box and adaptive grid (`microdepth.grids.adaptive_grid` on the
+frame's robot box and adaptive grid (`microdepth.physics.grids.adaptive_grid` on the
 network image, mapped back to the frame through the ROI the preprocessing
 cut: a cell edge at network pixel ``x`` lies at ``roi0 + x * roi_side /
 image_size`` in the frame), plots depth +- sigma and status against the
@@ -39,8 +39,8 @@ from qtpy.QtWidgets import (
 )
 
 from microdepth._errors import InputError, MicrodepthError
-from microdepth.grids import adaptive_grid
 from microdepth.io import write_csv
+from microdepth.physics.grids import adaptive_grid
 from microdepth.predict import CSV_COLUMNS, DepthEstimator, FramePrediction
 
 __all__ = ["DepthWidget", "FrameResult", "frame_grid", "frames_of"]

@@ -18,9 +18,9 @@ from matplotlib.patches import Rectangle
 
 from microdepth._errors import ConfigError
 from microdepth.evaluate import BandBound, draw_against_bound
-from microdepth.grids import adaptive_grid, parse_grid, uniform_cells
 from microdepth.io import read_frame
-from microdepth.preprocess import preprocess_frame
+from microdepth.physics.grids import adaptive_grid, parse_grid, uniform_cells
+from microdepth.physics.preprocess import preprocess_frame
 from microdepth.simulate import DepthBound
 
 __all__ = [
@@ -171,7 +171,7 @@ def plot_grid_comparison(
     frames : sequence of (label, (H, W) gray frame)
         Frames as the model sees them (preprocessed).
     grids : sequence of str
-        Grid names (`microdepth.grids.parse_grid`), e.g. ``"uniform:4"``, ``"adaptive"``.
+        Grid names (`microdepth.physics.grids.parse_grid`), e.g. ``"uniform:4"``, ``"adaptive"``.
     path : output PNG
 
     Returns

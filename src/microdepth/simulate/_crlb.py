@@ -5,7 +5,7 @@
 `Camera.expose` does, and turns their derivatives into Fisher matrices of z
 and the nuisance parameters (lateral shift, in-plane rotation, lamp
 brightness), at full resolution and at the network's input (the ROI around
-the robot, area-resized to the input side as `microdepth.preprocess` does).
+the robot, area-resized to the input side as `microdepth.physics.preprocess` does).
 `bound_per_bin` summarises a bound over depth bins, to print beside the RMSE
 of an estimator (`depths_in_bins` gives depths dense in every bin,
 `bin_depths` the rule that puts a depth in a bin); `write_bound` writes the
@@ -29,7 +29,7 @@ from tqdm import tqdm
 
 from microdepth._errors import ConfigError
 from microdepth.io import atomic_write_text, write_csv
-from microdepth.preprocess import ROI_SIZE, crop_roi
+from microdepth.physics.preprocess import ROI_SIZE, crop_roi
 from microdepth.simulate._camera import Camera, IlluminationField
 from microdepth.simulate._fisher import (
     PixelNoise,
@@ -304,7 +304,7 @@ def depth_crlb(
     image_size : int or None
         Side of the network's input: the bound is also computed after the
         ``roi_size`` ROI centred on the robot and the area resize to this side
-        (`microdepth.preprocess.crop_roi`, `microdepth.preprocess.resize`;
+        (`microdepth.physics.preprocess.crop_roi`, `microdepth.physics.preprocess.resize`;
         the Wiener filter is left out). None: full resolution only.
     roi_size : int
         Side of the ROI, pixels (256 in the OTMR protocol).

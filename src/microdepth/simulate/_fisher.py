@@ -26,7 +26,7 @@ import scipy.sparse.linalg
 from scipy.special import erfcx, ndtr
 
 from microdepth._errors import ConfigError
-from microdepth.preprocess import resize
+from microdepth.physics.preprocess import resize
 from microdepth.simulate._camera import Camera
 
 __all__ = [
@@ -304,7 +304,7 @@ def crlb(
 
 @functools.lru_cache(maxsize=8)
 def resize_weights(size_in: int, size_out: int) -> np.ndarray:
-    """The matrix A of `microdepth.preprocess.resize` from ``size_in`` to ``size_out`` pixels.
+    """The matrix A of `physics.preprocess.resize` from ``size_in`` to ``size_out`` pixels.
 
     The resize (area averaging when shrinking, bilinear when growing) is
     linear and separable, ``resize(X) = A X A^T``; column j of A is read off
@@ -332,7 +332,7 @@ def _pair_weights(size_in: int, size_out: int) -> scipy.sparse.csr_matrix:
 
 
 def binned_fisher(jacobian: np.ndarray, variance: np.ndarray, size_out: int) -> np.ndarray:
-    """Fisher matrix of a frame of independent pixels after `microdepth.preprocess.resize`.
+    """Fisher matrix of a frame of independent pixels after `microdepth.physics.preprocess.resize`.
 
     Parameters
     ----------

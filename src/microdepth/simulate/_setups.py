@@ -24,9 +24,9 @@ import cv2
 import numpy as np
 
 from microdepth._errors import InputError
-from microdepth.grids import localise
 from microdepth.io import DatasetIndex, to_gray
-from microdepth.preprocess import ROI_SIZE, background_plane
+from microdepth.physics.grids import localise
+from microdepth.physics.preprocess import ROI_SIZE, background_plane
 from microdepth.simulate._camera import Camera
 from microdepth.simulate._crlb import DepthBound, depth_crlb
 from microdepth.simulate._dataset import DatasetSummary
@@ -95,10 +95,10 @@ class FrameShape:
 def frame_shape(frame: np.ndarray, *, blur_px: float = 1.5) -> FrameShape | None:
     """The `FrameShape` of one frame; None when no robot stands out of the background.
 
-    Whether a robot is there at all is `microdepth.grids.localise`'s call
+    Whether a robot is there at all is `microdepth.physics.grids.localise`'s call
     (the rule of the adaptive grid). The frame is smoothed (Gaussian,
     ``blur_px``), divided by its background plane
-    (`microdepth.preprocess.background_plane`, fitted to the border), and the
+    (`microdepth.physics.preprocess.background_plane`, fitted to the border), and the
     robot's pixels are those whose deviation ``|I / background - 1|``
     exceeds its median by 3 robust standard deviations (1.4826 MAD); they
     weigh by that excess in the moments.

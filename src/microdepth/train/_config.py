@@ -59,7 +59,7 @@ class TrainConfig:
         recipe's optimizer.
     image_size, preprocess, roi_size
         Network input side; whether frames go through
-        `microdepth.preprocess.preprocess_frame` (ROI crop around the robot).
+        `microdepth.physics.preprocess.preprocess_frame` (ROI crop around the robot).
     split, fractions, fraction, seed
         ``"random"`` or ``"blocked"`` split with train/val/test fractions;
         the share of the training split used (data-size study); one seed for

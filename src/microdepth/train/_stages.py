@@ -48,7 +48,7 @@ from microdepth.inference import autocast, predict_distribution
 from microdepth.io import DatasetIndex, atomic_write_text, read_dataset, to_gray
 from microdepth.metrics import gaussian_nll_um, held_out_metrics
 from microdepth.models import DepthRegressor, create_model, resolve_model_name
-from microdepth.quality import assess_frame
+from microdepth.physics.quality import assess_frame
 from microdepth.simulate import simulate_dataset
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig
 from microdepth.train._losses import gaussian_loss
@@ -262,10 +262,10 @@ def setup_data(cfg: TrainConfig, dist: Dist) -> RunData:
 def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) -> float | None:
     """The most room one robot takes in a dataset's raw frames, frame pixels.
 
-    The 99th percentile of `microdepth.quality.FrameQuality.span_px` over up
+    The 99th percentile of `microdepth.physics.quality.FrameQuality.span_px` over up
     to ``max_frames`` frames spread evenly over ``indices``, plus 10 %. The
     checkpoint keeps it so that a robot seen as separate spots at some depth
-    is not refused as ``multiple`` (`microdepth.quality.assess_frame`).
+    is not refused as ``multiple`` (`microdepth.physics.quality.assess_frame`).
     None when no frame shows a robot.
     """
     idx = np.asarray(indices, np.int64)

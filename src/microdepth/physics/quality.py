@@ -21,7 +21,7 @@ beyond the depth range the model was trained on by more than its sigma
 explains (`range_tail_probability` below a stated tail probability, 1 % by
 default).
 
-The regions are found the way `microdepth.grids.localise` finds the robot
+The regions are found the way `microdepth.physics.grids.localise` finds the robot
 (at about 128 px, Gaussian blur, Otsu on the absolute deviation from a
 background plane), with one difference: a region extends down to a fixed
 multiple of the pixel noise, not down to a fraction of the Otsu level. Out of
@@ -61,7 +61,7 @@ import numpy as np
 from scipy import special
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.preprocess import scale_box, working_threshold
+from microdepth.physics.preprocess import scale_box, working_threshold
 
 __all__ = [
     "FRAME_STATUSES",
@@ -342,7 +342,7 @@ def assess_frame(
     min_area_fraction : float
         Regions smaller than this fraction of the frame are ignored (dust,
         noise); with none left the status is ``no_robot``. The same floor as
-        `microdepth.grids.localise`.
+        `microdepth.physics.grids.localise`.
     robot_fraction : float
         A region counts as robot-sized when its area is at least this
         fraction of the largest region's; two or more robot-sized regions
@@ -360,7 +360,7 @@ def assess_frame(
         A region extends over pixels whose deviation from the background is
         at least ``max(noise_multiple * noise, min_level_dn)`` DN.
     blur_sigma, close_px, working_size
-        As in `microdepth.grids.localise`: blur (px), closing side (px; two
+        As in `microdepth.physics.grids.localise`: blur (px), closing side (px; two
         regions closer than about this are one), working frame side.
     robot_span_px : float, optional
         The most room one robot takes, frame pixels (from training frames,

@@ -1,8 +1,8 @@
 """Micro-Manager's cores: the optional packages, a new core, pycromanager's ``Core``
 under ``CMMCorePlus``'s names.
 
-`microdepth.sources` reads frames from either core through one loop
-(`microdepth.sources.MMCoreSource`); `microdepth.microscope` loads its
+`microdepth.live.sources` reads frames from either core through one loop
+(`microdepth.live.sources.MMCoreSource`); `microdepth.live.microscope` loads its
 simulated devices into a `new_core`.
 """
 

@@ -20,11 +20,17 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from microdepth._errors import FrameError, InputError
-from microdepth.focus import METRICS, NUM_METRICS, as_float_frames, check_frames, focus_features
-from microdepth.grids import GridSpec, grid_partition, localise, parse_grid
 from microdepth.io import read_frame
-from microdepth.preprocess import OUT_SIZE, ROI_SIZE, preprocess_frame, to_uint8
-from microdepth.signed import SIGNED_METRICS, signed_features
+from microdepth.physics.focus import (
+    METRICS,
+    NUM_METRICS,
+    as_float_frames,
+    check_frames,
+    focus_features,
+)
+from microdepth.physics.grids import GridSpec, grid_partition, localise, parse_grid
+from microdepth.physics.preprocess import OUT_SIZE, ROI_SIZE, preprocess_frame, to_uint8
+from microdepth.physics.signed import SIGNED_METRICS, signed_features
 
 __all__ = [
     "MEASURES",
@@ -40,7 +46,7 @@ __all__ = [
 
 #: Measure sets per cell: ``paper`` (the six focus measures, even in z; the
 #: reproduction's default) and ``signed`` (those six, then the two odd in z of
-#: `microdepth.signed`).
+#: `microdepth.physics.signed`).
 MEASURES: dict[str, tuple[str, ...]] = {"paper": METRICS, "signed": METRICS + SIGNED_METRICS}
 
 
@@ -96,17 +102,17 @@ def extract_features(
     Parameters
     ----------
     frames : (B, H, W) uint8 ndarray, or (B, 1, H, W) / (B, H, W) float tensor in [0, 1]
-        Used as given: no crop, no denoising (see `microdepth.preprocess`).
+        Used as given: no crop, no denoising (see `microdepth.physics.preprocess`).
     grid : str
         ``"adaptive"`` (robot localised in each frame), ``"adaptive:FxC"`` or
         ``"uniform:N"``; ``"uniform:1"`` gives the six whole-frame measures.
     boxes : (B, 4), optional
         Robot boxes for the adaptive grid, if already known (skips localisation).
     engine : {"auto", "torch", "fused"}
-        Implementation of the focus measures (see `microdepth.focus.focus_features`).
+        Implementation of the focus measures (see `microdepth.physics.focus.focus_features`).
     measures : {"paper", "signed"}
         The measure set (`MEASURES`): the six focus measures, or those and the
-        two signed ones of `microdepth.signed` (the robot boxes then also give
+        two signed ones of `microdepth.physics.signed` (the robot boxes then also give
         the background level, for any grid).
 
     Returns
@@ -246,7 +252,7 @@ def features_for_files(
     """Physics features of frame files; a bad file is recorded, never fatal.
 
     Frames of equal size are batched together. With ``preprocess`` each frame
-    goes through `microdepth.preprocess.preprocess_frame` first (ROI and
+    goes through `microdepth.physics.preprocess.preprocess_frame` first (ROI and
     resize, so all frames end up ``out_size`` square); without it the frame
     is used as read. ``measures`` picks the measure set (`MEASURES`).
     """

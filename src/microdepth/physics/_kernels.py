@@ -1,6 +1,6 @@
 """The compiled CPU kernel (numba) of the pooled focus measures: one pass per frame.
 
-`microdepth.focus` owns the definitions and the torch implementation, which
+`microdepth.physics.focus` owns the definitions and the torch implementation, which
 is the reference; this kernel computes the same per-cell statistics on the
 CPU in one pass over each frame, without the full-frame intermediate maps
 that eager torch writes and reads back about forty times. Per frame it
@@ -396,7 +396,7 @@ def pooled_features(
     num_cells: int,
     threads: int | None = None,
 ) -> np.ndarray:
-    """(B, num_cells, 6) float32 focus features, in `microdepth.focus.METRICS` order.
+    """(B, num_cells, 6) float32 focus features, in `microdepth.physics.focus.METRICS` order.
 
     The per-cell statistics (`_pool_kernel`), then per cell the means, the
     variance, the entropy and the largest gradient (`_finish_kernel`); a cell
@@ -412,7 +412,7 @@ def pooled_features(
     ----------
     frames : (B, H, W) uint8, or float32 in [0, 1]
     taps : (9,) float64 Gaussian taps
-    row_edges, col_edges, block_cell : int64 arrays of a `microdepth.focus.Partition`
+    row_edges, col_edges, block_cell : int64 arrays of a `microdepth.physics.focus.Partition`
     num_cells : int
     threads : int, optional
         Chunks of the batch run on this many threads (`in_bands`); by

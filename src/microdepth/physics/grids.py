@@ -13,7 +13,7 @@ order) that contains it. Two grids are built in:
 ``uniform:N``
     ``N x N`` equal cells over the frame, row-major.
 
-For pooling, grids are turned into a `microdepth.focus.Partition` (blocks
+For pooling, grids are turned into a `microdepth.physics.focus.Partition` (blocks
 between the sorted cell edges), which is how the focus measures see them.
 """
 
@@ -28,8 +28,8 @@ import numpy as np
 import torch
 
 from microdepth._errors import ConfigError
-from microdepth.focus import Partition
-from microdepth.preprocess import Threshold, scale_box, working_threshold
+from microdepth.physics.focus import Partition
+from microdepth.physics.preprocess import Threshold, scale_box, working_threshold
 
 __all__ = [
     "AdaptiveGrid",

@@ -42,8 +42,8 @@ import numpy as np
 import tifffile
 
 from microdepth._errors import ConfigError, FrameError, InputError
-from microdepth._mmcore import PycromanagerCore, metadata_number, new_core, pycromanager_core
 from microdepth.io import FRAME_SUFFIXES, read_image
+from microdepth.live._mmcore import PycromanagerCore, metadata_number, new_core, pycromanager_core
 
 __all__ = [
     "VIDEO_SUFFIXES",

@@ -372,8 +372,8 @@ def working_threshold(
 ) -> tuple[Threshold, int]:
     """`deviation_threshold` of a frame shrunk to about ``working_size`` along its longer side.
 
-    The rough look at where the robot is that `microdepth.grids.localise`,
-    `microdepth.quality.assess_frame` and `robot_window` take: `shrink` by the
+    The rough look at where the robot is that `microdepth.physics.grids.localise`,
+    `microdepth.physics.quality.assess_frame` and `robot_window` take: `shrink` by the
     integer factor f nearest ``max(H, W) / working_size`` (which also averages
     the noise down), then the threshold with the blur ``blur_sigma`` (frame
     pixels) scaled by 1 / f. Returns the threshold (at the shrunk size) and f.
@@ -618,7 +618,7 @@ def robot_window(
     uint8, around the robot: (row0, col0, row1, col1).
 
     The robot is the centroid of the pixels above the Otsu level of
-    `working_threshold` (the rough look `microdepth.grids.localise` also
+    `working_threshold` (the rough look `microdepth.physics.grids.localise` also
     takes: the window only has to hold the ROI, which the chain then finds
     on the window itself); the window is centred on it and moved inside the
     frame (clipped where the frame is narrower). None when the frame holds

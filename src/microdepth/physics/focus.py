@@ -8,7 +8,7 @@ CPU and CUDA alike. There is no Python loop over images or cells.
 A partition splits each frame into rectangular *blocks* by sorted row edges
 ``(B, R + 1)`` and column edges ``(B, C + 1)``; ``block_cell`` ``(B, R, C)``
 names the cell each block belongs to (``num_cells`` for none). Grids
-(`microdepth.grids`) build partitions from cell boxes; `whole_frame_partition`
+(`microdepth.physics.grids`) build partitions from cell boxes; `whole_frame_partition`
 gives the one-cell partition. Sums are pooled per block through integral
 images, maxima and histograms through one scatter over the pixels.
 
@@ -39,7 +39,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from microdepth import _kernels
+from microdepth.physics import _kernels
 
 #: Metric names in feature order (the last axis of every feature tensor).
 METRICS = ("entropy", "log", "tenengrad", "brenner", "gray_variance", "max_gradient")
@@ -135,7 +135,7 @@ def focus_maps(frames: torch.Tensor) -> FocusMaps:
     """Per-pixel maps of the LoG, Tenengrad, Brenner and gradient-magnitude measures.
 
     Computed on the 0..255 scale in float32 with the operations in the order
-    of the compiled kernel (`microdepth._kernels`), so that the two agree to
+    of the compiled kernel (`microdepth.physics._kernels`), so that the two agree to
     the last bits before the maps are brought back to the [0, 1] scale: the
     LoG cancels most of the smoothed intensity, and a different rounding of
     the smoothed frame would show in it. Out-of-place operations only, so a
@@ -253,7 +253,7 @@ def focus_features(
         Cells to pool over; the whole frame (one cell) when omitted.
     engine : {"auto", "torch", "fused"}
         ``"torch"`` runs the batched torch code on the frames' device;
-        ``"fused"`` the one-pass compiled CPU kernel (`microdepth._kernels`);
+        ``"fused"`` the one-pass compiled CPU kernel (`microdepth.physics._kernels`);
         ``"auto"`` takes the kernel for CPU input, torch otherwise (and while
         a model is traced or exported to ONNX). Both give the same features
         (to float rounding).

@@ -10,7 +10,7 @@ Python devices into pymmcore-plus's ``UniMMCore`` (optional: ``pip install
 'microdepth[mmcore]'``): a camera (``SimCamera``) whose sequence acquisition
 delivers these frames, and a Z stage (``SimZ``) with hard limits, which
 refuses a move outside them like a real drive. Everything that reads
-Micro-Manager (`microdepth.sources.MMCoreSource`, `microdepth.live.FocusLock`)
+Micro-Manager (`microdepth.live.sources.MMCoreSource`, `microdepth.live.FocusLock`)
 then runs on it unchanged.
 
 Rendering: the pass of the light through the robot (its exit spectrum,
@@ -50,7 +50,7 @@ import numpy as np
 import torch
 
 from microdepth._errors import ConfigError
-from microdepth._mmcore import new_core, optional_import
+from microdepth.live._mmcore import new_core, optional_import
 from microdepth.simulate import (
     Camera,
     Imager,
@@ -323,7 +323,7 @@ class SimulatedMicroscope:
         Parameters
         ----------
         core : UniMMCore, optional
-            Default: a new one (`microdepth._mmcore.new_core`).
+            Default: a new one (`microdepth.live._mmcore.new_core`).
         camera, stage : str
             Device labels.
 

@@ -1,11 +1,11 @@
 """Signed focus measures: per-cell measures that are odd in z, so they tell the side of focus.
 
-The six focus measures of `microdepth.focus` are even in the defocus z: they
+The six focus measures of `microdepth.physics.focus` are even in the defocus z: they
 say how far the robot is from focus, not on which side. Near focus a thin
 phase object's intensity follows the transport-of-intensity equation,
 ``I(z) / I0 ~ 1 - (z / k) laplacian(phi)``: its contrast against the
 background changes sign across focus. Two per-pixel maps use that, both
-dimensionless, and are pooled as cell means on any `microdepth.focus.Partition`:
+dimensionless, and are pooled as cell means on any `microdepth.physics.focus.Partition`:
 
 ``contrast``
     ``c = I / bg - 1``, ``bg`` the median of the frame's pixels outside the
@@ -31,7 +31,7 @@ import math
 import torch
 import torch.nn.functional as F
 
-from microdepth.focus import Partition, separable_filter
+from microdepth.physics.focus import Partition, separable_filter
 
 __all__ = ["SIGNED_METRICS", "signed_features", "signed_maps"]
 

@@ -1,0 +1,37 @@
+"""The paper's physics branch, one module per section of the method.
+
+- `microdepth.physics.preprocess`: Wiener denoise, threshold, Canny, centroid,
+  the ROI around the robot and its resize (the paper's preprocessing).
+- `microdepth.physics.grids`: robot localisation and the adaptive grid (fine
+  cells on the robot, coarse on the background) or a uniform one.
+- `microdepth.physics.focus`: the six focus measures, their definitions and
+  torch reference; `microdepth.physics._kernels` is their compiled pooled kernel.
+- `microdepth.physics.signed`: the two measures odd in z (the side of focus).
+- `microdepth.physics.branch`: frames to boxes to cells to features, and the
+  `PhysicsBranch` module the fused models use (fusion itself:
+  `microdepth.models`).
+- `microdepth.physics.quality`: the refusal checks (`no_robot`, `multiple`,
+  `cut_by_edge`, `out_of_range`) on the same localisation.
+"""
+
+from microdepth.physics.branch import (
+    MEASURES,
+    FeatureTable,
+    PhysicsBranch,
+    extract_features,
+    feature_names,
+    features_for_files,
+    locate_robots,
+    measure_names,
+)
+
+__all__ = [
+    "MEASURES",
+    "FeatureTable",
+    "PhysicsBranch",
+    "extract_features",
+    "feature_names",
+    "features_for_files",
+    "locate_robots",
+    "measure_names",
+]
