@@ -10,6 +10,11 @@ that the tests that compare against it use a number no single frame decides.
 datasets, tiny training configs, trained-looking batch norms, a constructed
 robot frame, and a smaller simulated robot with a model trained on it
 (`sim_robot`, `sim_run`).
+
+``MICRODEPTH_TEST_THREADS=n`` runs the session on n torch threads: set at the
+start, and taken by the fixtures and tests that choose a thread count for speed
+(`threads_for`) in place of their own; the tests that compare thread counts
+keep theirs. CI runs the ``numerics`` tests a second time with 1 (docs/testing.md).
 """
 
 from __future__ import annotations
@@ -33,6 +38,36 @@ from microdepth.train import TrainConfig, train
 
 # Qt without a display, for the napari tests (set before anything imports Qt).
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+
+#: Environment variable: torch threads for the whole test session.
+THREADS_ENV = "MICRODEPTH_TEST_THREADS"
+
+
+def _env_threads() -> int | None:
+    """``MICRODEPTH_TEST_THREADS`` as a thread count, None when unset or empty."""
+    text = os.environ.get(THREADS_ENV, "").strip()
+    if not text:
+        return None
+    if not text.isdigit() or int(text) < 1:
+        raise pytest.UsageError(f"{THREADS_ENV}={text!r}: expected an integer >= 1")
+    return int(text)
+
+
+def threads_for(default: int) -> int:
+    """The torch thread count for a test or fixture that would use ``default``:
+    ``MICRODEPTH_TEST_THREADS`` where it is set."""
+    env = _env_threads()
+    return default if env is None else env
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    env = _env_threads()
+    if env is not None:
+        torch.set_num_threads(env)
+
+
+def pytest_report_header(config: pytest.Config) -> str:
+    return f"torch threads: {torch.get_num_threads()} ({THREADS_ENV}={os.environ.get(THREADS_ENV)})"
 
 
 # ---------------------------------------------------------------------------
@@ -79,7 +114,7 @@ def small_model(tmp_path_factory: pytest.TempPathFactory) -> SmallModel:
     depths = np.sort(rng.uniform(lo, hi, 160))
     lines = [line for k in range(4) for line in _write_scan(data, depths[k::4], 10 + k, size)]
     (data / "labels.txt").write_text("\n".join(lines) + "\n")
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads_for(2))
     cfg = {"out": str(base / "run"), "data": str(data), "model": "physics-cnn", "head": "gaussian"}
     cfg |= {"recipe": "paper"}
     cfg |= {"image_size": 64, "epochs": 5, "batch_size": 16, "preprocess": False}
@@ -332,7 +367,7 @@ def sim_run(tmp_path_factory: pytest.TempPathFactory, sim_robot: SimulatedRobot)
             cv2.imwrite(str(data / name), image)
             lines.append(f"{name} {k} {z:.4f}")
     (data / "labels.txt").write_text("\n".join(lines) + "\n")
-    torch.set_num_threads(2)
+    torch.set_num_threads(threads_for(2))
     cfg = TrainConfig(
         out=str(base / "run"),
         data=str(data),

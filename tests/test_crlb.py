@@ -19,6 +19,7 @@ from microdepth._errors import InputError
 from microdepth.cli import main
 from microdepth.preprocess import resize
 from microdepth.simulate import (
+    ROUNDING_EPS,
     Camera,
     DerivativeSteps,
     IlluminationField,
@@ -30,6 +31,7 @@ from microdepth.simulate import (
     bin_depths,
     binned_fisher,
     bound_per_bin,
+    central_difference,
     create_robot,
     crlb,
     depth_crlb,
@@ -134,11 +136,42 @@ def test_simulated_bound_full_at_least_known(small_bound):
     assert b.parameters == ("z_um", "row_um", "col_um", "rotation_deg", "gain")
 
 
+@pytest.mark.numerics
 def test_simulated_bound_diverges_without_a_robot():
-    # a robot of the medium's own index scatters nothing: no frame depends on z
+    # a robot of the medium's own index scatters nothing: no frame depends on z or on
+    # the pose, only the FFTs' rounding does (a few float32 epsilons, which CPUs round
+    # differently); that counts as no information, so the bound is infinite everywhere
     ghost = create_robot("dumbbell", scale=0.4, n_particle=Optics().n_medium)
-    b = depth_crlb(ghost, [1.0], size=SIZE, image_size=None, camera=CAMERA, nuisance=())
-    assert np.isinf(b.crlb_known_um[0]) or b.crlb_known_um[0] > 1e3
+    b = depth_crlb(ghost, [-2.0, 1.0], size=SIZE, image_size=32, camera=CAMERA)
+    assert np.all(np.isinf(b.crlb_known_um)) and np.all(np.isinf(b.crlb_full_um))
+    assert np.all(np.isinf(b.input_known_um)) and np.all(np.isinf(b.input_full_um))
+    # only the lamp's gain (d mu / d gain = mu, no difference) is still measured
+    assert np.all(b.fisher[:, :4, :] == 0.0) and np.all(b.fisher[:, 4, 4] > 0)
+
+
+@pytest.mark.numerics
+def test_central_difference_takes_rounding_for_no_dependence():
+    eps = float(np.finfo(np.float32).eps)
+    base = np.full((8, 8), 1.5, np.float32)
+    jitter = np.zeros((8, 8), np.float32)
+    jitter[2, 3] = 2 * eps  # a few epsilons of the largest value: rounding
+    got = central_difference(base + jitter, base, 0.01)
+    assert got.dtype == np.float64 and np.all(got == 0.0)
+    # just above the floor (ROUNDING_EPS epsilons of max |I| = 1.5) the slope is kept
+    above = (ROUNDING_EPS + 2) * eps * 1.5
+    plus = base.copy()
+    plus[2, 3] += np.float32(above)
+    got = central_difference(plus, base, 0.01)
+    assert got[2, 3] == pytest.approx(above / 0.02, rel=0.1) and np.count_nonzero(got) == 1
+    # the floor is per frame (axes): a bright frame beside a dim one leaves it alone
+    frames = np.stack([base, 1000 * base])
+    plus = frames + np.float32(20 * eps * 1.5)
+    got = central_difference(plus, frames, 0.5, axes=(-2, -1))
+    assert np.all(got[0] > 0) and np.all(got[1] == 0.0)
+    # float64 frames have a float64 floor; integer frames are exact
+    np.testing.assert_allclose(central_difference(np.float64(1 + 1e-13), 1.0, 0.5), 1e-13,
+                               rtol=1e-3)  # fmt: skip
+    assert central_difference(np.array([3]), np.array([2]), 0.5)[0] == 1.0
 
 
 # --------------------------------------------------------------------------- noise and scaling

@@ -173,7 +173,76 @@ def moving_robot(
     return t, truth, sim_robot.frames(truth, seed=21)
 
 
-def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path, sim_robot: Any) -> None:
+class _KnownDepths(torch.nn.Module):
+    """A model whose outputs are known: frame k carries k in its two top-left pixels
+    (256 * a + b, gray levels), and the depth returned for it is ``depths[k]``."""
+
+    def __init__(self, depths: np.ndarray) -> None:
+        super().__init__()
+        self.register_buffer("depths", torch.as_tensor(depths, dtype=torch.float64))
+
+    def forward(self, x: torch.Tensor, boxes: torch.Tensor) -> torch.Tensor:
+        code = torch.round(x[:, 0, 0, :2].double() * 255.0).long()
+        return self.depths[code[:, 0] * 256 + code[:, 1]].float()
+
+
+@pytest.mark.numerics
+def test_track_filters_the_models_depths_of_known_noise(
+    synthetic_robot: Callable[..., np.ndarray],
+) -> None:
+    """`DepthEstimator.track` with a model whose depths are a constant-velocity track
+    plus Gaussian noise of known sigma: the filter the estimator runs gets exactly
+    those depths, times and sigma, and its error is the Kalman filter's, not the raw one.
+
+    Without acceleration the error of the steady-state filter, whose process noise is
+    above the motion's (none), is no larger than the sigma it reports (the Riccati
+    solution, 0.37 of the measurement sigma here). Over the 250 settled frames, its
+    errors correlated over about 1 / gain ~ 7 frames, the filtered RMSE is known to
+    about 1 / sqrt(2 * 35) ~ 12 % and the raw one to 5 %: a ratio of 0.6 lies about
+    five standard errors above the expected 0.37. (numpy's generator draws the same
+    noise on every machine; the margins hold for any draw.)
+    """
+    n, fps, sigma = 300, 10.0, 0.3
+    t = np.arange(n) / fps
+    truth = 2.0 + 0.1 * t  # um, a constant velocity of 0.1 um/s
+    rng = np.random.default_rng(11)
+    measured = truth + sigma * rng.standard_normal(n)
+    frame = synthetic_robot((64, 64), (32, 32), 12)
+    frames = []
+    for k in range(n):
+        f = frame.copy()
+        f[0, 0], f[0, 1] = divmod(k, 256)
+        frames.append(f)
+    frames[40] = np.zeros((64, 64, 5), np.uint8)  # not one frame: only predicts
+    meta = {"preprocess": {"enabled": False, "roi_size": 64, "image_size": 64}}
+    est = DepthEstimator(_KnownDepths(measured), meta, device="cpu", check_frames=False)
+    out = est.track(iter(frames), t, process_noise=0.01, measurement_sigma_um=sigma)
+    assert [p.status for p in out].count("ok") == n - 1 and out[40].status == "error"
+    raw = np.array([p.depth_um for p in out])
+    ok = np.isfinite(raw)
+    np.testing.assert_allclose(raw[ok], measured[ok], atol=1e-5)  # float32 of the model
+    filtered = np.array([p.filtered_depth_um for p in out])
+    fsigma = np.array([p.filtered_sigma_um for p in out])
+    np.testing.assert_allclose([p.time_s for p in out], t)
+    from microdepth.tracking import filter_series
+
+    ref_d, ref_s = filter_series(np.where(ok, raw, np.nan), sigma, t, process_noise=0.01)
+    np.testing.assert_allclose(filtered, ref_d, rtol=1e-12)
+    np.testing.assert_allclose(fsigma, ref_s, rtol=1e-12)
+    assert fsigma[40] > fsigma[39]
+    settled = t >= 5.0
+    raw_rmse = float(np.sqrt(np.mean((raw[ok & settled] - truth[ok & settled]) ** 2)))
+    filt_rmse = float(np.sqrt(np.mean((filtered[settled] - truth[settled]) ** 2)))
+    steady = float(np.median(fsigma[settled]))
+    assert raw_rmse == pytest.approx(sigma, rel=0.15)
+    assert steady < 0.45 * sigma
+    assert filt_rmse < 0.6 * raw_rmse and filt_rmse < 1.3 * steady, (filt_rmse, steady)
+
+
+@pytest.mark.numerics
+def test_track_on_a_moving_robot_refuses_and_filters(sim_run: Path, sim_robot: Any) -> None:
+    # what the estimator wires together on real frames, whatever the trained model's
+    # accuracy (known-noise depths in the test above)
     est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
     t, truth, frames = moving_robot(sim_robot)
     frames = list(frames)
@@ -193,12 +262,9 @@ def test_track_lowers_the_error_on_a_moving_robot(sim_run: Path, sim_robot: Any)
     np.testing.assert_allclose([p.time_s for p in out], t)
     # a refused frame only predicts: the filter is less sure there
     assert fsigma[30] > fsigma[29] and fsigma[50] > fsigma[49]
-    settled = np.arange(len(t)) >= 10  # after the first second
-    raw_rmse = float(np.sqrt(np.mean((raw[ok & settled] - truth[ok & settled]) ** 2)))
-    filt_rmse = float(np.sqrt(np.mean((filtered[settled] - truth[settled]) ** 2)))
-    print(f"moving robot: raw RMSE {raw_rmse:.3f} um, filtered {filt_rmse:.3f} um")
-    assert raw_rmse < 0.5
-    assert filt_rmse < 0.85 * raw_rmse, (raw_rmse, filt_rmse)
+    # the filtered depths follow the robot (within the trained range, 1 .. 5 um)
+    assert np.all((filtered > 0.0) & (filtered < 6.0))
+    print(f"moving robot: raw RMSE {np.sqrt(np.nanmean((raw - truth)[ok] ** 2)):.3f} um")
     # the filter equals tracking.filter_series on the ok frames' depths and sigmas
     from microdepth.tracking import filter_series
 

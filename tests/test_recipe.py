@@ -4,14 +4,17 @@ from __future__ import annotations
 
 import itertools
 import math
+import shutil
 from collections.abc import Callable, Iterator
 from contextlib import AbstractContextManager
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
+from conftest import threads_for
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError
 from microdepth.augment import (
@@ -47,9 +50,10 @@ class FakeClock:
 
 @pytest.fixture(autouse=True)
 def one_thread() -> Iterator[None]:
-    # Small networks run fastest on one thread, and a shared machine's cores stay free.
+    # Small networks run fastest on one thread, and a shared machine's cores stay free
+    # (MICRODEPTH_TEST_THREADS, where set, instead).
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
+    torch.set_num_threads(threads_for(1))
     yield
     torch.set_num_threads(threads)
 
@@ -145,9 +149,26 @@ def test_resnet_small_is_one_basic_block_per_stage() -> None:
     assert fused(torch.rand(2, 1, 96, 96)).shape == (2,)
 
 
+#: The history of the run of `test_paper_recipe_repeats_the_earlier_training` as the
+#: trainer wrote it before recipes existed (one thread, a Xeon): (train, val) MSE per
+#: epoch, and the test MSE.
+EARLIER_HISTORY = ((20.55706418355306, 24.117721685019387), (19.160692935519748, 22.97644923295903))
+EARLIER_TEST_MSE = 23.071690026663745
+
+
+@pytest.mark.numerics
 def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
-    # The history of this run as the trainer wrote it before recipes existed
-    # (same seed, data simulated with seed 42, one thread).
+    """The paper recipe trains as the trainer did before recipes existed.
+
+    Another CPU or thread count sums in another order, and the data are simulated
+    through FFTs whose rounding can move a pixel by one gray level; those float32
+    differences grow with every step. Measured against the stored Xeon history, an AMD
+    EPYC (1 and 2 threads) differs by 1.2e-6 in the first epoch's training MSE, 5e-5
+    in its validation MSE and 1e-3 after the second epoch; a learning rate 10 % off
+    moves them by 6e-4, 4e-3 and 5e-3 to 9e-3. The tolerances below are those
+    differences times about 10 (first epoch: 80 and 20); in one process the same run
+    is repeated bit for bit.
+    """
     cfg = TrainConfig(
         out=str(tmp_path / "run"), recipe="paper", model="physics-cnn", image_size=48,
         epochs=2, batch_size=16, simulate_n=64, fractions=(0.7, 0.15, 0.15),
@@ -155,11 +176,19 @@ def test_paper_recipe_repeats_the_earlier_training(tmp_path: Path) -> None:
     )  # fmt: skip
     result = train(cfg)
     got = [(h["train_mse"], h["val_mse"]) for h in result.history]
-    assert got == [
-        (20.55706418355306, 24.117721685019387),
-        (19.160692935519748, 22.97644923295903),
-    ]
-    assert result.test_metrics["mse"] == 23.071690026663745
+    (train1, val1), (train2, val2) = EARLIER_HISTORY
+    assert got[0][0] == pytest.approx(train1, rel=1e-4)
+    assert got[0][1] == pytest.approx(val1, rel=1e-3)
+    assert got[1] == pytest.approx((train2, val2), rel=1e-2)
+    assert result.test_metrics["mse"] == pytest.approx(EARLIER_TEST_MSE, rel=1e-2)
+    # the same run on the same frames in this process: the same numbers, to the bit
+    shutil.copytree(tmp_path / "run" / "simulated", tmp_path / "again" / "simulated")
+    again = train(replace(cfg, out=str(tmp_path / "again")))
+    assert [(h["train_mse"], h["val_mse"]) for h in again.history] == got
+    assert again.test_metrics["mse"] == result.test_metrics["mse"]
+    wa, _ = ckpt.read_checkpoint(result.checkpoint)
+    wb, _ = ckpt.read_checkpoint(again.checkpoint)
+    assert wa.keys() == wb.keys() and all(torch.equal(wa[k], wb[k]) for k in wa)
 
 
 def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(

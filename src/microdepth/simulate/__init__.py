@@ -27,8 +27,10 @@ from microdepth.simulate._crlb import (
 )
 from microdepth.simulate._dataset import RANGES, DatasetSummary, simulate_dataset
 from microdepth.simulate._fisher import (
+    ROUNDING_EPS,
     PixelNoise,
     binned_fisher,
+    central_difference,
     central_jacobian,
     crlb,
     fisher_information,
@@ -66,6 +68,7 @@ __all__ = [
     "NUISANCE",
     "PRESETS",
     "RANGES",
+    "ROUNDING_EPS",
     "SIMULATION_RECORD",
     "BinnedBound",
     "BoundSettings",
@@ -93,6 +96,7 @@ __all__ = [
     "bin_depths",
     "binned_fisher",
     "bound_per_bin",
+    "central_difference",
     "central_jacobian",
     "create_robot",
     "crlb",

@@ -34,6 +34,7 @@ from microdepth.simulate._camera import Camera, IlluminationField
 from microdepth.simulate._fisher import (
     PixelNoise,
     binned_fisher,
+    central_difference,
     crlb,
     fisher_matrix,
 )
@@ -205,7 +206,9 @@ class _PoseJacobian:
     def __call__(self, depths: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Intensity (Z, H, W) and its derivatives (Z, P', H, W) (P' = parameters but gain).
 
-        Intensities are 1.0 at the background; derivatives per unit of each parameter.
+        Intensities are 1.0 at the background; derivatives per unit of each
+        parameter, by `central_difference` of the float32 frames (0 where the
+        two frames differ by rounding alone).
         """
         n, hz, hs = depths.size, self.steps.z_um, self.steps.shift_um
         zs = [depths, depths + hz, depths - hz]
@@ -220,16 +223,19 @@ class _PoseJacobian:
         frames = self.scope.intensity(
             self.sample, np.concatenate(zs), np.concatenate(shifts), spectra=self.spectra
         )
-        frames = frames.astype(np.float64).reshape(len(zs), n, *frames.shape[1:])
-        cols = [(frames[1] - frames[2]) / (2.0 * hz)]
-        cols += [(frames[3 + 2 * k] - frames[4 + 2 * k]) / (2.0 * hs) for k in range(len(moved))]
+        frames = frames.reshape(len(zs), n, *frames.shape[1:])
+        frame = (-2, -1)
+        cols = [central_difference(frames[1], frames[2], hz, axes=frame)]
+        cols += [
+            central_difference(frames[3 + 2 * k], frames[4 + 2 * k], hs, axes=frame)
+            for k in range(len(moved))
+        ]
         if self.turned:
             plus, minus = (
-                self.scope.intensity(posed, depths, spectra=spec).astype(np.float64)
-                for posed, spec in self.turned
+                self.scope.intensity(posed, depths, spectra=spec) for posed, spec in self.turned
             )
-            cols.append((plus - minus) / (2.0 * self.steps.rotation_deg))
-        return frames[0], np.stack(cols, axis=1)
+            cols.append(central_difference(plus, minus, self.steps.rotation_deg, axes=frame))
+        return frames[0].astype(np.float64), np.stack(cols, axis=1)
 
 
 def _robot_centre(scope: Microscope, sample: Sample) -> tuple[float, float]:

@@ -3,8 +3,9 @@
 The machinery under `microdepth.simulate.depth_crlb`, for any mean-image
 function: a camera pixel's noise (`PixelNoise`: shot noise, read noise,
 rounding, clipping to the gray-level range), the Jacobian of a mean image by
-central differences (`central_jacobian`), the Fisher matrix of a frame
-(`fisher_matrix`, `fisher_information`), the same after an area resize of
+central differences (`central_difference`, `central_jacobian`; differences at
+the level of floating-point rounding count as 0, see `ROUNDING_EPS`), the
+Fisher matrix of a frame (`fisher_matrix`, `fisher_information`), the same after an area resize of
 the frame (`resize_weights`, `binned_fisher`), and the bounds it gives on one
 parameter with the others known or unknown (`crlb`).
 
@@ -30,8 +31,10 @@ from microdepth.preprocess import resize
 from microdepth.simulate._camera import Camera
 
 __all__ = [
+    "ROUNDING_EPS",
     "PixelNoise",
     "binned_fisher",
+    "central_difference",
     "central_jacobian",
     "crlb",
     "fisher_information",
@@ -43,6 +46,18 @@ __all__ = [
 MeanFn = Callable[[np.ndarray], np.ndarray]
 #: The noise variance of each pixel of a mean image: (...) -> (...).
 VarianceFn = Callable[[np.ndarray], np.ndarray]
+
+#: Largest difference of two computed frames, in machine epsilons (of the frames' dtype)
+#: times the frames' largest absolute value, that `central_difference` takes for
+#: rounding and sets to 0. A frame computed through FFTs carries rounding errors of a
+#: few epsilons of its largest value wherever it is (a frame that does not depend on a
+#: parameter at all, such as a robot of the medium's own index, differs by up to 2 of
+#: them between the two steps on the CPUs tried); 16 leaves a margin of 8. A pixel
+#: whose derivative is set to 0 had one below ``f = ROUNDING_EPS * eps * max|I| /
+#: (2 step)`` and would have added less than ``f^2 / var`` to the Fisher information:
+#: the floor moves the bounds of the simulator's robots (dumbbell, cross4 at -10 to
+#: 10 um, default steps) by less than 1e-5 of their value.
+ROUNDING_EPS = 16.0
 
 #: Ridge added to the covariance of resized pixels, relative to their mean variance.
 RIDGE = 1e-10
@@ -172,6 +187,49 @@ class PixelNoise:
         return slope, sigma * sigma * np.maximum(second - first * first, 0.0)
 
 
+def central_difference(
+    plus: np.ndarray,
+    minus: np.ndarray,
+    step: float,
+    *,
+    axes: tuple[int, ...] | None = None,
+) -> np.ndarray:
+    """Derivative ``(plus - minus) / (2 step)`` with the differences of rounding set to 0.
+
+    A difference no larger than ``ROUNDING_EPS * eps * max(|plus|, |minus|)``
+    (``eps`` of the inputs' floating dtype, e.g. 1.2e-7 for float32; 0 for
+    integers; the maximum over ``axes``, one frame) is below what the
+    computation of the frames can resolve, and counts as no dependence at all:
+    the derivative there is 0 (exactly), so that a frame which does not
+    depend on the parameter gives a Fisher information of 0 and an infinite
+    bound on every machine, whatever its FFT's rounding.
+
+    Parameters
+    ----------
+    plus, minus : (...) float ndarray
+        The mean image at ``theta + step`` and ``theta - step``, as computed.
+    step : float
+        The step, > 0, in the parameter's unit.
+    axes : tuple of int, optional
+        Axes of one frame, over which the largest value is taken (default:
+        all axes: the arrays are one frame).
+
+    Returns
+    -------
+    (...) float64 ndarray
+        The derivative, per unit of the parameter.
+    """
+    p, m = np.asarray(plus), np.asarray(minus)
+    dtype = np.result_type(p, m)
+    eps = float(np.finfo(dtype).eps) if np.issubdtype(dtype, np.floating) else 0.0
+    p64, m64 = p.astype(np.float64), m.astype(np.float64)
+    top = np.maximum(np.max(np.abs(p64), axis=axes, keepdims=True),
+                     np.max(np.abs(m64), axis=axes, keepdims=True))  # fmt: skip
+    diff = p64 - m64
+    diff = np.where(np.abs(diff) <= ROUNDING_EPS * eps * top, 0.0, diff)
+    return diff / (2.0 * step)
+
+
 def central_jacobian(
     mean_fn: MeanFn, theta: Sequence[float] | np.ndarray, steps: Sequence[float] | np.ndarray
 ) -> np.ndarray:
@@ -188,7 +246,9 @@ def central_jacobian(
     Returns
     -------
     (P, ...) float64 ndarray
-        ``(mean_fn(theta + h_i e_i) - mean_fn(theta - h_i e_i)) / (2 h_i)``.
+        ``(mean_fn(theta + h_i e_i) - mean_fn(theta - h_i e_i)) / (2 h_i)``,
+        0 where the difference is rounding (`central_difference`: no more than
+        ``ROUNDING_EPS`` epsilons of the mean image's dtype times its largest value).
     """
     t = np.asarray(theta, np.float64)
     h = np.asarray(steps, np.float64)
@@ -200,9 +260,7 @@ def central_jacobian(
     for i in range(t.size):
         e = np.zeros_like(t)
         e[i] = h[i]
-        plus = np.asarray(mean_fn(t + e), np.float64)
-        minus = np.asarray(mean_fn(t - e), np.float64)
-        rows.append((plus - minus) / (2.0 * h[i]))
+        rows.append(central_difference(mean_fn(t + e), mean_fn(t - e), float(h[i])))
     return np.stack(rows)
 
 
