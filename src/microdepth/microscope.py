@@ -29,7 +29,18 @@ position (row, col) is in um from the frame centre.
 Each frame's time is the simulated clock, ``index * interval_s``, written
 into the image metadata under `TIME_TAG` (the core's own ``ElapsedTime-ms``
 is the wall clock); the stage position at the exposure goes under
-``ZPositionUm``. With ``realtime=False`` the camera renders the next frame
+``ZPositionUm``.
+
+Loop delay: ``camera_delay_frames`` L makes the stage position a frame is
+exposed with lag the commands: frame n shows the position commanded when
+frame n - L was exposed (L = "random": each frame draws L from 0..3, never
+showing an older position than the frame before). Read on demand
+(`SimulatedMicroscope.source`), a move sent after frame k then first shows
+in frame k + L + 1; Micro-Manager's camera thread renders the next frame
+while its reader works on the last, which adds about one frame. The
+metadata carry the position exposed with, as a real camera's would.
+
+With ``realtime=False`` the camera renders the next frame
 as soon as the last one has been taken from the core's buffer (a reader
 that falls behind gets them one by one, as fast as it can read), so a run
 does not wait for the clock; ``realtime=True`` paces the frames by
@@ -42,15 +53,17 @@ import functools
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from microdepth._errors import ConfigError
 from microdepth._mmcore import new_core, optional_import
+from microdepth.sources import Frame, FrameSource
 from microdepth.simulate import (
     Camera,
     Imager,
@@ -66,6 +79,8 @@ __all__ = ["TIME_TAG", "Drift", "Exposure", "SimulatedMicroscope"]
 
 #: Image metadata tag with the simulated frame time, ms.
 TIME_TAG = "SimulatedTime-ms"
+#: The largest loop delay ``camera_delay_frames="random"`` draws, frames.
+MAX_RANDOM_DELAY = 3
 #: Longest wait of the camera for the last frame to be taken (then it renders anyway).
 _MAX_WAIT_S = 1.0
 
@@ -102,8 +117,10 @@ class Drift:
 class Exposure:
     """What one frame showed (the truth a test or a figure compares against).
 
-    ``depth_um = stage_um - robot_z_um``; ``in_view`` is False when the
-    robot lay wholly outside the frame (the frame then shows none of it).
+    ``depth_um = stage_um - robot_z_um`` with ``stage_um`` the position
+    the frame was exposed with (``camera_delay_frames`` behind the command);
+    ``in_view`` is False when the robot lay wholly outside the frame (the
+    frame then shows none of it); ``delay_frames`` the lag of this frame.
     """
 
     index: int
@@ -114,6 +131,7 @@ class Exposure:
     robot_row_um: float
     robot_col_um: float
     in_view: bool
+    delay_frames: int = 0
 
 
 class SimulatedMicroscope:
@@ -145,6 +163,10 @@ class SimulatedMicroscope:
     max_frames : int, optional
         The camera stops delivering after this many frames (a camera that
         fails; None: never).
+    camera_delay_frames : int or "random"
+        Frames the stage position exposed with lags the commands (0: the
+        frame after a move shows it); "random" draws it per frame from
+        0..`MAX_RANDOM_DELAY` with ``rng``.
     device : str
         Where the wave optics runs.
 
@@ -171,6 +193,7 @@ class SimulatedMicroscope:
         robot_z_um: float = 0.0,
         stage_limits_um: tuple[float, float] = (-100.0, 100.0),
         max_frames: int | None = None,
+        camera_delay_frames: int | Literal["random"] = 0,
         device: str = "cpu",
     ) -> None:
         if not isinstance(rng, np.random.Generator):
@@ -181,6 +204,17 @@ class SimulatedMicroscope:
         if not lo < hi:
             raise ConfigError(f"stage_limits_um needs LO < HI, got {stage_limits_um}")
         self.stage_limits_um = (lo, hi)
+        random_delay = isinstance(camera_delay_frames, str) and camera_delay_frames == "random"
+        if not random_delay and not (
+            isinstance(camera_delay_frames, int | np.integer) and camera_delay_frames >= 0
+        ):
+            raise ConfigError(
+                f'camera_delay_frames must be an integer >= 0 or "random", '
+                f"got {camera_delay_frames!r}"
+            )
+        self.camera_delay_frames: int | str = (
+            "random" if random_delay else int(camera_delay_frames)  # type: ignore[arg-type]
+        )
         self.rng = rng
         self.drift = drift if drift is not None else Drift()
         self.interval_s = float(interval_s)
@@ -188,6 +222,8 @@ class SimulatedMicroscope:
         self.max_frames = max_frames
         self.robot = create_robot(robot) if isinstance(robot, str) else robot
         self.history: list[Exposure] = []
+        self._commanded: list[float] = []  # the command at each exposure
+        self._recent: deque[tuple[np.ndarray, Exposure]] = deque(maxlen=16)
         self._lock = threading.Lock()
         self._stage = self._within_limits(float(stage_um))
         self._robot = np.array([float(robot_z_um), 0.0, 0.0])  # z, row, col in um
@@ -301,20 +337,46 @@ class SimulatedMicroscope:
         with self._lock:
             self._robot += step
 
+    def _delay(self, index: int) -> int:
+        """This frame's lag, frames (a random one never shows an older position)."""
+        if self.camera_delay_frames != "random":
+            return min(int(self.camera_delay_frames), index)
+        drawn = int(self.rng.integers(0, MAX_RANDOM_DELAY + 1))
+        return min(drawn, self.history[-1].delay_frames + 1 if self.history else 0)
+
     def expose(self) -> tuple[np.ndarray, Exposure]:
         """Render the next frame: the robot moves by one interval (not before the
-        first frame), then the camera takes it at the stage position now."""
+        first frame), then the camera takes it at the stage position commanded
+        ``camera_delay_frames`` exposures ago."""
         index = len(self.history)
         if index:
             self._advance(self.interval_s)
             self._time_s += self.interval_s
-        stage = self.stage_um
+        self._commanded.append(self.stage_um)
+        lag = self._delay(index)
+        stage = self._commanded[index - lag]
         z, row, col = self.robot_um
         depth = stage - z
         image = self.render(depth, (row, col))
-        shot = Exposure(index, self._time_s, stage, z, depth, row, col, self.in_view((row, col)))
+        seen = self.in_view((row, col))
+        shot = Exposure(index, self._time_s, stage, z, depth, row, col, seen, lag)
         self.history.append(shot)
+        self._recent.append((image, shot))
         return image, shot
+
+    def exposure_of(self, image: np.ndarray) -> Exposure | None:
+        """The exposure of one of the last 16 frames rendered, by its pixels (None: not one)."""
+        for rendered, shot in reversed(self._recent):
+            if rendered.shape == np.shape(image) and np.array_equal(rendered, image):
+                return shot
+        return None
+
+    def source(self, max_frames: int | None = None, *, stage: bool = True) -> FrameSource:
+        """The frames read without Micro-Manager: each rendered when the reader asks
+        for it (after it has dealt with the last), so the loop delay is exactly
+        ``camera_delay_frames``. ``stage=False`` leaves `Frame.stage_um` NaN (a
+        camera that does not record the stage)."""
+        return _ScopeSource(self, max_frames, stage)
 
     # ------------------------------------------------------------------ devices
     def install(self, core: Any = None, *, camera: str = "SimCamera", stage: str = "SimZ") -> Any:
@@ -365,6 +427,20 @@ class SimulatedMicroscope:
             if time.monotonic() - waited > _MAX_WAIT_S:
                 return
             time.sleep(0.001)
+
+
+class _ScopeSource(FrameSource):
+    """`SimulatedMicroscope.source`: frames rendered on demand, times from 0."""
+
+    def __init__(self, scope: SimulatedMicroscope, max_frames: int | None, stage: bool) -> None:
+        self.scope, self.max_frames, self.stage = scope, max_frames, stage
+
+    def __iter__(self) -> Iterator[Frame]:
+        t0: float | None = None
+        for index, (image, shot) in enumerate(self.scope.frames(self.max_frames)):
+            t0 = shot.time_s if t0 is None else t0
+            stage = shot.stage_um if self.stage else math.nan
+            yield Frame(index, shot.time_s - t0, image, f"sim#{shot.index}", stage_um=stage)
 
 
 def _metadata(shot: Exposure) -> dict[str, str]:

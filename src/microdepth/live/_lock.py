@@ -100,6 +100,17 @@ def format_lock_row(row: LockRow) -> str:
     return line + f"  {row.action}  {row.latency_ms:6.1f} ms"
 
 
+#: Loop delay assumed for frames without a recorded stage position, frames:
+#: the middle of 0..3, where the default gains hold for every delay 0..3.
+DEFAULT_DEAD_FRAMES = 2
+#: Default proportional gains: with recorded stage positions (the model is
+#: exact for any delay) and without them (with `DEFAULT_DEAD_FRAMES`, stable
+#: for a true delay of 0..3 frames; docs/microscope.md has the figures).
+GAIN, BLIND_GAIN = 0.6, 0.3
+#: Commands remembered until a frame shows them (older ones are dropped).
+_MAX_PENDING = 32
+
+
 class FocusLock:
     """Hold the robot at a target depth by moving the Z stage: a PI controller on
     the Kalman-filtered depth (docs/microscope.md explains it and its tuning).
@@ -111,41 +122,60 @@ class FocusLock:
     at the first frame, and ``w`` what changes only as the robot drifts. The
     lock filters ``w`` (`DepthKalman`, constant velocity: a drift ramp is
     followed without lag) from ``d - g (z - z_ref)``, so its own moves are
-    never taken for robot motion; ``z`` is `Frame.stage_um` when the source
-    records it, else the command of ``dead_frames + 1`` frames before.
-    Frame k's estimate exists only after frame k was taken, and with a camera
-    acquiring continuously ``dead_frames`` more frames are exposed by then: a
-    move sent after frame k first shows in frame ``k + dead_frames + 1``. The
-    error acted on is therefore the filtered depth extrapolated to that frame
-    and taken at the last command ``c`` (moves in flight counted, a Smith
-    predictor): ``e = w(t + (dead_frames + 1) dt) + g (c - z_ref) - target``.
-    The step is ``-(gain e + integral_gain sum(e dt)) / g``, clipped to
-    ``max_step_um``, and the command to ``limits_um`` (the integral then holds).
-    It never moves on a frame whose status is not ``ok`` (or that the filter
-    gated out) and stops after ``max_missing`` such frames in a row.
+    never taken for robot motion.
+
+    The loop delay. A move sent after frame k first shows in frame
+    ``k + D + 1``. When the source records the stage position of each
+    exposure (`Frame.stage_um`), ``z`` is that and the model is exact
+    whatever ``D`` is; a command is in flight until a frame's stage shows it
+    (within ``stage_tolerance_um``), and ``D`` is inferred from those frames
+    (`delay_frames`: the median of the last 8 observed). Without recorded
+    positions ``z`` is taken to be the command sent ``dead_frames + 1``
+    frames before (default `DEFAULT_DEAD_FRAMES`); the default gains keep
+    the loop stable for a true delay of 0..3 frames either way
+    (docs/microscope.md has the figures).
+
+    The error acted on is the filtered ``w`` extrapolated to the frame the
+    next move reaches, at the last command ``c`` (moves in flight counted, a
+    Smith predictor): ``e = w(t + (D + 1) dt) + g (c - z_ref) - target``. The
+    step is ``-(gain e + integral_gain sum(e dt)) / g``, clipped to
+    ``max_step_um``, and the command to ``limits_um`` (the integral then
+    holds; such a frame's action is ``limit``, moved or not). It never moves
+    on a frame whose status is not ``ok`` (or that the filter gated out) and
+    stops (`stopped` says why) after ``max_missing`` such frames in a row, or
+    after ``max_missing`` frames in a row pinned at a limit.
 
     Parameters
     ----------
     stage : ZStage
     target_um : float
         Depth to hold, um.
-    gain : float
+    gain : float, optional
         Proportional gain, (0, 1]: 1 corrects the predicted error at once,
         less averages the estimates' noise over about ``1 / gain`` frames.
+        Default `GAIN` (0.6) on frames with a recorded stage position,
+        `BLIND_GAIN` (0.3) on frames without one.
     integral_gain : float
         Integral gain, 1/s (0: a P controller).
     max_step_um : float
         Largest stage move per frame, um.
     limits_um : (float, float), optional
         Stage range the commands stay in.
-    depth_per_stage, dead_frames : float, int
-        ``g``; the frames exposed between a frame and the move it causes.
+    depth_per_stage : float
+        ``g``.
+    dead_frames : int, optional
+        ``D`` for frames without a recorded stage position (default
+        `DEFAULT_DEAD_FRAMES`); with recorded positions only the guess
+        until the first move is seen.
     max_missing : int
-        Frames in a row without a usable depth after which the lock stops.
+        Frames in a row without a usable depth (or pinned at a limit) after
+        which the lock stops.
     kalman : DepthKalman, optional
         The filter of ``w`` (default ``DepthKalman(2.0)``).
     enabled : bool
         False runs the same loop without ever moving (for comparison).
+    stage_tolerance_um : float
+        How close a recorded stage position must be to a command to show it, um.
     """
 
     def __init__(
@@ -153,25 +183,29 @@ class FocusLock:
         stage: ZStage,
         *,
         target_um: float = 0.0,
-        gain: float = 0.6,
+        gain: float | None = None,
         integral_gain: float = 0.2,
         max_step_um: float = 1.0,
         limits_um: tuple[float, float] | None = None,
         depth_per_stage: float = 1.0,
-        dead_frames: int = 1,
+        dead_frames: int | None = None,
         max_missing: int = 25,
         kalman: DepthKalman | None = None,
         enabled: bool = True,
+        stage_tolerance_um: float = 0.01,
     ) -> None:
+        dead_frames = DEFAULT_DEAD_FRAMES if dead_frames is None else dead_frames
         checks = (
             (math.isfinite(target_um), "target_um", "a finite depth"),
-            (0 < gain <= 1, "gain", "in (0, 1]"),
+            (gain is None or 0 < gain <= 1, "gain", "in (0, 1]"),
             (math.isfinite(integral_gain) and integral_gain >= 0, "integral_gain", ">= 0"),
             (math.isfinite(max_step_um) and max_step_um > 0, "max_step_um", "> 0"),
             (math.isfinite(depth_per_stage) and depth_per_stage != 0, "depth_per_stage", "!= 0"),
             (int(dead_frames) >= 0, "dead_frames", ">= 0"),
             (int(max_missing) >= 1, "max_missing", ">= 1"),
-        )
+            (math.isfinite(stage_tolerance_um) and stage_tolerance_um > 0,
+             "stage_tolerance_um", "> 0"),
+        )  # fmt: skip
         for ok, name, expected in checks:
             if not ok:
                 raise ConfigError(f"FocusLock: {name} must be {expected}, got {locals()[name]!r}")
@@ -182,18 +216,51 @@ class FocusLock:
         self.max_step_um, self.depth_per_stage = max_step_um, depth_per_stage
         self.limits_um = None if limits_um is None else (float(limits_um[0]), float(limits_um[1]))
         self.dead_frames, self.max_missing = int(dead_frames), int(max_missing)
+        self.stage_tolerance_um = float(stage_tolerance_um)
         self.kalman = kalman if kalman is not None else DepthKalman(2.0)
         self.enabled = bool(enabled)
         self.command_um = float(stage.get_position_um())
+        self.stopped = ""
+        self.n_frames = 0
         self._ref_um: float | None = None
         self._integral = 0.0
-        self._missing = 0
+        self._missing = self._pinned = 0
         self._last_t: float | None = None
         self._dt = deque([0.05], maxlen=16)
-        self._commands: deque[float] = deque([self.command_um] * (self.dead_frames + 2))
+        # the commands after the last dead_frames + 1 frames, oldest first (no recorded stage)
+        self._commands: deque[float] = deque([self.command_um] * (self.dead_frames + 1))
+        # (frames stepped when sent, position) of moves no frame has shown yet
+        self._in_flight: deque[tuple[int, float]] = deque(maxlen=_MAX_PENDING)
+        self._shown_um: float | None = None
+        self._delays: deque[int] = deque(maxlen=8)
+
+    @property
+    def delay_frames(self) -> int:
+        """The loop delay ``D`` acted on, frames: inferred from the frames' stage
+        positions once a move has been seen to land, else ``dead_frames``."""
+        return int(round(float(np.median(self._delays)))) if self._delays else self.dead_frames
+
+    @property
+    def delay_inferred(self) -> bool:
+        """Whether `delay_frames` comes from frames that showed a move."""
+        return bool(self._delays)
 
     def _exposure_stage(self, frame: Frame) -> float:
-        return frame.stage_um if math.isfinite(frame.stage_um) else self._commands[0]
+        """The stage position frame was exposed at: recorded, else the assumed command."""
+        if not math.isfinite(frame.stage_um):
+            return self._commands[0]
+        z = float(frame.stage_um)
+        if self._shown_um is not None and abs(z - self._shown_um) <= self.stage_tolerance_um:
+            return z  # the stage the last frame showed: nothing new has landed
+        for i in range(len(self._in_flight) - 1, -1, -1):
+            sent, command = self._in_flight[i]
+            if abs(z - command) <= self.stage_tolerance_um:
+                self._delays.append(self.n_frames - sent - 1)
+                for _ in range(i + 1):
+                    self._in_flight.popleft()
+                break
+        self._shown_um = z
+        return z
 
     def step(
         self, frame: Frame, depth_um: float, sigma_um: float, status: str
@@ -220,22 +287,34 @@ class FocusLock:
         fd = w + g * (z_k - ref)
         usable = good and not self.kalman.rejected
         self._missing = 0 if usable else self._missing + 1
-        action, command = self._decide(t, usable, status, ref)
+        blind = not math.isfinite(frame.stage_um)
+        action, command = self._decide(t, usable, status, ref, blind)
+        self._pinned = self._pinned + 1 if action == "limit" else 0
+        if self._pinned >= self.max_missing and not self.stopped:
+            self.stopped = f"the stage pinned at a limit for {self._pinned} frames in a row"
+        if math.isfinite(command):
+            self._in_flight.append((self.n_frames, command))
         self._commands.append(self.command_um)
         self._commands.popleft()
+        self.n_frames += 1
         return fd, w_sigma, z_k, command, action
 
-    def _decide(self, t: float, usable: bool, status: str, ref: float) -> tuple[str, float]:
+    def _decide(
+        self, t: float, usable: bool, status: str, ref: float, blind: bool
+    ) -> tuple[str, float]:
         if not usable:
-            stop = self._missing >= self.max_missing
-            return ("stop" if stop else f"skip: {status}"), math.nan
+            if self._missing >= self.max_missing:
+                self.stopped = f"no usable depth for {self.max_missing} frames in a row"
+                return "stop", math.nan
+            return f"skip: {status}", math.nan
         if not self.kalman.initialised:
             return "no_track", math.nan
         dt = float(np.median(self._dt))
-        w_ahead, _ = self.kalman.predict(t + (self.dead_frames + 1) * dt)
+        w_ahead, _ = self.kalman.predict(t + (self.delay_frames + 1) * dt)
         g = self.depth_per_stage
         error = w_ahead + g * (self.command_um - ref) - self.target_um
-        wanted = -(self.gain * error + self.integral_gain * (self._integral + error * dt)) / g
+        gain = self.gain if self.gain is not None else BLIND_GAIN if blind else GAIN
+        wanted = -(gain * error + self.integral_gain * (self._integral + error * dt)) / g
         step = float(np.clip(wanted, -self.max_step_um, self.max_step_um))
         command = self.command_um + step
         action = "rate_limit" if step != wanted else "move"
@@ -248,7 +327,7 @@ class FocusLock:
         if not self.enabled:
             return "off", math.nan
         if abs(command - self.command_um) < 1e-3:
-            return "hold", math.nan
+            return ("limit" if action == "limit" else "hold"), math.nan
         self.stage.set_position_um(command)
         self.command_um = command
         return action, command

@@ -1,0 +1,123 @@
+"""An estimator that knows the answer: each frame's true depth plus Gaussian noise.
+
+`TrueDepthEstimator` stands where a `microdepth.predict.DepthEstimator`
+stands (``predict_detailed``, ``meta``, ``depth_range_um``) for frames of a
+simulated microscope (`microdepth.microscope.SimulatedMicroscope`): it looks
+each image up among the frames the microscope rendered and returns the
+depth that frame was exposed at plus ``N(0, sigma_um^2)`` noise from the
+generator it was given. With it the quality of a focus lock is a property
+of the controller alone, measured against an estimate of known error
+(``sigma_um`` is its RMSE), not of how well a model trained.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+from microdepth._errors import ConfigError
+from microdepth.calibration import Uncertainty
+
+__all__ = ["TrueDepthEstimator", "TruePrediction"]
+
+
+class _Shot(Protocol):
+    depth_um: float
+    in_view: bool
+
+
+class _Scope(Protocol):
+    size: int
+
+    def exposure_of(self, image: np.ndarray) -> _Shot | None: ...
+
+
+@dataclass(frozen=True)
+class TruePrediction:
+    """One frame's estimate: the fields `microdepth.live.watch` reads.
+
+    ``status``: ``ok``; ``no_robot`` (the robot out of view, or an image the
+    microscope did not render); ``out_of_range`` (the true depth outside
+    ``depth_range_um``, as a model refuses depths it was not trained on).
+    """
+
+    depth_um: float
+    sigma_um: float
+    status: str
+    found: bool
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class _ModelName:
+    name: str
+
+
+@dataclass(frozen=True)
+class _Meta:
+    model: _ModelName
+    uncertainty: Uncertainty
+    depth_range_um: tuple[float, float] | None
+
+
+class TrueDepthEstimator:
+    """The true depth of each frame plus Gaussian noise of a known sigma.
+
+    Parameters
+    ----------
+    scope : SimulatedMicroscope
+        The microscope whose frames are estimated (`exposure_of` finds them).
+    sigma_um : float
+        Standard deviation of the noise added to the true depth, um (>= 0);
+        also each estimate's ``sigma_um`` and the record's RMSE.
+    rng : numpy.random.Generator
+        Draws the noise.
+    depth_range_um : (float, float), optional
+        The "trained" depth range: a frame outside it is ``out_of_range``.
+    """
+
+    preprocess = False
+
+    def __init__(
+        self,
+        scope: _Scope,
+        sigma_um: float,
+        rng: np.random.Generator,
+        *,
+        depth_range_um: tuple[float, float] | None = None,
+    ) -> None:
+        if not (math.isfinite(sigma_um) and sigma_um >= 0):
+            raise ConfigError(f"TrueDepthEstimator: sigma_um must be >= 0, got {sigma_um!r}")
+        if not isinstance(rng, np.random.Generator):
+            raise ConfigError(f"rng must be a numpy Generator, got {type(rng).__name__}")
+        if depth_range_um is not None and not depth_range_um[0] < depth_range_um[1]:
+            raise ConfigError(f"depth_range_um needs LO < HI, got {depth_range_um!r}")
+        self.scope, self.sigma_um, self.rng = scope, float(sigma_um), rng
+        self.depth_range_um = None if depth_range_um is None else (
+            float(depth_range_um[0]), float(depth_range_um[1])
+        )  # fmt: skip
+        self.image_size = int(scope.size)
+        name = _ModelName(f"true depth + N(0, {self.sigma_um:g} um)")
+        record = Uncertainty("residual", residual_um=self.sigma_um)
+        self.meta = _Meta(name, record, self.depth_range_um)
+
+    def predict(self, image: np.ndarray) -> TruePrediction:
+        """The estimate of one (H, W) frame: its true depth + noise, um."""
+        shot = self.scope.exposure_of(np.asarray(image))
+        if shot is None or not shot.in_view:
+            what = "not a frame of this microscope" if shot is None else "robot out of view"
+            return TruePrediction(math.nan, math.nan, "no_robot", False, what)
+        depth = float(shot.depth_um) + self.sigma_um * float(self.rng.standard_normal())
+        lo, hi = self.depth_range_um or (-math.inf, math.inf)
+        if not lo <= shot.depth_um <= hi:
+            detail = f"true depth {shot.depth_um:.2f} um outside {lo:g} .. {hi:g} um"
+            return TruePrediction(depth, self.sigma_um, "out_of_range", True, detail)
+        return TruePrediction(depth, self.sigma_um, "ok", True)
+
+    def predict_detailed(self, images: Sequence[Any]) -> list[TruePrediction]:
+        """`predict` of each image, in order."""
+        return [self.predict(image) for image in images]
