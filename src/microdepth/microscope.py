@@ -31,14 +31,12 @@ into the image metadata under `TIME_TAG` (the core's own ``ElapsedTime-ms``
 is the wall clock); the stage position at the exposure goes under
 ``ZPositionUm``.
 
-Loop delay: ``camera_delay_frames`` L makes the stage position a frame is
-exposed with lag the commands: frame n shows the position commanded when
-frame n - L was exposed (L = "random": each frame draws L from 0..3, never
-showing an older position than the frame before). Read on demand
-(`SimulatedMicroscope.source`), a move sent after frame k then first shows
-in frame k + L + 1; Micro-Manager's camera thread renders the next frame
-while its reader works on the last, which adds about one frame. The
-metadata carry the position exposed with, as a real camera's would.
+Loop delay: with ``camera_delay_frames`` L frame n is exposed at the stage
+position commanded when frame n - L was ("random": L drawn per frame from
+0..3, never older than the frame before's). Read on demand (`source`), a
+move sent after frame k first shows in frame k + L + 1; Micro-Manager's
+camera thread renders a frame while its reader works on the last, which
+adds about one. The metadata carry the position exposed at.
 
 With ``realtime=False`` the camera renders the next frame
 as soon as the last one has been taken from the core's buffer (a reader
@@ -63,7 +61,6 @@ import torch
 
 from microdepth._errors import ConfigError
 from microdepth._mmcore import new_core, optional_import
-from microdepth.sources import Frame, FrameSource
 from microdepth.simulate import (
     Camera,
     Imager,
@@ -74,6 +71,8 @@ from microdepth.simulate import (
     Sample,
     create_robot,
 )
+from microdepth.sources import FrameSource
+from microdepth.truth import ScopeSource
 
 __all__ = ["TIME_TAG", "Drift", "Exposure", "SimulatedMicroscope"]
 
@@ -204,17 +203,10 @@ class SimulatedMicroscope:
         if not lo < hi:
             raise ConfigError(f"stage_limits_um needs LO < HI, got {stage_limits_um}")
         self.stage_limits_um = (lo, hi)
-        random_delay = isinstance(camera_delay_frames, str) and camera_delay_frames == "random"
-        if not random_delay and not (
-            isinstance(camera_delay_frames, int | np.integer) and camera_delay_frames >= 0
-        ):
-            raise ConfigError(
-                f'camera_delay_frames must be an integer >= 0 or "random", '
-                f"got {camera_delay_frames!r}"
-            )
-        self.camera_delay_frames: int | str = (
-            "random" if random_delay else int(camera_delay_frames)  # type: ignore[arg-type]
-        )
+        delay = camera_delay_frames
+        if delay != "random" and not (isinstance(delay, int | np.integer) and delay >= 0):
+            raise ConfigError(f'camera_delay_frames must be an int >= 0 or "random", got {delay!r}')
+        self.camera_delay_frames: int | str = delay if delay == "random" else int(delay)
         self.rng = rng
         self.drift = drift if drift is not None else Drift()
         self.interval_s = float(interval_s)
@@ -372,11 +364,17 @@ class SimulatedMicroscope:
         return None
 
     def source(self, max_frames: int | None = None, *, stage: bool = True) -> FrameSource:
-        """The frames read without Micro-Manager: each rendered when the reader asks
-        for it (after it has dealt with the last), so the loop delay is exactly
-        ``camera_delay_frames``. ``stage=False`` leaves `Frame.stage_um` NaN (a
-        camera that does not record the stage)."""
-        return _ScopeSource(self, max_frames, stage)
+        """The frames without Micro-Manager (`microdepth.truth.ScopeSource`): each
+        rendered when asked for, so the loop delay is ``camera_delay_frames``."""
+        return ScopeSource(self, max_frames, stage=stage)
+
+    def get_position_um(self) -> float:
+        """The stage position commanded, um (the scope is a `microdepth.live.ZStage`)."""
+        return self.stage_um
+
+    def set_position_um(self, z_um: float) -> None:
+        """Command the stage (refused outside its limits)."""
+        self.stage_um = z_um
 
     # ------------------------------------------------------------------ devices
     def install(self, core: Any = None, *, camera: str = "SimCamera", stage: str = "SimZ") -> Any:
@@ -427,20 +425,6 @@ class SimulatedMicroscope:
             if time.monotonic() - waited > _MAX_WAIT_S:
                 return
             time.sleep(0.001)
-
-
-class _ScopeSource(FrameSource):
-    """`SimulatedMicroscope.source`: frames rendered on demand, times from 0."""
-
-    def __init__(self, scope: SimulatedMicroscope, max_frames: int | None, stage: bool) -> None:
-        self.scope, self.max_frames, self.stage = scope, max_frames, stage
-
-    def __iter__(self) -> Iterator[Frame]:
-        t0: float | None = None
-        for index, (image, shot) in enumerate(self.scope.frames(self.max_frames)):
-            t0 = shot.time_s if t0 is None else t0
-            stage = shot.stage_um if self.stage else math.nan
-            yield Frame(index, shot.time_s - t0, image, f"sim#{shot.index}", stage_um=stage)
 
 
 def _metadata(shot: Exposure) -> dict[str, str]:

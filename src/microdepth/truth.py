@@ -1,4 +1,7 @@
-"""An estimator that knows the answer: each frame's true depth plus Gaussian noise.
+"""Reading a simulated microscope without Micro-Manager, with the answers known.
+
+`ScopeSource` yields the frames of a `microdepth.microscope.SimulatedMicroscope`
+each rendered when the reader asks for it (`SimulatedMicroscope.source`).
 
 `TrueDepthEstimator` stands where a `microdepth.predict.DepthEstimator`
 stands (``predict_detailed``, ``meta``, ``depth_range_um``) for frames of a
@@ -13,7 +16,7 @@ of the controller alone, measured against an estimate of known error
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -21,19 +24,50 @@ import numpy as np
 
 from microdepth._errors import ConfigError
 from microdepth.calibration import Uncertainty
+from microdepth.sources import Frame, FrameSource
 
-__all__ = ["TrueDepthEstimator", "TruePrediction"]
+__all__ = ["ScopeSource", "TrueDepthEstimator", "TruePrediction"]
 
 
 class _Shot(Protocol):
-    depth_um: float
-    in_view: bool
+    """What a frame showed (`microdepth.microscope.Exposure`)."""
+
+    @property
+    def index(self) -> int: ...
+    @property
+    def time_s(self) -> float: ...
+    @property
+    def stage_um(self) -> float: ...
+    @property
+    def depth_um(self) -> float: ...
+    @property
+    def in_view(self) -> bool: ...
 
 
 class _Scope(Protocol):
     size: int
 
     def exposure_of(self, image: np.ndarray) -> _Shot | None: ...
+
+
+class _Camera(Protocol):
+    def frames(self, n: int | None) -> Iterator[tuple[np.ndarray, _Shot]]: ...
+
+
+class ScopeSource(FrameSource):
+    """The frames of a simulated microscope, each rendered when asked for (after
+    the reader has dealt with the last one), times from 0; ``stage=False``
+    leaves `Frame.stage_um` NaN (a camera that does not record the stage)."""
+
+    def __init__(self, scope: _Camera, max_frames: int | None = None, *, stage: bool = True):
+        self.scope, self.max_frames, self.stage = scope, max_frames, bool(stage)
+
+    def __iter__(self) -> Iterator[Frame]:
+        t0: float | None = None
+        for index, (image, shot) in enumerate(self.scope.frames(self.max_frames)):
+            t0 = shot.time_s if t0 is None else t0
+            stage = shot.stage_um if self.stage else math.nan
+            yield Frame(index, shot.time_s - t0, image, f"sim#{shot.index}", stage_um=stage)
 
 
 @dataclass(frozen=True)

@@ -21,7 +21,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
-from microdepth.live import CoreZStage, FocusLock, lock
+from microdepth.live import DEFAULT_DEAD_FRAMES, CoreZStage, FocusLock, lock
 from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
 from microdepth.predict import DepthEstimator
 from microdepth.simulate import create_robot
@@ -48,7 +48,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--target", type=finite_float, default=0.0, help="depth to hold, um (default 0)")
     p.add_argument("--source", help="mmcore:[CONFIG] (default: the simulated microscope)")
     p.add_argument("--csv", help="CSV file to append one row per frame to")
-    p.add_argument("--gain", type=fraction, default=0.6, help="proportional gain, (0, 1] (0.6)")
+    p.add_argument(
+        "--gain",
+        type=fraction,
+        help="proportional gain, (0, 1] (0.6 with stage positions in the frames, 0.3 without)",
+    )
     p.add_argument(
         "--integral-gain", type=nonnegative_float, default=0.2, help="integral gain, 1/s (0.2)"
     )
@@ -70,7 +74,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="depth change per um of stage motion (1; -1 for a drive moving the other way)",
     )
     p.add_argument(
-        "--dead-frames", type=nonnegative_int, default=1, help="frames of loop delay (1)"
+        "--dead-frames",
+        type=nonnegative_int,
+        help="loop delay in frames, used only for a source without stage positions in its "
+        f"frames (default {DEFAULT_DEAD_FRAMES}; with them the delay is inferred)",
     )
     p.add_argument(
         "--max-missing", type=positive_int, default=25, help="stop after N unusable frames"
@@ -168,9 +175,12 @@ def run(args: argparse.Namespace) -> int:
     where = f" -> {summary.csv_path}" if summary.csv_path else ""
     end = f" (stopped: {summary.stopped})" if summary.stopped else ""
     end += " (interrupted)" if summary.interrupted else ""
+    delay = "" if summary.delay_frames is None else f", loop delay {summary.delay_frames} frame(s)"
     print(
-        f"{summary.n_frames} frame(s), {summary.n_moves} move(s) in {summary.seconds:.1f} s: "
-        f"{counts}{where}{end}",
+        f"{summary.n_frames} frame(s), {summary.n_moves} move(s), {summary.n_limit} at a limit "
+        f"in {summary.seconds:.1f} s{delay}: {counts}{where}{end}",
         file=sys.stderr,
     )
-    return 1 if summary.stopped else 0
+    if summary.failure:
+        print(f"microdepth lock: failed: {summary.failure}", file=sys.stderr)
+    return 1 if summary.failure else 0

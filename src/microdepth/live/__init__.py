@@ -7,11 +7,14 @@
 """
 
 from microdepth.live._lock import (
+    DEFAULT_DEAD_FRAMES,
     LOCK_COLUMNS,
     CoreZStage,
     FocusLock,
     LockRow,
+    LockSummary,
     ZStage,
+    check_target,
     format_lock_row,
     lock,
 )
@@ -27,13 +30,16 @@ from microdepth.live._watch import (
 
 __all__ = [
     "CSV_COLUMNS",
+    "DEFAULT_DEAD_FRAMES",
     "LOCK_COLUMNS",
     "CoreZStage",
     "FocusLock",
     "LiveRow",
     "LockRow",
+    "LockSummary",
     "WatchSummary",
     "ZStage",
+    "check_target",
     "format_lock_row",
     "format_row",
     "lock",

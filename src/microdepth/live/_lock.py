@@ -80,8 +80,9 @@ class LockRow(LiveRow):
 
     ``filtered_depth_um``: the lock's filtered depth at ``stage_um``, the stage
     position the frame was taken at; ``command_um``: the position sent after
-    it (NaN: none); ``action``: ``move``, ``rate_limit``, ``limit`` (moved;
-    the step or the position clipped), ``hold`` (on target), ``no_track``,
+    it (NaN: none); ``action``: ``move``, ``rate_limit`` (moved; the step
+    clipped), ``limit`` (the command clipped at a stage limit, moved or
+    not: the stage is at the limit), ``hold`` (on target), ``no_track``,
     ``off`` (lock disabled), ``skip: STATUS`` (not ``ok``: no move) or
     ``stop`` (the lock gave up). The three lock fields are keyword-only.
     """
@@ -238,7 +239,7 @@ class FocusLock:
     def delay_frames(self) -> int:
         """The loop delay ``D`` acted on, frames: inferred from the frames' stage
         positions once a move has been seen to land, else ``dead_frames``."""
-        return int(round(float(np.median(self._delays)))) if self._delays else self.dead_frames
+        return round(float(np.median(self._delays))) if self._delays else self.dead_frames
 
     @property
     def delay_inferred(self) -> bool:
@@ -333,6 +334,44 @@ class FocusLock:
         return action, command
 
 
+@dataclass
+class LockSummary(WatchSummary):
+    """What `lock` did: `WatchSummary`'s counts and how the lock fared.
+
+    ``n_limit``: frames whose action was ``limit``; ``pinned``: the last
+    decision was ``limit`` (the run ended with the stage held at a limit);
+    ``delay_frames``: the loop delay the lock inferred from the frames'
+    stage positions (None: none inferred, ``dead_frames`` was used).
+    """
+
+    n_limit: int = 0
+    pinned: bool = False
+    delay_frames: int | None = None
+
+    @property
+    def failure(self) -> str:
+        """Why the lock never held the robot or lost it, one line ("" when it held)."""
+        if self.stopped:
+            return f"lost the robot: {self.stopped}"
+        if self.n_ok == 0:
+            return f"never held the robot: no frame of {self.n_frames} gave an ok depth"
+        if self.pinned:
+            return "lost the robot: the run ended with the stage pinned at a limit"
+        return ""
+
+
+def check_target(target_um: float, estimator: Any) -> None:
+    """Refuse a target outside the depth range the estimator was trained on
+    (``estimator.depth_range_um``; nothing to check when it has none)."""
+    span = getattr(estimator, "depth_range_um", None)
+    if span is not None and not float(span[0]) <= target_um <= float(span[1]):
+        raise ConfigError(
+            f"target {target_um:g} um lies outside the depths the model was trained on "
+            f"({float(span[0]):g} .. {float(span[1]):g} um): it cannot measure there; "
+            "give a target inside that range"
+        )
+
+
 def lock(
     source: FrameSource | str | os.PathLike[str],
     estimator: Any,
@@ -345,25 +384,36 @@ def lock(
     device: str = "auto",
     log: IO[str] | None = None,
     label: str | None = None,
-) -> WatchSummary:
+) -> LockSummary:
     """Run a focus lock over a source: estimate each frame, let `FocusLock` move the stage.
 
     Parameters are those of `watch` (``csv_path`` gets `LOCK_COLUMNS`), with
-    the lock in place of the filter. The run ends with the source, at
-    ``max_frames``, on Ctrl-C, or when the lock stops (``summary.stopped``).
+    the lock in place of the filter. A target outside the estimator's trained
+    depth range is refused (`check_target`, a `ConfigError`) before any frame
+    is read. The run ends with the source, at ``max_frames``, on Ctrl-C, or
+    when the lock stops (``summary.stopped``); ``summary.failure`` says
+    whether it held the robot.
     """
     src, est = _prepared(source, estimator, device, max_frames, log, label)
+    try:
+        check_target(focus_lock.target_um, est)
+    except ConfigError:
+        src.close()
+        raise
     if focus_lock.kalman.measurement_sigma_um is None:
         focus_lock.kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     writer = _CsvAppender(Path(csv_path), LOCK_COLUMNS) if csv_path is not None else None
-    summary = WatchSummary(csv_path=writer.path if writer else None)
+    summary = LockSummary(csv_path=writer.path if writer else None)
 
     def step(frame: Frame, measured: tuple[float, float, str, str], arrived: float) -> LockRow:
         depth, sigma, status, detail = measured
         fd, fs, stage, command, action = focus_lock.step(frame, depth, sigma, status)
         summary.n_moves += math.isfinite(command)
-        if action == "stop":
-            summary.stopped = f"no usable depth for {focus_lock.max_missing} frames in a row"
+        summary.n_limit += action == "limit"
+        if action in ("move", "rate_limit", "limit", "hold"):
+            summary.pinned = action == "limit"
+        summary.stopped = focus_lock.stopped
+        summary.delay_frames = focus_lock.delay_frames if focus_lock.delay_inferred else None
         latency = (time.perf_counter() - arrived) * 1e3
         return LockRow(
             frame.index, float(frame.time_s), frame.name, depth, sigma, status, fd, fs, latency,
