@@ -9,6 +9,7 @@ controller, compared with the RMSE of its measurements (``SIGMA``).
 
 from __future__ import annotations
 
+import itertools
 import math
 
 import numpy as np
@@ -62,7 +63,7 @@ def test_the_simulated_camera_lags_the_commands_by_its_delay() -> None:
         # ... first shows in frame k + delay + 1
         assert shown == [TARGET] * (delay + 1) + [10.0 + k for k in range(5 - delay)]
     lags = [shot.delay_frames for _, shot in scope_with("random", 1).frames(60)]
-    assert set(lags) == {0, 1, 2, 3} and all(b <= a + 1 for a, b in zip(lags, lags[1:]))
+    assert set(lags) == {0, 1, 2, 3} and all(b <= a + 1 for a, b in itertools.pairwise(lags))
     with pytest.raises(ConfigError, match="camera_delay_frames"):
         scope_with(-1, 0)
 

@@ -181,3 +181,32 @@ def test_lock_command_on_the_simulated_microscope(
     stage = np.array([float(r["stage_um"]) for r in table])
     # the robot drifts up at 1 um/s (its depth falls): the lock raises the stage after it
     assert 0.6 < stage[-1] - stage[0] < 2.0
+
+
+def test_lock_command_refuses_a_target_outside_the_trained_depths(
+    small_model: SmallModel, run_cli: object, capsys: pytest.CaptureFixture[str]
+) -> None:
+    lo, hi = DepthEstimator.from_checkpoint(small_model.run, device="cpu").depth_range_um or (0, 0)
+    argv = ["lock", "--checkpoint", str(small_model.run), "--target", "10", "--frames", "5"]
+    argv += ["--size", str(small_model.size), "--device", "cpu", "--quiet"]
+    assert run_cli("_lock", argv) == 2  # type: ignore[operator]
+    out = capsys.readouterr().out
+    assert "target 10 um" in out and f"({lo:g} .. {hi:g} um)" in out and len(out.splitlines()) == 1
+
+
+def test_lock_command_fails_when_the_stage_is_pinned_at_a_limit(
+    small_model: SmallModel, run_cli: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The robot drifts 1 um/s up; the stage may rise only 0.5 um above the start."""
+    out = tmp_path / "pinned.csv"
+    argv = ["lock", "--checkpoint", str(small_model.run), "--target", "4", "--frames", "60"]
+    argv += ["--size", str(small_model.size), "--robot-scale", str(small_model.robot_scale)]
+    argv += ["--csv", str(out), "--device", "cpu", "--quiet", "--stage-limits", "-30", "4.5"]
+    argv += ["--max-missing", "10", "--walk", "0"]
+    assert run_cli("_lock", argv) == 1  # type: ignore[operator]
+    err = capsys.readouterr().err
+    assert "failed: lost the robot: the stage pinned at a limit for 10 frames" in err
+    with open(out, newline="") as fh:
+        table = list(csv.DictReader(fh))
+    at_limit = [r for r in table if abs(float(r["stage_um"]) - 4.5) < 1e-6 and r["status"] == "ok"]
+    assert len(at_limit) >= 5 and all(r["action"] == "limit" for r in at_limit)
