@@ -40,7 +40,9 @@ from microdepth.truth import TrueDepthEstimator
 
 RESULTS = Path(__file__).resolve().parent / "results"
 DELAYS: tuple[int | str, ...] = (0, 1, 2, 3, "random")
-MODES = ("stage recorded", "no stage", "off")
+#: How the lock runs: its defaults with and without stage positions in the frames, the
+#: old default gain (0.6) without them, and switched off.
+MODES = ("stage recorded", "no stage", "no stage, gain 0.6", "off")
 
 
 def one_run(args: argparse.Namespace, delay: int | str, mode: str, seed: int) -> dict:
@@ -51,8 +53,9 @@ def one_run(args: argparse.Namespace, delay: int | str, mode: str, seed: int) ->
         robot_z_um=-args.offset, camera_delay_frames=delay,
     )  # fmt: skip
     est = TrueDepthEstimator(scope, args.sigma, np.random.default_rng(1000 + seed))
-    focus = FocusLock(scope, target_um=args.target, enabled=mode != "off")
-    source = scope.source(stage=mode != "no stage")
+    gain = 0.6 if mode.endswith("gain 0.6") else None
+    focus = FocusLock(scope, target_um=args.target, gain=gain, enabled=mode != "off")
+    source = scope.source(stage=not mode.startswith("no stage"))
     summary = lock(source, est, focus, max_frames=args.frames)
     depth = np.array([shot.depth_um for shot in scope.history[: args.frames]])
     rms = float(np.sqrt(np.mean((depth[args.settle :] - args.target) ** 2)))
@@ -64,7 +67,7 @@ def one_run(args: argparse.Namespace, delay: int | str, mode: str, seed: int) ->
 def plot(results: dict, args: argparse.Namespace, path: Path) -> None:
     fig, axes = plt.subplots(1, len(DELAYS), figsize=(3.2 * len(DELAYS), 3.0), sharey=True)
     for ax, delay in zip(axes, DELAYS, strict=True):
-        for mode, colour in zip(MODES, ("C0", "C1", "0.6"), strict=True):
+        for mode, colour in zip(MODES, ("C0", "C1", "C3", "0.6"), strict=True):
             depth = results[str(delay)][mode]["runs"][0]["depth_um"]
             ax.plot(depth, color=colour, lw=1, label=mode)
         ax.axhline(args.target, color="k", lw=0.5, ls=":")

@@ -165,13 +165,18 @@ def test_no_stage_move_while_the_robot_is_out_of_view(
     assert core.getPosition() == pytest.approx(moved[-1].command_um)
 
 
+def lock_argv(model: SmallModel, target: str, frames: str, *options: str) -> list[str]:
+    """``microdepth lock`` on the simulated microscope with the small model's robot."""
+    argv = ["lock", "--checkpoint", str(model.run), "--target", target, "--frames", frames]
+    argv += ["--size", str(model.size), "--robot-scale", str(model.robot_scale)]
+    return [*argv, "--device", "cpu", "--quiet", *options]
+
+
 def test_lock_command_on_the_simulated_microscope(
     small_model: SmallModel, run_cli: object, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     out = tmp_path / "lock.csv"
-    argv = ["lock", "--checkpoint", str(small_model.run), "--target", "4", "--frames", "30"]
-    argv += ["--size", str(small_model.size), "--robot-scale", str(small_model.robot_scale)]
-    argv += ["--csv", str(out), "--device", "cpu", "--quiet", "--stage-limits", "-30", "30"]
+    argv = lock_argv(small_model, "4", "30", "--csv", str(out), "--stage-limits", "-30", "30")
     assert run_cli("_lock", argv) == 0  # type: ignore[operator]
     err = capsys.readouterr().err
     assert "watching the simulated microscope" in err and "30 frame(s)" in err
@@ -187,9 +192,7 @@ def test_lock_command_refuses_a_target_outside_the_trained_depths(
     small_model: SmallModel, run_cli: object, capsys: pytest.CaptureFixture[str]
 ) -> None:
     lo, hi = DepthEstimator.from_checkpoint(small_model.run, device="cpu").depth_range_um or (0, 0)
-    argv = ["lock", "--checkpoint", str(small_model.run), "--target", "10", "--frames", "5"]
-    argv += ["--size", str(small_model.size), "--device", "cpu", "--quiet"]
-    assert run_cli("_lock", argv) == 2  # type: ignore[operator]
+    assert run_cli("_lock", lock_argv(small_model, "10", "5")) == 2  # type: ignore[operator]
     out = capsys.readouterr().out
     assert "target 10 um" in out and f"({lo:g} .. {hi:g} um)" in out and len(out.splitlines()) == 1
 
@@ -199,9 +202,7 @@ def test_lock_command_fails_when_the_stage_is_pinned_at_a_limit(
 ) -> None:
     """The robot drifts 1 um/s up; the stage may rise only 0.5 um above the start."""
     out = tmp_path / "pinned.csv"
-    argv = ["lock", "--checkpoint", str(small_model.run), "--target", "4", "--frames", "60"]
-    argv += ["--size", str(small_model.size), "--robot-scale", str(small_model.robot_scale)]
-    argv += ["--csv", str(out), "--device", "cpu", "--quiet", "--stage-limits", "-30", "4.5"]
+    argv = lock_argv(small_model, "4", "60", "--csv", str(out), "--stage-limits", "-30", "4.5")
     argv += ["--max-missing", "10", "--walk", "0"]
     assert run_cli("_lock", argv) == 1  # type: ignore[operator]
     err = capsys.readouterr().err
