@@ -29,7 +29,16 @@ position (row, col) is in um from the frame centre.
 Each frame's time is the simulated clock, ``index * interval_s``, written
 into the image metadata under `TIME_TAG` (the core's own ``ElapsedTime-ms``
 is the wall clock); the stage position at the exposure goes under
-``ZPositionUm``. With ``realtime=False`` the camera renders the next frame
+``ZPositionUm``.
+
+Loop delay: with ``camera_delay_frames`` L frame n is exposed at the stage
+position commanded when frame n - L was ("random": L drawn per frame from
+0..3, never older than the frame before's). Read on demand (`source`), a
+move sent after frame k first shows in frame k + L + 1; Micro-Manager's
+camera thread renders a frame while its reader works on the last, which
+adds about one. The metadata carry the position exposed at.
+
+With ``realtime=False`` the camera renders the next frame
 as soon as the last one has been taken from the core's buffer (a reader
 that falls behind gets them one by one, as fast as it can read), so a run
 does not wait for the clock; ``realtime=True`` paces the frames by
@@ -42,15 +51,18 @@ import functools
 import math
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
 
 from microdepth._errors import ConfigError
 from microdepth.live._mmcore import new_core, optional_import
+from microdepth.live.sources import FrameSource
+from microdepth.live.truth import ScopeSource
 from microdepth.simulate import (
     Camera,
     Imager,
@@ -66,6 +78,8 @@ __all__ = ["TIME_TAG", "Drift", "Exposure", "SimulatedMicroscope"]
 
 #: Image metadata tag with the simulated frame time, ms.
 TIME_TAG = "SimulatedTime-ms"
+#: The largest loop delay ``camera_delay_frames="random"`` draws, frames.
+MAX_RANDOM_DELAY = 3
 #: Longest wait of the camera for the last frame to be taken (then it renders anyway).
 _MAX_WAIT_S = 1.0
 
@@ -102,8 +116,10 @@ class Drift:
 class Exposure:
     """What one frame showed (the truth a test or a figure compares against).
 
-    ``depth_um = stage_um - robot_z_um``; ``in_view`` is False when the
-    robot lay wholly outside the frame (the frame then shows none of it).
+    ``depth_um = stage_um - robot_z_um`` with ``stage_um`` the position
+    the frame was exposed with (``camera_delay_frames`` behind the command);
+    ``in_view`` is False when the robot lay wholly outside the frame (the
+    frame then shows none of it); ``delay_frames`` the lag of this frame.
     """
 
     index: int
@@ -114,6 +130,7 @@ class Exposure:
     robot_row_um: float
     robot_col_um: float
     in_view: bool
+    delay_frames: int = 0
 
 
 class SimulatedMicroscope:
@@ -145,6 +162,10 @@ class SimulatedMicroscope:
     max_frames : int, optional
         The camera stops delivering after this many frames (a camera that
         fails; None: never).
+    camera_delay_frames : int or "random"
+        Frames the stage position exposed with lags the commands (0: the
+        frame after a move shows it); "random" draws it per frame from
+        0..`MAX_RANDOM_DELAY` with ``rng``.
     device : str
         Where the wave optics runs.
 
@@ -171,6 +192,7 @@ class SimulatedMicroscope:
         robot_z_um: float = 0.0,
         stage_limits_um: tuple[float, float] = (-100.0, 100.0),
         max_frames: int | None = None,
+        camera_delay_frames: int | Literal["random"] = 0,
         device: str = "cpu",
     ) -> None:
         if not isinstance(rng, np.random.Generator):
@@ -181,6 +203,10 @@ class SimulatedMicroscope:
         if not lo < hi:
             raise ConfigError(f"stage_limits_um needs LO < HI, got {stage_limits_um}")
         self.stage_limits_um = (lo, hi)
+        delay = camera_delay_frames
+        if delay != "random" and not (isinstance(delay, int | np.integer) and delay >= 0):
+            raise ConfigError(f'camera_delay_frames must be an int >= 0 or "random", got {delay!r}')
+        self.camera_delay_frames: int | str = delay if delay == "random" else int(delay)
         self.rng = rng
         self.drift = drift if drift is not None else Drift()
         self.interval_s = float(interval_s)
@@ -188,6 +214,8 @@ class SimulatedMicroscope:
         self.max_frames = max_frames
         self.robot = create_robot(robot) if isinstance(robot, str) else robot
         self.history: list[Exposure] = []
+        self._commanded: list[float] = []  # the command at each exposure
+        self._recent: deque[tuple[np.ndarray, Exposure]] = deque(maxlen=16)
         self._lock = threading.Lock()
         self._stage = self._within_limits(float(stage_um))
         self._robot = np.array([float(robot_z_um), 0.0, 0.0])  # z, row, col in um
@@ -301,20 +329,52 @@ class SimulatedMicroscope:
         with self._lock:
             self._robot += step
 
+    def _delay(self, index: int) -> int:
+        """This frame's lag, frames (a random one never shows an older position)."""
+        if self.camera_delay_frames != "random":
+            return min(int(self.camera_delay_frames), index)
+        drawn = int(self.rng.integers(0, MAX_RANDOM_DELAY + 1))
+        return min(drawn, self.history[-1].delay_frames + 1 if self.history else 0)
+
     def expose(self) -> tuple[np.ndarray, Exposure]:
         """Render the next frame: the robot moves by one interval (not before the
-        first frame), then the camera takes it at the stage position now."""
+        first frame), then the camera takes it at the stage position commanded
+        ``camera_delay_frames`` exposures ago."""
         index = len(self.history)
         if index:
             self._advance(self.interval_s)
             self._time_s += self.interval_s
-        stage = self.stage_um
+        self._commanded.append(self.stage_um)
+        lag = self._delay(index)
+        stage = self._commanded[index - lag]
         z, row, col = self.robot_um
         depth = stage - z
         image = self.render(depth, (row, col))
-        shot = Exposure(index, self._time_s, stage, z, depth, row, col, self.in_view((row, col)))
+        seen = self.in_view((row, col))
+        shot = Exposure(index, self._time_s, stage, z, depth, row, col, seen, lag)
         self.history.append(shot)
+        self._recent.append((image, shot))
         return image, shot
+
+    def exposure_of(self, image: np.ndarray) -> Exposure | None:
+        """The exposure of one of the last 16 frames rendered, by its pixels (None: not one)."""
+        for rendered, shot in reversed(self._recent):
+            if rendered.shape == np.shape(image) and np.array_equal(rendered, image):
+                return shot
+        return None
+
+    def source(self, max_frames: int | None = None, *, stage: bool = True) -> FrameSource:
+        """The frames without Micro-Manager (`microdepth.live.truth.ScopeSource`): each
+        rendered when asked for, so the loop delay is ``camera_delay_frames``."""
+        return ScopeSource(self, max_frames, stage=stage)
+
+    def get_position_um(self) -> float:
+        """The stage position commanded, um (the scope is a `microdepth.live.ZStage`)."""
+        return self.stage_um
+
+    def set_position_um(self, z_um: float) -> None:
+        """Command the stage (refused outside its limits)."""
+        self.stage_um = z_um
 
     # ------------------------------------------------------------------ devices
     def install(self, core: Any = None, *, camera: str = "SimCamera", stage: str = "SimZ") -> Any:
