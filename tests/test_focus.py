@@ -15,6 +15,7 @@ import torch
 
 from _reference import reference_features
 from microdepth import _kernels
+from microdepth import focus as focus_module
 from microdepth.focus import (
     CPU_CHUNK,
     METRICS,
@@ -277,17 +278,31 @@ class TestFusedKernel:
 
     @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
     @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")
+    @pytest.mark.numerics
     def test_auto_takes_the_kernel_on_the_cpu_and_torch_while_tracing(
-        self, real_224: np.ndarray
+        self, real_224: np.ndarray, monkeypatch: pytest.MonkeyPatch
     ) -> None:
+        # which engine ran is counted (the two agree to rounding, which on some CPUs
+        # leaves them equal), and each path gives its own engine's result to the bit
         x = torch.from_numpy(real_224[:2]).float()[:, None] / 255.0
         part = grid_partition("uniform:3", (224, 224), batch=2)
         fused = focus_features(x, part, engine="fused")
         reference = focus_features(x, part, engine="torch")
-        assert torch.equal(focus_features(x, part), fused)
-        assert not torch.equal(fused, reference)  # the two differ in float rounding
-        traced = torch.jit.trace(lambda frames: focus_features(frames, part), (x,))
-        assert torch.equal(traced(x), reference)
+        calls: list[int] = []
+        kernel = focus_module._fused_features
+
+        def counted(*args: object) -> torch.Tensor:
+            calls.append(1)
+            return kernel(*args)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(focus_module, "_fused_features", counted)
+        assert torch.equal(focus_features(x, part), fused) and len(calls) == 1
+        # (check_trace would run the function again untraced, through the kernel)
+        traced = torch.jit.trace(
+            lambda frames: focus_features(frames, part), (x,), check_trace=False
+        )
+        assert len(calls) == 1  # tracing took the torch path
+        assert torch.equal(traced(x), reference) and len(calls) == 1
 
     def test_worker_threads_follow_torchs_thread_count(self, torch_threads: None) -> None:
         # Each chunk of a batch but the last goes to the kernel's pool, whose
