@@ -87,6 +87,7 @@ def _spot_bound_um(z: float) -> float:
     return Z_R_UM**2 * (1.0 + (z / Z_R_UM) ** 2) / (2.0 * abs(z) * math.sqrt(SPOT_PHOTONS))
 
 
+@pytest.mark.numerics
 @pytest.mark.parametrize("z", [0.3, 1.0, 2.0, -1.5])
 def test_gaussian_spot_matches_closed_form(z):
     fisher = fisher_information(_spot, [z], lambda mean: mean, [1e-3])
@@ -95,6 +96,7 @@ def test_gaussian_spot_matches_closed_form(z):
     assert float(full) == float(known)
 
 
+@pytest.mark.numerics
 def test_spot_diverges_in_focus_and_without_depth_dependence():
     known, full = crlb(fisher_information(_spot, [0.0], lambda m: m, [1e-3]))
     assert np.isinf(known) and np.isinf(full)
@@ -108,6 +110,7 @@ def test_spot_diverges_in_focus_and_without_depth_dependence():
     assert near[1] == pytest.approx(10.0 * near[0], rel=0.01)
 
 
+@pytest.mark.numerics
 def test_nuisance_parameters_never_lower_the_bound():
     theta_extra = [0.0, 0.0, 5.0]  # shift (px) and a background of 5 photons per pixel
     steps = [1e-3, 1e-3, 1e-3, 1e-3]
@@ -125,6 +128,7 @@ def test_nuisance_parameters_never_lower_the_bound():
     assert crlb(padded)[1] == pytest.approx(full, rel=1e-9)
 
 
+@pytest.mark.numerics
 def test_simulated_bound_full_at_least_known(small_bound):
     b = small_bound
     assert np.all(b.crlb_full_um >= b.crlb_known_um)
@@ -309,6 +313,7 @@ def test_maximum_likelihood_reaches_the_bound():
 # --------------------------------------------------------------------------- steps and binning
 
 
+@pytest.mark.numerics
 def test_derivative_steps_converged(small_bound):
     half = depth_crlb(
         ROBOT, DEPTHS, size=SIZE, image_size=32, camera=CAMERA, steps=DerivativeSteps().halved()

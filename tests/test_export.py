@@ -46,6 +46,7 @@ def gaussian_model(trained_like: Callable[..., nn.Module], sim_robot: Any) -> nn
     return model.eval()
 
 
+@pytest.mark.numerics
 def test_onnx_agrees_with_torch_on_shipped_and_simulated_frames(
     gaussian_model: Any, sim_robot: Any, tmp_path: Path, capfd: pytest.CaptureFixture[str]
 ) -> None:
@@ -92,6 +93,7 @@ def test_export_leaves_torch_and_microdepth_as_they_were(
     assert _scatter_graph(tmp_path / "after.onnx") == before
 
 
+@pytest.mark.numerics
 @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
 @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")
 def test_traced_focus_maps_equal_eager_ones() -> None:

@@ -235,6 +235,7 @@ def torch_threads() -> Iterator[None]:
 class TestFusedKernel:
     """The compiled one-pass CPU kernel against the torch implementation."""
 
+    @pytest.mark.numerics
     @pytest.mark.parametrize("grid", ["uniform:1", "uniform:3", "uniform:8", "adaptive"])
     def test_real_frames_equal_torch(self, real_224: np.ndarray, grid: str) -> None:
         for frames in (real_224, torch.from_numpy(real_224).float()[:, None] / 255.0):
@@ -245,6 +246,7 @@ class TestFusedKernel:
                 atol=1e-4,
             )
 
+    @pytest.mark.numerics
     def test_partitions_with_empty_segments_and_unpooled_pixels(self) -> None:
         # Edges that repeat (empty row and column segments), a block in no
         # cell, cells touching the last two columns (no Brenner there) and
@@ -266,6 +268,7 @@ class TestFusedKernel:
             atol=1e-4,
         )
 
+    @pytest.mark.numerics
     def test_threads_split_the_batch_without_changing_it(
         self, real_224: np.ndarray, torch_threads: None
     ) -> None:

@@ -32,11 +32,13 @@ def test_top_level_interface(real_224: np.ndarray) -> None:
     assert g.cells.shape == (52, 4) and len(g.box) == 4 and g.found
 
 
+@pytest.mark.numerics
 def test_given_boxes_skip_localisation_and_agree(real_224: np.ndarray) -> None:
     boxes = np.array([microdepth.adaptive_grid(f).box for f in real_224])
     torch.testing.assert_close(extract_features(real_224, boxes=boxes), extract_features(real_224))
 
 
+@pytest.mark.numerics
 def test_robot_cells_carry_more_focus_signal_than_background(real_224: np.ndarray) -> None:
     # The point of the adaptive grid: its fine cells sit on the robot.
     feats = extract_features(real_224).numpy()

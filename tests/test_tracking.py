@@ -78,6 +78,7 @@ def test_without_process_noise_it_is_the_weighted_line_fit() -> None:
     assert s[-1] == pytest.approx(math.sqrt(cov[0, 0]), rel=1e-6)
 
 
+@pytest.mark.numerics
 def test_steady_state_gain_solves_the_riccati_equation() -> None:
     q, dt, sigma = 2.0, 0.05, 0.4
     kf = DepthKalman(process_noise=q, frame_interval_s=dt)
@@ -188,6 +189,7 @@ def moving_robot(seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.
     return t, truth, z, sigma
 
 
+@pytest.mark.numerics
 def test_lowers_the_error_on_a_moving_robot() -> None:
     t, truth, z, sigma = moving_robot()
     # q from the motion: a ~ 3 (2 pi / 8)^2 ~ 1.9 um/s^2 over tau ~ 1.3 s -> q ~ 4.

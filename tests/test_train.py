@@ -58,6 +58,7 @@ def test_physics_resnet18_beats_the_mean(
     assert {"torch", "torchvision", "microdepth"} <= set(run["versions"])
 
 
+@pytest.mark.numerics
 def test_resume_equals_an_uninterrupted_run(
     blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
 ) -> None:
@@ -343,6 +344,7 @@ def test_a_run_that_cannot_start_leaves_no_folder(
     assert not any((tmp_path / name).exists() for name in ("a", "b", "c"))
 
 
+@pytest.mark.numerics
 def test_training_leaves_the_callers_random_state_alone(
     blur_data: Path, tmp_path: Path, tiny_config: Callable[..., TrainConfig]
 ) -> None:
