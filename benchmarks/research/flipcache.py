@@ -17,10 +17,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from microdepth.focus import METRICS
 from microdepth.physics import extract_features, locate_robots
+from microdepth.physics.focus import METRICS
 
-CACHE_DIR = Path("/work/data/cache")
+CACHE_DIR = Path(__file__).resolve().parent.parent / "results" / "cache"
 
 
 def cell_permutation(kind: str) -> np.ndarray:
