@@ -16,6 +16,7 @@ import torch
 from _reference import reference_features
 from microdepth.io import read_frame
 from microdepth.physics import _kernels, extract_features
+from microdepth.physics import focus as focus_module
 from microdepth.physics.focus import (
     CPU_CHUNK,
     METRICS,
@@ -238,6 +239,7 @@ def torch_threads() -> Iterator[None]:
 class TestFusedKernel:
     """The compiled one-pass CPU kernel against the torch implementation."""
 
+    @pytest.mark.numerics
     @pytest.mark.parametrize("grid", ["uniform:1", "uniform:3", "uniform:8", "adaptive"])
     def test_real_frames_equal_torch(self, real_224: np.ndarray, grid: str) -> None:
         for frames in (real_224, torch.from_numpy(real_224).float()[:, None] / 255.0):
@@ -248,6 +250,7 @@ class TestFusedKernel:
                 atol=1e-4,
             )
 
+    @pytest.mark.numerics
     def test_partitions_with_empty_segments_and_unpooled_pixels(self) -> None:
         # Edges that repeat (empty row and column segments), a block in no
         # cell, cells touching the last two columns (no Brenner there) and
@@ -269,6 +272,7 @@ class TestFusedKernel:
             atol=1e-4,
         )
 
+    @pytest.mark.numerics
     def test_threads_split_the_batch_without_changing_it(
         self, real_224: np.ndarray, torch_threads: None
     ) -> None:
@@ -281,17 +285,31 @@ class TestFusedKernel:
 
     @pytest.mark.filterwarnings("ignore::torch.jit.TracerWarning")
     @pytest.mark.filterwarnings("ignore:`torch.jit.trace` is deprecated:FutureWarning")
+    @pytest.mark.numerics
     def test_auto_takes_the_kernel_on_the_cpu_and_torch_while_tracing(
-        self, real_224: np.ndarray
+        self, real_224: np.ndarray, monkeypatch: pytest.MonkeyPatch
     ) -> None:
+        # which engine ran is counted (the two agree to rounding, which on some CPUs
+        # leaves them equal), and each path gives its own engine's result to the bit
         x = torch.from_numpy(real_224[:2]).float()[:, None] / 255.0
         part = grid_partition("uniform:3", (224, 224), batch=2)
         fused = focus_features(x, part, engine="fused")
         reference = focus_features(x, part, engine="torch")
-        assert torch.equal(focus_features(x, part), fused)
-        assert not torch.equal(fused, reference)  # the two differ in float rounding
-        traced = torch.jit.trace(lambda frames: focus_features(frames, part), (x,))
-        assert torch.equal(traced(x), reference)
+        calls: list[int] = []
+        kernel = focus_module._fused_features
+
+        def counted(*args: object) -> torch.Tensor:
+            calls.append(1)
+            return kernel(*args)  # type: ignore[arg-type]
+
+        monkeypatch.setattr(focus_module, "_fused_features", counted)
+        assert torch.equal(focus_features(x, part), fused) and len(calls) == 1
+        # (check_trace would run the function again untraced, through the kernel)
+        traced = torch.jit.trace(
+            lambda frames: focus_features(frames, part), (x,), check_trace=False
+        )
+        assert len(calls) == 1  # tracing took the torch path
+        assert torch.equal(traced(x), reference) and len(calls) == 1
 
     def test_worker_threads_follow_torchs_thread_count(self, torch_threads: None) -> None:
         # Each chunk of a batch but the last goes to the kernel's pool, whose
