@@ -50,13 +50,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tifffile
 import torch
 from torch import nn
 from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
+from microdepth._errors import ConfigError, InputError, MicrodepthError
 from microdepth._predictions import (
     CSV_COLUMNS,
     TRACK_COLUMNS,
@@ -67,7 +66,7 @@ from microdepth._predictions import (
 )
 from microdepth.calibration import calibrated_sigma, fallback_sigma
 from microdepth.data import PreparedFrame, prepare_frame
-from microdepth.io import list_frames, read_frame, read_tiff_page, to_gray
+from microdepth.io import list_frames, read_frame, read_tiff_page, tiff_page_count, to_gray
 from microdepth.models import DepthRegressor, inference_form, model_spec
 from microdepth.physics import locate_robots
 from microdepth.physics.quality import (
@@ -508,21 +507,6 @@ class DepthEstimator:
         return row0, col0, row1, col1
 
 
-def _tiff_pages(path: Path) -> int:
-    """Number of pages of a TIFF file."""
-    try:
-        with tifffile.TiffFile(path) as tif:
-            n_pages = len(tif.pages)
-    except Exception as exc:  # tifffile raises many types for damaged files
-        if not path.is_file():
-            problem = "no such file" if not path.exists() else "not a regular file"
-            raise FrameError(path, problem) from None
-        raise FrameError(path, f"unreadable TIFF ({exc})") from None
-    if n_pages == 0:
-        raise FrameError(path, "TIFF file holds no image")
-    return n_pages
-
-
 def _frames_of(path: Path) -> Iterator[tuple[int | None, np.ndarray | FailedInput]]:
     """(frame index, frame) of a file: one for an image, one per page for a TIFF stack.
 
@@ -533,7 +517,7 @@ def _frames_of(path: Path) -> Iterator[tuple[int | None, np.ndarray | FailedInpu
         if path.suffix.lower() not in (".tif", ".tiff"):
             yield 0, read_frame(path)
             return
-        n_pages = _tiff_pages(path)
+        n_pages = tiff_page_count(path)
     except MicrodepthError as exc:
         yield None, FailedInput(str(path), None, _problem(exc))
         return

@@ -8,6 +8,7 @@ type, bit depth or colour layout. Numbers written as text are read by one rule,
 from microdepth.io._datasets import read_dataset
 from microdepth.io._frames import (
     FRAME_SUFFIXES,
+    TIFF_SUFFIXES,
     list_frames,
     quiet_opencv,
     read_frame,
@@ -15,6 +16,7 @@ from microdepth.io._frames import (
     read_stack,
     read_tiff_page,
     stack_frames,
+    tiff_page_count,
     to_gray,
 )
 from microdepth.io._index import DatasetIndex
@@ -23,6 +25,7 @@ from microdepth.io._writers import atomic_write_text, write_csv
 
 __all__ = [
     "FRAME_SUFFIXES",
+    "TIFF_SUFFIXES",
     "DatasetIndex",
     "atomic_write_text",
     "list_frames",
@@ -35,6 +38,7 @@ __all__ = [
     "read_stack",
     "read_tiff_page",
     "stack_frames",
+    "tiff_page_count",
     "to_gray",
     "write_csv",
 ]

@@ -14,8 +14,13 @@ import tifffile
 
 from microdepth._errors import FrameError
 
-#: File suffixes read as frames (lower case, with the dot).
-FRAME_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
+#: File suffixes read as frames (lower case, with the dot): the one list of
+#: image files that `predict`, `watch`'s folders, datasets and the napari
+#: reader take; TIFF through tifffile, the others through OpenCV.
+FRAME_SUFFIXES = (
+    ".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff",
+    ".pgm", ".ppm", ".pbm", ".pnm", ".webp", ".gif",
+)  # fmt: skip
 #: Suffixes of files read with tifffile.
 TIFF_SUFFIXES = (".tif", ".tiff")
 
@@ -25,7 +30,9 @@ def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
 
     Parameters
     ----------
-    image : (H, W), (H, W, 3) or (H, W, 4) ndarray
+    image : (H, W), (H, W, 3), (H, W, 4), (3, H, W) or (4, H, W) ndarray
+        Channels-first colour (a planar RGB TIFF page) is taken as colour
+        when H and W are both above 4 and the last axis is not 3 or 4.
         uint8 is divided by 255, uint16 by 65535, other integers by their dtype
         maximum; float data must be finite and is taken as is when it lies in
         [0, 1], otherwise it is rescaled from its own min..max to 0..1. Colour
@@ -43,6 +50,9 @@ def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
     np.float32(1.0)
     """
     arr = np.asarray(image)
+    if arr.ndim == 3 and arr.shape[2] not in (3, 4) and arr.shape[0] in (3, 4):
+        if min(arr.shape[1:]) > 4:  # planar colour: (C, H, W) -> (H, W, C)
+            arr = np.moveaxis(arr, 0, -1)
     if arr.dtype == bool or not (
         np.issubdtype(arr.dtype, np.integer) or np.issubdtype(arr.dtype, np.floating)
     ):
@@ -63,7 +73,7 @@ def to_gray(image: np.ndarray, *, source: object = "array") -> np.ndarray:
         raise FrameError(
             source,
             f"array of shape {arr.shape} ({arr.ndim}-D) is not one frame; expected (H, W) gray "
-            "or (H, W, 3|4) colour",
+            "or (H, W, 3|4) / (3|4, H, W) colour",
         )
     if arr_gray.size == 0 or min(arr_gray.shape) < 2:
         raise FrameError(source, f"image of shape {arr_gray.shape} is too small; need at least 2x2")
@@ -226,22 +236,35 @@ def read_tiff_page(path: str | os.PathLike[str], page: int) -> np.ndarray:
     return to_gray(arr, source=name)
 
 
-def read_stack(path: str | os.PathLike[str]) -> np.ndarray:
-    """Read every page of a TIFF z-stack as a float32 (N, H, W) array in [0, 1].
+def tiff_page_count(path: str | os.PathLike[str]) -> int:
+    """Number of pages of a TIFF file (at least 1).
 
-    Each page is converted on its own with `to_gray`; pages must share one size.
+    Raises
+    ------
+    FrameError
+        For a missing or damaged file, or one that holds no image.
     """
     p = Path(path)
     try:
         with tifffile.TiffFile(p) as tif:
             n_pages = len(tif.pages)
-    except Exception as exc:
+    except Exception as exc:  # tifffile raises many types for damaged files
         if not p.is_file():
             problem = "no such file" if not p.exists() else "not a regular file"
             raise FrameError(p, problem) from None
         raise FrameError(p, f"unreadable TIFF ({exc})") from None
     if n_pages == 0:
         raise FrameError(p, "TIFF file holds no image")
+    return n_pages
+
+
+def read_stack(path: str | os.PathLike[str]) -> np.ndarray:
+    """Read every page of a TIFF z-stack as a float32 (N, H, W) array in [0, 1].
+
+    Each page is converted on its own with `to_gray`; pages must share one size.
+    """
+    p = Path(path)
+    n_pages = tiff_page_count(p)
     frames = [read_tiff_page(p, i) for i in range(n_pages)]
     shapes = sorted({f.shape for f in frames})
     if len(shapes) != 1:

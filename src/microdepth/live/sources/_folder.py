@@ -1,0 +1,191 @@
+"""A folder a camera writes frames into, polled until an idle timeout."""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from microdepth._errors import ConfigError, FrameError, InputError
+from microdepth.io import FRAME_SUFFIXES, read_image
+from microdepth.live.sources._base import Frame, FrameSource, _positive
+
+
+def _natural_key(name: str) -> list[Any]:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+class FolderSource(FrameSource):
+    """Frames written into a folder, taken as they are completed.
+
+    Each poll lists the frame files not yet taken (by suffix; hidden files and
+    temporary names such as ``x.png.tmp`` never match) in natural name order
+    (``img2`` before ``img10``). A file is taken once its size and mtime are
+    unchanged for ``settle_s`` and it decodes completely. Every file that
+    appears gives exactly one frame: one still undecodable or empty
+    ``give_up_s`` after it stopped changing is yielded as a bad frame
+    (``problem`` set) and listed in ``skipped``. The idle timeout counts from
+    the last change seen (a new file, a file that grew, a frame taken); a file
+    waiting unchanged does not hold it off, and the files still pending when
+    it fires get their verdict then. A writer that renames a temporary file
+    is seen only once complete.
+
+    Parameters
+    ----------
+    path : path-like
+        The folder (must exist).
+    existing : bool
+        Also take the files already there at the start; False: only new ones.
+    poll_s : float
+        Time between polls of the folder.
+    settle_s : float
+        How long a file must stay unchanged before it is read.
+    idle_timeout_s : float or None
+        Stop when nothing has changed for this long; None waits for `stop`.
+    give_up_s : float
+        Report a file as bad once it stays undecodable or empty this long.
+    clock : {"mtime", "arrival"}
+        Frame time from the file's mtime or from when it was taken; seconds
+        from the first frame.
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        *,
+        existing: bool = True,
+        poll_s: float = 0.05,
+        settle_s: float = 0.05,
+        idle_timeout_s: float | None = 10.0,
+        give_up_s: float = 2.0,
+        clock: str = "mtime",
+    ) -> None:
+        self.path = Path(path)
+        if not self.path.is_dir():
+            raise InputError(f"{self.path}: no such folder to watch")
+        self.poll_s = float(_positive("poll_s", poll_s) or 0.0)
+        self.settle_s = float(settle_s)
+        if not (math.isfinite(self.settle_s) and self.settle_s >= 0):
+            raise ConfigError(f"settle_s must be 0 or more seconds, got {settle_s!r}")
+        self.idle_timeout_s = _positive("idle_timeout_s", idle_timeout_s, allow_none=True)
+        self.give_up_s = float(_positive("give_up_s", give_up_s) or 0.0)
+        if clock not in ("mtime", "arrival"):
+            raise ConfigError(f"clock must be 'mtime' or 'arrival', got {clock!r}")
+        self.clock = clock
+        self._suffixes = {s.lower() for s in FRAME_SUFFIXES}
+        self._taken: set[str] = set()
+        if not existing:
+            self._taken.update(p.name for p in self._candidates())
+        #: Files reported as bad (never decoded, or stayed empty), with the problem.
+        self.skipped: list[tuple[str, str]] = []
+        self._stop = threading.Event()
+        self._index = 0
+        self._t0: float | None = None
+
+    def stop(self) -> None:
+        """Make the iteration end at its next poll (callable from another thread)."""
+        self._stop.set()
+
+    close = stop
+
+    def _candidates(self) -> list[Path]:
+        try:
+            entries = list(os.scandir(self.path))
+        except OSError as exc:
+            raise InputError(f"{self.path}: cannot list the folder ({exc})") from None
+        out = []
+        for entry in entries:
+            name = entry.name
+            if name.startswith(".") or name in self._taken:
+                continue
+            if os.path.splitext(name)[1].lower() in self._suffixes and entry.is_file():
+                out.append(Path(entry.path))
+        return sorted(out, key=lambda p: _natural_key(p.name))
+
+    def _take(self, name: str, mtime_ns: int, image: np.ndarray | None, problem: str = "") -> Frame:
+        """The frame of one file, good (``image``) or bad (``problem``)."""
+        self._taken.add(name)
+        stamp = mtime_ns / 1e9 if self.clock == "mtime" else time.time()
+        if self._t0 is None:
+            self._t0 = stamp
+        if image is None:
+            self.skipped.append((name, problem))
+            image = np.zeros((0, 0), np.uint8)
+        frame = Frame(self._index, stamp - self._t0, image, name, problem)
+        self._index += 1
+        return frame
+
+    def _verdict(
+        self, path: Path, size: int, mtime_ns: int, quiet_s: float, *, final: bool = False
+    ) -> Frame | None:
+        """The file's frame once it decodes or is given up (``final``: now); else None."""
+        give_up = final or quiet_s >= self.give_up_s
+        when = "when the watch ended" if final else f"{quiet_s:.1f} s after its last change"
+        if size == 0:
+            return self._take(path.name, mtime_ns, None, f"empty file {when}") if give_up else None
+        try:
+            image = read_image(path)
+        except FrameError as exc:
+            return (
+                self._take(path.name, mtime_ns, None, f"{exc.problem} {when}") if give_up else None
+            )
+        return self._take(path.name, mtime_ns, image)
+
+    def __iter__(self) -> Iterator[Frame]:
+        # name -> (size, mtime_ns, monotonic time the pair was first seen)
+        seen: dict[str, tuple[int, int, float]] = {}
+        last_change = time.monotonic()
+        while not self._stop.is_set():
+            progressed = False
+            candidates = self._candidates()
+            listed = {p.name for p in candidates}
+            for gone in [name for name in seen if name not in listed]:
+                del seen[gone]  # deleted or renamed before it was complete
+            for path in candidates:
+                try:
+                    st = path.stat()
+                except FileNotFoundError:  # renamed or deleted meanwhile
+                    seen.pop(path.name, None)
+                    continue
+                now = time.monotonic()
+                state = (st.st_size, st.st_mtime_ns)
+                before = seen.get(path.name)
+                if before is None or before[:2] != state:
+                    seen[path.name] = (*state, now)
+                    last_change = now  # a file being written counts as activity
+                    continue
+                if now - before[2] < self.settle_s:
+                    continue
+                frame = self._verdict(path, *state, now - before[2])
+                if frame is None:
+                    continue
+                seen.pop(path.name, None)
+                yield frame
+                progressed = True
+                last_change = time.monotonic()
+                if self._stop.is_set():
+                    return
+            if progressed:
+                continue
+            if (
+                self.idle_timeout_s is not None
+                and time.monotonic() - last_change >= self.idle_timeout_s
+            ):
+                yield from self._last_verdicts(seen)
+                return
+            self._stop.wait(self.poll_s)
+
+    def _last_verdicts(self, pending: dict[str, tuple[int, int, float]]) -> Iterator[Frame]:
+        """One frame for each file still pending when the watch ends."""
+        for name in sorted(pending, key=_natural_key):
+            size, mtime_ns, _ = pending[name]
+            frame = self._verdict(self.path / name, size, mtime_ns, 0.0, final=True)
+            if frame is not None:
+                yield frame
