@@ -65,6 +65,30 @@ def test_reader_opens_the_shipped_frames_and_an_otmr_folder(tmp_path: Path) -> N
     assert get_reader(str(tmp_path / "labels.txt")) is None
 
 
+def test_reader_shows_why_it_could_not_read_a_labels_file(tmp_path: Path) -> None:
+    """A labels file with a decimal comma was dropped without a word: no depths, no message."""
+    import cv2
+    from napari.utils.notifications import notification_manager
+
+    for k, name in enumerate(["a.png", "b.png"]):
+        cv2.imwrite(str(tmp_path / name), np.full((20, 30), 40 * (k + 1), np.uint8))
+    (tmp_path / "labels.txt").write_text("a.png 0 1.5\nb.png 0 2,5\n")
+    before = len(notification_manager.records)
+    ((data, kwargs, _),) = read_folder(str(tmp_path))
+    shown = [n.message for n in notification_manager.records[before:] if n.type == "warning"]
+    assert len(shown) == 1 and "\n" not in shown[0]
+    assert "labels.txt line 2: depth '2,5' is not a plain number: decimal commas" in shown[0]
+    assert kwargs["metadata"]["labels_problem"] == shown[0]
+    assert kwargs["metadata"]["depth_um"] is None and data.shape[0] == 2  # the frames still open
+    # a folder without a labels file opens with no message
+    (tmp_path / "labels.txt").unlink()
+    before = len(notification_manager.records)
+    ((_, kwargs, _),) = read_folder(str(tmp_path))
+    assert (
+        len(notification_manager.records) == before and kwargs["metadata"]["labels_problem"] == ""
+    )
+
+
 def test_widget_estimates_the_frames_and_draws_their_grids(
     small_model: SmallModel, qtbot: object, tmp_path: Path
 ) -> None:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import threading
 import time
 import types
@@ -12,7 +13,8 @@ import numpy as np
 import pytest
 import tifffile
 
-from microdepth._errors import ConfigError, InputError
+from microdepth._errors import ConfigError, FrameError, InputError
+from microdepth.io import list_frames
 from microdepth.live._mmcore import optional_import
 from microdepth.live.sources import (
     FolderSource,
@@ -280,3 +282,120 @@ def test_open_source_chooses_by_spec(tmp_path: Path) -> None:
         open_source(tmp_path / "data.npy")
     with pytest.raises(ConfigError, match="does not take these options"):
         open_source(tmp_path, fps=10)
+
+
+# --------------------------------------------------------------------------- regressions
+
+
+def test_a_growing_tiff_stack_is_followed_until_it_stays_unchanged(tmp_path: Path) -> None:
+    """Only the pages there at the start were read; the appended ones were lost."""
+    stack = gradient_frames(5, dtype=np.uint16)
+    path = tmp_path / "growing.tif"
+    tifffile.imwrite(path, stack[:2])
+
+    def camera() -> None:
+        for page in stack[2:]:
+            time.sleep(0.25)
+            tifffile.imwrite(path, page, append=True)
+
+    writer = threading.Thread(target=camera)
+    source = TiffStackSource(path, idle_timeout_s=1.0, poll_s=0.02)
+    writer.start()
+    frames = list(source)
+    writer.join()
+    assert [f.name for f in frames] == [f"growing.tif[{k}]" for k in range(5)]
+    for frame, page in zip(frames, stack, strict=True):
+        np.testing.assert_array_equal(frame.image, page)
+    assert [f.time_s for f in frames] == [0.0, 1.0, 2.0, 3.0, 4.0]
+    # not followed (the library's default): the pages there at the start
+    assert len(list(TiffStackSource(path))) == 5
+    # a finished recording (unchanged for an hour by its mtime) ends after its last page
+    os.utime(path, (time.time() - 3600, time.time() - 3600))
+    start = time.monotonic()
+    assert len(list(TiffStackSource(path, idle_timeout_s=30.0))) == 5
+    assert time.monotonic() - start < 10.0
+
+
+def test_a_video_that_decodes_to_no_frame_is_an_error_naming_it(tmp_path: Path) -> None:
+    """It gave no frame, no message, and ``watch`` exited 0."""
+    path = tmp_path / "empty.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48), False)
+    assert writer.isOpened()
+    writer.release()  # a container with no frame in it, which OpenCV opens
+    with pytest.raises(FrameError, match=r"empty\.avi: .*decodes no frame"):
+        list(VideoSource(path))
+
+
+def test_a_file_gets_a_frame_for_each_version_of_it(tmp_path: Path) -> None:
+    """A file reported bad, then completed, and a processed file rewritten, got no new row."""
+    frames = gradient_frames(3)
+    (tmp_path / "a.png").write_bytes(png_bytes(frames[0]))
+    data = png_bytes(frames[1])
+    (tmp_path / "b.png").write_bytes(data[: len(data) // 2])  # half written, a long pause
+
+    def camera() -> None:
+        time.sleep(0.8)  # b.png has been given up by now
+        (tmp_path / "b.png").write_bytes(data)
+        time.sleep(0.3)
+        (tmp_path / "a.png").write_bytes(png_bytes(frames[2]))  # a new frame, same name
+
+    source = FolderSource(tmp_path, poll_s=0.02, settle_s=0.05, idle_timeout_s=1.0, give_up_s=0.3)
+    writer = threading.Thread(target=camera)
+    writer.start()
+    got = list(source)
+    writer.join()
+    assert [(f.name, bool(f.problem)) for f in got] == [
+        ("a.png", False), ("b.png", True), ("b.png", False), ("a.png", False),
+    ]  # fmt: skip
+    np.testing.assert_array_equal(got[2].image, frames[1])
+    np.testing.assert_array_equal(got[3].image, frames[2])
+    assert [f.index for f in got] == [0, 1, 2, 3]
+
+
+def test_every_readable_image_suffix_is_taken_and_others_are_noted_once(tmp_path: Path) -> None:
+    """.pgm, .webp and .gif files were skipped without a word although predict reads them."""
+    frames = gradient_frames(3)
+    cv2.imwrite(str(tmp_path / "f1.pgm"), frames[0])
+    cv2.imwrite(str(tmp_path / "f2.webp"), frames[1], [cv2.IMWRITE_WEBP_QUALITY, 101])
+    cv2.imwrite(str(tmp_path / "f3.gif"), cv2.cvtColor(frames[2], cv2.COLOR_GRAY2BGR))
+    (tmp_path / "notes.txt").write_text("not a frame")
+    (tmp_path / "f4.png.tmp").write_bytes(b"a frame being written, under a temporary name")
+    notes: list[str] = []
+    source = FolderSource(tmp_path, poll_s=0.02, settle_s=0.0, idle_timeout_s=0.3,
+                          on_note=notes.append)  # fmt: skip
+    got = list(source)
+    assert [f.name for f in got] == ["f1.pgm", "f2.webp", "f3.gif"]
+    assert not any(f.problem for f in got)
+    np.testing.assert_array_equal(got[0].image, frames[0])  # lossless
+    np.testing.assert_array_equal(got[1].image[..., 0], frames[1])
+    assert len(notes) == 1 and "notes.txt: not read (suffix '.txt'" in notes[0]
+    assert source.notes == notes  # once, although the folder was polled many times
+    # predict lists the same files, by the same list of suffixes
+    assert [p.name for p in list_frames([tmp_path])] == ["f1.pgm", "f2.webp", "f3.gif"]
+
+
+def test_folder_frame_times_are_never_negative_nor_frozen_by_a_future_file(
+    tmp_path: Path,
+) -> None:
+    """An old file gave a negative time_s; a future one held every later time at its own."""
+    now = time.time()
+    frames = gradient_frames(4)
+    mtimes = {
+        "f1.png": now - 10.0,
+        "f2.png": now - 86400.0,
+        "f3.png": now + 3e7,
+        "f4.png": now - 5.0,
+    }
+    for (name, mtime), frame in zip(mtimes.items(), frames, strict=True):
+        (tmp_path / name).write_bytes(png_bytes(frame))
+        os.utime(tmp_path / name, (mtime, mtime))
+    start = time.time()
+    got = list(FolderSource(tmp_path, poll_s=0.02, settle_s=0.0, idle_timeout_s=0.3))
+    elapsed = time.time() - start
+    times = [f.time_s for f in got]
+    assert [f.name for f in got] == list(mtimes)
+    assert times[0] == 0.0 and times[1] == 0.0  # the old file: not before the first
+    # the future file counts as taken when read, 10 s (and the watch's run time) after f1
+    assert 10.0 <= times[2] <= 10.0 + elapsed + 1.0
+    assert times[3] == times[2]  # the next file is not held 1 year ahead
+    assert times == sorted(times)

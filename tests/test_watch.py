@@ -5,9 +5,10 @@ from __future__ import annotations
 import csv
 import io
 import math
+import os
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -19,6 +20,7 @@ import tifffile
 from microdepth import DepthEstimator
 from microdepth._errors import ConfigError, InputError
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
+from microdepth.live.sources import Frame, FrameSource
 from microdepth.simulate import create_robot, render_scan
 from microdepth.tracking import DepthKalman, filter_series
 
@@ -165,10 +167,14 @@ def test_watch_command_on_a_folder_being_written(
 
 def test_watch_command_options(run_dir: Path, tmp_path: Path, run_cli: RunCli) -> None:
     tifffile.imwrite(tmp_path / "rec.tif", np.stack(frames_of(run_dir)[:2]))
+    an_hour_ago = time.time() - 3600.0  # a finished recording: followed no longer
+    os.utime(tmp_path / "rec.tif", (an_hour_ago, an_hour_ago))
     base = ["watch", str(tmp_path / "rec.tif"), "--checkpoint", str(run_dir / "run")]
     assert run_cli("_watch", [*base, "--no-track", "--csv", str(tmp_path / "o.csv")]) == 0
     assert all(r["filtered_depth_um"] == "" for r in read_rows(tmp_path / "o.csv"))
-    assert run_cli("_watch", [*base, "--idle-timeout", "3"]) == 2  # not a folder
+    (tmp_path / "one.png").write_bytes(png(frames_of(run_dir)[0]))
+    one = ["watch", str(tmp_path / "one.png"), "--checkpoint", str(run_dir / "run")]
+    assert run_cli("_watch", [*one, "--idle-timeout", "3"]) == 2  # one image: nothing to wait for
     with pytest.raises(ConfigError, match="--new-only"):
         open_live_source(tmp_path / "rec.tif", new_only=True)
     assert open_live_source(tmp_path / "rec.tif", fps=20.0).interval_s == 0.05  # type: ignore[attr-defined]
@@ -223,11 +229,25 @@ def test_a_file_that_never_decodes_gets_a_bad_frame_row_and_exit_status_1(
     assert "1 unreadable file(s)" in capsys.readouterr().err
 
 
+class StartOnReady(io.StringIO):
+    """A log that starts a thread once `watch` says it is ready (the model warm)."""
+
+    def __init__(self, thread: threading.Thread) -> None:
+        super().__init__()
+        self.thread = thread
+
+    def write(self, text: str) -> int:
+        if "ready" in text and not self.thread.is_alive():
+            self.thread.start()
+        return super().write(text)
+
+
 def test_a_writer_that_pauses_longer_than_the_give_up_time(run_dir: Path, tmp_path: Path) -> None:
-    """Half a PNG, a 3 s pause, the rest: a bad frame at --give-up 2, a good one at 5."""
+    """Half a PNG, a 3 s pause, the rest: at --give-up 2 a bad frame, then (the file
+    changed again: it used to stay bad for ever) its good one; at 5 the good one alone."""
     frames = frames_of(run_dir)
     est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
-    for give_up, expected in ((2.0, "bad_frame"), (5.0, "ok")):
+    for give_up, expected in ((2.0, ["bad_frame", "ok"]), (5.0, ["ok"])):
         folder = tmp_path / f"give_up_{give_up:g}"
         folder.mkdir()
         data = png(frames[2])
@@ -240,14 +260,14 @@ def test_a_writer_that_pauses_longer_than_the_give_up_time(run_dir: Path, tmp_pa
                 fh.write(data[len(data) // 2 :])
 
         writer = threading.Thread(target=slow_writer)
-        writer.start()
         source = open_live_source(folder, idle_timeout_s=6.0, give_up_s=give_up)
         rows: list[LiveRow] = []
-        watch(source, est, on_row=rows.append)
+        watch(source, est, on_row=rows.append, log=StartOnReady(writer))  # after the warm-up
         writer.join()
-        assert [(r.name, r.status) for r in rows] == [("slow.png", expected)], give_up
-        if expected == "bad_frame":
+        assert [(r.name, r.status) for r in rows] == [("slow.png", e) for e in expected]
+        if expected[0] == "bad_frame":
             assert "after its last change" in rows[0].detail
+        assert rows[-1].depth_um == pytest.approx(est.predict(frames[2]), abs=1e-5)
 
 
 def test_an_empty_file_ends_as_a_bad_frame_and_the_idle_timeout_fires(
@@ -305,3 +325,83 @@ def test_watch_says_when_it_is_ready_after_warming_up(run_dir: Path, tmp_path: P
     assert events[0].startswith("predict (")  # the dummy frame, before the line
     assert events[1] == "log watching rec.tif (model physics-cnn, ready)"
     assert events[2:] == [f"predict {size}"] * 2
+
+
+def test_a_video_with_no_decodable_frame_exits_2_naming_it(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
+) -> None:
+    """It printed "0 frame(s)" and exited 0."""
+    path = tmp_path / "empty.avi"
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"MJPG"), 10.0, (64, 48), False)
+    writer.release()
+    argv = ["watch", str(path), "--checkpoint", str(run_dir / "run"), "--device", "cpu"]
+    assert run_cli("_watch", argv) == 2
+    (line,) = [x for x in capsys.readouterr().out.splitlines() if "error" in x]
+    assert "empty.avi: OpenCV opens this video but decodes no frame" in line
+
+
+def test_planar_rgb_tiff_is_read_as_colour_and_every_bad_frame_counts(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
+) -> None:
+    """A (3, H, W) page gave only bad_frame rows, counted as 0 unreadable, exit status 0."""
+    frame = frames_of(run_dir)[3]
+    planar = np.stack([frame, frame, frame])  # gray in R, G and B, channels first
+    tifffile.imwrite(tmp_path / "rgb.tif", planar, photometric="rgb", planarconfig="separate")
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    rows: list[LiveRow] = []
+    summary = watch(tmp_path / "rgb.tif", est, on_row=rows.append)
+    assert [r.status for r in rows] == ["ok"] and summary.n_bad_frames == 0
+    # 0.299 + 0.587 + 0.114 = 1: the gray frame again, to float32 rounding
+    assert rows[0].depth_um == pytest.approx(est.predict(frame), abs=1e-4)
+    # a frame that is read but cannot be used (1 x 1 pixel) counts as bad too
+    folder = tmp_path / "camera"
+    folder.mkdir()
+    (folder / "a.png").write_bytes(png(frame))
+    (folder / "b_tiny.png").write_bytes(png(np.full((1, 1), 90, np.uint8)))
+    argv = ["watch", str(folder), "--checkpoint", str(run_dir / "run"), "--quiet"]
+    argv += ["--idle-timeout", "0.3", "--device", "cpu"]
+    assert run_cli("_watch", argv) == 1
+    assert "bad_frame 1, ok 1; 1 bad frame(s), 0 unreadable file(s)" in capsys.readouterr().err
+
+
+def test_watch_notes_files_it_does_not_read_once(
+    run_dir: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str], run_cli: RunCli
+) -> None:
+    """A .pgm frame was skipped without a word; now it is read, and a .txt is noted once."""
+    frame = frames_of(run_dir)[1]
+    cv2.imwrite(str(tmp_path / "f1.pgm"), frame)
+    (tmp_path / "notes.txt").write_text("not a frame")
+    out = tmp_path / "rows.csv"
+    argv = ["watch", str(tmp_path), "--checkpoint", str(run_dir / "run"), "--quiet"]
+    argv += ["--idle-timeout", "0.5", "--device", "cpu", "--csv", str(out)]
+    assert run_cli("_watch", argv) == 0  # rows.csv: written into the folder, noted once too
+    assert [r["name"] for r in read_rows(out)] == ["f1.pgm"]
+    err = capsys.readouterr().err.splitlines()
+    assert len([x for x in err if "notes.txt: not read" in x]) == 1
+    assert len([x for x in err if "rows.csv: not read" in x]) == 1
+
+
+class BackwardClock(FrameSource):
+    """Three frames whose own times go negative and back (a camera clock reset)."""
+
+    def __init__(self, image: np.ndarray) -> None:
+        self.image = image
+
+    def __iter__(self) -> Iterator[Frame]:
+        for k, t in enumerate([5.0, -100.0, 5.5]):
+            yield Frame(k, t, self.image, f"f{k}")
+
+
+def test_watch_times_never_go_negative_or_back(run_dir: Path) -> None:
+    """A frame time before the earlier frames' was written as a negative time_s."""
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu")
+    rows: list[LiveRow] = []
+    watch(BackwardClock(frames_of(run_dir)[2]), est, on_row=rows.append)
+    assert [r.time_s for r in rows] == [5.0, 5.0, 5.5]
+    # the filter saw dt = 0, then 0.5 s: its sigma after frame 2 as for those times
+    sigma = np.array([r.sigma_um for r in rows])
+    sigma = np.where(np.isfinite(sigma), sigma, fallback_sigma(est))
+    times = np.array([5.0, 5.0, 5.5])
+    ref_d, ref_s = filter_series(np.array([r.depth_um for r in rows]), sigma, times)
+    np.testing.assert_allclose([r.filtered_depth_um for r in rows], ref_d, rtol=1e-9)
+    np.testing.assert_allclose([r.filtered_sigma_um for r in rows], ref_s, rtol=1e-9)

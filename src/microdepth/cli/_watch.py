@@ -21,8 +21,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
             "writes frames into (watched until --idle-timeout or Ctrl-C), a video file, a "
             "multi-page TIFF, mmcore:[CONFIG] for Micro-Manager's core (needs pymmcore-plus: "
             "the current camera of a configuration file) or mm:[PORT] for the Micro-Manager "
-            "application (needs pycromanager). A file of a folder that never decodes gets a "
-            "bad_frame row; their count is printed at the end and makes the exit status 1. "
+            "application (needs pycromanager). A frame that cannot be read or used (a file of a "
+            "folder that never decodes, say) gets a bad_frame row; their count is printed at "
+            "the end and makes the exit status 1. "
             "--csv appends one row per frame, flushed as it is written."
         ),
     )
@@ -54,8 +55,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--idle-timeout",
         type=nonnegative_float,
-        help="folder, mmcore: or mm: stop after this many seconds without a new frame "
-        "(default 10; 0 waits for Ctrl-C)",
+        help="folder, TIFF stack, mmcore: or mm: stop after this many seconds without a new "
+        "frame (a TIFF stack: unchanged; default 10; 0 waits for Ctrl-C)",
     )
     p.add_argument(
         "--give-up",
@@ -97,9 +98,9 @@ def run(args: argparse.Namespace) -> int:
     counts = ", ".join(f"{k} {v}" for k, v in sorted(summary.statuses.items())) or "none"
     end = " (interrupted)" if summary.interrupted else ""
     where = f" -> {summary.csv_path}" if summary.csv_path else ""
-    bad = f"; {summary.n_bad_files} unreadable file(s)"
+    bad = f"; {summary.n_bad_frames} bad frame(s), {summary.n_bad_files} unreadable file(s)"
     print(
         f"{summary.n_frames} frame(s) in {summary.seconds:.1f} s: {counts}{bad}{where}{end}",
         file=sys.stderr,
     )
-    return 1 if summary.n_bad_files else 0
+    return 1 if summary.n_bad_frames else 0

@@ -42,6 +42,10 @@ from microdepth.live.sources import (
 from microdepth.predict import DepthEstimator
 from microdepth.tracking import DepthKalman
 
+#: Seconds a TIFF stack must stay unchanged before `open_live_source`'s
+#: following of it ends (as a folder's default idle timeout).
+TIFF_IDLE_TIMEOUT_S = 10.0
+
 #: Columns of the CSV `watch` appends to, in order.
 CSV_COLUMNS = (
     "frame",
@@ -82,8 +86,10 @@ class LiveRow:
 class WatchSummary:
     """What `watch` or `lock` did.
 
-    ``n_bad_files``: frames the source could not read at all (a file that never
-    decoded or stayed empty); ``stopped``: why a lock ended early, if it did.
+    ``n_bad_frames``: every ``bad_frame`` row, a frame the source could not
+    read or one the estimator could not use; ``n_bad_files``: those of them the
+    source could not read at all (a file that never decoded or stayed empty);
+    ``stopped``: why a lock ended early, if it did.
     """
 
     n_frames: int = 0
@@ -93,6 +99,7 @@ class WatchSummary:
     interrupted: bool = False
     seconds: float = 0.0
     n_bad_files: int = 0
+    n_bad_frames: int = 0
     n_moves: int = 0
     stopped: str = ""
 
@@ -209,10 +216,13 @@ def open_live_source(
     """`microdepth.live.sources.open_source` with the command line's options mapped per source.
 
     ``fps`` sets the frame times of a video or a TIFF stack; ``idle_timeout_s``
-    when a folder or Micro-Manager is given up; ``new_only`` makes a folder
-    skip the files already in it; ``give_up_s`` when a folder's file that does
-    not decode is reported as bad. An option the source has no use for is a
-    `ConfigError`, so that it is not silently ignored.
+    when a folder, Micro-Manager or a growing TIFF stack is given up (0 or
+    None: never for a folder or Micro-Manager; a TIFF stack is followed by
+    default with the folder's `TIFF_IDLE_TIMEOUT_S`, 0 following it until
+    Ctrl-C); ``new_only`` makes a folder skip the files already in it;
+    ``give_up_s`` when a folder's file that does not decode is reported as
+    bad. An option the source has no use for is a `ConfigError`, so that it
+    is not silently ignored.
     """
     probe = os.fspath(spec)
     kind = source_kind(probe)
@@ -226,9 +236,13 @@ def open_live_source(
             options["interval_s"] = 1.0 / fps
         else:
             raise ConfigError(f"{probe}: --fps applies to a video or a TIFF stack only")
+    if kind is TiffStackSource and idle_timeout_s is None:
+        idle_timeout_s = TIFF_IDLE_TIMEOUT_S
     if idle_timeout_s is not None:
-        if kind not in (FolderSource, MicroManagerSource, MMCoreSource):
-            raise ConfigError(f"{probe}: --idle-timeout applies to a folder, mmcore: or mm: only")
+        if kind not in (FolderSource, MicroManagerSource, MMCoreSource, TiffStackSource):
+            raise ConfigError(
+                f"{probe}: --idle-timeout applies to a folder, a TIFF stack, mmcore: or mm: only"
+            )
         options["idle_timeout_s"] = idle_timeout_s if idle_timeout_s > 0 else None
     if new_only or give_up_s is not None:
         if kind is not FolderSource:
@@ -271,6 +285,7 @@ def _run(
                 summary.n_frames += 1
                 summary.n_ok += row.status == "ok"
                 summary.n_bad_files += bool(frame.problem)
+                summary.n_bad_frames += row.status == "bad_frame"
                 summary.statuses[row.status] = summary.statuses.get(row.status, 0) + 1
                 for handle in handlers:
                     handle(row)
@@ -301,6 +316,8 @@ def _prepared(
     if max_frames is not None and int(max_frames) < 1:
         raise ConfigError(f"max_frames must be at least 1, got {max_frames!r}")
     src = source if isinstance(source, FrameSource) else open_source(source)
+    if log is not None and isinstance(src, FolderSource) and src.on_note is None:
+        src.on_note = lambda text: print(text, file=log, flush=True)
     _warm_up(est)
     if log is not None:
         spec = type(src).__name__ if isinstance(source, FrameSource) else os.fspath(source)
@@ -365,14 +382,14 @@ def watch(
         kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     writer = _CsvAppender(Path(csv_path)) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)
-    last_t = [-math.inf]
+    last_t = [0.0]
 
     def step(frame: Frame, measured: tuple[float, float, str, str], arrived: float) -> LiveRow:
         depth, sigma, status, detail = measured
         fd = fs = math.nan
+        t = max(float(frame.time_s), last_t[0])  # never negative, never back in time
+        last_t[0] = t
         if track and kalman is not None:
-            t = max(float(frame.time_s), last_t[0])
-            last_t[0] = t
             good = status == "ok" and math.isfinite(depth)
             if good and not math.isfinite(sigma) and kalman.measurement_sigma_um is None:
                 raise ConfigError(
@@ -382,7 +399,7 @@ def watch(
             fd, fs = kalman.update(depth if good else math.nan, sigma, t)
         latency = (time.perf_counter() - arrived) * 1e3
         return LiveRow(
-            frame.index, float(frame.time_s), frame.name, depth, sigma, status, fd, fs, latency,
+            frame.index, t, frame.name, depth, sigma, status, fd, fs, latency,
             detail,
         )  # fmt: skip
 

@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from napari.utils.notifications import show_warning
 
 from microdepth._errors import InputError, MicrodepthError
 from microdepth.io import list_frames, read_dataset, read_image, stack_frames
@@ -43,26 +44,44 @@ def get_reader(path: str | os.PathLike[str] | list[str]) -> Callable[..., list[L
     return None
 
 
+def _labelled(folder: Path) -> tuple[list[Path], list[float] | None, str]:
+    """(frame files, their depths or None, the labels' problem or "") of a folder.
+
+    A folder without a ``.txt`` has no labels: its frames in name order. One
+    whose labels file cannot be read (a depth with a decimal comma, say)
+    gives its frames the same way, with the problem in one line naming the
+    file and the line.
+    """
+    if not any(q.suffix.lower() == ".txt" and not q.name.startswith(".") for q in folder.iterdir()):
+        return list_frames([folder]), None, ""
+    try:
+        index = read_dataset(folder)
+    except MicrodepthError as exc:
+        problems = getattr(exc, "problems", None) or [str(exc)]
+        text = f"{folder}: labels not read, frames opened without depths: {'; '.join(problems)}"
+        return list_frames([folder]), None, text
+    return list(index.paths), [float(d) for d in index.depth_um], ""
+
+
 def read_folder(path: str | os.PathLike[str] | list[str]) -> list[LayerData]:
     """Frames of a folder as one image layer, in recording order.
 
     An OTMR folder (frames and a labels file) gives its frames in label order
     and the depths in ``metadata["depth_um"]``; any other folder of frames
-    gives them in name order (``depth_um`` None). ``metadata["files"]`` names
-    each frame.
+    gives them in name order (``depth_um`` None). A labels file that cannot
+    be read is shown as a napari warning, one line naming the file and line,
+    and kept in ``metadata["labels_problem"]``; the frames still open.
+    ``metadata["files"]`` names each frame.
     """
     folder = Path(path[0] if isinstance(path, list) else path)
-    depths: list[float] | None = None
-    try:
-        index = read_dataset(folder)
-        files = list(index.paths)
-        depths = [float(d) for d in index.depth_um]
-    except MicrodepthError:  # no labels: the frames alone
-        files = list_frames([folder])
+    files, depths, problem = _labelled(folder)
+    if problem:
+        show_warning(problem)
     if not files:
         raise InputError(f"{folder}: no frame files to open")
     stack = stack_frames([read_image(p) for p in files], source=folder)
     meta = {"files": [p.name for p in files], "depth_um": depths, "source": str(folder)}
+    meta["labels_problem"] = problem
     rgb = stack.ndim == 4 and stack.shape[-1] in (3, 4)
     return [(stack, {"name": folder.name, "metadata": meta, "rgb": rgb}, "image")]
 

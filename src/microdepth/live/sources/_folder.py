@@ -7,7 +7,7 @@ import os
 import re
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -22,27 +22,41 @@ def _natural_key(name: str) -> list[Any]:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
+#: (size in bytes, mtime in ns, inode) of a file: a change of any is a new version.
+_State = tuple[int, int, int]
+
+
 class FolderSource(FrameSource):
     """Frames written into a folder, taken as they are completed.
 
-    Each poll lists the frame files not yet taken (by suffix; hidden files and
-    temporary names such as ``x.png.tmp`` never match) in natural name order
-    (``img2`` before ``img10``). A file is taken once its size and mtime are
-    unchanged for ``settle_s`` and it decodes completely. Every file that
-    appears gives exactly one frame: one still undecodable or empty
-    ``give_up_s`` after it stopped changing is yielded as a bad frame
-    (``problem`` set) and listed in ``skipped``. The idle timeout counts from
-    the last change seen (a new file, a file that grew, a frame taken); a file
-    waiting unchanged does not hold it off, and the files still pending when
-    it fires get their verdict then. A writer that renames a temporary file
-    is seen only once complete.
+    Each poll lists the frame files (by suffix, `microdepth.io.FRAME_SUFFIXES`;
+    hidden files and temporary names such as ``x.png.tmp`` never match) in
+    natural name order (``img2`` before ``img10``). A file is taken once its
+    size and mtime are unchanged for ``settle_s`` and it decodes completely.
+    Every version of a file gives exactly one frame: one still undecodable
+    or empty ``give_up_s`` after it stopped changing is yielded as a bad frame
+    (``problem`` set) and listed in ``skipped``; a file that changes (size,
+    mtime or inode) after its frame, good or bad, is a new version and gives
+    another frame under the same name. The idle timeout counts from the last
+    change seen (a new file, a file that grew, a frame taken); a file waiting
+    unchanged does not hold it off, and the files still pending when it fires
+    get their verdict then. A writer that renames a temporary file is seen
+    only once complete. A file with another suffix is noted once (``notes``,
+    and ``on_note`` when set).
+
+    Frame times are seconds from the first frame, never negative and never
+    decreasing: with ``clock="mtime"`` from the file's mtime, where an mtime
+    after the moment the file is taken (a clock set wrong) counts as that
+    moment, and one before the previous frame's time (an old file) as that
+    time; with ``"arrival"`` from the monotonic clock when the file is taken.
 
     Parameters
     ----------
     path : path-like
         The folder (must exist).
     existing : bool
-        Also take the files already there at the start; False: only new ones.
+        Also take the files already there at the start; False: only new ones
+        (and new versions of the old ones).
     poll_s : float
         Time between polls of the folder.
     settle_s : float
@@ -52,8 +66,9 @@ class FolderSource(FrameSource):
     give_up_s : float
         Report a file as bad once it stays undecodable or empty this long.
     clock : {"mtime", "arrival"}
-        Frame time from the file's mtime or from when it was taken; seconds
-        from the first frame.
+        Frame time from the file's mtime or from when it was taken.
+    on_note : callable, optional
+        Called with each one-line note (a file not read for its suffix).
     """
 
     def __init__(
@@ -66,6 +81,7 @@ class FolderSource(FrameSource):
         idle_timeout_s: float | None = 10.0,
         give_up_s: float = 2.0,
         clock: str = "mtime",
+        on_note: Callable[[str], None] | None = None,
     ) -> None:
         self.path = Path(path)
         if not self.path.is_dir():
@@ -79,15 +95,20 @@ class FolderSource(FrameSource):
         if clock not in ("mtime", "arrival"):
             raise ConfigError(f"clock must be 'mtime' or 'arrival', got {clock!r}")
         self.clock = clock
+        self.on_note = on_note
+        #: One line for each file not read for its suffix, in the order seen.
+        self.notes: list[str] = []
+        self._noted: set[str] = set()
         self._suffixes = {s.lower() for s in FRAME_SUFFIXES}
-        self._taken: set[str] = set()
+        self._taken: dict[str, _State] = {}  # name -> the version its last frame came from
         if not existing:
-            self._taken.update(p.name for p in self._candidates())
+            self._taken.update((p.name, state) for p, state in self._candidates())
         #: Files reported as bad (never decoded, or stayed empty), with the problem.
         self.skipped: list[tuple[str, str]] = []
         self._stop = threading.Event()
         self._index = 0
         self._t0: float | None = None
+        self._last_t = 0.0
 
     def stop(self) -> None:
         """Make the iteration end at its next poll (callable from another thread)."""
@@ -95,7 +116,20 @@ class FolderSource(FrameSource):
 
     close = stop
 
-    def _candidates(self) -> list[Path]:
+    def _note(self, name: str) -> None:
+        """Note once that ``name`` is not read; a temporary name (``x.png.tmp``) is not noted."""
+        stem, suffix = os.path.splitext(name)
+        if name in self._noted or os.path.splitext(stem)[1].lower() in self._suffixes:
+            return
+        self._noted.add(name)
+        kind = f"suffix {suffix.lower()!r}" if suffix else "no suffix"
+        text = f"{self.path / name}: not read ({kind}; frames are {' '.join(FRAME_SUFFIXES)})"
+        self.notes.append(text)
+        if self.on_note is not None:
+            self.on_note(text)
+
+    def _candidates(self) -> list[tuple[Path, _State]]:
+        """Frame files with a version not taken yet, in natural name order, with their state."""
         try:
             entries = list(os.scandir(self.path))
         except OSError as exc:
@@ -103,67 +137,79 @@ class FolderSource(FrameSource):
         out = []
         for entry in entries:
             name = entry.name
-            if name.startswith(".") or name in self._taken:
+            if name.startswith("."):
                 continue
-            if os.path.splitext(name)[1].lower() in self._suffixes and entry.is_file():
-                out.append(Path(entry.path))
-        return sorted(out, key=lambda p: _natural_key(p.name))
+            try:
+                if not entry.is_file():
+                    continue
+                st = entry.stat()
+            except FileNotFoundError:  # renamed or deleted meanwhile
+                continue
+            if os.path.splitext(name)[1].lower() not in self._suffixes:
+                self._note(name)
+                continue
+            state = (st.st_size, st.st_mtime_ns, st.st_ino)
+            if self._taken.get(name) != state:
+                out.append((Path(entry.path), state))
+        return sorted(out, key=lambda item: _natural_key(item[0].name))
 
-    def _take(self, name: str, mtime_ns: int, image: np.ndarray | None, problem: str = "") -> Frame:
-        """The frame of one file, good (``image``) or bad (``problem``)."""
-        self._taken.add(name)
-        stamp = mtime_ns / 1e9 if self.clock == "mtime" else time.time()
+    def _stamp(self, mtime_ns: int) -> float:
+        """Seconds from the first frame of a frame taken now (see the class's frame times)."""
+        if self.clock == "mtime":
+            stamp = min(mtime_ns / 1e9, time.time())
+        else:
+            stamp = time.monotonic()
         if self._t0 is None:
             self._t0 = stamp
+        self._last_t = max(stamp - self._t0, self._last_t)
+        return self._last_t
+
+    def _take(
+        self, path: Path, state: _State, image: np.ndarray | None, problem: str = ""
+    ) -> Frame:
+        """The frame of one version of a file, good (``image``) or bad (``problem``)."""
+        self._taken[path.name] = state
         if image is None:
-            self.skipped.append((name, problem))
+            self.skipped.append((path.name, problem))
             image = np.zeros((0, 0), np.uint8)
-        frame = Frame(self._index, stamp - self._t0, image, name, problem)
+        frame = Frame(self._index, self._stamp(state[1]), image, path.name, problem)
         self._index += 1
         return frame
 
     def _verdict(
-        self, path: Path, size: int, mtime_ns: int, quiet_s: float, *, final: bool = False
+        self, path: Path, state: _State, quiet_s: float, *, final: bool = False
     ) -> Frame | None:
         """The file's frame once it decodes or is given up (``final``: now); else None."""
         give_up = final or quiet_s >= self.give_up_s
         when = "when the watch ended" if final else f"{quiet_s:.1f} s after its last change"
-        if size == 0:
-            return self._take(path.name, mtime_ns, None, f"empty file {when}") if give_up else None
+        if state[0] == 0:
+            return self._take(path, state, None, f"empty file {when}") if give_up else None
         try:
             image = read_image(path)
         except FrameError as exc:
-            return (
-                self._take(path.name, mtime_ns, None, f"{exc.problem} {when}") if give_up else None
-            )
-        return self._take(path.name, mtime_ns, image)
+            return self._take(path, state, None, f"{exc.problem} {when}") if give_up else None
+        return self._take(path, state, image)
 
     def __iter__(self) -> Iterator[Frame]:
-        # name -> (size, mtime_ns, monotonic time the pair was first seen)
-        seen: dict[str, tuple[int, int, float]] = {}
+        # name -> (state, monotonic time the state was first seen)
+        seen: dict[str, tuple[_State, float]] = {}
         last_change = time.monotonic()
         while not self._stop.is_set():
             progressed = False
             candidates = self._candidates()
-            listed = {p.name for p in candidates}
+            listed = {p.name for p, _ in candidates}
             for gone in [name for name in seen if name not in listed]:
                 del seen[gone]  # deleted or renamed before it was complete
-            for path in candidates:
-                try:
-                    st = path.stat()
-                except FileNotFoundError:  # renamed or deleted meanwhile
-                    seen.pop(path.name, None)
-                    continue
+            for path, state in candidates:
                 now = time.monotonic()
-                state = (st.st_size, st.st_mtime_ns)
                 before = seen.get(path.name)
-                if before is None or before[:2] != state:
-                    seen[path.name] = (*state, now)
+                if before is None or before[0] != state:
+                    seen[path.name] = (state, now)
                     last_change = now  # a file being written counts as activity
                     continue
-                if now - before[2] < self.settle_s:
+                if now - before[1] < self.settle_s:
                     continue
-                frame = self._verdict(path, *state, now - before[2])
+                frame = self._verdict(path, state, now - before[1])
                 if frame is None:
                     continue
                 seen.pop(path.name, None)
@@ -182,10 +228,9 @@ class FolderSource(FrameSource):
                 return
             self._stop.wait(self.poll_s)
 
-    def _last_verdicts(self, pending: dict[str, tuple[int, int, float]]) -> Iterator[Frame]:
+    def _last_verdicts(self, pending: dict[str, tuple[_State, float]]) -> Iterator[Frame]:
         """One frame for each file still pending when the watch ends."""
         for name in sorted(pending, key=_natural_key):
-            size, mtime_ns, _ = pending[name]
-            frame = self._verdict(self.path / name, size, mtime_ns, 0.0, final=True)
+            frame = self._verdict(self.path / name, pending[name][0], 0.0, final=True)
             if frame is not None:
                 yield frame
