@@ -370,6 +370,12 @@ def test_every_readable_image_suffix_is_taken_and_others_are_noted_once(tmp_path
     np.testing.assert_array_equal(got[1].image[..., 0], frames[1])
     assert len(notes) == 1 and "notes.txt: not read (suffix '.txt'" in notes[0]
     assert source.notes == notes  # once, although the folder was polled many times
+    # with only the new files taken, the old ones are still noted once, when polled
+    later: list[str] = []
+    FolderSource(tmp_path, existing=False, idle_timeout_s=0.2, on_note=later.append)
+    assert later == []  # not before the watch reads the folder
+    list(FolderSource(tmp_path, existing=False, idle_timeout_s=0.2, on_note=later.append))
+    assert later == notes
     # predict lists the same files, by the same list of suffixes
     assert [p.name for p in list_frames([tmp_path])] == ["f1.pgm", "f2.webp", "f3.gif"]
 

@@ -95,7 +95,7 @@ class FolderSource(FrameSource):
         if clock not in ("mtime", "arrival"):
             raise ConfigError(f"clock must be 'mtime' or 'arrival', got {clock!r}")
         self.clock = clock
-        self.on_note = on_note
+        self.on_note: Callable[[str], None] | None = None
         #: One line for each file not read for its suffix, in the order seen.
         self.notes: list[str] = []
         self._noted: set[str] = set()
@@ -103,6 +103,9 @@ class FolderSource(FrameSource):
         self._taken: dict[str, _State] = {}  # name -> the version its last frame came from
         if not existing:
             self._taken.update((p.name, state) for p, state in self._candidates())
+            self._noted.clear()  # noted at the first poll, not here
+            self.notes.clear()
+        self.on_note = on_note
         #: Files reported as bad (never decoded, or stayed empty), with the problem.
         self.skipped: list[tuple[str, str]] = []
         self._stop = threading.Event()
