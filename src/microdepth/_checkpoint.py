@@ -23,8 +23,10 @@ read and written as a `CheckpointMeta`:
     the smallest and largest training depth (outside which a prediction is
     refused as ``out_of_range``) and the most room one robot took in the
     training frames;
-``data``, ``z_step_um``, ``split``
-    the training dataset (an absolute path), its z step and the split;
+``data``, ``z_step_um``, ``split``, ``data_fingerprint``
+    the training dataset (an absolute path), its z step, the split and the
+    dataset's fingerprint (`microdepth.data.dataset_fingerprint`; null in
+    checkpoints written before it existed);
 ``metrics``, ``epoch``, ``config``, ...
     `RunMetrics`, the epoch of the weights, the training settings; a
     training checkpoint adds its `ResumeState`.
@@ -265,12 +267,16 @@ class ResumeState:
         The best epoch so far (0: none).
     best_val : float
         Its selection score (``inf`` when there is none).
+    elapsed_s : float
+        Seconds of the run's time budget the finished epochs used (0 for a
+        run without one, or written before it was kept).
     """
 
     optimizer: dict[str, Any]
     history: tuple[dict[str, float], ...] = ()
     best_epoch: int = 0
     best_val: float = math.inf
+    elapsed_s: float = 0.0
 
     def __post_init__(self) -> None:
         if not isinstance(self.optimizer, Mapping) or "param_groups" not in self.optimizer:
@@ -280,6 +286,10 @@ class ResumeState:
         if not _is_number(best):
             raise FieldError("best_val", "a number or null", self.best_val)
         object.__setattr__(self, "best_val", float(best))
+        elapsed = _optional_number("elapsed_s", self.elapsed_s, "a number >= 0 (s)")
+        if elapsed is None or elapsed < 0:
+            raise FieldError("elapsed_s", "a number >= 0 (s)", self.elapsed_s)
+        object.__setattr__(self, "elapsed_s", elapsed)
 
 
 def _depth_range(value: object) -> tuple[float, float] | None:
@@ -316,6 +326,9 @@ class CheckpointMeta:
         The z step given for a TIFF z-stack without one.
     split : Split or None
         The run's train/val/test split.
+    data_fingerprint : str or None
+        `microdepth.data.dataset_fingerprint` of ``data`` when the run was
+        trained (None: unknown).
     metrics : RunMetrics or None
     epoch : int or None
         The epoch the weights are from.
@@ -338,6 +351,7 @@ class CheckpointMeta:
     data: str | None = None
     z_step_um: float | None = None
     split: Split | None = None
+    data_fingerprint: str | None = None
     metrics: RunMetrics | None = None
     epoch: int | None = None
     weights_init: str | None = None
@@ -355,7 +369,7 @@ class CheckpointMeta:
             "z_step_um", self.z_step_um, "a number > 0 (um) or null", positive=True
         )
         object.__setattr__(self, "z_step_um", step)
-        for name in ("grid", "data", "weights_init"):
+        for name in ("grid", "data", "weights_init", "data_fingerprint"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, str):
                 raise FieldError(name, "a string or null", value)
@@ -425,6 +439,7 @@ class CheckpointMeta:
             data=record.get("data"),
             z_step_um=record.get("z_step_um"),
             split=split,
+            data_fingerprint=record.get("data_fingerprint"),
             metrics=metrics,
             epoch=record.get("epoch"),
             weights_init=record.get("weights_init"),
@@ -445,6 +460,7 @@ class CheckpointMeta:
             "data": self.data,
             "z_step_um": self.z_step_um,
             "split": None if self.split is None else self.split.to_dict(),
+            "data_fingerprint": self.data_fingerprint,
             "metrics": None if self.metrics is None else self.metrics.to_dict(),
             "epoch": self.epoch,
             "weights_init": self.weights_init,
@@ -456,6 +472,7 @@ class CheckpointMeta:
             out["history"] = [dict(h) for h in self.resume.history]
             out["best_epoch"] = self.resume.best_epoch
             out["best_val"] = self.resume.best_val
+            out["elapsed_s"] = self.resume.elapsed_s
         return out
 
 
@@ -469,6 +486,19 @@ def resolve_checkpoint(path: str | os.PathLike[str]) -> Path:
             p, "no such checkpoint; give a run folder holding model.safetensors or the file itself"
         )
     return p
+
+
+def is_checkpoint(path: str | os.PathLike[str]) -> bool:
+    """Whether ``path`` is a safetensors file with microdepth metadata (read: its header only)."""
+    p = Path(path)
+    if not p.is_file():
+        return False
+    try:
+        _check_header(p)
+        with safe_open(str(p), framework="pt", device="cpu") as fh:
+            return _META_KEY in (fh.metadata() or {})
+    except Exception:
+        return False
 
 
 def _check_header(path: Path) -> None:

@@ -23,6 +23,7 @@ import numpy as np
 from microdepth._errors import FieldError
 
 __all__ = [
+    "MIN_CALIBRATION_FRAMES",
     "UNCERTAINTY_KINDS",
     "Uncertainty",
     "calibrated_sigma",
@@ -33,6 +34,11 @@ __all__ = [
 
 #: ``residual``: the RMSE for every frame; ``model``: the model's own sigma times ``scale``.
 UNCERTAINTY_KINDS = ("residual", "model")
+
+#: Fewest held-out frames a sigma scale is fitted on; with fewer the model's sigma is unscaled.
+#: (The scale is an RMS of normalised errors: from n frames its relative error is about
+#: 1 / sqrt(2 n), 16 % at 20 frames, 50 % at 2.)
+MIN_CALIBRATION_FRAMES = 20
 
 
 def _finite(value: object) -> bool:
@@ -128,7 +134,9 @@ def fit_uncertainty(
     ``scale = sqrt(mean(((predicted - true) / sigma)^2))`` so that the
     normalised errors have unit variance on these frames (``kind =
     "model"``; Kuleshov et al., ICML 2018, fit the same on held-out data).
-    With fewer than two frames the scale stays 1.
+    With fewer than `MIN_CALIBRATION_FRAMES` frames of a finite sigma the
+    scale stays 1: the model's own sigma, unscaled (``n`` still counts the
+    frames, so a reader can tell).
 
     Parameters
     ----------
@@ -148,7 +156,7 @@ def fit_uncertainty(
         return Uncertainty("residual", 1.0, rmse, n, split)
     scale = 1.0
     good = np.isfinite(s) & (s > 0)
-    if int(good.sum()) >= 2:
+    if int(good.sum()) >= MIN_CALIBRATION_FRAMES:
         value = float(np.sqrt(np.mean((err[good] / s[good]) ** 2)))
         if math.isfinite(value) and value > 0:
             scale = value

@@ -32,7 +32,7 @@ from microdepth import _json
 from microdepth._errors import ConfigError, InputError
 from microdepth.calibration import calibrated_sigma
 from microdepth.cost import measure_cost
-from microdepth.data import Preprocessing, frame_dataset
+from microdepth.data import Preprocessing, dataset_fingerprint, frame_dataset
 from microdepth.inference import predict_distribution
 from microdepth.io import DatasetIndex, atomic_write_text, read_dataset
 from microdepth.metrics import depth_bands, regression_metrics, uncertainty_metrics
@@ -520,6 +520,13 @@ def _frames_to_evaluate(
             raise InputError(
                 f"{path}: the run's split is for {meta.split.n} frames; {meta.data} now holds "
                 f"{len(index)}; pass --data DIR"
+            )
+        now = dataset_fingerprint(index)
+        if meta.data_fingerprint is not None and now != meta.data_fingerprint:
+            raise InputError(
+                f"{path}: {meta.data} is not the dataset the run was trained on (fingerprint "
+                f"{meta.data_fingerprint}, now {now}: file names, sizes or labels differ), so "
+                "its test split would score other frames; pass --data DIR to score all of it"
             )
         indices = meta.split.test
         source = f"{meta.data} (test split, {len(indices)} frames)"

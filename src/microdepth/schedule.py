@@ -95,9 +95,10 @@ class TimeBudget:
         self.clock = clock
         self.t0 = clock()
 
-    def start(self) -> None:
-        """Restart the clock (after set-up work that should not count)."""
-        self.t0 = self.clock()
+    def start(self, elapsed: float = 0.0) -> None:
+        """Restart the clock (after set-up work that should not count), ``elapsed`` seconds
+        of the budget counted as used already (a resumed run)."""
+        self.t0 = self.clock() - float(elapsed)
 
     def elapsed(self) -> float:
         return self.clock() - self.t0

@@ -5,8 +5,9 @@ one of two ways:
 
 - ``random``: the OTMR protocol, a seeded permutation cut 90/5/5 (seed 42).
 - ``blocked``: frames are grouped into blocks that go to one split whole: one
-  block per z-scan when the dataset holds several scans, otherwise runs of
-  consecutive frames in recording order (or bands of depth). Neighbouring
+  block per z-scan when the dataset holds several scans, otherwise bands of
+  contiguous depth, each 5 % of the depth range and at least 5 frames (or
+  runs of consecutive frames in recording order). Neighbouring
   frames of a z-stepped recording are near-duplicates; a random split puts
   them on both sides and flatters the test error.
 
@@ -22,6 +23,7 @@ export all prepare frames through it.
 
 from __future__ import annotations
 
+from microdepth.data._fingerprint import dataset_fingerprint
 from microdepth.data._frames import (
     FrameDataset,
     PreparedFrame,
@@ -32,9 +34,11 @@ from microdepth.data._frames import (
     split_datasets,
 )
 from microdepth.data._splits import (
+    MIN_BLOCK_FRAMES,
     OTMR_FRACTIONS,
     SPLIT_NAMES,
     TRAINING_FRACTIONS,
+    BlockedSplitError,
     Split,
     block_ids,
     split_indices,
@@ -42,15 +46,18 @@ from microdepth.data._splits import (
 )
 
 __all__ = [
+    "MIN_BLOCK_FRAMES",
     "OTMR_FRACTIONS",
     "SPLIT_NAMES",
     "TRAINING_FRACTIONS",
+    "BlockedSplitError",
     "FrameDataset",
     "PreparedFrame",
     "PreprocessChain",
     "Preprocessing",
     "Split",
     "block_ids",
+    "dataset_fingerprint",
     "frame_dataset",
     "prepare_frame",
     "split_datasets",

@@ -21,8 +21,24 @@ TRAINING_FRACTIONS = (1.0, 0.8, 0.6, 0.4, 0.2)
 
 _METHODS = ("random", "blocked")
 _BLOCK_BY = ("auto", "scan", "order", "depth")
-#: Default number of blocks when blocks are runs of frames or depth bands.
-_DEFAULT_N_BLOCKS = 100
+#: Default number of blocks when blocks are runs of frames or depth bands: each holds 5 %
+#: of the frames (or of the depth range), so a 5 % validation or test split is one block.
+_DEFAULT_N_BLOCKS = 20
+#: The fewest frames a default block holds (fewer blocks on a small dataset).
+MIN_BLOCK_FRAMES = 5
+
+
+class BlockedSplitError(ConfigError):
+    """A blocked split that cannot be made; ``problem`` says why, without the advice."""
+
+    def __init__(self, problem: str, advice: str) -> None:
+        self.problem = problem
+        super().__init__(f"{problem}; {advice}")
+
+
+def _default_blocks(n: int) -> int:
+    """Blocks of a default blocked split of ``n`` frames: 20, fewer to keep 5 frames each."""
+    return max(1, min(_DEFAULT_N_BLOCKS, n // MIN_BLOCK_FRAMES))
 
 
 @dataclass(frozen=True, eq=False)
@@ -223,10 +239,10 @@ def split_indices(
     n_blocks = int(blocks.max()) + 1
     n_active = sum(f > 0 for f in fracs)
     if n_blocks < n_active:
-        raise ConfigError(
+        raise BlockedSplitError(
             f"a blocked split into {n_active} non-empty parts needs at least {n_active} blocks; "
-            f"blocking by {params['block_by']} gives {n_blocks}: use a smaller block_size or "
-            "band_um, or method='random'"
+            f"blocking by {params['block_by']} gives {n_blocks}",
+            "use a smaller block_size or band_um, or method='random'",
         )
     block_sizes = np.bincount(blocks, minlength=n_blocks)
     targets = np.asarray(fracs) * n
@@ -254,12 +270,16 @@ def block_ids(
     block_by : {"auto", "scan", "order", "depth"}
         ``scan``: one block per scan id. ``order``: runs of `block_size`
         consecutive frames in recording order. ``depth``: bands of depth
-        `band_um` wide. ``auto``: ``scan`` when the dataset holds several
-        scans, else ``order``.
+        `band_um` wide, contiguous in depth. ``auto``: ``scan`` when the
+        dataset holds several scans, else ``depth`` (``order`` for a frame
+        count without an index).
     block_size : int, optional
-        Frames per run for ``order``; default ``ceil(n / 100)``.
+        Frames per run for ``order``; default ``ceil(n / B)`` with ``B =
+        min(20, n // 5)`` blocks: each 5 % of the frames and at least
+        `MIN_BLOCK_FRAMES` (5) frames long.
     band_um : float, optional
-        Band width for ``depth``; default the depth range / 100.
+        Band width for ``depth``; default the depth range / ``B``: each band
+        5 % of the range (fewer, wider bands below 100 frames).
     groups : (N,) array-like, optional
         Explicit block labels (any hashable values), overriding `block_by`.
 
@@ -292,7 +312,7 @@ def _blocks(
         return _first_appearance_ids(labels), {"block_by": "groups"}
     if block_by == "auto":
         several_scans = index is not None and len(np.unique(index.scan)) > 1
-        block_by = "scan" if several_scans else "order"
+        block_by = "scan" if several_scans else ("order" if index is None else "depth")
     if block_by != "order" and block_size is not None:
         raise ConfigError(f"block_size applies to block_by='order', not {block_by!r}")
     if block_by != "depth" and band_um is not None:
@@ -305,7 +325,7 @@ def _blocks(
         assert index is not None
         return _first_appearance_ids(index.scan), {"block_by": "scan"}
     if block_by == "order":
-        size = math.ceil(n / _DEFAULT_N_BLOCKS) if block_size is None else block_size
+        size = math.ceil(n / _default_blocks(n)) if block_size is None else block_size
         if isinstance(size, bool) or not isinstance(size, int | np.integer) or size < 1:
             raise ConfigError(f"block_size={block_size!r}: expected an integer >= 1 (frames)")
         return np.arange(n, dtype=np.int64) // int(size), {
@@ -315,7 +335,7 @@ def _blocks(
     assert index is not None
     depth = index.depth_um
     lo, hi = float(depth.min()), float(depth.max())
-    width = (hi - lo) / _DEFAULT_N_BLOCKS if band_um is None else float(band_um)
+    width = (hi - lo) / _default_blocks(n) if band_um is None else float(band_um)
     if band_um is not None and not (math.isfinite(width) and width > 0):
         raise ConfigError(f"band_um={band_um!r}: expected a positive width in um")
     if width <= 0:  # every frame at one depth: one band

@@ -5,14 +5,14 @@ fraction, seed). `plan_runs` lists the runs of every study once: a run two
 studies share (the fused model with the adaptive grid on 100 % of robot 1
 is in all three) is trained once. `train_config` turns a spec into the
 `microdepth.train.TrainConfig` of its run: the recipe with the run's own
-fields. `run_state` is the reuse rule: a finished run is reused when it was
-made with the same `TrainConfig.identity` and the same number of epochs.
+fields. `run_state` is the reuse rule: a finished run is reused when it is
+the same run (`microdepth.train.reusable`, the rule training resumes by)
+with the same number of epochs.
 """
 
 from __future__ import annotations
 
 import dataclasses
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,10 +21,9 @@ from typing import Literal
 from microdepth._errors import ConfigError
 from microdepth.experiments.config import ReproduceConfig
 from microdepth.models import imagenet_weights_path
-from microdepth.train import TrainConfig
+from microdepth.train import TrainConfig, TrainRecordError, reusable
 
 __all__ = [
-    "RUN_RECORD",
     "RunSpec",
     "RunState",
     "plan_runs",
@@ -34,8 +33,6 @@ __all__ = [
     "train_config",
 ]
 
-#: The record `microdepth.train.train` writes in a run folder (config, split, history).
-RUN_RECORD = "run.json"
 #: Predictions of a run on its test frames, written after training.
 RUN_PREDICTIONS = "predictions.csv"
 
@@ -159,25 +156,19 @@ def run_state(folder: Path, wanted: TrainConfig) -> RunState:
         Started or finished with another identity or number of epochs: its
         folder must be emptied before training.
     ``"todo"``
-        Nothing there yet (or an unreadable record), or interrupted with the
+        Nothing there yet (or an unreadable ``run.json``), or interrupted with the
         same settings: train it (`microdepth.train.train` resumes it).
     """
-    record = folder / RUN_RECORD
-    if not record.is_file():
-        return "todo"
     try:
-        saved = json.loads(record.read_text())
-    except (OSError, json.JSONDecodeError):
+        record = reusable(folder, wanted)
+    except TrainRecordError:
         return "todo"
-    known = {f.name for f in dataclasses.fields(TrainConfig)}
-    try:
-        before = TrainConfig.from_dict(
-            {k: v for k, v in saved.get("config", {}).items() if k in known}
-        )
-    except (ConfigError, TypeError):
+    except ConfigError:
         return "stale"
-    if before.identity() != wanted.identity() or before.epochs != wanted.epochs:
+    if record is None:
+        return "todo"
+    if record.config.get("epochs") != wanted.epochs:
         return "stale"
-    if saved.get("finished") and (folder / RUN_PREDICTIONS).is_file():
+    if record.finished and (folder / RUN_PREDICTIONS).is_file():
         return "done"
     return "todo"

@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import json
 import multiprocessing
 import os
 import shutil
@@ -31,7 +30,6 @@ from microdepth.evaluate import evaluate
 from microdepth.experiments.config import ReproduceConfig
 from microdepth.experiments.plan import (
     RUN_PREDICTIONS,
-    RUN_RECORD,
     RunSpec,
     run_dir,
     run_state,
@@ -39,7 +37,7 @@ from microdepth.experiments.plan import (
 )
 from microdepth.io import read_dataset, write_csv
 from microdepth.metrics import regression_metrics
-from microdepth.train import train
+from microdepth.train import TrainRecord, TrainRecordError, train
 
 __all__ = [
     "PREDICTION_COLUMNS",
@@ -139,9 +137,8 @@ def train_one(spec: RunSpec, cfg: ReproduceConfig, data: Path, folder: Path) -> 
     train(tcfg)
     # the bound is computed once per robot for the report (`experiments.bound`), not per run
     result = evaluate(folder, plots=False, out_dir=folder / "eval", device=tcfg.device, bound=False)
-    record = json.loads((folder / RUN_RECORD).read_text())
-    index = read_dataset(record["data"])
-    split = Split.from_dict(record["split"], n=len(index))
+    _, data_path, split = _finished_record(folder)
+    index = read_dataset(data_path)
     test = np.asarray(split.test, np.int64)
     rows = (
         [int(i), index.frame_name(int(i)), int(index.scan[i]), float(t), float(p)]
@@ -252,7 +249,7 @@ def _train_pool(cfg: ReproduceConfig, jobs: Sequence[_Job], threads: int, bar: t
 
 def run_record(spec: RunSpec, folder: Path, studies: frozenset[str]) -> RunRecord:
     """Read a finished run back: its ``run.json``, its predictions and their scores."""
-    record = json.loads((folder / RUN_RECORD).read_text())
+    record, _, _ = _finished_record(folder)
     pred = read_predictions(folder / RUN_PREDICTIONS)
     metrics = regression_metrics(pred.predicted_um, pred.true_um)
     return RunRecord(
@@ -262,21 +259,35 @@ def run_record(spec: RunSpec, folder: Path, studies: frozenset[str]) -> RunRecor
         split=spec.split,
         fraction=spec.fraction,
         seed=spec.seed,
-        n_train=int(record["n_train"]),
-        n_val=int(record["n_val"]),
-        n_test=int(record["n_test"]),
+        n_train=record.n_train,
+        n_val=record.n_val,
+        n_test=record.n_test,
         mse=metrics["mse"],
         r2=metrics["r2"],
         rmse=metrics["rmse"],
         mae=metrics["mae"],
         bias=metrics["bias"],
-        best_epoch=int(record["best_epoch"]),
-        train_seconds=float(sum(h["seconds"] for h in record["history"])),
-        weights=str(record["config"]["weights"]),
+        best_epoch=record.metrics.best_epoch,
+        train_seconds=record.train_seconds,
+        weights=str(record.config.get("weights", "none")),
         studies=" ".join(sorted(studies)),
         run=spec.name,
         predictions=pred,
     )
+
+
+def _finished_record(folder: Path) -> tuple[TrainRecord, str, Split]:
+    """The `microdepth.train.TrainRecord` of a finished run in ``folder``, its data and split.
+
+    Raises
+    ------
+    TrainRecordError
+        No ``run.json`` there, an unreadable one, or one without the dataset or its split.
+    """
+    record = TrainRecord.read(folder)
+    if record is None or record.data is None or record.split is None:
+        raise TrainRecordError(f"{folder}: no finished run record (run.json with data and split)")
+    return record, record.data, record.split
 
 
 def write_runs(path: Path, records: Sequence[RunRecord]) -> Path:

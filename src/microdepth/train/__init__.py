@@ -13,8 +13,12 @@ A run folder holds
 ``last.safetensors``
     the last finished epoch with the optimizer state, for resuming;
 ``run.json``
-    the final config, the split, seed, library versions, device, per-epoch
-    history and the test-split metrics of the best model.
+    the final config, the split, seed, the dataset's fingerprint, library
+    versions, device, per-epoch history and the test-split metrics of the
+    best model (`TrainRecord`);
+``.lock``
+    held by the training process writing the folder; a second one is
+    refused, naming the first one's pid.
 
 Uncertainty: ``head="gaussian"`` trains a mean and a log-variance
 (`gaussian_loss`: by default the mean by the squared error and the
@@ -28,7 +32,9 @@ with the training depth range, so a prediction can be refused outside it.
 
 Every file is written atomically (a temporary file, then ``os.replace``), so
 an interruption (Ctrl-C, a kill, a lost node) at any moment leaves the last
-finished epoch intact; running the same command again resumes after it. A
+finished epoch intact; running the same command again resumes after it
+(a run with a time budget resumes with the time it had left: the finished
+epochs' share of the budget is kept in ``last.safetensors``). A
 run is resumed only with the settings it was started with
 (`TrainConfig.identity`); other settings are refused before anything is
 written, and ``resume=False`` replaces the earlier run, saying so. The run
@@ -49,7 +55,14 @@ which this module switches on for multi-GPU runs).
 
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig, load_config
 from microdepth.train._losses import GAUSSIAN_LOSSES, gaussian_loss, gaussian_nll
-from microdepth.train._stages import RUN_FILE, RunResult, robot_span_px
+from microdepth.train._record import (
+    RUN_FILE,
+    TrainRecord,
+    TrainRecordError,
+    changed_settings,
+    reusable,
+)
+from microdepth.train._stages import RunResult, robot_span_px
 from microdepth.train._trainer import train
 
 __all__ = [
@@ -58,9 +71,13 @@ __all__ = [
     "RUN_FILE",
     "RunResult",
     "TrainConfig",
+    "TrainRecord",
+    "TrainRecordError",
+    "changed_settings",
     "gaussian_loss",
     "gaussian_nll",
     "load_config",
+    "reusable",
     "robot_span_px",
     "train",
 ]

@@ -12,7 +12,7 @@ from typing import Any
 import torch
 import yaml
 
-from microdepth._errors import ConfigError
+from microdepth._errors import ConfigError, FieldError
 from microdepth.models import FUSIONS, HEADS, resolve_model_name
 from microdepth.physics import MEASURES
 from microdepth.train._losses import GAUSSIAN_LOSSES
@@ -20,6 +20,21 @@ from microdepth.train._recipe import RECIPES
 
 #: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
 _SAME_RUN = {"same_run": True}
+
+#: The longest time budget accepted, minutes (7 days). The learning-rate schedule is
+#: fitted to the whole budget: one far beyond the run's real length keeps the rate in
+#: its warm-up to the end.
+MAX_TIME_LIMIT_MIN = 7 * 24 * 60.0
+
+#: Long options of ``microdepth train`` whose `TrainConfig` field has another name.
+OPTION_FIELDS = {
+    "z_step": "z_step_um",
+    "time_limit": "time_limit_min",
+    "robot": "simulate_robot",
+    "n_simulated": "simulate_n",
+}
+#: Flags that switch a field off: ``no-resume: true`` is ``resume: false``.
+NEGATED_OPTIONS = {"no_preprocess": "preprocess", "no_resume": "resume", "no_progress": "progress"}
 
 
 @dataclass
@@ -182,8 +197,10 @@ class TrainConfig:
         limit = cfg.time_limit_min
         checks = [
             (cfg.epochs is None or cfg.epochs >= 1, "epochs", "at least 1", cfg.epochs),
-            (limit is None or (limit > 0 and math.isfinite(limit)), "time_limit_min",
-             "a positive number of minutes", limit),
+            (limit is None or 0 < limit <= MAX_TIME_LIMIT_MIN, "time_limit_min",
+             f"a positive number of minutes up to {MAX_TIME_LIMIT_MIN:g} (7 days; the "
+             "learning-rate schedule is fitted to the whole budget, so a far longer one keeps "
+             "the rate in its warm-up)", limit),
             (self.batch_size >= 1, "batch_size", "at least 1", self.batch_size),
             (cfg.lr > 0 and math.isfinite(cfg.lr), "lr", "a positive number", cfg.lr),
             (cfg.weight_decay >= 0, "weight_decay", "0 or more", cfg.weight_decay),
@@ -216,6 +233,30 @@ class TrainConfig:
         if self.device == "cuda" and not torch.cuda.is_available():
             raise ConfigError("device 'cuda' requested but CUDA is not available here")
 
+    def ignored_options(self) -> list[str]:
+        """One line for each option set here that this run's model does not use."""
+        name = resolve_model_name(self.resolved().model or "")
+        physics, fused = (
+            name.startswith("physics"),
+            name.startswith("physics-") and (name != "physics-only"),
+        )
+        lines = []
+        if self.measures != "paper" and not physics:
+            lines.append(f"--measures {self.measures} is ignored: {name} has no physics branch")
+        if self.grid != "adaptive" and not physics:
+            lines.append(f"--grid {self.grid} is ignored: {name} has no physics branch")
+        if self.fusion is not None and not fused:
+            lines.append(
+                f"--fusion {self.fusion} is ignored: {name} fuses no physics features with a "
+                "backbone"
+            )
+        if self.head != "gaussian" and self.gaussian_loss != GAUSSIAN_LOSSES[0]:
+            lines.append(
+                f"--gaussian-loss {self.gaussian_loss} is ignored: it is the loss of "
+                "--head gaussian, and this run trains a point head"
+            )
+        return lines
+
     def to_dict(self) -> dict[str, Any]:
         d = dataclasses.asdict(self)
         d["fractions"] = list(self.fractions)
@@ -228,10 +269,13 @@ class TrainConfig:
         bad = sorted(set(values) - names)
         if bad:
             raise ConfigError(f"{source}: unknown option(s) {bad}; valid: {sorted(names)}")
-        values = dict(values)
-        if "fractions" in values:
-            values["fractions"] = tuple(values["fractions"])
-        return cls(**values)
+        typed = {}
+        for key, value in values.items():
+            try:
+                typed[key] = _typed(key, value)
+            except FieldError as exc:
+                raise ConfigError(f"{source}: {exc}") from None
+        return cls(**typed)
 
 
 #: `TrainConfig` fields that must match for a run to be resumed (see `TrainConfig.identity`).
@@ -240,8 +284,51 @@ IDENTITY_FIELDS = tuple(
 )
 
 
+def _typed(name: str, value: Any) -> Any:
+    """``value`` as `TrainConfig` field ``name`` holds it; `FieldError` for a wrong type.
+
+    Integers stay integers (``epochs: 1.7`` is refused, not rounded), a
+    number may be an integer where a float is wanted, and ``fractions`` is
+    three numbers. Ranges are `TrainConfig.validate`'s.
+    """
+    kind = str(TrainConfig.__dataclass_fields__[name].type)
+    optional = kind.endswith("| None")
+    base = kind.removesuffix(" | None")
+    if value is None and optional:
+        return None
+    number = isinstance(value, int | float) and not isinstance(value, bool)
+    if base == "int" and not (number and isinstance(value, int)):
+        raise FieldError(name, "an integer" + " or null" * optional, value)
+    if base == "float":
+        if not (number and math.isfinite(value)):
+            raise FieldError(name, "a number" + " or null" * optional, value)
+        return float(value)
+    if base == "bool" and not isinstance(value, bool):
+        raise FieldError(name, "true or false", value)
+    if base == "str" and not isinstance(value, str):
+        raise FieldError(name, "a string" + " or null" * optional, value)
+    if name == "fractions":
+        if not (isinstance(value, list | tuple) and len(value) == 3) or not all(
+            isinstance(v, int | float) and not isinstance(v, bool) for v in value
+        ):
+            raise FieldError(name, "three numbers (train, val, test)", value)
+        return tuple(float(v) for v in value)
+    return value
+
+
 def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a YAML config file into a dict of `TrainConfig` options (``-`` or ``_`` keys)."""
+    """Read a YAML config file into a dict of `TrainConfig` fields.
+
+    Keys are the long options of ``microdepth train`` (``time-limit``,
+    ``n-simulated``, ``no-resume: true``...) or the field names
+    (``time_limit_min``), with ``-`` or ``_``.
+
+    Raises
+    ------
+    ConfigError
+        An unreadable file, not a mapping, an unknown key or a value of the
+        wrong type, naming the file and the key as written.
+    """
     p = Path(path)
     try:
         values = yaml.safe_load(p.read_text())
@@ -253,4 +340,21 @@ def load_config(path: str | os.PathLike[str]) -> dict[str, Any]:
         return {}
     if not isinstance(values, dict):
         raise ConfigError(f"{p}: expected a mapping of option: value, got {type(values).__name__}")
-    return {str(k).replace("-", "_"): v for k, v in values.items()}
+    names = {f.name for f in dataclasses.fields(TrainConfig)}
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        option = str(key).replace("-", "_")
+        name = NEGATED_OPTIONS.get(option, OPTION_FIELDS.get(option, option))
+        if name not in names:
+            known = sorted({*names, *OPTION_FIELDS, *NEGATED_OPTIONS} - set(OPTION_FIELDS.values()))
+            raise ConfigError(f"{p}: unknown option {key!r}; valid: {', '.join(known)}")
+        try:
+            typed = _typed(name, value)
+        except FieldError as exc:
+            raise ConfigError(f"{p}: {key}: must be {exc.expected}, got {exc.got!r}") from None
+        if option in NEGATED_OPTIONS:
+            if not isinstance(typed, bool):
+                raise ConfigError(f"{p}: {key}: must be true or false, got {value!r}")
+            typed = not typed
+        out[name] = typed
+    return out

@@ -123,10 +123,15 @@ class Regime:
     generator: torch.Generator = field(default_factory=torch.Generator)
     cache: torch.Tensor | None = None
 
-    def start_budget(self) -> None:
-        """Start a time budget's clock now (set-up before the epochs does not count)."""
+    def start_budget(self, elapsed_s: float = 0.0) -> None:
+        """Start a time budget's clock now (set-up before the epochs does not count), with
+        ``elapsed_s`` seconds of it already used (a resumed run)."""
         if isinstance(self.budget, TimeBudget):
-            self.budget.start()
+            self.budget.start(elapsed_s)
+
+    def elapsed(self) -> float:
+        """Seconds of a time budget used so far (0 without one)."""
+        return self.budget.elapsed() if isinstance(self.budget, TimeBudget) else 0.0
 
     def start_epoch(self, epoch: int, seed: int) -> None:
         """Seed the augmentation's draws of ``epoch`` (a resumed run draws the same)."""

@@ -10,6 +10,7 @@ single-model and ensemble runs share.
 
 from __future__ import annotations
 
+import hashlib
 import math
 import os
 import sys
@@ -26,10 +27,10 @@ from torch.utils.data import DataLoader, DistributedSampler
 from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
-from microdepth import _json
 from microdepth._errors import ConfigError, InputError
 from microdepth.augment import DIHEDRAL_VARIANTS
 from microdepth.calibration import (
+    MIN_CALIBRATION_FRAMES,
     Uncertainty,
     calibrated_sigma,
     fit_uncertainty,
@@ -37,22 +38,32 @@ from microdepth.calibration import (
 )
 from microdepth.cost import versions
 from microdepth.data import (
+    MIN_BLOCK_FRAMES,
+    BlockedSplitError,
     FrameDataset,
     Preprocessing,
     Split,
+    dataset_fingerprint,
     frame_dataset,
     split_indices,
     training_subset,
 )
 from microdepth.inference import autocast, predict_distribution
-from microdepth.io import DatasetIndex, atomic_write_text, read_dataset, to_gray
+from microdepth.io import DatasetIndex, read_dataset, to_gray
 from microdepth.metrics import gaussian_nll_um, held_out_metrics
 from microdepth.models import DepthRegressor, create_model, resolve_model_name
 from microdepth.quality import assess_frame
 from microdepth.simulate import simulate_dataset
-from microdepth.train._config import IDENTITY_FIELDS, TrainConfig
+from microdepth.train._config import TrainConfig
 from microdepth.train._losses import gaussian_loss
 from microdepth.train._recipe import RECIPES, make_optimizer
+from microdepth.train._record import (
+    RUN_FILE,
+    TrainRecord,
+    changed_settings,
+    other_settings_error,
+    reusable,
+)
 from microdepth.train._regime import (
     Indexed,
     Regime,
@@ -61,8 +72,6 @@ from microdepth.train._regime import (
     scaled_mse,
     target_scale,
 )
-
-RUN_FILE = "run.json"
 
 
 @dataclass
@@ -145,29 +154,14 @@ def saved_run(cfg: TrainConfig) -> tuple[dict[str, torch.Tensor], ckpt.Checkpoin
     last = Path(cfg.out) / ckpt.LAST_FILE
     if not cfg.resume or not last.is_file():
         return None
-    if cfg.time_limit_min is not None:
-        raise ConfigError(
-            f"{last}: a run with a time limit is not resumed (its learning-rate schedule is "
-            "fitted to one uninterrupted budget); use --no-resume to start it over, or another "
-            "--out"
-        )
     tensors, saved = ckpt.read_checkpoint(last)
     if saved.resume is None or saved.epoch is None:
         raise ckpt.CheckpointError(last, "holds no training state to resume from")
-    # Runs written before an option existed ran with its default.
-    known = set(TrainConfig.__dataclass_fields__)
-    before_cfg = {k: v for k, v in (saved.config or {}).items() if k in known}
-    # Gaussian heads were trained by the plain NLL before the choice existed.
-    before_cfg.setdefault("gaussian_loss", "nll")
-    before_cfg.setdefault("recipe", "paper")  # runs from before recipes trained the paper's way
-    before, now = TrainConfig.from_dict(before_cfg).identity(), cfg.identity()
-    diff = [k for k in IDENTITY_FIELDS if before[k] != now[k]]
-    if diff:
-        pairs = ", ".join(f"{k}: {before[k]!r} -> {now[k]!r}" for k in diff)
-        raise ConfigError(
-            f"{last}: the run in {cfg.out} was started with other settings ({pairs}); "
-            "use another --out, --no-resume to start it over, or the same settings"
-        )
+    # run.json says which run this is; a folder without one, the checkpoint's own config
+    if reusable(cfg.out, cfg) is None:
+        changes = changed_settings(saved.config or {}, cfg)
+        if changes:
+            raise other_settings_error(last, cfg.out, changes)
     return tensors, saved
 
 
@@ -207,6 +201,8 @@ class RunData:
     val_idx: list[int]
     test_idx: list[int]
     preprocessing: Preprocessing
+    #: `microdepth.data.dataset_fingerprint` of ``index``.
+    fingerprint: str = ""
     _datasets: dict[tuple[int, ...], FrameDataset] = field(default_factory=dict, repr=False)
 
     @property
@@ -242,10 +238,26 @@ def dataset_path(cfg: TrainConfig, dist: Dist) -> Path:
 
 
 def setup_data(cfg: TrainConfig, dist: Dist) -> RunData:
-    """Read the dataset, split it and check there is a batch to train on."""
+    """Read the dataset, split it and check there is a batch of labels that vary to train on.
+
+    Raises
+    ------
+    InputError
+        Fewer training frames than one batch, or training labels that are
+        all the same depth (a model would learn one constant).
+    ConfigError
+        A blocked split that this dataset cannot make (too few blocks).
+    """
     path = dataset_path(cfg, dist)
     index = read_dataset(path, z_step_um=cfg.z_step_um)
-    split = split_indices(index, method=cfg.split, fractions=cfg.fractions, seed=cfg.seed)
+    try:
+        split = split_indices(index, method=cfg.split, fractions=cfg.fractions, seed=cfg.seed)
+    except BlockedSplitError as exc:
+        raise ConfigError(
+            f"{path}: {exc.problem} (whole z-scans, or depth bands of at least "
+            f"{MIN_BLOCK_FRAMES} frames in one scan); use --split random, or a dataset with "
+            "more z-scans or frames"
+        ) from None
     train_idx = _indices(training_subset(split, cfg.fraction, seed=cfg.seed))
     if len(train_idx) < cfg.batch_size:
         raise InputError(
@@ -253,10 +265,28 @@ def setup_data(cfg: TrainConfig, dist: Dist) -> RunData:
             f"(of {len(index.depth_um)} in all), fewer than one batch of {cfg.batch_size}; "
             "add frames or lower --batch-size"
         )
+    depths = np.asarray(index.depth_um, np.float64)[train_idx]
+    spread = float(depths.max() - depths.min())
+    if not spread > 1e-9 * max(1.0, float(np.abs(depths).max())):
+        raise InputError(
+            f"{labels_file(index)}: the {len(train_idx)} training labels have no spread "
+            f"(all {depths[0]:g} um, range {spread:g} um); a depth model needs frames at "
+            "several depths"
+        )
     preprocessing = Preprocessing(cfg.preprocess, cfg.roi_size, cfg.input_size)
     return RunData(
-        path, index, split, train_idx, _indices(split.val), _indices(split.test), preprocessing
-    )
+        path, index, split, train_idx, _indices(split.val), _indices(split.test), preprocessing,
+        dataset_fingerprint(index),
+    )  # fmt: skip
+
+
+def labels_file(index: DatasetIndex) -> Path:
+    """The file the labels of ``index`` were read from (the folder's ``.txt`` when one)."""
+    if index.source.is_dir():
+        texts = sorted(index.source.glob("*.txt"))
+        if len(texts) == 1:
+            return texts[0]
+    return index.source
 
 
 def robot_span_px(index: Any, indices: Sequence[int], *, max_frames: int = 200) -> float | None:
@@ -299,6 +329,8 @@ class Fit:
     gaussian_loss: str = "detached"
     saved_tensors: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
     physics_raw: torch.Tensor | None = None
+    #: Seconds of a time budget used by the finished epochs (resumed runs start there).
+    elapsed_s: float = 0.0
 
     @property
     def gaussian(self) -> bool:
@@ -321,11 +353,47 @@ def make_model(cfg: TrainConfig) -> DepthRegressor:
             kwargs["measures"] = cfg.measures
         if cfg.fusion != "concat" and name != "physics-only":
             kwargs["fusion"] = cfg.fusion
-    if cfg.weights.lower() != "none":
-        kwargs["weights"] = cfg.weights
     if cfg.head != "point":
         kwargs["head"] = cfg.head
-    return create_model(name, **kwargs)
+    start = Path(cfg.weights)
+    if not ckpt.is_checkpoint(start):
+        if cfg.weights.lower() != "none":
+            kwargs["weights"] = cfg.weights
+        return create_model(name, **kwargs)
+    model = create_model(name, **kwargs)
+    _load_checkpoint_weights(model, start)
+    return model
+
+
+def _load_checkpoint_weights(model: DepthRegressor, path: Path) -> None:
+    """Start ``model`` from the weights of a microdepth checkpoint of the same architecture.
+
+    Raises
+    ------
+    ConfigError
+        An ensemble checkpoint, or one of another architecture (named).
+    """
+    tensors, meta = ckpt.read_checkpoint(path)
+    if meta.model.ensemble > 1:
+        raise ConfigError(
+            f"{path}: holds an ensemble of {meta.model.ensemble} models; start from one "
+            "member's model.safetensors (member<k>/ in the run folder)"
+        )
+    own = ckpt.ModelSpec.of(model)
+    if meta.model.name != own.name:
+        raise ConfigError(
+            f"{path}: holds a {meta.model.name} model, not {own.name}; use --model "
+            f"{meta.model.name} to start from it"
+        )
+    try:
+        ckpt.load_model_state(model, tensors, source=path)
+    except ckpt.CheckpointError as exc:
+        raise ConfigError(
+            f"{path}: its {meta.model.name} weights ({meta.model.kwargs}) do not fit this run's "
+            f"model ({own.kwargs}): {exc.problem.split(': ', 1)[-1]}"
+        ) from None
+    digest = hashlib.sha256(path.read_bytes()).hexdigest()[:12]
+    setattr(model, "weights_source", f"{path} (microdepth checkpoint, sha256 {digest})")  # noqa: B010
 
 
 def _fit_physics(
@@ -382,6 +450,7 @@ def build_or_resume(
         data=str(data.path),
         z_step_um=cfg.z_step_um,
         split=data.split,
+        data_fingerprint=data.fingerprint,
         weights_init=getattr(model, "weights_source", cfg.weights),
         versions=versions(),
         config=cfg.to_dict(),
@@ -415,11 +484,18 @@ def build_or_resume(
     tensors, last = saved
     assert last.resume is not None and last.epoch is not None
     source = Path(cfg.out) / ckpt.LAST_FILE
+    if last.data_fingerprint not in (None, data.fingerprint):
+        raise ConfigError(
+            f"{data.path}: the dataset changed since the run in {cfg.out} was started "
+            f"(fingerprint {last.data_fingerprint}, now {data.fingerprint}); use --no-resume "
+            "to start it over on these frames, or another --out"
+        )
     ckpt.load_model_state(model, tensors, source=source)
     ckpt.load_optimizer_state(optimizer, tensors, last.resume.optimizer, source=source)
     fit.history = [dict(h) for h in last.resume.history]
     fit.start_epoch, fit.best_epoch = last.epoch, last.resume.best_epoch
     fit.best_val = last.resume.best_val
+    fit.elapsed_s = last.resume.elapsed_s
     fit.saved_tensors = tensors
     return fit
 
@@ -568,7 +644,7 @@ def save_epoch(
     epoch: int,
     improved: bool,
     run_dir: Path,
-    record: Mapping[str, Any],
+    record: TrainRecord,
     *,
     deployed: nn.Module | None = None,
     extra: Mapping[str, torch.Tensor] | None = None,
@@ -588,13 +664,15 @@ def save_epoch(
             fit.meta.replace(metrics=metrics, epoch=epoch, uncertainty=unfitted),
         )
     opt_tensors, opt_meta = ckpt.optimizer_tensors(fit.optimizer)
-    state = ckpt.ResumeState(opt_meta, tuple(fit.history), fit.best_epoch, fit.best_val)
+    state = ckpt.ResumeState(
+        opt_meta, tuple(fit.history), fit.best_epoch, fit.best_val, fit.elapsed_s
+    )
     ckpt.write_checkpoint(
         run_dir / ckpt.LAST_FILE,
         {**ckpt.model_tensors(fit.model), **opt_tensors, **(extra or {})},
         fit.meta.replace(epoch=epoch, resume=state),
     )
-    write_run(run_dir, {**record, **metrics.to_dict(), "finished": False})
+    record.replace(metrics=metrics, finished=False).write(run_dir)
     return metrics
 
 
@@ -629,6 +707,15 @@ def calibrate_and_test(
         model, data.dataset(held_idx), batch_size=batch_size, device=device
     )
     uncertainty = fit_uncertainty(model, pv, sv, tv, split=held_name)
+    if len(held_idx) < MIN_CALIBRATION_FRAMES:
+        what = "scale" if uncertainty.kind == "model" else "RMSE"
+        kept = "the model's own sigma is kept unscaled" if what == "scale" else "it is kept"
+        print(
+            f"warning: only {len(held_idx)} {held_name} frame(s) for the sigma (at least "
+            f"{MIN_CALIBRATION_FRAMES} are needed to fit its {what}); {kept}, but treat it as "
+            "rough",
+            file=sys.stderr,
+        )
     test_metrics: dict[str, Any] = {}
     if data.test_idx:
         pt, st, tt = predict_distribution(
@@ -640,26 +727,22 @@ def calibrate_and_test(
 
 def run_record(
     cfg: TrainConfig, data: RunData, device: torch.device, dist: Dist, **extra: Any
-) -> dict[str, Any]:
-    """The fields of ``run.json`` every run has, and ``extra``."""
-    return {
-        "config": cfg.to_dict(),
-        "recipe": RECIPES[cfg.recipe].to_dict(),
-        "data": str(data.path),
-        "n_frames": len(data.index.depth_um),
-        "split": data.split.to_dict(),
-        "n_train": len(data.train_idx),
-        "n_val": len(data.val_idx),
-        "n_test": len(data.test_idx),
-        "depth_range_um": [float(data.train_depths.min()), float(data.train_depths.max())],
-        "device": str(device),
-        "world_size": dist.world,
-        "versions": versions(),
-        "threads": torch.get_num_threads(),
+) -> TrainRecord:
+    """The `TrainRecord` fields every run has (unfinished, no metrics yet), and ``extra``."""
+    return TrainRecord(
+        config=cfg.to_dict(),
+        recipe=RECIPES[cfg.recipe].to_dict(),
+        data=str(data.path),
+        data_fingerprint=data.fingerprint,
+        n_frames=len(data.index.depth_um),
+        split=data.split,
+        n_train=len(data.train_idx),
+        n_val=len(data.val_idx),
+        n_test=len(data.test_idx),
+        depth_range_um=(float(data.train_depths.min()), float(data.train_depths.max())),
+        device=str(device),
+        world_size=dist.world,
+        threads=torch.get_num_threads(),
+        versions=versions(),
         **extra,
-    }
-
-
-def write_run(run_dir: Path, record: Mapping[str, Any]) -> None:
-    """Write ``run.json`` atomically, as strict JSON (a non-finite number is ``null``)."""
-    atomic_write_text(run_dir / RUN_FILE, _json.dumps(record, indent=2, sort_keys=True) + "\n")
+    )

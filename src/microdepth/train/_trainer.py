@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import sys
@@ -18,6 +19,7 @@ from microdepth._errors import ConfigError
 from microdepth.models import DeepEnsemble
 from microdepth.train._config import TrainConfig
 from microdepth.train._recipe import RECIPES, camera_noise
+from microdepth.train._record import locked_run_folder
 from microdepth.train._regime import Clock, Regime, make_regime, standardised_cache
 from microdepth.train._stages import (
     Dist,
@@ -40,7 +42,6 @@ from microdepth.train._stages import (
     train_epoch,
     train_loader,
     validate,
-    write_run,
 )
 
 
@@ -86,13 +87,16 @@ def train(config: TrainConfig, *, clock: Clock = time.perf_counter) -> RunResult
         )
     cfg = config.resolved()
     cfg.validate()
+    for line in config.ignored_options():
+        print(line, file=sys.stderr)
     if cfg.data is not None:
         cfg = dataclasses.replace(cfg, data=os.path.abspath(cfg.data))
     want_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
     dist = init_distributed("cuda" if want_cuda else "cpu")
     devices = [dist.local_rank] if want_cuda else []
+    lock = locked_run_folder(cfg.out) if dist.main else contextlib.nullcontext()
     try:
-        with torch.random.fork_rng(devices=devices):
+        with lock, torch.random.fork_rng(devices=devices):
             if cfg.ensemble > 1:
                 return _train_ensemble(cfg, dist, clock)
             return _train_one(cfg, dist, clock)
@@ -117,7 +121,7 @@ def _train_one(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
     replace_earlier_run(cfg, dist)
     run_dir = Path(cfg.out)
     if saved is not None and dist.main:
-        print(f"resuming {run_dir} after epoch {fit.start_epoch}/{cfg.epochs}", file=sys.stderr)
+        print(f"resuming {run_dir} after epoch {_progress(cfg, fit)}", file=sys.stderr)
     resumed_from = fit.start_epoch
     _epochs(cfg, data, fit, device=device, dist=dist, progress=progress, clock=clock)
 
@@ -133,10 +137,9 @@ def _train_one(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
     if dist.main:
         tensors, _ = ckpt.read_checkpoint(best_path)
         ckpt.write_checkpoint(best_path, tensors, best_meta.replace(uncertainty=uncertainty))
-        record = run_record(cfg, data, device, dist, selection=fit.selection)
-        record |= metrics.to_dict()
-        record |= {"uncertainty": uncertainty.to_dict(), "test_metrics": test_metrics}
-        write_run(run_dir, {**record, "finished": True})
+        record = run_record(cfg, data, device, dist, metrics=metrics, uncertainty=uncertainty,
+                            test_metrics=test_metrics, finished=True)  # fmt: skip
+        record.write(run_dir)
     dist.barrier()
     best_val = metrics.best_val_mse
     return RunResult(
@@ -148,6 +151,14 @@ def _train_one(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
         test_metrics=test_metrics,
         resumed_from_epoch=resumed_from,
     )
+
+
+def _progress(cfg: TrainConfig, fit: Fit) -> str:
+    """``"3/20"``, or ``"3 (4.2 of 10 min used)"`` for a run with a time budget."""
+    done = f"{fit.start_epoch}" + ("" if cfg.epochs is None else f"/{cfg.epochs}")
+    if cfg.time_limit_min is None:
+        return done
+    return f"{done} ({fit.elapsed_s / 60:.3g} of {cfg.time_limit_min:g} min used)"
 
 
 def _regime(
@@ -204,11 +215,11 @@ def _epochs(
     val_ds = data.dataset(data.val_idx) if data.val_idx else None
     amp = cfg.amp and device.type == "cuda"
     scaler = torch.amp.GradScaler("cuda", enabled=amp)
-    record = run_record(cfg, data, device, dist, selection=fit.selection)
+    record = run_record(cfg, data, device, dist)
     run_dir = Path(cfg.out)
     seed = cfg.seed if cfg.init_seed is None else cfg.init_seed
     budget = f" of {cfg.time_limit_min:g} min" if cfg.time_limit_min is not None else ""
-    regime.start_budget()
+    regime.start_budget(fit.elapsed_s)
     epoch = fit.start_epoch
     try:
         while (cfg.epochs is None or epoch < cfg.epochs) and not regime.spent():
@@ -231,6 +242,7 @@ def _epochs(
             improved = entry[fit.selection] < fit.best_val
             if improved:
                 fit.best_val, fit.best_epoch = entry[fit.selection], epoch + 1
+            fit.elapsed_s = regime.elapsed()
             if dist.main:
                 save_epoch(
                     fit, epoch + 1, improved, run_dir, record, deployed=deployed,
@@ -242,9 +254,12 @@ def _epochs(
             epoch += 1
     except KeyboardInterrupt:
         if dist.main:
+            left = ""
+            if cfg.time_limit_min is not None:
+                left = f" with the {max(cfg.time_limit_min - fit.elapsed_s / 60, 0):.3g} min left"
             print(
                 f"interrupted; epochs finished so far are kept in {run_dir / ckpt.LAST_FILE}. "
-                "Run the same command again to resume",
+                f"Run the same command again to resume{left}",
                 file=sys.stderr,
             )
         raise
@@ -296,12 +311,11 @@ def _train_ensemble(cfg: TrainConfig, dist: Dist, clock: Clock) -> RunResult:
     best_path = run_dir / ckpt.MODEL_FILE
     if dist.main:
         ckpt.write_checkpoint(best_path, ckpt.model_tensors(ensemble), meta)
-        record = run_record(cfg, data, device, dist, ensemble=cfg.ensemble)
-        record |= {"members": [m.to_dict() for m in members], "best_val_mse": held_mse}
-        record |= {"uncertainty": uncertainty.to_dict(), "test_metrics": test_metrics}
-        if not data.val_idx:
-            record["best_val_mse"] = None
-        write_run(run_dir, {**record, "finished": True})
+        record = run_record(
+            cfg, data, device, dist, ensemble=cfg.ensemble, metrics=metrics,
+            uncertainty=uncertainty, test_metrics=test_metrics, finished=True,
+        )  # fmt: skip
+        record.write(run_dir)
     dist.barrier()
     return RunResult(
         run_dir=run_dir,
