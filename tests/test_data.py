@@ -17,6 +17,7 @@ from torch.utils.data import DataLoader
 
 from microdepth._errors import ConfigError, FrameError
 from microdepth.data import (
+    MIN_BLOCK_FRAMES,
     TRAINING_FRACTIONS,
     FrameDataset,
     Preprocessing,
@@ -157,15 +158,15 @@ class TestBlockedSplit:
         n = 1000
         split = split_indices(n, method="blocked")
         assert_partition(split, n)
-        assert split.params == {"block_by": "order", "block_size": 10, "n_blocks": 100}
+        assert split.params == {"block_by": "order", "block_size": 50, "n_blocks": 20}
         owner = split_of_each(split, n)
-        blocks = np.arange(n) // 10
-        for b in range(100):
+        blocks = np.arange(n) // 50
+        for b in range(20):
             assert len(set(owner[blocks == b])) == 1
         # equal blocks hit the targets exactly
         assert split.sizes() == {"train": 900, "val": 50, "test": 50}
-        # held-out frames come in whole runs (5 blocks of 10: at most 4 gaps)
-        assert np.count_nonzero(np.diff(split.val) != 1) <= 4
+        # held-out frames come in whole runs (one block of 50: no gap)
+        assert np.count_nonzero(np.diff(split.val) != 1) == 0
 
     def test_block_size_option_and_no_straddling(self) -> None:
         n = 103
@@ -199,9 +200,29 @@ class TestBlockedSplit:
         split = split_indices(make_index(np.zeros(70), scan), method="blocked")
         assert sorted(len(set(scan[p])) for p in (split.train, split.val, split.test)) == [1, 1, 1]
 
-    def test_one_scan_blocks_by_order(self) -> None:
+    def test_one_scan_blocks_by_depth(self) -> None:
         split = split_indices(make_index(np.arange(200.0)), method="blocked")
-        assert split.params == {"block_by": "order", "block_size": 2, "n_blocks": 100}
+        assert split.params == {"block_by": "depth", "band_um": 199 / 20, "n_blocks": 20}
+
+    def test_one_scan_keeps_depth_neighbours_on_one_side(self) -> None:
+        # one z-scan of 291 frames, 0.1 um apart, recorded out of depth order: the default
+        # blocks are bands of contiguous depth, each 5 % of the range (about 15 frames), so
+        # a held-out frame's depth neighbours are held out with it but at a band's edges
+        rng = np.random.default_rng(3)
+        depth = rng.permutation(np.arange(291) * 0.1)
+        split = split_indices(make_index(depth), method="blocked", seed=0)
+        assert split.params["block_by"] == "depth" and split.params["n_blocks"] == 20
+        owner = split_of_each(split, 291)[np.argsort(depth)]  # in depth order
+        changes = int(np.count_nonzero(np.diff(owner)))
+        held_blocks = 2  # 5 % val and 5 % test: one band each
+        assert changes <= 2 * held_blocks
+        assert min(np.bincount(block_ids(make_index(depth)))) >= MIN_BLOCK_FRAMES
+
+    def test_a_small_scan_gets_fewer_longer_blocks_or_none(self) -> None:
+        split = split_indices(make_index(np.linspace(0, 3, 40)), method="blocked")
+        assert split.params["n_blocks"] == 40 // MIN_BLOCK_FRAMES
+        with pytest.raises(ConfigError, match="needs at least 3 blocks; blocking by depth gives 2"):
+            split_indices(make_index(np.linspace(0, 3, 12)), method="blocked")
 
     def test_depth_bands(self) -> None:
         # two sweeps through the same depths: a band holds frames of both

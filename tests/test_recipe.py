@@ -186,9 +186,41 @@ def test_time_budget_ends_the_schedule_at_zero_and_keeps_the_best(
     val = frame_dataset(index, [int(i) for i in meta.split.val], meta)
     pred, _, true = predict_distribution(model, val, batch_size=8, device=torch.device("cpu"))
     assert float(np.mean((pred - true) ** 2)) == pytest.approx(min(vals), rel=1e-5)
-    # a time-limited run is not resumed
-    with pytest.raises(ConfigError, match="time limit is not resumed"):
+    # run again, a finished time-limited run has no time left: nothing more is trained
+    again = train(cfg, clock=FakeClock(0.01))
+    assert len(again.history) == len(hist) and again.resumed_from_epoch == len(hist)
+
+
+def test_an_interrupted_timed_run_resumes_with_the_time_left(
+    blur_data: Path,
+    tmp_path: Path,
+    accurate: Callable[..., TrainConfig],
+    interrupt_at_step: Callable[..., AbstractContextManager[None]],
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    cfg = accurate(blur_data, tmp_path / "run", time_limit_min=0.01)  # 0.6 s of the fake clock
+    # step 15 is in epoch 3 (6 steps per epoch): epochs 1 and 2 are kept
+    with interrupt_at_step(torch.optim.AdamW, 15), pytest.raises(KeyboardInterrupt):
         train(cfg, clock=FakeClock(0.01))
+    assert "Run the same command again to resume with the" in capsys.readouterr().err
+    _, meta = ckpt.read_checkpoint(tmp_path / "run" / "last.safetensors")
+    assert meta.epoch == 2 and meta.resume is not None
+    used = meta.resume.elapsed_s
+    assert 0 < used < 0.6
+    factor_before = meta.resume.history[-1]["lr_factor"]
+    result = train(cfg, clock=FakeClock(0.01))
+    assert result.resumed_from_epoch == 2
+    assert "resuming" in capsys.readouterr().err
+    factors = [h["lr_factor"] for h in result.history]
+    # the schedule goes on where it was (down from the kept epochs' rate, not a new
+    # warm-up) and ends at the budget's end, as an uninterrupted run's does
+    assert factors[:2] == [h["lr_factor"] for h in meta.resume.history]
+    assert all(a >= b for a, b in itertools.pairwise(factors[1:]))
+    assert factors[2] < factor_before
+    assert 0 <= factors[-1] <= warmup_cosine(1 - 0.04) < 5e-3
+    # the resumed part ran on the time that was left: the epochs of the whole run fit
+    # the same budget as an uninterrupted run's (4 to 6 of them)
+    assert 4 <= len(result.history) <= 6
 
 
 def test_cpu_default_budget_is_said(

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable
 from pathlib import Path
+from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -13,7 +14,7 @@ import torch
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, InputError
-from microdepth.calibration import calibrated_sigma, fit_uncertainty
+from microdepth.calibration import MIN_CALIBRATION_FRAMES, calibrated_sigma, fit_uncertainty
 from microdepth.evaluate import evaluate
 from microdepth.metrics import calibration_metrics, sign_metrics
 from microdepth.models import DeepEnsemble, build_model, create_model, model_spec
@@ -308,3 +309,20 @@ def test_train_cli_head_and_ensemble_flags() -> None:
     assert (cfg.head, cfg.ensemble) == ("gaussian", 3)
     with pytest.raises(SystemExit):  # refused by the option's type before any config
         parser.parse_args(["train", "--ensemble", "0"])
+
+
+def test_a_sigma_scale_needs_enough_held_out_frames() -> None:
+    gaussian = SimpleNamespace(head_type="gaussian")
+    rng = np.random.default_rng(0)
+    # the model says 1 um, the errors are 2 um: 400 frames fit a scale near 2
+    err = rng.normal(0.0, 2.0, 400)
+    fitted = fit_uncertainty(gaussian, err, np.ones(400), np.zeros(400))
+    assert fitted.scale == pytest.approx(float(np.sqrt(np.mean(err**2))), rel=1e-12)
+    assert 1.8 < fitted.scale < 2.2
+    # two frames (errors of 536 um) would give a scale of 536: it stays 1, and n says why
+    few = fit_uncertainty(gaussian, np.array([536.0, -536.0]), np.ones(2), np.zeros(2))
+    assert (few.kind, few.scale, few.n) == ("model", 1.0, 2)
+    edge = MIN_CALIBRATION_FRAMES
+    assert fit_uncertainty(gaussian, err[:edge], np.ones(edge), np.zeros(edge)).scale != 1.0
+    assert fit_uncertainty(gaussian, err[: edge - 1], np.ones(edge - 1),
+                           np.zeros(edge - 1)).scale == 1.0  # fmt: skip

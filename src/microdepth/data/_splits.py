@@ -272,7 +272,7 @@ def block_ids(
         consecutive frames in recording order. ``depth``: bands of depth
         `band_um` wide, contiguous in depth. ``auto``: ``scan`` when the
         dataset holds several scans, else ``depth`` (``order`` for a frame
-        count without an index).
+        count without an index, or with a `block_size`).
     block_size : int, optional
         Frames per run for ``order``; default ``ceil(n / B)`` with ``B =
         min(20, n // 5)`` blocks: each 5 % of the frames and at least
@@ -312,7 +312,12 @@ def _blocks(
         return _first_appearance_ids(labels), {"block_by": "groups"}
     if block_by == "auto":
         several_scans = index is not None and len(np.unique(index.scan)) > 1
-        block_by = "scan" if several_scans else ("order" if index is None else "depth")
+        if several_scans:
+            block_by = "scan"
+        elif block_size is not None or index is None:
+            block_by = "order"  # a block size gives runs of frames
+        else:
+            block_by = "depth"
     if block_by != "order" and block_size is not None:
         raise ConfigError(f"block_size applies to block_by='order', not {block_by!r}")
     if block_by != "depth" and band_um is not None:
