@@ -65,8 +65,9 @@ def _data_options(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--split",
         choices=("random", "blocked"),
-        help="random frames, or blocks (whole z-scans, or runs of consecutive frames) that go "
-        "to one split whole (default random)",
+        help="random frames, or blocks that go to one split whole: whole z-scans, or in one "
+        "scan bands of contiguous depth (5 %% of the range, at least 5 frames each) "
+        "(default random)",
     )
     p.add_argument(
         "--fraction", type=fraction, help="share of the training split used, (0, 1] (default 1)"
@@ -133,8 +134,9 @@ def _recipe_options(p: argparse.ArgumentParser) -> None:
         "--time-limit",
         type=positive_float,
         metavar="MINUTES",
-        help="train for this much wall-clock time (the epochs, not the set-up), the learning "
-        "rate schedule fitted to it; validated every epoch and at the end. Not resumed",
+        help="train for this much wall-clock time (the epochs, not the set-up; at most 10080, "
+        "7 days), the learning rate schedule fitted to it; validated every epoch and at the "
+        "end. An interrupted run resumes with the time it had left",
     )
     p.add_argument("--batch-size", type=positive_int, help="global batch size (default 16)")
     p.add_argument(
