@@ -331,3 +331,51 @@ def test_no_prediction_is_ok_without_a_robot_and_boxes_stay_in_the_frame(
     assert all(0 <= r["box_row0"] <= r["box_row1"] <= 96 for r in rows)
     loose = DepthEstimator(model, meta, device="cpu", check_frames=False).predict_batch(frames)
     assert [p.status for p in loose] == ["ok" if f else "no_robot" for f in found]
+
+
+def _untrained_estimator(size: int = 48) -> DepthEstimator:
+    from microdepth.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=size)
+    return DepthEstimator(
+        model, {"preprocess": {"enabled": False, "image_size": size}}, device="cpu"
+    )
+
+
+@pytest.mark.parametrize(
+    ("frame", "named"),
+    [
+        (None, "got None"),
+        (np.zeros((0, 0)), "empty ndarray of shape \\(0, 0\\)"),
+        (np.zeros(5), "1-D ndarray of shape \\(5,\\)"),
+        ([[1, 2], [3]], "not one rectangular array"),
+        (np.full((48, 48), 70000, np.int64), "int64 pixels span 70000..70000, outside 16-bit"),
+        (np.full((48, 48), -3, np.int32), "int32 pixels span -3..-3"),
+    ],
+)
+def test_predict_refuses_what_is_not_a_frame_in_one_line(frame: Any, named: str) -> None:
+    with pytest.raises(FrameError, match=named) as info:
+        _untrained_estimator().predict(frame)
+    assert "\n" not in str(info.value)
+
+
+def test_predict_reads_lists_other_integer_types_and_paths_as_the_uint8_frame(
+    sim_robot: Any, tmp_path: Path
+) -> None:
+    """A list (int64) or an int32 array of 8-bit levels is that frame, not a black one
+    scaled by the int64 maximum; a path is read from disk."""
+    est = _untrained_estimator()
+    frame = sim_robot.frames([2.0], seed=4, size=48)[0]
+    cv2.imwrite(str(tmp_path / "f.png"), frame)
+    want = est.predict(frame)
+    for other in (frame.tolist(), frame.astype(np.int32), str(tmp_path / "f.png")):
+        got = est.predict(other)
+        assert got.depth_um == pytest.approx(want.depth_um, abs=1e-5)
+        assert (got.status, got.found) == (want.status, want.found)
+    wide = est.predict(frame.astype(np.int64) * 257)  # 16-bit levels of the same frame
+    assert wide.depth_um == pytest.approx(want.depth_um, abs=1e-4)
+    with pytest.raises(FrameError, match="no such file"):
+        est.predict(tmp_path / "missing.png")
+    with pytest.raises(InputError, match="predict\\(\\)"):
+        est.predict_batch(str(tmp_path / "f.png"))

@@ -90,6 +90,8 @@ __all__ = [
 ]
 
 _NAN = float("nan")
+#: What `DepthEstimator.predict` takes: a raw frame array, or the path of a frame file.
+Frame = np.ndarray | str | os.PathLike[str]
 
 
 @dataclass
@@ -135,6 +137,46 @@ def _check_thread() -> ThreadPoolExecutor | None:
             executor = ThreadPoolExecutor(1, thread_name_prefix="microdepth-check")
             _CHECK_POOL = (os.getpid(), executor)
         return _CHECK_POOL[1]
+
+
+def _frame_array(frame: object, source: object) -> np.ndarray:
+    """One raw frame as an array the estimator reads, or `FrameError` naming what arrived.
+
+    A str or path is read with `microdepth.io.read_frame`. An array (or a
+    nested list) must be one (H, W) or (H, W, C) frame, not empty; uint8,
+    uint16 and float pass as they are. Other integer types (a list gives
+    int64) hold 8- or 16-bit levels when their values lie in 0..255 or
+    0..65535 and are read as such; other values are refused, never scaled by
+    the dtype's maximum into a black frame.
+    """
+    if isinstance(frame, str | os.PathLike):
+        return read_frame(frame)
+    if frame is None:
+        raise FrameError(source, "got None; expected an (H, W) or (H, W, C) frame or a file path")
+    try:
+        arr = np.asarray(frame)
+    except ValueError:  # ragged nested lists
+        raise FrameError(
+            source, f"a {type(frame).__name__} that is not one rectangular array"
+        ) from None
+    if arr.ndim not in (2, 3) or arr.size == 0:
+        kind = "an empty" if arr.size == 0 else f"a {arr.ndim}-D"
+        raise FrameError(
+            source,
+            f"got {kind} {type(frame).__name__} of shape {arr.shape}; expected one (H, W) or "
+            "(H, W, C) frame",
+        )
+    if arr.dtype in (np.uint8, np.uint16) or not np.issubdtype(arr.dtype, np.integer):
+        return arr
+    lo, hi = int(arr.min()), int(arr.max())
+    for levels in (np.uint8, np.uint16):
+        if lo >= 0 and hi <= np.iinfo(levels).max:
+            return arr.astype(levels)
+    raise FrameError(
+        source,
+        f"{arr.dtype} pixels span {lo}..{hi}, outside 16-bit levels (0..65535); convert the "
+        "frame to uint8, uint16 or float",
+    )
 
 
 def _problem(exc: MicrodepthError) -> str:
@@ -277,8 +319,9 @@ class DepthEstimator:
         q = assess_frame(gray, robot_span_px=self.robot_span_px, source=source)
         return q.status, q.message
 
-    def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
-        shape = (int(np.shape(frame)[0]), int(np.shape(frame)[1]))
+    def _prepare(self, frame: Frame, source: object) -> _Prepared:
+        frame = _frame_array(frame, source)
+        shape = (int(frame.shape[0]), int(frame.shape[1]))
         if not self.check_frames:
             ready = self.prepare(frame, source=source)
             return _Prepared(ready.image, ready.roi, shape, "ok", "")
@@ -355,14 +398,23 @@ class DepthEstimator:
             )
         return out
 
-    def predict(self, frame: np.ndarray) -> FramePrediction:
-        """Depth, sigma and status of one raw frame ``(H, W)`` or ``(H, W, C)``, any dtype.
+    def predict(self, frame: Frame) -> FramePrediction:
+        """Depth, sigma and status of one raw frame ``(H, W)`` or ``(H, W, C)``, or a file.
 
+        uint8, uint16 or float pixels; other integer types (a nested list
+        gives int64) when their values are 8- or 16-bit levels (0..255,
+        0..65535). A str or path is read with `microdepth.io.read_frame`.
         ``float(est.predict(frame))`` is the depth in um.
+
+        Raises
+        ------
+        FrameError
+            For anything else (None, an empty or 1-D array, integers beyond
+            16 bits), naming what arrived.
         """
         return self.predict_batch([frame])[0]
 
-    def predict_batch(self, frames: Sequence[np.ndarray] | np.ndarray) -> BatchPrediction:
+    def predict_batch(self, frames: Sequence[Frame] | np.ndarray) -> BatchPrediction:
         """Predictions of raw frames (a list, or a ``(B, H, W)`` array).
 
         ``np.asarray(result)`` is the ``(B,)`` float64 depth array;
@@ -373,6 +425,11 @@ class DepthEstimator:
         FrameError
             For a frame that cannot be used at all (wrong shape, constant).
         """
+        if frames is None or isinstance(frames, str | os.PathLike):
+            raise InputError(
+                f"predict_batch takes a sequence of frames or a (B, H, W) array, got "
+                f"{frames!r}; use predict() for one frame or file"
+            )
         if isinstance(frames, np.ndarray) and frames.ndim == 2:
             raise InputError(
                 "predict_batch takes a sequence of frames or a (B, H, W) array; "
@@ -384,13 +441,13 @@ class DepthEstimator:
         images = np.stack([p.image for p in prepared])
         return BatchPrediction(self._finish(prepared, *self._run(images)))
 
-    def predict_detailed(self, frames: Sequence[np.ndarray] | np.ndarray) -> list[FramePrediction]:
+    def predict_detailed(self, frames: Sequence[Frame] | np.ndarray) -> list[FramePrediction]:
         """`predict_batch` as a list of `FramePrediction`."""
         return list(self.predict_batch(frames))
 
     def track(
         self,
-        frames: Iterable[np.ndarray],
+        frames: Iterable[Frame],
         times: Sequence[float] | np.ndarray | None = None,
         *,
         process_noise: float = 10.0,
