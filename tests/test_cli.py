@@ -332,3 +332,29 @@ def test_predict_and_evaluate_name_a_bad_file_once(
     err = capsys.readouterr().err
     assert_named_once(err, [data / "b.png"])
     assert "microdepth evaluate: error: " in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "problem"),
+    [
+        (["train", "--data", "{tmp}/none", "--out", "{tmp}/a.txt"], "is a file, not a folder"),
+        (["limit", "--n-depths", "2", "--out", "{tmp}/a.txt"], "is a file, not a folder"),
+        (["limit", "--out", "{tmp}/a.txt/sub"], "a.txt is a file, so no folder"),
+        (["predict", "{tmp}", "--checkpoint", "{tmp}/none", "--out", "{tmp}"], "is a folder, not"),
+        (["watch", "{tmp}", "--checkpoint", "{tmp}/none", "--csv", "{tmp}/f.png"], "not a CSV"),
+    ],
+    ids=["train", "limit", "limit-below-file", "predict", "watch"],
+)
+def test_output_paths_of_the_wrong_kind_are_one_line_errors(
+    argv: list[str], problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Checked before the command reads a checkpoint or computes anything: each gives
+    exit status 2 and one line naming the option's path and the problem."""
+    (tmp_path / "a.txt").write_text("x\n")
+    cv2.imwrite(str(tmp_path / "f.png"), np.full((8, 8), 9, np.uint8))
+    args = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and problem in err, err
+    named = args[-1]
+    assert named in err

@@ -7,6 +7,7 @@ import argparse
 import numpy as np
 
 from microdepth.cli._args import image_size, positive_float, positive_int
+from microdepth.cli._paths import check_output_folder
 from microdepth.cli._simulate import add_optics_options
 from microdepth.simulate import depth_crlb, write_bound
 
@@ -44,6 +45,7 @@ def _span(values: np.ndarray) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_output_folder(args.out)
     lo, hi = args.z_range
     bound = depth_crlb(
         args.robot,

@@ -8,6 +8,7 @@ import sys
 from microdepth._errors import ConfigError
 from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.cli._paths import check_output_file
 from microdepth.export import export_onnx
 from microdepth.predict import DepthEstimator, predict_files
 
@@ -66,6 +67,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
+    for option, path in (("--out", args.out), ("--onnx", args.onnx)):
+        if path:
+            check_output_file(path, option)
     if args.onnx:
         path = export_onnx(args.checkpoint, args.onnx)
         print(f"exported {path}", file=sys.stderr)

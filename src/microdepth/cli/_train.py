@@ -17,6 +17,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
+from microdepth.cli._paths import check_output_folder
 from microdepth.train import GAUSSIAN_LOSSES, TrainConfig, load_config, train
 
 # option name on the command line -> TrainConfig field
@@ -224,6 +225,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    check_output_folder(cfg.out)
     result = train(cfg)
     summary = {
         "run_dir": str(result.run_dir),

@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.cli._paths import check_csv_to_append
 from microdepth.live import open_live_source, watch
 from microdepth.predict import DepthEstimator
 from microdepth.tracking import DepthKalman
@@ -72,6 +73,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.csv:
+        check_csv_to_append(args.csv)
     kalman = None
     if not args.no_track:
         kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)
