@@ -104,3 +104,45 @@ def test_traced_focus_maps_equal_eager_ones() -> None:
         assert torch.equal(got, want)
     assert float(focus.focus_maps(other).brenner[:, :, :-2].min()) >= 0.0
     assert torch.count_nonzero(focus.focus_maps(other).brenner[:, :, -2:]) == 0
+
+
+#: float32 rounding of a sum of about 1000 terms (a 64 px frame's cells, a 256-wide
+#: layer), relative to the size of the result: 1000 * 2**-24 ~ 6e-5, here 1e-4.
+F32_SUM = 1000 * float(np.finfo(np.float32).eps) / 2
+
+
+@pytest.mark.parametrize("fusion", ["concat", "mlp"])
+def test_fused_small_model_onnx_agrees_with_torch_one_frame_and_many(
+    fusion: str, trained_like: Callable[..., nn.Module], sim_robot: Any, tmp_path: Path
+) -> None:
+    """``physics-resnet-small`` with each fusion, a Gaussian head and a fitted feature
+    normalisation: the graph gives torch's depth and sigma on a batch and frame by frame
+    (the batch is dynamic, the graph traced on two frames), to float32 rounding."""
+    torch.manual_seed(1)
+    model: Any = trained_like(
+        create_model("physics-resnet-small", image_size=SIZE, head="gaussian", fusion=fusion)
+    )
+    train = _prepared(list(sim_robot.frames(np.linspace(1.0, 5.0, 30), seed=12)))
+    boxes, _ = locate_robots(train[:, 0])
+    model.physics.fit_normalisation(extract_features(train, model.physics.spec, boxes=boxes))
+    model.eval()
+    path = export_onnx(model, tmp_path / f"{fusion}.onnx")
+    frames = [read_image(p) for p in real_frame_paths()]
+    x = _prepared(frames + list(sim_robot.frames(np.linspace(-6.0, 8.0, 9), seed=5)))
+    boxes, _ = locate_robots(x[:, 0])
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    with torch.no_grad():
+        ref_depth, ref_sigma = (t.numpy() for t in model.predict_with_sigma(x, boxes))
+    assert float(ref_depth.std()) > 1e-3  # the depths vary over the frames
+    depth, sigma = session.run(None, {"images": x.numpy(), "boxes": boxes.numpy()})
+    single = [
+        session.run(None, {"images": x[k : k + 1].numpy(), "boxes": boxes[k : k + 1].numpy()})
+        for k in range(len(x))
+    ]
+    scale = 1.0 + float(np.abs(ref_depth).max())
+    for got_depth, got_sigma in (
+        (depth, sigma),
+        tuple(np.concatenate(o) for o in zip(*single, strict=True)),
+    ):
+        np.testing.assert_allclose(got_depth, ref_depth, rtol=0, atol=F32_SUM * scale)
+        np.testing.assert_allclose(got_sigma, ref_sigma, rtol=F32_SUM, atol=F32_SUM * scale)

@@ -28,6 +28,7 @@ from microdepth.signed import SIGNED_METRICS, signed_features
 
 __all__ = [
     "MEASURES",
+    "STD_FLOOR",
     "FeatureTable",
     "PhysicsBranch",
     "extract_features",
@@ -139,6 +140,13 @@ def extract_features(
     return torch.cat((paper, odd.to(paper.device)), dim=-1)
 
 
+#: Smallest spread over the training set, in transformed (log1p) units, by which
+#: `PhysicsBranch.fit_normalisation` divides a feature: a thousandth of a gray level
+#: on a small feature, far above float32 rounding of the measures (about 1e-6 there)
+#: and far below any spread that tells depths apart. Smaller spreads get 1.
+STD_FLOOR = 1e-3
+
+
 class PhysicsBranch(nn.Module):
     """Physics features as a network branch: (B, 1, H, W) frames -> (B, cells * M).
 
@@ -196,9 +204,12 @@ class PhysicsBranch(nn.Module):
         flat = self.transform(raw.to(torch.float64))
         mean = flat.mean(0)
         std = flat.std(0, unbiased=False)
-        # Features constant over the training set (e.g. a coarse cell always
-        # covered by the robot) carry no information; keep them at zero.
-        std = torch.where(std > 1e-6, std, torch.ones_like(std))
+        # Features that barely vary over the training set (a coarse cell always
+        # covered by the robot; the Laplacian mean of a flat background, ~1e-5,
+        # whose spread is float32 rounding of cancelling sums) carry no
+        # information: divided by that spread, the rounding of each engine
+        # (compiled kernel, torch, ONNX) would reach the depth. Keep them near zero.
+        std = torch.where(std > STD_FLOOR, std, torch.ones_like(std))
         self.feature_mean.copy_(mean.to(self.feature_mean.dtype))
         self.feature_std.copy_(std.to(self.feature_std.dtype))
 
