@@ -358,3 +358,21 @@ def test_output_paths_of_the_wrong_kind_are_one_line_errors(
     assert len(err.splitlines()) == 1 and problem in err, err
     named = args[-1]
     assert named in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "bound"),
+    [
+        (["lock", "--robot-scale", "100"], "--robot-scale: expected a number in (0, 3]"),
+        (["limit", "--image-size", "4096", "--out", "x"], "--image-size: expected an integer in"),
+    ],
+)
+def test_options_that_would_run_out_of_memory_are_bounded(
+    argv: list[str], bound: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``lock --robot-scale 100`` and ``limit --image-size 4096`` ran for minutes into a
+    MemoryError; the bound is a usage error, before any work."""
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert bound in capsys.readouterr().err

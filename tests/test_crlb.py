@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from scipy.special import ndtr
 
-from microdepth._errors import InputError
+from microdepth._errors import ConfigError, InputError
 from microdepth.cli import main
 from microdepth.preprocess import resize
 from microdepth.simulate import (
@@ -482,3 +482,8 @@ def test_limit_cli_rejects_bad_numbers(tmp_path, capsys, option, value, message)
         main(["limit", option, value, "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert err.startswith("microdepth limit: error: argument") and message in err
+
+
+def test_an_input_side_beyond_twice_the_roi_is_refused_before_rendering() -> None:
+    with pytest.raises(ConfigError, match="image_size 600 is more than twice the 256 px"):
+        depth_crlb("dumbbell", [0.0, 1.0], image_size=600, size=64)

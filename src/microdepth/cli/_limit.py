@@ -6,10 +6,13 @@ import argparse
 
 import numpy as np
 
-from microdepth.cli._args import image_size, positive_float, positive_int
+from microdepth.cli._args import MIN_IMAGE_SIZE, Number, positive_float, positive_int
 from microdepth.cli._paths import check_output_folder
 from microdepth.cli._simulate import add_optics_options
 from microdepth.simulate import depth_crlb, write_bound
+
+#: Network input sides the bound is computed at: up to twice the 256 px ROI.
+INPUT_SIDE = Number(integer=True, low=MIN_IMAGE_SIZE, high=512)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -30,8 +33,9 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="photo-electrons per pixel at the background level (default: the camera's, 790)",
     )  # fmt: skip
     p.add_argument(
-        "--image-size", type=image_size, default=224,
-        help="network input side after the 256 px ROI (default 224)",
+        "--image-size", type=INPUT_SIDE, default=224,
+        help="network input side after the 256 px ROI, in [16, 512] (default 224; a larger "
+        "side only interpolates the ROI, at a cost that grows with its square)",
     )  # fmt: skip
     p.add_argument("--out", required=True, help="output folder")
     p.set_defaults(func=run)

@@ -11,6 +11,7 @@ import numpy as np
 from microdepth._errors import ConfigError
 from microdepth.cli._args import (
     IncreasingPair,
+    Number,
     add_device_option,
     finite_float,
     fraction,
@@ -28,6 +29,9 @@ from microdepth.simulate import create_robot
 from microdepth.simulate._render import MIN_SIZE
 from microdepth.sources import MMCoreSource, open_source, source_kind
 from microdepth.tracking import DepthKalman
+
+#: Robot size factors the simulated microscope takes.
+ROBOT_SCALE = Number(integer=False, low=0.0, high=3.0, low_open=True)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -85,7 +89,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sim = p.add_argument_group("simulated microscope (without --source)")
     sim.add_argument("--robot", default="dumbbell", help="robot to simulate (dumbbell)")
     sim.add_argument(
-        "--robot-scale", type=positive_float, default=1.0, help="robot size factor (1)"
+        "--robot-scale",
+        type=ROBOT_SCALE,
+        default=1.0,
+        help="robot size factor, in (0, 3] (1; at 3 the dumbbell spans about 26 um, twice "
+        "the 256 px frame: beyond that the rendering takes minutes and runs out of memory)",
     )
     sim.add_argument(
         "--size",

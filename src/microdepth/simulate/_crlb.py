@@ -360,6 +360,12 @@ def depth_crlb(
         raise ConfigError(
             f"chunk, roi_size and image_size must be >= 1, got {chunk}, {roi_size}, {image_size}"
         )
+    source_side = roi_size if crop else size
+    if image_size is not None and image_size > 2 * source_side:
+        raise ConfigError(
+            f"image_size {image_size} is more than twice the {source_side} px it is resized "
+            "from: the bound would only interpolate, at a cost that grows with its square"
+        )
     render = _PoseJacobian(scope, sample, steps, names)
     centre = _robot_centre(scope, sample) if crop else (size / 2.0, size / 2.0)
     roi_size = roi_size if crop else size
