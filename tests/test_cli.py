@@ -376,3 +376,49 @@ def test_options_that_would_run_out_of_memory_are_bounded(
         main(argv)
     assert info.value.code == 2
     assert bound in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "note"),
+    [
+        (["predict", "x.png", "--checkpoint", "{tmp}/none", "--fps", "5"], "--fps is for --track"),
+        (
+            [
+                "evaluate",
+                "--checkpoint",
+                "{tmp}/none",
+                "--data",
+                "{tmp}",
+                "--no-bound",
+                "--photons-per-dn",
+                "2",
+            ],
+            "--photons-per-dn is for the bound; ignored with --no-bound",
+        ),
+    ],
+    ids=["predict-fps", "evaluate-photons"],
+)
+def test_options_that_are_ignored_say_so(
+    argv: list[str], note: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err
+    assert sum(note in line for line in err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    ("argv", "bound"),
+    [
+        (["limit", "--n-depths", "1", "--out", "x"], "--n-depths: expected an integer >= 2"),
+        (
+            ["evaluate", "--checkpoint", "c", "--data", "d", "--photons-per-dn", "1e-30"],
+            "--photons-per-dn: expected a number in [0.001, 10000]",
+        ),
+    ],
+)
+def test_degenerate_option_values_are_usage_errors(
+    argv: list[str], bound: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert bound in capsys.readouterr().err

@@ -14,7 +14,7 @@ import torch
 
 from microdepth._errors import InputError
 from microdepth.cost import measure_cost
-from microdepth.evaluate import BAND_BOUND_COLUMNS, EvalResult, evaluate
+from microdepth.evaluate import BAND_BOUND_COLUMNS, EvalResult, evaluate, format_ratio
 from microdepth.metrics import depth_bands, regression_metrics
 from microdepth.models import create_model
 from microdepth.simulate import list_robots, simulate_dataset
@@ -295,3 +295,17 @@ def test_recordings_get_the_nearest_simulated_robot(simulated_run: Path, tmp_pat
     assert comparison.setup.camera.gain_e_per_dn == 7.0
     band = comparison.bands[0]
     assert band.n == 24 and 0 < band.bound_full_um <= band.rmse_um
+
+
+def test_ratios_far_from_one_are_printed_in_scientific_notation() -> None:
+    """A bound of a camera with 1e-30 photons per gray level gives a ratio near 1e-15:
+    printed as such, not as ``0x``; common ratios keep their plain form."""
+    assert [format_ratio(r) for r in (1980.4, 38.46, 0.25, 0.0)] == [
+        "1980x",
+        "38.5x",
+        "0.25x",
+        "0x",
+    ]
+    assert format_ratio(2.5e7) == "2.5e+07x"
+    assert format_ratio(3.1e-15) == "3.1e-15x"
+    assert format_ratio(float("inf")) == "-"

@@ -179,9 +179,13 @@ class BoundComparison:
 
 
 def format_ratio(ratio: float) -> str:
-    """RMSE / bound as printed: ``1980x``, ``38.5x``; ``-`` when not finite."""
+    """RMSE / bound as printed: ``1980x``, ``38.5x``, ``0.25x``; beyond 1e4 or below 0.01
+    in scientific notation (``2.5e+07x``, ``3.1e-05x``), never rounded to ``0x``;
+    ``-`` when not finite."""
     if not math.isfinite(ratio):
         return "-"
+    if ratio != 0 and not 1e-2 <= abs(ratio) < 1e4:
+        return f"{ratio:.2g}x"
     return f"{ratio:.0f}x" if ratio >= 100 else f"{ratio:.3g}x"
 
 

@@ -4,17 +4,21 @@ from __future__ import annotations
 
 import argparse
 import math
+import sys
 
 from microdepth import _json
 from microdepth.cli._args import (
+    Number,
     add_device_option,
     int_at_least,
     nonzero_float,
-    positive_float,
     positive_int,
 )
 from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, evaluate, format_ratio
 from microdepth.simulate import Camera
+
+#: Camera gains the bound is computed for, e-/DN: cameras lie between 0.01 and 100.
+PHOTONS_PER_DN = Number(integer=False, low=1e-3, high=1e4)
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -60,10 +64,11 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument(
         "--photons-per-dn",
-        type=positive_float,
+        type=PHOTONS_PER_DN,
         default=None,
-        help="photo-electrons per gray level of the camera, for the bound (default: the "
-        f"recorded cameras' for simulated data, else the simulator's {Camera().gain_e_per_dn:g})",
+        help="photo-electrons per gray level of the camera, for the bound, in [0.001, 10000] "
+        "(default: the recorded cameras' for simulated data, else the simulator's "
+        f"{Camera().gain_e_per_dn:g})",
     )
     p.add_argument(
         "--bound-depths",
@@ -84,6 +89,8 @@ def _pct(x: float) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.no_bound and args.photons_per_dn is not None:
+        print("note: --photons-per-dn is for the bound; ignored with --no-bound", file=sys.stderr)
     res = evaluate(
         args.checkpoint,
         args.data,
@@ -163,7 +170,7 @@ def _print_bound(comparison: BoundComparison) -> None:
     print(
         f"Cramer-Rao bound at the {s.image_size} px network input "
         f"({'ROI ' + str(s.roi_size) + ' px' if s.crop else 'whole frame'}), "
-        f"{s.photons_per_pixel:.0f} photons per background pixel:"
+        f"{s.photons_per_pixel:.3g} photons per background pixel:"
     )
     print("depth band (um)        n  RMSE (um)  bound known (nm)  bound unknown (nm)  RMSE/bound")
     for b in comparison.bands:

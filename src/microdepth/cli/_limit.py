@@ -6,7 +6,7 @@ import argparse
 
 import numpy as np
 
-from microdepth.cli._args import MIN_IMAGE_SIZE, Number, positive_float, positive_int
+from microdepth.cli._args import MIN_IMAGE_SIZE, Number, int_at_least, positive_float
 from microdepth.cli._paths import check_output_folder
 from microdepth.cli._simulate import add_optics_options
 from microdepth.simulate import depth_crlb, write_bound
@@ -27,7 +27,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         ),
     )
     add_optics_options(p)
-    p.add_argument("--n-depths", type=positive_int, default=20, help="depths (default 20)")
+    p.add_argument(
+        "--n-depths",
+        type=int_at_least(2),
+        default=20,
+        help="depths from LO to HI of --z-range, 2 or more (default 20)",
+    )
     p.add_argument(
         "--photons", type=positive_float, default=None,
         help="photo-electrons per pixel at the background level (default: the camera's, 790)",

@@ -46,7 +46,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "filtered_depth_um, filtered_sigma_um)",
     )
     p.add_argument(
-        "--fps", type=positive_float, default=1.0, help="frame rate for --track (default 1)"
+        "--fps", type=positive_float, default=None, help="frame rate for --track (default 1)"
     )
     p.add_argument(
         "--process-noise",
@@ -75,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
         print(f"exported {path}", file=sys.stderr)
         if not args.inputs:
             return 0
+    if args.fps is not None and not args.track:
+        print("note: --fps is for --track; ignored without it", file=sys.stderr)
     estimator = DepthEstimator.from_checkpoint(
         args.checkpoint, device=args.device, check_frames=not args.no_checks
     )
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         progress=not args.no_progress,
         track=args.track,
-        fps=args.fps,
+        fps=1.0 if args.fps is None else args.fps,
         process_noise=args.process_noise,
     )
     if args.out:
