@@ -379,3 +379,30 @@ def test_predict_reads_lists_other_integer_types_and_paths_as_the_uint8_frame(
         est.predict(tmp_path / "missing.png")
     with pytest.raises(InputError, match="predict\\(\\)"):
         est.predict_batch(str(tmp_path / "f.png"))
+
+
+def test_a_robot_filling_the_frame_is_cut_by_edge_and_status_agrees_with_found(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A cross twice the default size cropped to 48 px around its centre fills the frame.
+    At -4.9 um the raw check sees nothing against the frame's border (the robot is the
+    border), and the network image shows no robot either: ``no_robot``, not found. At
+    +4.9 um the network image shows it reaching past the frame; a raw check that saw
+    nothing there (as on a held-out frame) used to give ``no_robot`` with found 1."""
+    from microdepth.models import create_model
+    from microdepth.simulate import create_robot, render_scan
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=64)
+    meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": 64}}
+    est = DepthEstimator(model, meta, device="cpu")
+    scan = render_scan(create_robot("cross4", scale=2.0), [-4.9, 4.9], seed=1, size=256).images
+    near, far = (image[104:152, 104:152] for image in scan)
+    empty_looking = est.predict(near)
+    assert est.assess(near)[0] == "no_robot"
+    assert (empty_looking.status, empty_looking.found) == ("no_robot", False)
+    assert est.predict(far).found  # the network image shows it, reaching the border
+    monkeypatch.setattr(est, "assess", lambda frame, source="frame": ("no_robot", "nothing"))
+    filled = est.predict(far)
+    assert (filled.status, filled.found) == ("cut_by_edge", True), filled.detail
+    assert filled.box == (0, 0, 48, 48) and "fills it" in filled.detail

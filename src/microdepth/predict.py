@@ -179,6 +179,29 @@ def _frame_array(frame: object, source: object) -> np.ndarray:
     )
 
 
+def _filled_frame(
+    box: tuple[int, int, int, int], shape: tuple[int, int], detail: str
+) -> tuple[str, str, bool]:
+    """Status, reason and found flag of a frame whose raw check saw no robot while the
+    localisation on the network image found one at ``box`` (frame pixels).
+
+    The raw check measures against the frame's border; a robot that fills the
+    frame is its own border, and the network image (the ROI, padded past the
+    frame) shows it reaching the frame's edge: ``cut_by_edge``, found. A box
+    clear of every border is not that case: ``no_robot``, not found, as the
+    raw check said.
+    """
+    r0, c0, r1, c1 = box
+    h, w = shape
+    if min(r0, c0) <= 0 or r1 >= h or c1 >= w:
+        why = (
+            f"the robot {box} reaches the frame's border and fills it: no background around "
+            f"it on the raw frame ({detail})"
+        )
+        return "cut_by_edge", why, True
+    return "no_robot", detail, False
+
+
 def _problem(exc: MicrodepthError) -> str:
     """The reason of an error without the name of the file it came from."""
     return getattr(exc, "problem", None) or str(exc)
@@ -376,7 +399,10 @@ class DepthEstimator:
         out = []
         for p, d, s, box, ok in zip(prepared, depth, sigma, boxes, found, strict=True):
             status, detail = p.verdict()
-            if status == "ok" and not ok:
+            frame_box = self._to_frame(box, p.roi, p.shape)
+            if status == "no_robot" and ok:
+                status, detail, ok = _filled_frame(frame_box, p.shape, detail)
+            elif status == "ok" and not ok:
                 status = "no_robot"
                 detail = (
                     "no robot found on the network image (the physics branch's localisation); "
@@ -388,7 +414,7 @@ class DepthEstimator:
             out.append(
                 FramePrediction(
                     float(d),
-                    self._to_frame(box, p.roi, p.shape),
+                    frame_box,
                     bool(ok),
                     p.roi,
                     sigma_um=float(s),
