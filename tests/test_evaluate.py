@@ -6,6 +6,7 @@ import json
 import shutil
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 import torch
 
 from microdepth._errors import InputError
+from microdepth.cli import main
 from microdepth.cost import measure_cost
 from microdepth.evaluate import BAND_BOUND_COLUMNS, EvalResult, evaluate, format_ratio
 from microdepth.metrics import depth_bands, regression_metrics
@@ -309,3 +311,23 @@ def test_ratios_far_from_one_are_printed_in_scientific_notation() -> None:
     assert format_ratio(2.5e7) == "2.5e+07x"
     assert format_ratio(3.1e-15) == "3.1e-15x"
     assert format_ratio(float("inf")) == "-"
+
+
+def test_labels_far_beyond_the_trained_range_get_one_warning(
+    sim_run: Path, sim_robot: Any, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The run is trained on 1..5 um; of 12 frames at -7..7 um, those below 0.6 um or
+    above 5.4 um (a tenth of the width beyond) are counted in one warning line."""
+    depths = np.linspace(-7.0, 7.0, 12)
+    data = tmp_path / "data"
+    data.mkdir()
+    for k, image in enumerate(sim_robot.frames(depths, seed=30)):
+        cv2.imwrite(str(data / f"f{k:02d}.png"), image)
+    (data / "labels.txt").write_text(
+        "".join(f"f{k:02d}.png {z:.4f}\n" for k, z in enumerate(depths))
+    )
+    argv = ["evaluate", "--checkpoint", str(sim_run), "--data", str(data), "--no-bound"]
+    assert main([*argv, "--out", str(tmp_path / "eval"), "--no-plots"]) == 0
+    lines = [line for line in capsys.readouterr().err.splitlines() if "warning" in line]
+    beyond = int(np.count_nonzero((depths < 0.6) | (depths > 5.4)))
+    assert len(lines) == 1 and f"{beyond} of 12 labels" in lines[0], lines

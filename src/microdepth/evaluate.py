@@ -378,6 +378,18 @@ class EvalResult:
     uncertainty: dict[str, Any] = field(default_factory=dict)
     sigma_source: dict[str, Any] = field(default_factory=dict)
     bound: BoundComparison | None = None
+    #: The checkpoint's training depth range (lo, hi), um; None when it holds none.
+    trained_range_um: tuple[float, float] | None = None
+
+    def labels_beyond_range(self, margin_fraction: float = 0.1) -> int:
+        """How many true depths lie beyond `trained_range_um` by more than
+        ``margin_fraction`` of its width (0 without a range): frames the model
+        never saw the like of, whose errors say little about the model."""
+        if self.trained_range_um is None:
+            return 0
+        lo, hi = self.trained_range_um
+        pad = margin_fraction * (hi - lo)
+        return int(np.count_nonzero((self.true < lo - pad) | (self.true > hi + pad)))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready summary (metrics at top level, as ``--json`` prints).
@@ -494,6 +506,7 @@ def evaluate(
         uncertainty=uncertainty_metrics(pred, sigma, true),
         sigma_source=_sigma_source(meta),
         bound=comparison,
+        trained_range_um=meta.depth_range_um,
     )
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "evaluation.json", _json.dumps(result.to_dict(), indent=2) + "\n")

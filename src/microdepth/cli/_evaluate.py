@@ -112,6 +112,14 @@ def run(args: argparse.Namespace) -> int:
         return 0
     m = res.metrics
     print(f"{res.model} on {res.source}")
+    beyond = res.labels_beyond_range()
+    if beyond and res.trained_range_um is not None:
+        lo, hi = res.trained_range_um
+        print(
+            f"warning: {beyond} of {m['n']} labels lie beyond the trained range {lo:g} .. "
+            f"{hi:g} um by more than a tenth of its width; their errors say little",
+            file=sys.stderr,
+        )
     print(
         f"MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  MAE {_fmt(m['mae'])} um  "
         f"R^2 {_fmt(m['r2'])}  bias {_fmt(m['bias'])} um  n={m['n']}"
