@@ -332,3 +332,93 @@ def test_predict_and_evaluate_name_a_bad_file_once(
     err = capsys.readouterr().err
     assert_named_once(err, [data / "b.png"])
     assert "microdepth evaluate: error: " in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "problem"),
+    [
+        (["train", "--data", "{tmp}/none", "--out", "{tmp}/a.txt"], "is a file, not a folder"),
+        (["limit", "--n-depths", "2", "--out", "{tmp}/a.txt"], "is a file, not a folder"),
+        (["limit", "--out", "{tmp}/a.txt/sub"], "a.txt is a file, so no folder"),
+        (["predict", "{tmp}", "--checkpoint", "{tmp}/none", "--out", "{tmp}"], "is a folder, not"),
+        (["watch", "{tmp}", "--checkpoint", "{tmp}/none", "--csv", "{tmp}/f.png"], "not a CSV"),
+    ],
+    ids=["train", "limit", "limit-below-file", "predict", "watch"],
+)
+def test_output_paths_of_the_wrong_kind_are_one_line_errors(
+    argv: list[str], problem: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Checked before the command reads a checkpoint or computes anything: each gives
+    exit status 2 and one line naming the option's path and the problem."""
+    (tmp_path / "a.txt").write_text("x\n")
+    cv2.imwrite(str(tmp_path / "f.png"), np.full((8, 8), 9, np.uint8))
+    args = [a.replace("{tmp}", str(tmp_path)) for a in argv]
+    assert main(args) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and problem in err, err
+    named = args[-1]
+    assert named in err
+
+
+@pytest.mark.parametrize(
+    ("argv", "bound"),
+    [
+        (["lock", "--robot-scale", "100"], "--robot-scale: expected a number in (0, 3]"),
+        (["limit", "--image-size", "4096", "--out", "x"], "--image-size: expected an integer in"),
+    ],
+)
+def test_options_that_would_run_out_of_memory_are_bounded(
+    argv: list[str], bound: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``lock --robot-scale 100`` and ``limit --image-size 4096`` ran for minutes into a
+    MemoryError; the bound is a usage error, before any work."""
+    with pytest.raises(SystemExit) as info:
+        main(argv)
+    assert info.value.code == 2
+    assert bound in capsys.readouterr().err
+
+
+@pytest.mark.parametrize(
+    ("argv", "note"),
+    [
+        (["predict", "x.png", "--checkpoint", "{tmp}/none", "--fps", "5"], "--fps is for --track"),
+        (
+            [
+                "evaluate",
+                "--checkpoint",
+                "{tmp}/none",
+                "--data",
+                "{tmp}",
+                "--no-bound",
+                "--photons-per-dn",
+                "2",
+            ],
+            "--photons-per-dn is for the bound; ignored with --no-bound",
+        ),
+    ],
+    ids=["predict-fps", "evaluate-photons"],
+)
+def test_options_that_are_ignored_say_so(
+    argv: list[str], note: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    main([a.replace("{tmp}", str(tmp_path)) for a in argv])
+    err = capsys.readouterr().err
+    assert sum(note in line for line in err.splitlines()) == 1, err
+
+
+@pytest.mark.parametrize(
+    ("argv", "bound"),
+    [
+        (["limit", "--n-depths", "1", "--out", "x"], "--n-depths: expected an integer >= 2"),
+        (
+            ["evaluate", "--checkpoint", "c", "--data", "d", "--photons-per-dn", "1e-30"],
+            "--photons-per-dn: expected a number in [0.001, 10000]",
+        ),
+    ],
+)
+def test_degenerate_option_values_are_usage_errors(
+    argv: list[str], bound: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit):
+        main(argv)
+    assert bound in capsys.readouterr().err

@@ -397,3 +397,78 @@ def test_no_prediction_is_ok_without_a_robot_and_boxes_stay_in_the_frame(
     assert all(0 <= r["box_row0"] <= r["box_row1"] <= 96 for r in rows)
     loose = DepthEstimator(model, meta, device="cpu", check_frames=False).predict_batch(frames)
     assert [p.status for p in loose] == ["ok" if f else "no_robot" for f in found]
+
+
+def _untrained_estimator(size: int = 48) -> DepthEstimator:
+    from microdepth.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=size)
+    return DepthEstimator(
+        model, {"preprocess": {"enabled": False, "image_size": size}}, device="cpu"
+    )
+
+
+@pytest.mark.parametrize(
+    ("frame", "named"),
+    [
+        (None, "got None"),
+        (np.zeros((0, 0)), "empty ndarray of shape \\(0, 0\\)"),
+        (np.zeros(5), "1-D ndarray of shape \\(5,\\)"),
+        ([[1, 2], [3]], "not one rectangular array"),
+        (np.full((48, 48), 70000, np.int64), "int64 pixels span 70000..70000, outside 16-bit"),
+        (np.full((48, 48), -3, np.int32), "int32 pixels span -3..-3"),
+    ],
+)
+def test_predict_refuses_what_is_not_a_frame_in_one_line(frame: Any, named: str) -> None:
+    with pytest.raises(FrameError, match=named) as info:
+        _untrained_estimator().predict(frame)
+    assert "\n" not in str(info.value)
+
+
+def test_predict_reads_lists_other_integer_types_and_paths_as_the_uint8_frame(
+    sim_robot: Any, tmp_path: Path
+) -> None:
+    """A list (int64) or an int32 array of 8-bit levels is that frame, not a black one
+    scaled by the int64 maximum; a path is read from disk."""
+    est = _untrained_estimator()
+    frame = sim_robot.frames([2.0], seed=4, size=48)[0]
+    cv2.imwrite(str(tmp_path / "f.png"), frame)
+    want = est.predict(frame)
+    for other in (frame.tolist(), frame.astype(np.int32), str(tmp_path / "f.png")):
+        got = est.predict(other)
+        assert got.depth_um == pytest.approx(want.depth_um, abs=1e-5)
+        assert (got.status, got.found) == (want.status, want.found)
+    wide = est.predict(frame.astype(np.int64) * 257)  # 16-bit levels of the same frame
+    assert wide.depth_um == pytest.approx(want.depth_um, abs=1e-4)
+    with pytest.raises(FrameError, match="no such file"):
+        est.predict(tmp_path / "missing.png")
+    with pytest.raises(InputError, match="predict\\(\\)"):
+        est.predict_batch(str(tmp_path / "f.png"))
+
+
+def test_a_robot_filling_the_frame_is_cut_by_edge_and_status_agrees_with_found(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A cross twice the default size cropped to 48 px around its centre fills the frame.
+    At -4.9 um the raw check sees nothing against the frame's border (the robot is the
+    border), and the network image shows no robot either: ``no_robot``, not found. At
+    +4.9 um the network image shows it reaching past the frame; a raw check that saw
+    nothing there (as on a held-out frame) used to give ``no_robot`` with found 1."""
+    from microdepth.models import create_model
+    from microdepth.simulate import create_robot, render_scan
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=64)
+    meta = {"preprocess": {"enabled": True, "roi_size": 256, "image_size": 64}}
+    est = DepthEstimator(model, meta, device="cpu")
+    scan = render_scan(create_robot("cross4", scale=2.0), [-4.9, 4.9], seed=1, size=256).images
+    near, far = (image[104:152, 104:152] for image in scan)
+    empty_looking = est.predict(near)
+    assert est.assess(near)[0] == "no_robot"
+    assert (empty_looking.status, empty_looking.found) == ("no_robot", False)
+    assert est.predict(far).found  # the network image shows it, reaching the border
+    monkeypatch.setattr(est, "assess", lambda frame, source="frame": ("no_robot", "nothing"))
+    filled = est.predict(far)
+    assert (filled.status, filled.found) == ("cut_by_edge", True), filled.detail
+    assert filled.box == (0, 0, 48, 48) and "fills it" in filled.detail

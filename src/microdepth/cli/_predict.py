@@ -8,6 +8,7 @@ import sys
 from microdepth._errors import ConfigError
 from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.cli._paths import check_output_file
 from microdepth.export import export_onnx
 from microdepth.predict import DepthEstimator, predict_files
 
@@ -45,7 +46,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "filtered_depth_um, filtered_sigma_um)",
     )
     p.add_argument(
-        "--fps", type=positive_float, default=1.0, help="frame rate for --track (default 1)"
+        "--fps", type=positive_float, default=None, help="frame rate for --track (default 1)"
     )
     p.add_argument(
         "--process-noise",
@@ -66,11 +67,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
+    for option, path in (("--out", args.out), ("--onnx", args.onnx)):
+        if path:
+            check_output_file(path, option)
     if args.onnx:
         path = export_onnx(args.checkpoint, args.onnx)
         print(f"exported {path}", file=sys.stderr)
         if not args.inputs:
             return 0
+    if args.fps is not None and not args.track:
+        print("note: --fps is for --track; ignored without it", file=sys.stderr)
     estimator = DepthEstimator.from_checkpoint(
         args.checkpoint, device=args.device, check_frames=not args.no_checks
     )
@@ -80,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         progress=not args.no_progress,
         track=args.track,
-        fps=args.fps,
+        fps=1.0 if args.fps is None else args.fps,
         process_noise=args.process_noise,
     )
     if args.out:
