@@ -55,7 +55,7 @@ from torch import nn
 from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
 from microdepth._predictions import (
     CSV_COLUMNS,
     TRACK_COLUMNS,
