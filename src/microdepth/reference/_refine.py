@@ -1,0 +1,223 @@
+"""Depth of one frame from a z-stack reference: registration, misfit per entry, Gauss-Newton.
+
+The model is ``F(M x) = g * R(z)(x) + o``: the frame's patch ``F`` seen
+through the in-plane map ``M`` (turn and shift, `Pose2D`) equals the
+reference at depth ``z`` (cubic Hermite between entries, from their values
+and z-slopes) with a gain ``g`` and offset ``o`` (lamp, exposure).
+`refine_patch` finds ``M`` by `PolarSpectra` and phase correlation, the
+misfit (least-squares residual, gain and offset fitted per entry) of the
+entries near the start, its parabolic minimum between entries, then fits
+turn, shift, depth, gain and offset together by Gauss-Newton (inverse
+compositional: the pose derivatives come from the reference's gradients).
+The depth's sigma is the chi-square curvature of the misfit with the other
+parameters free, ``sigma_z^2 = 2 s^2 / (d^2 SSR / dz^2)``, the noise ``s^2``
+estimated from the residual and inflated by the stack's noise correlation
+factor.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from microdepth.reference._meta import ReferenceMeta
+from microdepth.reference._register import (
+    PolarSpectra,
+    Pose2D,
+    disc_mask,
+    fit_gain,
+    matrix,
+    pose_of,
+    unwarp,
+    warp,
+)
+
+__all__ = ["Fit", "Refinement", "StackSampler", "parabola_min", "refine_patch"]
+
+#: Gauss-Newton iterations at most, and the depth change (in steps) that ends them.
+MAX_ITER = 5
+TOL_STEPS = 2e-3
+
+
+@dataclass(frozen=True)
+class Refinement:
+    """The refined depth of one frame.
+
+    Attributes
+    ----------
+    depth_um, sigma_um : float
+        The refined depth and its standard deviation; the start's own when
+        not ``refined``.
+    refined : bool
+        Whether the match was good enough to replace the start.
+    chi2 : float
+        Residual variance over the variance the stack's noise explains (about
+        1 for a good match, NaN when there was no match).
+    r2 : float
+        Fraction of the patch's variance the model explains.
+    pose : Pose2D
+        Turn and shift (working px) of the reference onto the frame's patch.
+    detail : str
+        Why the frame was not refined ("" when it was).
+    """
+
+    depth_um: float
+    sigma_um: float
+    refined: bool
+    chi2: float = math.nan
+    r2: float = math.nan
+    pose: Pose2D = field(default_factory=Pose2D)
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Fit:
+    """The Gauss-Newton result on one patch: depth, pose, gain, offset, SSR, sigma, pixels."""
+
+    z_um: float
+    pose: Pose2D
+    gain: float
+    offset: float
+    ssr: float
+    sigma_um: float
+    n: int
+    ok: bool
+
+
+def parabola_min(y: np.ndarray, k: int) -> float:
+    """Fractional index of the minimum of the parabola through y[k-1], y[k], y[k+1]."""
+    if k <= 0 or k >= y.size - 1:
+        return float(k)
+    a, b, c = float(y[k - 1]), float(y[k]), float(y[k + 1])
+    denom = a - 2 * b + c
+    return k + (float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5)) if denom > 0 else 0.0)
+
+
+class StackSampler:
+    """A reference's entries with the model and the fits of `refine_patch`."""
+
+    def __init__(self, entries: np.ndarray, slopes: np.ndarray, meta: ReferenceMeta) -> None:
+        self.entries = np.ascontiguousarray(entries, np.float32)
+        self.slopes = np.ascontiguousarray(slopes, np.float32)
+        self.meta = meta
+        size = meta.patch_px
+        self.mask = disc_mask(size)
+        self.polar = PolarSpectra(self.entries, meta.background)
+        r = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
+        self._rows = np.broadcast_to(r[:, None], (size, size))[self.mask]
+        self._cols = np.broadcast_to(r[None, :], (size, size))[self.mask]
+
+    def at(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
+        """The reference and its z-slope at ``z_um`` (cubic Hermite), (P, P) float32 each."""
+        m = self.meta
+        u_all = (z_um - m.z0_um) / m.z_step_um
+        k = int(np.clip(math.floor(u_all), 0, m.n_entries - 2))
+        u, h = u_all - k, m.z_step_um
+        r0, r1, s0, s1 = self.entries[k], self.entries[k + 1], self.slopes[k], self.slopes[k + 1]
+        u2, u3 = u * u, u * u * u
+        value = (2 * u3 - 3 * u2 + 1) * r0 + (u3 - 2 * u2 + u) * h * s0
+        value += (3 * u2 - 2 * u3) * r1 + (u3 - u2) * h * s1
+        slope = (6 * u2 - 6 * u) * (r0 - r1) / h + (3 * u2 - 4 * u + 1) * s0
+        slope += (3 * u2 - 2 * u) * s1
+        return value, slope
+
+    def register(self, patch: np.ndarray, ks: np.ndarray) -> tuple[int, np.ndarray]:
+        """Best entry among ``ks`` and the (3, 3) forward map of the reference onto the patch."""
+        k, turn = self.polar.best_turn(patch, ks)
+        best: tuple[float, Pose2D] | None = None
+        v = patch[self.mask].astype(np.float64)
+        for angle in (turn, math.remainder(turn + 180.0, 360.0)):
+            dy, dx = self.polar.shift(warp(self.entries[k], Pose2D(angle)), patch)
+            pose = Pose2D(angle, dy, dx)
+            ssr = fit_gain(v, warp(self.entries[k], pose)[self.mask].astype(np.float64))[2]
+            if best is None or ssr < best[0]:
+                best = (ssr, pose)
+        assert best is not None
+        return k, matrix(self.meta.patch_px, best[1])
+
+    def columns(self, z_um: float, gain: float) -> np.ndarray:
+        """(N, 6) linearised model on the mask: R(z), 1, and gain times d/dy, d/dx,
+        d/dangle (per degree) of a small map of the reference, and d/dz (per um)."""
+        value, slope = self.at(z_um)
+        gy, gx = np.gradient(value)
+        gy, gx = gy[self.mask].astype(np.float64), gx[self.mask].astype(np.float64)
+        d_angle = (gx * self._rows - gy * self._cols) * (math.pi / 180.0)
+        cols = np.empty((gx.size, 6))
+        cols[:, 0] = value[self.mask]
+        cols[:, 1] = 1.0
+        cols[:, 2], cols[:, 3], cols[:, 4] = gain * gy, gain * gx, gain * d_angle
+        cols[:, 5] = gain * slope[self.mask]
+        return cols
+
+
+def _solve(a: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Least-squares coefficients of ``a`` (N, 6) for ``v`` and the inverse normal matrix."""
+    try:
+        inv = np.linalg.inv(a.T @ a)
+    except np.linalg.LinAlgError:
+        return None
+    return inv @ (a.T @ v), inv
+
+
+def gauss_newton(sampler: StackSampler, patch: np.ndarray, m0: np.ndarray, z_um: float) -> Fit:
+    """Fit turn, shift, depth, gain and offset to ``patch``; sigma from the curvature."""
+    meta = sampler.meta
+    size, step = meta.patch_px, meta.z_step_um
+    m, gain, solved, last = m0.copy(), 1.0, None, False
+    for it in range(MAX_ITER + 1):
+        v = unwarp(patch, m)[sampler.mask].astype(np.float64)
+        gain = fit_gain(v, sampler.at(z_um)[0][sampler.mask].astype(np.float64))[0]
+        if not gain > 0:
+            break
+        a = sampler.columns(z_um, gain)
+        solved = _solve(a, v)
+        if solved is None or last or it == MAX_ITER:
+            break
+        coef = solved[0]
+        dy, dx, da, dz = np.clip(coef[2:], [-2, -2, -5, -step], [2, 2, 5, step]).tolist()
+        m = m @ np.linalg.inv(matrix(size, Pose2D(da, dy, dx)))
+        z_um = float(np.clip(z_um + dz, meta.z0_um, meta.z_max_um))
+        # converged: one more pass gives the residual and curvature at the end
+        last = abs(dz) < TOL_STEPS * step and abs(dx) + abs(dy) < 0.01
+    if solved is None or not gain > 0:
+        return Fit(z_um, pose_of(size, m), gain, 0.0, math.inf, math.inf, 0, False)
+    coef, inv = solved
+    resid = v - a @ coef
+    ssr = float(resid @ resid)
+    s2 = ssr / max(v.size - 6, 1) * meta.noise_kappa
+    # chi-square curvature with the others free: (A^T A)^-1_zz = 2 / (d^2 SSR / dz^2)
+    sigma = math.sqrt(max(float(inv[5, 5]), 0.0) * s2)
+    return Fit(z_um, pose_of(size, m), gain, float(coef[1]), ssr, sigma, v.size, True)
+
+
+def candidates(meta: ReferenceMeta, start_um: float | None, search_um: float) -> np.ndarray:
+    """Entries within ``search_um`` of the start (at least 3 on each side); all without one."""
+    if start_um is None:
+        return np.arange(meta.n_entries)
+    k = (start_um - meta.z0_um) / meta.z_step_um
+    reach = max(3.0, search_um / meta.z_step_um)
+    lo = int(np.clip(math.floor(k - reach), 0, meta.n_entries - 1))
+    hi = int(np.clip(math.ceil(k + reach), 0, meta.n_entries - 1))
+    return np.arange(lo, hi + 1)
+
+
+def refine_patch(
+    sampler: StackSampler, patch: np.ndarray, start_um: float | None, search_um: float
+) -> tuple[Fit, float, float]:
+    """The fit of one (P, P) patch, its chi-square and its explained variance fraction."""
+    meta = sampler.meta
+    ks = candidates(meta, start_um, search_um)
+    k, m = sampler.register(patch, ks)
+    v = unwarp(patch, m)[sampler.mask].astype(np.float64)
+    near = ks[np.abs(ks - k) <= max(3, round(0.5 / meta.z_step_um))]
+    ssr = np.array([fit_gain(v, sampler.entries[j][sampler.mask])[2] for j in near])
+    j = int(np.argmin(ssr))
+    z = meta.z0_um + meta.z_step_um * (near[0] + parabola_min(ssr, j))
+    fit = gauss_newton(sampler, patch, m, z)
+    sst = float(((v - v.mean()) ** 2).sum())
+    expected = (fit.gain * meta.noise) ** 2 * (1.0 + meta.smoothed_gain)
+    chi2 = fit.ssr / max(fit.n - 6, 1) / expected if expected > 0 else math.inf
+    r2 = 1.0 - fit.ssr / sst if sst > 0 else math.nan
+    return fit, chi2, r2
