@@ -24,6 +24,7 @@ from microdepth.io import atomic_write_text
 
 __all__ = [
     "CSV_COLUMNS",
+    "REFERENCE_COLUMNS",
     "TRACK_COLUMNS",
     "BatchPrediction",
     "FailedInput",
@@ -43,6 +44,8 @@ CSV_COLUMNS = (
     "box_row1",
     "box_col1",
 )
+#: Columns `predict_files` adds when the estimator has a z-stack reference.
+REFERENCE_COLUMNS = ("refined_depth_um", "refined_sigma_um", "match_chi2", "match_r2", "refined")
 #: Columns `predict_files` adds with ``track=True``.
 TRACK_COLUMNS = ("time_s", "filtered_depth_um", "filtered_sigma_um")
 
@@ -88,6 +91,13 @@ class FramePrediction:
         One line saying why, for logs.
     filtered_depth_um, filtered_sigma_um, time_s : float
         Set by `DepthEstimator.track` (NaN otherwise).
+    refined_depth_um, refined_sigma_um, match_chi2, match_r2 : float
+        With a z-stack reference (`microdepth.reference.ZStackReference`):
+        the depth refined against the stack and its sigma (the network's own
+        when the frame was not refined), the match's residual-to-noise
+        variance ratio and explained variance fraction (NaN without one).
+    refined : bool or None
+        Whether the reference refined the depth; None without a reference.
     """
 
     depth_um: float
@@ -100,6 +110,11 @@ class FramePrediction:
     filtered_depth_um: float = _NAN
     filtered_sigma_um: float = _NAN
     time_s: float = _NAN
+    refined_depth_um: float = _NAN
+    refined_sigma_um: float = _NAN
+    match_chi2: float = _NAN
+    match_r2: float = _NAN
+    refined: bool | None = None
 
     @property
     def ok(self) -> bool:
@@ -213,6 +228,14 @@ class PredictionTable:
                 "box_col1": c1,
             }
         )
+        if "refined" in self.columns:
+            self.rows[-1].update(
+                refined_depth_um=_num(pred.refined_depth_um),
+                refined_sigma_um=_num(pred.refined_sigma_um),
+                match_chi2=_num(pred.match_chi2),
+                match_r2=_num(pred.match_r2),
+                refined="" if pred.refined is None else int(pred.refined),
+            )
 
     def add_track(self, row: int, time_s: float, depth_um: float, sigma_um: float) -> None:
         """Fill the `TRACK_COLUMNS` of row ``row``."""

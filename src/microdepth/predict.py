@@ -28,6 +28,13 @@ rounding). Every prediction carries
     wins. The depth and sigma are reported either way, for inspection; a
     controller reads them only when the status is ``ok``.
 
+With a z-stack reference of the robot (``reference=``, a
+`microdepth.reference.ZStackReference`), each frame's depth is also refined
+against the stack from the network's depth (``refined_depth_um``,
+``refined_sigma_um``, ``match_chi2``, ``match_r2``, ``refined``); a poor
+match keeps the network's depth with ``refined=False``. The status is the
+network's either way.
+
 `DepthEstimator.track` runs a constant-velocity Kalman filter
 (`microdepth.tracking`) over a sequence of frames, refused frames only
 predicting.
@@ -59,6 +66,7 @@ from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
 from microdepth._predictions import (
     CSV_COLUMNS,
+    REFERENCE_COLUMNS,
     TRACK_COLUMNS,
     BatchPrediction,
     FailedInput,
@@ -76,6 +84,7 @@ from microdepth.quality import (
     out_of_range_status,
     range_tail_probability,
 )
+from microdepth.reference import ZStackReference
 from microdepth.tracking import filter_series
 
 __all__ = [
@@ -103,6 +112,7 @@ class _Prepared:
     status: str = "ok"
     detail: str = ""
     check: Future[tuple[str, str]] | None = None
+    frame: np.ndarray | None = None
 
     def verdict(self) -> tuple[str, str]:
         """Status and reason, once the check is done; a check that failed on a
@@ -175,6 +185,11 @@ class DepthEstimator:
         frame, timed once here. The same depths to float32 rounding, in less
         time (``benchmarks/bench_latency.py``); the form is a copy, so the
         weights are held twice. False runs the model as given.
+    reference : ZStackReference, optional
+        A z-stack of the robot in its pose (`microdepth.reference`): each
+        depth is refined against it, starting from the network's
+        (`FramePrediction.refined_depth_um` and the match columns). None (the
+        default) leaves predictions as they are.
 
     Attributes
     ----------
@@ -206,7 +221,13 @@ class DepthEstimator:
         check_frames: bool = True,
         range_tail: float = RANGE_TAIL,
         optimise: bool = True,
+        reference: ZStackReference | None = None,
     ) -> None:
+        if reference is not None and not isinstance(reference, ZStackReference):
+            raise ConfigError(
+                f"reference must be a ZStackReference, got {type(reference).__name__}"
+            )
+        self.reference = reference
         if device == "auto":
             device = "cuda" if torch.cuda.is_available() else "cpu"
         if not (math.isfinite(range_tail) and 0 < range_tail <= 0.5):
@@ -256,7 +277,7 @@ class DepthEstimator:
         """Load a run folder or ``.safetensors`` checkpoint (no code is executed).
 
         ``options`` go to the constructor (``check_frames``, ``range_tail``,
-        ``optimise``).
+        ``optimise``, ``reference``).
         """
         model, meta = ckpt.load_model(path)
         return cls(model, meta, device=device, **options)
@@ -278,6 +299,12 @@ class DepthEstimator:
         return q.status, q.message
 
     def _prepare(self, frame: np.ndarray, source: object) -> _Prepared:
+        prepared = self._prepare_image(frame, source)
+        if self.reference is not None:
+            prepared.frame = np.asarray(frame)
+        return prepared
+
+    def _prepare_image(self, frame: np.ndarray, source: object) -> _Prepared:
         shape = (int(np.shape(frame)[0]), int(np.shape(frame)[1]))
         if not self.check_frames:
             ready = self.prepare(frame, source=source)
@@ -342,18 +369,27 @@ class DepthEstimator:
             refused = self._range_refusal(float(d), float(s)) if status == "ok" else None
             if refused is not None:
                 status, detail = "out_of_range", refused
-            out.append(
-                FramePrediction(
-                    float(d),
-                    self._to_frame(box, p.roi, p.shape),
-                    bool(ok),
-                    p.roi,
-                    sigma_um=float(s),
-                    status=status,
-                    detail=detail,
-                )
+            pred = FramePrediction(
+                float(d),
+                self._to_frame(box, p.roi, p.shape),
+                bool(ok),
+                p.roi,
+                sigma_um=float(s),
+                status=status,
+                detail=detail,
             )
+            if self.reference is not None and p.frame is not None:
+                self._refine(pred, p.frame)
+            out.append(pred)
         return out
+
+    def _refine(self, pred: FramePrediction, frame: np.ndarray) -> None:
+        """Fill the reference fields of ``pred`` from its raw frame; the status stays."""
+        assert self.reference is not None
+        start = pred.depth_um if math.isfinite(pred.depth_um) else None
+        r = self.reference.refine(frame, start, pred.sigma_um)
+        pred.refined_depth_um, pred.refined_sigma_um = r.depth_um, r.sigma_um
+        pred.match_chi2, pred.match_r2, pred.refined = r.chi2, r.r2, r.refined
 
     def predict(self, frame: np.ndarray) -> FramePrediction:
         """Depth, sigma and status of one raw frame ``(H, W)`` or ``(H, W, C)``, any dtype.
@@ -570,7 +606,8 @@ def predict_files(
     files = list_frames(inputs)
     if not files:
         raise InputError(f"no frame files found in {[str(p) for p in inputs]}")
-    table = PredictionTable(columns=CSV_COLUMNS + (TRACK_COLUMNS if track else ()))
+    extra = REFERENCE_COLUMNS if estimator.reference is not None else ()
+    table = PredictionTable(columns=CSV_COLUMNS + extra + (TRACK_COLUMNS if track else ()))
     pending: list[tuple[str, int, _Prepared]] = []
     preds: list[FramePrediction] = []
     positions: list[int] = []  # place of each predicted frame in the recording

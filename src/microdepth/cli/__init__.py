@@ -27,6 +27,7 @@ COMMANDS = (
     "_train",
     "_evaluate",
     "_predict",
+    "_reference",
     "_watch",
     "_lock",
     "_simulate",

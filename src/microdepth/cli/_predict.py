@@ -10,6 +10,7 @@ from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
 from microdepth.export import export_onnx
 from microdepth.predict import DepthEstimator, predict_files
+from microdepth.reference import ZStackReference
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -59,6 +60,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip the frame checks (no_robot, multiple, cut_by_edge); out_of_range stays",
     )
+    p.add_argument(
+        "--reference",
+        metavar="REF",
+        help="z-stack reference of the robot (microdepth reference): refine each depth against "
+        "it (adds refined_depth_um, refined_sigma_um, match_chi2, match_r2, refined)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -71,8 +78,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"exported {path}", file=sys.stderr)
         if not args.inputs:
             return 0
+    reference = ZStackReference.load(args.reference) if args.reference else None
     estimator = DepthEstimator.from_checkpoint(
-        args.checkpoint, device=args.device, check_frames=not args.no_checks
+        args.checkpoint, device=args.device, check_frames=not args.no_checks, reference=reference
     )
     table = predict_files(
         estimator,

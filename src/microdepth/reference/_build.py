@@ -116,13 +116,13 @@ def bin_patch(patch: np.ndarray, factor: int) -> np.ndarray:
     return patch.reshape(n, factor, n, factor).mean(axis=(1, 3), dtype=np.float32)
 
 
-def _noise(raw: np.ndarray, smooth: np.ndarray, h0: float) -> tuple[float, float]:
-    """Per-pixel noise std of a stack frame and its correlation factor (`ReferenceMeta`).
+def _noise(raw: np.ndarray, smooth: np.ndarray, h0: float) -> tuple[float, np.ndarray]:
+    """Per-pixel noise std of a stack frame and its spatial autocorrelation (`ReferenceMeta`).
 
     Measured on the pixels whose smoothed value changes least along z (the
     least-varying 40 %), where what the smoothing leaves is noise, not the
-    robot; the correlation is the masked autocorrelation summed over lags of
-    up to `NOISE_LAGS` px.
+    robot: the masked autocorrelation over lags of up to `NOISE_LAGS` px,
+    (2 L + 1, 2 L + 1) with 1 at the centre.
     """
     var_z = smooth.std(axis=0)
     mask = (var_z <= np.quantile(var_z, 0.4)).astype(np.float64)
@@ -135,8 +135,7 @@ def _noise(raw: np.ndarray, smooth: np.ndarray, h0: float) -> tuple[float, float
     pairs = np.fft.irfft2(np.abs(np.fft.rfft2(mask, s=pad)) ** 2, s=pad)
     acf = acf / np.maximum(pairs, 1.0)
     acf = np.roll(acf / acf[0, 0], (NOISE_LAGS, NOISE_LAGS), axis=(0, 1))
-    kappa = float(acf[: 2 * NOISE_LAGS + 1, : 2 * NOISE_LAGS + 1].sum())
-    return sigma, max(kappa, 1.0)
+    return sigma, acf[: 2 * NOISE_LAGS + 1, : 2 * NOISE_LAGS + 1]
 
 
 def build_stack(
@@ -201,7 +200,10 @@ def build_stack(
     z = z0 + step * np.arange(raw.shape[0])
     contrast = np.sqrt(np.mean((smooth - background) ** 2, axis=(1, 2)))
     focus = check_focus(contrast, z, source)
-    noise, kappa = _noise(raw, smooth, h0) if window > 1 else (1e-3, 1.0)
+    if window > 1:
+        noise, acf = _noise(raw, smooth, h0)
+    else:
+        noise, acf = 1e-3, np.pad(np.ones((1, 1)), NOISE_LAGS)
     meta = ReferenceMeta(
         z0_um=z0,
         z_step_um=step,
@@ -212,7 +214,7 @@ def build_stack(
         frame_shape=(gray.shape[1], gray.shape[2]),
         background=background,
         noise=max(noise, 1e-6),
-        noise_kappa=kappa,
+        noise_acf=tuple(float(v) for v in acf.ravel()),
         smoothing_window=window,
         smoothing_order=order,
         smoothed_gain=min(max(h0, 1e-6), 1.0),

@@ -55,10 +55,10 @@ class ReferenceMeta:
     noise : float
         Per-pixel noise standard deviation of one stack frame (working px), gray, measured
         from the frames' departure from the z-smoothed stack.
-    noise_kappa : float
-        Sum of the noise's spatial correlation coefficients over lags of up
-        to 3 px (1 for white noise): the factor by which correlated noise
-        inflates a least-squares variance.
+    noise_acf : tuple of 49 floats
+        The noise's spatial correlation coefficients over lags of -3..3 px
+        in rows and columns, row-major (1 at the centre; 0 elsewhere for
+        white noise): the covariance of the least-squares sigma.
     smoothing_window : int
         Savitzky-Golay window along z, entries (odd; 1: none).
     smoothing_order : int
@@ -84,7 +84,7 @@ class ReferenceMeta:
     frame_shape: tuple[int, int]
     background: float
     noise: float
-    noise_kappa: float
+    noise_acf: tuple[float, ...]
     smoothing_window: int
     smoothing_order: int
     smoothed_gain: float
@@ -109,7 +109,12 @@ class ReferenceMeta:
             _count("frame_shape", v, 1)
         _finite("background", self.background, positive=True)
         _finite("noise", self.noise, positive=True)
-        _finite("noise_kappa", self.noise_kappa, positive=True)
+        if not isinstance(self.noise_acf, tuple) or len(self.noise_acf) != 49:
+            raise FieldError(
+                "noise_acf", "49 correlation coefficients (7 x 7 lags)", self.noise_acf
+            )
+        for v in self.noise_acf:
+            _finite("noise_acf", v)
         if _count("smoothing_window", self.smoothing_window, 1) % 2 == 0:
             raise FieldError("smoothing_window", "an odd number of entries", self.smoothing_window)
         _count("smoothing_order", self.smoothing_order, 0)
@@ -131,6 +136,7 @@ class ReferenceMeta:
         record = asdict(self)
         record["centre_px"] = list(self.centre_px)
         record["frame_shape"] = list(self.frame_shape)
+        record["noise_acf"] = list(self.noise_acf)
         return {"format": FORMAT, "version": VERSION, **record}
 
     @classmethod
@@ -154,9 +160,9 @@ class ReferenceMeta:
                     continue
                 raise FieldError(f.name, "present", None)
             value = record[f.name]
-            if f.name in ("centre_px", "frame_shape"):
-                if not isinstance(value, list | tuple) or len(value) != 2:
-                    raise FieldError(f.name, "a pair of numbers", value)
+            if f.name in ("centre_px", "frame_shape", "noise_acf"):
+                if not isinstance(value, list | tuple):
+                    raise FieldError(f.name, "a list of numbers", value)
                 value = tuple(value)
             values[f.name] = value
         return cls(**values)

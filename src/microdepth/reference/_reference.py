@@ -28,12 +28,15 @@ from microdepth.reference._build import (
 from microdepth.reference._meta import ReferenceMeta
 from microdepth.reference._refine import Refinement, StackSampler, refine_patch
 
-__all__ = ["MAX_CHI2", "SEARCH_UM", "ReferenceError", "ZStackReference"]
+__all__ = ["FLOOR_STEPS", "MAX_CHI2", "SEARCH_UM", "ReferenceError", "ZStackReference"]
 
 #: A match whose residual variance exceeds this many times the noise's is poor.
 MAX_CHI2 = 3.0
 #: How far (um) from the start depth the entries are searched.
 SEARCH_UM = 1.5
+#: The table's own error, in z steps, added to the noise's sigma in quadrature
+#: (interpolation between entries, smoothing, the camera's fixed pattern).
+FLOOR_STEPS = 0.05
 _META_KEY = "reference"
 
 
@@ -60,11 +63,21 @@ class ZStackReference:
         A match with a larger residual-to-noise variance ratio keeps the start.
     search_um : float
         With a start depth, the entries within this distance are searched.
+    floor_steps : float
+        The table's own error in z steps, added to each sigma in quadrature.
     """
 
     def __init__(
-        self, model: StackModel, *, max_chi2: float = MAX_CHI2, search_um: float = SEARCH_UM
+        self,
+        model: StackModel,
+        *,
+        max_chi2: float = MAX_CHI2,
+        search_um: float = SEARCH_UM,
+        floor_steps: float = FLOOR_STEPS,
     ) -> None:
+        if not (math.isfinite(floor_steps) and floor_steps >= 0):
+            raise ConfigError(f"floor_steps must be a number >= 0, got {floor_steps!r}")
+        self.floor_steps = float(floor_steps)
         if not (math.isfinite(max_chi2) and max_chi2 > 0):
             raise ConfigError(f"max_chi2 must be a positive number, got {max_chi2!r}")
         if not (math.isfinite(search_um) and search_um > 0):
@@ -205,7 +218,7 @@ class ZStackReference:
         if got is None:
             return Refinement(keep, start_sigma_um, False, detail="no robot found")
         patch = got[0]
-        fit, chi2, r2 = refine_patch(self._sampler, patch, start_um, self.search_um)
+        fit, chi2, r2, noise = refine_patch(self._sampler, patch, start_um, self.search_um)
         edge = 0.5 * m.z_step_um
         detail = ""
         if not fit.ok or not math.isfinite(fit.sigma_um):
@@ -217,4 +230,7 @@ class ZStackReference:
         pose = fit.pose
         if detail:
             return Refinement(keep, start_sigma_um, False, chi2, r2, pose, detail)
-        return Refinement(fit.z_um, fit.sigma_um, True, chi2, r2, pose)
+        # the noise's part; the residual's when the match is worse than the noise explains
+        from_noise = fit.sigma_um * noise
+        sigma = math.hypot(from_noise * math.sqrt(max(chi2, 1.0)), self.floor_steps * m.z_step_um)
+        return Refinement(fit.z_um, sigma, True, chi2, r2, pose, sigma_noise_um=from_noise)

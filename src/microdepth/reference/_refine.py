@@ -10,9 +10,10 @@ entries near the start, its parabolic minimum between entries, then fits
 turn, shift, depth, gain and offset together by Gauss-Newton (inverse
 compositional: the pose derivatives come from the reference's gradients).
 The depth's sigma is the chi-square curvature of the misfit with the other
-parameters free, ``sigma_z^2 = 2 s^2 / (d^2 SSR / dz^2)``, the noise ``s^2``
-estimated from the residual and inflated by the stack's noise correlation
-factor.
+parameters free, ``sigma_z^2 = 2 s^2 / (d^2 SSR / dz^2)``, with correlated noise
+in the sandwich form ``(A^T A)^-1 A^T C A (A^T A)^-1`` (``C`` from the
+stack's measured noise correlation); the noise ``s`` is the stack's for
+the noise's part, the residual's (never below it) for the reported sigma.
 """
 
 from __future__ import annotations
@@ -20,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from microdepth.reference._meta import ReferenceMeta
@@ -48,8 +50,8 @@ class Refinement:
     Attributes
     ----------
     depth_um, sigma_um : float
-        The refined depth and its standard deviation; the start's own when
-        not ``refined``.
+        The refined depth and its standard deviation (the noise's part and
+        the table's floor in quadrature); the start's own when not ``refined``.
     refined : bool
         Whether the match was good enough to replace the start.
     chi2 : float
@@ -59,6 +61,9 @@ class Refinement:
         Fraction of the patch's variance the model explains.
     pose : Pose2D
         Turn and shift (working px) of the reference onto the frame's patch.
+    sigma_noise_um : float
+        The part of the sigma the frame's noise explains: the chi-square
+        curvature alone (NaN when not refined).
     detail : str
         Why the frame was not refined ("" when it was).
     """
@@ -70,11 +75,13 @@ class Refinement:
     r2: float = math.nan
     pose: Pose2D = field(default_factory=Pose2D)
     detail: str = ""
+    sigma_noise_um: float = math.nan
 
 
 @dataclass(frozen=True)
 class Fit:
-    """The Gauss-Newton result on one patch: depth, pose, gain, offset, SSR, sigma, pixels."""
+    """The Gauss-Newton result on one patch: depth, pose, gain, offset, SSR, pixels, and
+    ``sigma_um``, the depth's sigma per unit of per-pixel noise std (gray)."""
 
     z_um: float
     pose: Pose2D
@@ -108,6 +115,7 @@ class StackSampler:
         r = np.arange(size, dtype=np.float64) - (size - 1) / 2.0
         self._rows = np.broadcast_to(r[:, None], (size, size))[self.mask]
         self._cols = np.broadcast_to(r[None, :], (size, size))[self.mask]
+        self.acf = np.asarray(meta.noise_acf, np.float32).reshape(7, 7)
 
     def at(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
         """The reference and its z-slope at ``z_um`` (cubic Hermite), (P, P) float32 each."""
@@ -123,19 +131,38 @@ class StackSampler:
         slope += (3 * u2 - 2 * u) * s1
         return value, slope
 
-    def register(self, patch: np.ndarray, ks: np.ndarray) -> tuple[int, np.ndarray]:
-        """Best entry among ``ks`` and the (3, 3) forward map of the reference onto the patch."""
+    def misfits(self, patch: np.ndarray, m: np.ndarray, ks: np.ndarray) -> np.ndarray:
+        """SSR of the patch seen through ``m`` against entries ``ks``, gain and offset fitted."""
+        v = unwarp(patch, m)[self.mask].astype(np.float64)
+        return np.array([fit_gain(v, self.entries[j][self.mask])[2] for j in ks])
+
+    def register(
+        self, patch: np.ndarray, ks: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The (3, 3) forward map of the reference onto the patch, the entries near the
+        best and their misfits.
+
+        Of the two turns the spectra cannot tell apart (180 degrees apart),
+        the one whose least misfit over the entries near the best is lower.
+        """
         k, turn = self.polar.best_turn(patch, ks)
-        best: tuple[float, Pose2D] | None = None
-        v = patch[self.mask].astype(np.float64)
+        near = ks[np.abs(ks - k) <= max(3, round(0.5 / self.meta.z_step_um))]
+        best: tuple[np.ndarray, np.ndarray] | None = None
         for angle in (turn, math.remainder(turn + 180.0, 360.0)):
             dy, dx = self.polar.shift(warp(self.entries[k], Pose2D(angle)), patch)
-            pose = Pose2D(angle, dy, dx)
-            ssr = fit_gain(v, warp(self.entries[k], pose)[self.mask].astype(np.float64))[2]
-            if best is None or ssr < best[0]:
-                best = (ssr, pose)
+            m = matrix(self.meta.patch_px, Pose2D(angle, dy, dx))
+            ssr = self.misfits(patch, m, near)
+            if best is None or ssr.min() < best[1].min():
+                best = (m, ssr)
         assert best is not None
-        return k, matrix(self.meta.patch_px, best[1])
+        return best[0], near, best[1]
+
+    def correlated(self, weights: np.ndarray) -> float:
+        """``w^T C w`` for weights ``w`` (N,) on the mask and the noise correlation C."""
+        img = np.zeros(self.mask.shape, np.float32)
+        img[self.mask] = weights
+        blurred = cv2.filter2D(img, -1, self.acf, borderType=cv2.BORDER_CONSTANT)
+        return float(weights @ blurred[self.mask].astype(np.float64))
 
     def columns(self, z_um: float, gain: float) -> np.ndarray:
         """(N, 6) linearised model on the mask: R(z), 1, and gain times d/dy, d/dx,
@@ -186,9 +213,10 @@ def gauss_newton(sampler: StackSampler, patch: np.ndarray, m0: np.ndarray, z_um:
     coef, inv = solved
     resid = v - a @ coef
     ssr = float(resid @ resid)
-    s2 = ssr / max(v.size - 6, 1) * meta.noise_kappa
-    # chi-square curvature with the others free: (A^T A)^-1_zz = 2 / (d^2 SSR / dz^2)
-    sigma = math.sqrt(max(float(inv[5, 5]), 0.0) * s2)
+    # chi-square curvature with the others free, (A^T A)^-1_zz = 2 / (d^2 SSR / dz^2),
+    # in the sandwich that correlated noise needs: (A^T A)^-1 A^T C A (A^T A)^-1
+    row = inv[5] @ a.T
+    sigma = math.sqrt(max(sampler.correlated(row), 0.0))
     return Fit(z_um, pose_of(size, m), gain, float(coef[1]), ssr, sigma, v.size, True)
 
 
@@ -205,14 +233,13 @@ def candidates(meta: ReferenceMeta, start_um: float | None, search_um: float) ->
 
 def refine_patch(
     sampler: StackSampler, patch: np.ndarray, start_um: float | None, search_um: float
-) -> tuple[Fit, float, float]:
-    """The fit of one (P, P) patch, its chi-square and its explained variance fraction."""
+) -> tuple[Fit, float, float, float]:
+    """The fit of one (P, P) patch, its chi-square, its explained variance fraction and the
+    per-pixel noise std the stack predicts for it (gray)."""
     meta = sampler.meta
     ks = candidates(meta, start_um, search_um)
-    k, m = sampler.register(patch, ks)
+    m, near, ssr = sampler.register(patch, ks)
     v = unwarp(patch, m)[sampler.mask].astype(np.float64)
-    near = ks[np.abs(ks - k) <= max(3, round(0.5 / meta.z_step_um))]
-    ssr = np.array([fit_gain(v, sampler.entries[j][sampler.mask])[2] for j in near])
     j = int(np.argmin(ssr))
     z = meta.z0_um + meta.z_step_um * (near[0] + parabola_min(ssr, j))
     fit = gauss_newton(sampler, patch, m, z)
@@ -220,4 +247,5 @@ def refine_patch(
     expected = (fit.gain * meta.noise) ** 2 * (1.0 + meta.smoothed_gain)
     chi2 = fit.ssr / max(fit.n - 6, 1) / expected if expected > 0 else math.inf
     r2 = 1.0 - fit.ssr / sst if sst > 0 else math.nan
-    return fit, chi2, r2
+    # the frame's own noise: the reference's is the same for every frame at one depth
+    return fit, chi2, r2, fit.gain * meta.noise
