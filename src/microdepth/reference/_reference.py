@@ -17,6 +17,7 @@ from microdepth.io import to_gray
 from microdepth.reference._build import (
     MAX_DRIFT_PX,
     SMOOTH_UM,
+    WORK_PX,
     StackModel,
     bin_patch,
     border_level,
@@ -31,7 +32,7 @@ from microdepth.reference._refine import Refinement, StackSampler, refine_patch
 __all__ = ["FLOOR_STEPS", "MAX_CHI2", "SEARCH_UM", "ReferenceError", "ZStackReference"]
 
 #: A match whose residual variance exceeds this many times the noise's is poor.
-MAX_CHI2 = 3.0
+MAX_CHI2 = 10.0
 #: How far (um) from the start depth the entries are searched.
 SEARCH_UM = 1.5
 #: The table's own error, in z steps, added to the noise's sigma in quadrature
@@ -105,9 +106,11 @@ class ZStackReference:
         patch_px: int | None = None,
         smooth_um: float = SMOOTH_UM,
         max_drift_px: float = MAX_DRIFT_PX,
+        work_px: int = WORK_PX,
         **options: Any,
     ) -> ZStackReference:
-        """A reference from a (K, H, W) stack and its (K,) depths in um (`build_stack`)."""
+        """A reference from a (K, H, W) stack and its (K,) depths in um (`build_stack`);
+        ``options`` go to the constructor."""
         model = build_stack(
             frames,
             np.asarray(z_um, np.float64),
@@ -115,6 +118,7 @@ class ZStackReference:
             patch_px=patch_px,
             smooth_um=smooth_um,
             max_drift_px=max_drift_px,
+            work_px=work_px,
         )
         return cls(model, **options)
 

@@ -132,30 +132,38 @@ class StackSampler:
         return value, slope
 
     def misfits(self, patch: np.ndarray, m: np.ndarray, ks: np.ndarray) -> np.ndarray:
-        """SSR of the patch seen through ``m`` against entries ``ks``, gain and offset fitted."""
+        """SSR of the patch seen through ``m`` against entries ``ks``, gain and offset fitted,
+        over the patch's own sum of squares there (inf when it is flat)."""
         v = unwarp(patch, m)[self.mask].astype(np.float64)
-        return np.array([fit_gain(v, self.entries[j][self.mask])[2] for j in ks])
+        sst = float(((v - v.mean()) ** 2).sum())
+        if not sst > 0:
+            return np.full(ks.size, np.inf)
+        return np.array([fit_gain(v, self.entries[j][self.mask])[2] for j in ks]) / sst
 
     def register(
         self, patch: np.ndarray, ks: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The (3, 3) forward map of the reference onto the patch, the entries near the
-        best and their misfits.
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """The (3, 3) forward map of the reference onto the patch and the misfits of the
+        entries ``ks`` through it.
 
-        Of the two turns the spectra cannot tell apart (180 degrees apart),
-        the one whose least misfit over the entries near the best is lower.
+        The turn comes from the entry whose spectrum matches best; of the two
+        turns the spectra cannot tell apart (180 degrees apart), the one whose
+        least misfit over ``ks`` is lower.
         """
         k, turn = self.polar.best_turn(patch, ks)
-        near = ks[np.abs(ks - k) <= max(3, round(0.5 / self.meta.z_step_um))]
         best: tuple[np.ndarray, np.ndarray] | None = None
         for angle in (turn, math.remainder(turn + 180.0, 360.0)):
             dy, dx = self.polar.shift(warp(self.entries[k], Pose2D(angle)), patch)
+            if max(abs(dy), abs(dx)) > self.meta.patch_px / 4:
+                continue  # not this turn: the robot is never that far from its centroid
             m = matrix(self.meta.patch_px, Pose2D(angle, dy, dx))
-            ssr = self.misfits(patch, m, near)
+            ssr = self.misfits(patch, m, ks)
             if best is None or ssr.min() < best[1].min():
                 best = (m, ssr)
-        assert best is not None
-        return best[0], near, best[1]
+        if best is None:  # neither turn placed the robot: keep the centroid's place
+            m = matrix(self.meta.patch_px, Pose2D(turn))
+            best = (m, self.misfits(patch, m, ks))
+        return best
 
     def correlated(self, weights: np.ndarray) -> float:
         """``w^T C w`` for weights ``w`` (N,) on the mask and the noise correlation C."""
@@ -238,10 +246,10 @@ def refine_patch(
     per-pixel noise std the stack predicts for it (gray)."""
     meta = sampler.meta
     ks = candidates(meta, start_um, search_um)
-    m, near, ssr = sampler.register(patch, ks)
+    m, ssr = sampler.register(patch, ks)
     v = unwarp(patch, m)[sampler.mask].astype(np.float64)
     j = int(np.argmin(ssr))
-    z = meta.z0_um + meta.z_step_um * (near[0] + parabola_min(ssr, j))
+    z = meta.z0_um + meta.z_step_um * (ks[0] + parabola_min(ssr, j))
     fit = gauss_newton(sampler, patch, m, z)
     sst = float(((v - v.mean()) ** 2).sum())
     expected = (fit.gain * meta.noise) ** 2 * (1.0 + meta.smoothed_gain)

@@ -7,8 +7,8 @@ correlation against every candidate entry at once (`PolarSpectra`). The
 magnitude cannot tell a turn of 180 degrees, so both are tried
 (`register`) and the better least-squares match is kept; a robot with
 rotational symmetry matches as well at any of its equivalent angles, which
-is all the depth needs. The shift then comes from phase correlation
-(`cv2.phaseCorrelate`).
+is all the depth needs. The shift then comes from the peak of the windowed
+cross-correlation.
 """
 
 from __future__ import annotations
@@ -160,10 +160,24 @@ class PolarSpectra:
         return int(candidates[k]), math.remainder(turn, 360.0)
 
     def shift(self, model: np.ndarray, patch: np.ndarray) -> tuple[float, float]:
-        """(dy, dx) px by which ``patch`` is ``model`` shifted (phase correlation)."""
-        (dx, dy), _ = cv2.phaseCorrelate(
-            (model - self.background).astype(np.float64),
-            (patch - self.background).astype(np.float64),
-            self.window.astype(np.float64),
-        )
+        """(dy, dx) px by which ``patch`` is ``model`` shifted: the peak of their windowed
+        cross-correlation, refined by a parabola through its neighbours along each axis.
+
+        Plain correlation rather than phase correlation: whitening the
+        spectrum lifts the noise of a faint, defocused robot above its signal.
+        """
+        a = np.fft.rfft2((model - self.background) * self.window)
+        b = np.fft.rfft2((patch - self.background) * self.window)
+        corr = np.fft.irfft2(b * np.conj(a), s=model.shape)
+        r, c = np.unravel_index(int(np.argmax(corr)), corr.shape)
+        n0, n1 = corr.shape
+
+        def vertex(lo: float, mid: float, hi: float) -> float:
+            denom = lo - 2 * mid + hi
+            return float(np.clip(0.5 * (lo - hi) / denom, -0.5, 0.5)) if denom < 0 else 0.0
+
+        fr = vertex(corr[(r - 1) % n0, c], corr[r, c], corr[(r + 1) % n0, c])
+        fc = vertex(corr[r, (c - 1) % n1], corr[r, c], corr[r, (c + 1) % n1])
+        dy = math.remainder(r + fr, n0)
+        dx = math.remainder(c + fc, n1)
         return float(dy), float(dx)
