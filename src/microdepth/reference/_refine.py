@@ -140,9 +140,7 @@ class StackSampler:
             return np.full(ks.size, np.inf)
         return np.array([fit_gain(v, self.entries[j][self.mask])[2] for j in ks]) / sst
 
-    def register(
-        self, patch: np.ndarray, ks: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]:
+    def register(self, patch: np.ndarray, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The (3, 3) forward map of the reference onto the patch and the misfits of the
         entries ``ks`` through it.
 
