@@ -17,7 +17,8 @@ The start depth stands in for the network: the true depth plus Gaussian noise
 of ``--start-sigma`` um (0.5 by default, the held-out RMSE of the default
 model in docs/accuracy.md, order of magnitude).
 
-    nice -n 10 python benchmarks/bench_refine.py --robot tripod --out benchmarks/results/refine
+    nice -n 10 python benchmarks/bench_refine.py --robot tripod --poses 2 --per-pose 6 \
+        --half-range 2 --tilts 4 10 --out benchmarks/results/refine
 """
 
 from __future__ import annotations
@@ -41,6 +42,7 @@ from microdepth.cost import cpu_name, versions
 from microdepth.reference import ZStackReference
 from microdepth.simulate import central_jacobian, crlb
 
+#: Depth bands (um); ``--half-range`` sets them, the stack reaching 0.5 um beyond.
 EDGES = np.arange(-3.0, 3.01, 1.0)
 
 
@@ -126,7 +128,7 @@ def per_band(truth: np.ndarray, depth: np.ndarray) -> list[float]:
     ]
 
 
-def network_seconds(runs: int = 20) -> float:
+def network_seconds(runs: int = 10) -> float:
     """Median seconds of one 256 px frame through an untrained default `DepthEstimator`."""
     from microdepth.models import create_model
     from microdepth.predict import DepthEstimator
@@ -154,7 +156,7 @@ def test_set(
     seed: int,
     tilt: float = 0.0,
 ):
-    """Frames of ``n_poses`` random poses (turn, shift of up to 1 um, ``tilt``), depths in -3..3."""
+    """Frames of ``n_poses`` random poses (turn, shift up to 1 um, ``tilt``) over the bands."""
     rng = np.random.default_rng(seed)
     frames, truth = [], []
     for _ in range(n_poses):
@@ -165,7 +167,7 @@ def test_set(
             tilt_deg=tilt,
             tilt_azimuth_deg=float(rng.uniform(0, 360)),
         )
-        z = np.sort(rng.uniform(-3.0, 3.0, per_pose))
+        z = np.sort(rng.uniform(EDGES[0], EDGES[-1], per_pose))
         frames.append(frames_of(q, sensor, shape, z, int(rng.integers(1 << 30))))
         truth.append(z)
     return np.concatenate(frames), np.concatenate(truth)
@@ -224,8 +226,11 @@ def main() -> None:
     ap.add_argument("--per-pose", type=int, default=12)
     ap.add_argument("--start-sigma", type=float, default=0.5)
     ap.add_argument("--tilts", type=float, nargs="+", default=[2.0, 4.0, 8.0, 12.0])
+    ap.add_argument("--half-range", type=int, default=3, help="bands from -H to H um")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/refine"))
     args = ap.parse_args()
+    global EDGES
+    EDGES = np.arange(-args.half_range, args.half_range + 0.01, 1.0)
     torch.set_num_threads(1)
     cv2.setNumThreads(1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -245,7 +250,8 @@ def main() -> None:
     }  # fmt: skip
     steps, refs = {}, {}
     for step in (0.1, 0.25):
-        z = np.round(np.arange(-3.5, 3.5 + 1e-9, step), 6)
+        reach = args.half_range + 0.5
+        z = np.round(np.arange(-reach, reach + 1e-9, step), 6)
         stack = frames_of(p, sensor, args.robot, z, seed=int(step * 1000))
         refs[step] = ZStackReference.from_arrays(stack, z)
         got = refine_all(refs[step], frames, starts)
@@ -254,7 +260,7 @@ def main() -> None:
     result["steps"] = steps
     tilt_rows = []
     for tilt in args.tilts:
-        tf, tt = test_set(p, sensor, args.robot, 1, 8, seed=int(100 + tilt), tilt=tilt)
+        tf, tt = test_set(p, sensor, args.robot, 1, args.per_pose, seed=int(100 + tilt), tilt=tilt)
         ts = tt + args.start_sigma * rng.standard_normal(tt.size)
         tilt_rows.append(tilt_record(tilt, refine_all(refs[0.1], tf, ts), tt, ts))
         print(json.dumps(tilt_rows[-1]), flush=True)
