@@ -227,7 +227,9 @@ def main() -> None:
     ap.add_argument("--start-sigma", type=float, default=0.5)
     ap.add_argument("--tilts", type=float, nargs="+", default=[2.0, 4.0, 8.0, 12.0])
     ap.add_argument("--half-range", type=int, default=3, help="bands from -H to H um")
+    ap.add_argument("--smooth", type=float, default=0.5, help="smoothing span along z, um")
     ap.add_argument("--out", type=Path, default=Path("benchmarks/results/refine"))
+    ap.add_argument("--tag", default="", help="suffix of the result files")
     args = ap.parse_args()
     global EDGES
     EDGES = np.arange(-args.half_range, args.half_range + 0.01, 1.0)
@@ -246,14 +248,14 @@ def main() -> None:
         "robot": args.robot, "microscope_seed": args.microscope_seed, "frames": int(truth.size),
         "start_sigma_um": args.start_sigma, "band_edges_um": EDGES.tolist(), "crlb": crlb_rec,
         "start_rmse_um": per_band(truth, starts), "cpu": cpu_name(), "versions": versions(),
-        "python": platform.python_version(), "network_ms": 1e3 * net,
+        "python": platform.python_version(), "network_ms": 1e3 * net, "smooth_um": args.smooth,
     }  # fmt: skip
     steps, refs = {}, {}
     for step in (0.1, 0.25):
         reach = args.half_range + 0.5
         z = np.round(np.arange(-reach, reach + 1e-9, step), 6)
         stack = frames_of(p, sensor, args.robot, z, seed=int(step * 1000))
-        refs[step] = ZStackReference.from_arrays(stack, z)
+        refs[step] = ZStackReference.from_arrays(stack, z, smooth_um=args.smooth)
         got = refine_all(refs[step], frames, starts)
         steps[str(step)] = step_record(refs[step], got, truth, crlb_rec["full_um"], net)
         print(json.dumps({step: steps[str(step)]}), flush=True)
@@ -265,8 +267,9 @@ def main() -> None:
         tilt_rows.append(tilt_record(tilt, refine_all(refs[0.1], tf, ts), tt, ts))
         print(json.dumps(tilt_rows[-1]), flush=True)
     result["tilt"] = tilt_rows
-    (args.out / f"refine_{args.robot}.json").write_text(json.dumps(result, indent=1))
-    plot(result, args.out / f"refine_{args.robot}.png")
+    name = f"refine_{args.robot}_{args.tag}" if args.tag else f"refine_{args.robot}"
+    (args.out / f"{name}.json").write_text(json.dumps(result, indent=1))
+    plot(result, args.out / f"{name}.png")
 
 
 def plot(result: dict, path: Path) -> None:

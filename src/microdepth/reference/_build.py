@@ -138,6 +138,21 @@ def _noise(raw: np.ndarray, smooth: np.ndarray, h0: float) -> tuple[float, np.nd
     return sigma, acf[: 2 * NOISE_LAGS + 1, : 2 * NOISE_LAGS + 1]
 
 
+def smooth_along_z(
+    raw: np.ndarray, step: float, smooth_um: float
+) -> tuple[np.ndarray, np.ndarray, tuple[int, int, float]]:
+    """Cubic Savitzky-Golay smoothing of (K, P, P) patches along z over about ``smooth_um``
+    (at least 5 entries): values, z-slopes (per um) and (window, order, centre
+    coefficient)."""
+    window = max(5, 2 * math.ceil((smooth_um / step) / 2) + 1)
+    window = min(window, raw.shape[0] - (1 - raw.shape[0] % 2))
+    order = min(3, window - 2)
+    smooth = savgol_filter(raw, window, order, axis=0, mode="interp").astype(np.float32)
+    slopes = savgol_filter(raw, window, order, deriv=1, delta=step, axis=0, mode="interp")
+    h0 = float(savgol_coeffs(window, order)[window // 2])
+    return smooth, slopes.astype(np.float32), (window, order, h0)
+
+
 def build_stack(
     frames: np.ndarray,
     z_um: np.ndarray,
@@ -161,8 +176,11 @@ def build_stack(
     does not pass through focus, or a robot that drifts by more than
     ``max_drift_px``.
     """
-    if not (math.isfinite(smooth_um) and smooth_um >= 0):
-        raise ConfigError(f"smooth_um must be a non-negative number of um, got {smooth_um!r}")
+    if not (math.isfinite(smooth_um) and smooth_um > 0):
+        raise ConfigError(
+            f"smooth_um must be a positive number of um, got {smooth_um!r} (the smoothing also "
+            "measures the stack's noise)"
+        )
     if not (math.isfinite(max_drift_px) and max_drift_px > 0):
         raise ConfigError(f"max_drift_px must be a positive number of px, got {max_drift_px!r}")
     stack = np.asarray(frames)
@@ -188,22 +206,11 @@ def build_stack(
     centre = tuple(float(v) for v in np.median(cents, axis=0))
     at = (round(centre[0]), round(centre[1]))
     raw = np.stack([bin_patch(crop(f, at, size, background), factor) for f in gray])
-    window = max(5, 2 * math.ceil((smooth_um / step) / 2) + 1) if smooth_um > 0 else 1
-    window = min(window, raw.shape[0] - (1 - raw.shape[0] % 2))
-    order = min(3, window - 2) if window > 1 else 0
-    if window > 1:
-        smooth = savgol_filter(raw, window, order, axis=0, mode="interp").astype(np.float32)
-        slopes = savgol_filter(raw, window, order, deriv=1, delta=step, axis=0, mode="interp")
-        h0 = float(savgol_coeffs(window, order)[window // 2])
-    else:
-        smooth, slopes, h0 = raw, np.gradient(raw, step, axis=0), 1.0
+    smooth, slopes, (window, order, h0) = smooth_along_z(raw, step, smooth_um)
     z = z0 + step * np.arange(raw.shape[0])
     contrast = np.sqrt(np.mean((smooth - background) ** 2, axis=(1, 2)))
     focus = check_focus(contrast, z, source)
-    if window > 1:
-        noise, acf = _noise(raw, smooth, h0)
-    else:
-        noise, acf = 1e-3, np.pad(np.ones((1, 1)), NOISE_LAGS)
+    noise, acf = _noise(raw, smooth, h0)
     meta = ReferenceMeta(
         z0_um=z0,
         z_step_um=step,
@@ -222,7 +229,7 @@ def build_stack(
         focus_um=focus,
         source=str(source),
     )
-    return StackModel(smooth, slopes.astype(np.float32), meta)
+    return StackModel(smooth, slopes, meta)
 
 
 def read_stack_frames(
