@@ -116,6 +116,9 @@ class StackSampler:
         self._rows = np.broadcast_to(r[:, None], (size, size))[self.mask]
         self._cols = np.broadcast_to(r[None, :], (size, size))[self.mask]
         self.acf = np.asarray(meta.noise_acf, np.float32).reshape(7, 7)
+        flat = self.entries[:, self.mask].astype(np.float64)
+        self._centred = flat - flat.mean(axis=1, keepdims=True)
+        self._norms = np.maximum((self._centred**2).sum(axis=1), 1e-30)
 
     def at(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
         """The reference and its z-slope at ``z_um`` (cubic Hermite), (P, P) float32 each."""
@@ -135,10 +138,13 @@ class StackSampler:
         """SSR of the patch seen through ``m`` against entries ``ks``, gain and offset fitted,
         over the patch's own sum of squares there (inf when it is flat)."""
         v = unwarp(patch, m)[self.mask].astype(np.float64)
-        sst = float(((v - v.mean()) ** 2).sum())
+        dv = v - v.mean()
+        sst = float(dv @ dv)
         if not sst > 0:
             return np.full(ks.size, np.inf)
-        return np.array([fit_gain(v, self.entries[j][self.mask])[2] for j in ks]) / sst
+        # gain and offset per entry in one product: SSR = |dv|^2 - (e . dv)^2 / |e|^2
+        c = self._centred[ks] @ dv
+        return np.clip(sst - c * c / self._norms[ks], 0.0, None) / sst
 
     def register(self, patch: np.ndarray, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The (3, 3) forward map of the reference onto the patch and the misfits of the
