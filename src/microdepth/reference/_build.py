@@ -16,6 +16,7 @@ from microdepth.grids import localise
 from microdepth.io import read_dataset, to_gray
 from microdepth.reference._checks import StackError, check_depths, check_drift, check_focus
 from microdepth.reference._meta import ReferenceMeta
+from microdepth.reference._register import correlation_shift
 
 __all__ = ["StackModel", "build_stack", "read_stack_frames"]
 
@@ -27,6 +28,8 @@ SMOOTH_UM = 0.5
 BORDER_PX = 4
 #: Lags (px) over which the noise correlation is summed.
 NOISE_LAGS = 3
+#: Largest shift (px) of the robot from one stack frame to the next that drift tracking finds.
+STEP_SHIFT_PX = 5
 #: Default largest side of the working patch, px: larger patches are binned down to it.
 WORK_PX = 96
 
@@ -72,6 +75,19 @@ def robot_centroid(frame: np.ndarray, background: float) -> tuple[float, float]:
     cols = np.arange(wgt.shape[1], dtype=np.float64)
     r, c = float(wgt.sum(1) @ rows / total), float(wgt.sum(0) @ cols / total)
     return (r + 0.5) * f - 0.5, (c + 0.5) * f - 0.5
+
+
+def track(frames: np.ndarray, background: float) -> np.ndarray:
+    """(K, 2) (row, col) px of the robot in each frame relative to frame 0: the shifts
+    between neighbouring frames (which differ only a little in focus), each within
+    `STEP_SHIFT_PX`, summed up."""
+    h, w = frames.shape[1:]
+    window = cv2.createHanningWindow((w, h), cv2.CV_32F)
+    steps = [
+        correlation_shift(frames[k] - background, frames[k + 1] - background, window, STEP_SHIFT_PX)
+        for k in range(len(frames) - 1)
+    ]
+    return np.vstack([np.zeros((1, 2)), np.cumsum(np.asarray(steps), axis=0)])
 
 
 def crop(frame: np.ndarray, centre: tuple[int, int], size: int, fill: float) -> np.ndarray:
@@ -199,7 +215,7 @@ def build_stack(
     if np.isnan(cents).any():
         k = int(np.flatnonzero(np.isnan(cents[:, 0]))[0])
         raise StackError(source, f"no robot stands out of the background in frame {k}")
-    drift = check_drift(cents, max_drift_px, source)
+    drift = check_drift(track(gray, background), max_drift_px, source)
     if not (isinstance(work_px, int) and work_px >= 32):
         raise ConfigError(f"work_px must be an integer >= 32, got {work_px!r}")
     size, factor = _patch_size(gray, patch_px, work_px)

@@ -82,15 +82,16 @@ def check_focus(contrast: np.ndarray, z_um: np.ndarray, source: object) -> float
     return float(z_um[k])
 
 
-def check_drift(centroids: np.ndarray, max_drift_px: float, source: object) -> float:
-    """Largest distance (px) of the robot's centroid from its median; refused beyond the limit."""
-    c = np.asarray(centroids, np.float64)
+def check_drift(positions: np.ndarray, max_drift_px: float, source: object) -> float:
+    """Largest distance (px) of the robot's (K, 2) positions from their median; refused
+    beyond the limit."""
+    c = np.asarray(positions, np.float64)
     dist = np.hypot(*(c - np.median(c, axis=0)).T)
     k = int(np.argmax(dist))
     if dist[k] > max_drift_px:
         raise StackError(
             source,
-            f"the robot moves within the stack: its centroid is {dist[k]:.1f} px from its median "
+            f"the robot moves within the stack: it is {dist[k]:.1f} px from its median place "
             f"at frame {k} (at most {max_drift_px:g} px allowed)",
         )
     return float(dist[k])

@@ -24,6 +24,7 @@ __all__ = [
     "PolarSpectra",
     "Pose2D",
     "affine",
+    "correlation_shift",
     "disc_mask",
     "fit_gain",
     "matrix",
@@ -160,24 +161,36 @@ class PolarSpectra:
         return int(candidates[k]), math.remainder(turn, 360.0)
 
     def shift(self, model: np.ndarray, patch: np.ndarray) -> tuple[float, float]:
-        """(dy, dx) px by which ``patch`` is ``model`` shifted: the peak of their windowed
-        cross-correlation, refined by a parabola through its neighbours along each axis.
+        """(dy, dx) px by which ``patch`` is ``model`` shifted (`correlation_shift`)."""
+        return correlation_shift(model - self.background, patch - self.background, self.window)
 
-        Plain correlation rather than phase correlation: whitening the
-        spectrum lifts the noise of a faint, defocused robot above its signal.
-        """
-        a = np.fft.rfft2((model - self.background) * self.window)
-        b = np.fft.rfft2((patch - self.background) * self.window)
-        corr = np.fft.irfft2(b * np.conj(a), s=model.shape)
+
+def _vertex(lo: float, mid: float, hi: float) -> float:
+    denom = lo - 2 * mid + hi
+    return float(np.clip(0.5 * (lo - hi) / denom, -0.5, 0.5)) if denom < 0 else 0.0
+
+
+def correlation_shift(
+    a: np.ndarray, b: np.ndarray, window: np.ndarray, max_shift: int | None = None
+) -> tuple[float, float]:
+    """(dy, dx) px by which (H, W) image ``b`` is ``a`` shifted: the peak of their windowed
+    cross-correlation (within ``max_shift`` px along each axis when given), refined by a
+    parabola through its neighbours along each axis.
+
+    Plain correlation rather than phase correlation: whitening the spectrum
+    lifts the noise of a faint, defocused robot above its signal.
+    """
+    fa = np.fft.rfft2(a * window)
+    fb = np.fft.rfft2(b * window)
+    corr = np.fft.irfft2(fb * np.conj(fa), s=a.shape)
+    n0, n1 = corr.shape
+    if max_shift is None:
         r, c = np.unravel_index(int(np.argmax(corr)), corr.shape)
-        n0, n1 = corr.shape
-
-        def vertex(lo: float, mid: float, hi: float) -> float:
-            denom = lo - 2 * mid + hi
-            return float(np.clip(0.5 * (lo - hi) / denom, -0.5, 0.5)) if denom < 0 else 0.0
-
-        fr = vertex(corr[(r - 1) % n0, c], corr[r, c], corr[(r + 1) % n0, c])
-        fc = vertex(corr[r, (c - 1) % n1], corr[r, c], corr[r, (c + 1) % n1])
-        dy = math.remainder(r + fr, n0)
-        dx = math.remainder(c + fc, n1)
-        return float(dy), float(dx)
+    else:
+        lags = np.arange(-max_shift, max_shift + 1)
+        near = corr[np.ix_(lags % n0, lags % n1)]
+        i, j = np.unravel_index(int(np.argmax(near)), near.shape)
+        r, c = int(lags[i] % n0), int(lags[j] % n1)
+    fr = _vertex(corr[(r - 1) % n0, c], corr[r, c], corr[(r + 1) % n0, c])
+    fc = _vertex(corr[r, (c - 1) % n1], corr[r, c], corr[r, (c + 1) % n1])
+    return float(math.remainder(r + fr, n0)), float(math.remainder(c + fc, n1))
