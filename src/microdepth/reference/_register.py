@@ -185,7 +185,8 @@ def correlation_shift(
     corr = np.fft.irfft2(fb * np.conj(fa), s=a.shape)
     n0, n1 = corr.shape
     if max_shift is None:
-        r, c = np.unravel_index(int(np.argmax(corr)), corr.shape)
+        peak = np.unravel_index(int(np.argmax(corr)), corr.shape)
+        r, c = int(peak[0]), int(peak[1])
     else:
         lags = np.arange(-max_shift, max_shift + 1)
         near = corr[np.ix_(lags % n0, lags % n1)]
