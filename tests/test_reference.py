@@ -198,3 +198,30 @@ def test_estimator_adds_refined_columns(ref: ZStackReference, sim_robot: Any) ->
 
 def test_errors_are_microdepth_errors() -> None:
     assert issubclass(StackError, MicrodepthError) and issubclass(ReferenceError, MicrodepthError)
+
+
+def test_predict_files_writes_the_refined_columns(
+    ref: ZStackReference, sim_robot: Any, tmp_path: Path
+) -> None:
+    import cv2
+    import torch
+
+    from microdepth.models import create_model
+    from microdepth.predict import CSV_COLUMNS, DepthEstimator, predict_files
+
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=64)
+    meta = {"preprocess": {"enabled": False, "image_size": 64}}
+    est = DepthEstimator(
+        model, meta, device="cpu", reference=ZStackReference(ref.model, search_um=20.0)
+    )
+    for k, frame in enumerate(sim_robot.frames([-0.7, 1.3], seed=15)):
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), frame)
+    table = predict_files(est, [tmp_path])
+    assert table.columns[: len(CSV_COLUMNS)] == CSV_COLUMNS
+    assert table.columns[len(CSV_COLUMNS) :] == (
+        "refined_depth_um", "refined_sigma_um", "match_chi2", "match_r2", "refined"
+    )  # fmt: skip
+    assert [r["refined"] for r in table.rows] == [1, 1]
+    got = [float(r["refined_depth_um"]) for r in table.rows]
+    np.testing.assert_allclose(got, [-0.7, 1.3], atol=0.2 * STEP)
