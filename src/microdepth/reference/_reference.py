@@ -32,7 +32,7 @@ from microdepth.reference._refine import Refinement, StackSampler, refine_patch
 __all__ = ["FLOOR_STEPS", "MAX_CHI2", "SEARCH_UM", "ReferenceError", "ZStackReference"]
 
 #: A match whose residual variance exceeds this many times the noise's is poor.
-MAX_CHI2 = 10.0
+MAX_CHI2 = 5.0
 #: How far (um) from the start depth the entries are searched.
 SEARCH_UM = 1.5
 #: The table's own error, in z steps, added to the noise's sigma in quadrature
