@@ -18,7 +18,7 @@ of ``--start-sigma`` um (0.5 by default, the held-out RMSE of the default
 model in docs/accuracy.md, order of magnitude).
 
     nice -n 10 python benchmarks/bench_refine.py --robot tripod --poses 2 --per-pose 6 \
-        --half-range 2 --tilts 4 10 --out benchmarks/results/refine
+        --half-range 2 --tilts 4 10 15 25 --tag chi5 --out benchmarks/results/refine
 """
 
 from __future__ import annotations
