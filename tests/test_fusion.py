@@ -20,6 +20,7 @@ from microdepth.export import export_onnx
 from microdepth.models import PhysicsFusionRegressor, create_model
 from microdepth.models._registry import build_model, model_spec
 from microdepth.train import TrainConfig, train
+from microdepth.train._recipe import RECIPES, make_optimizer
 from microdepth.train._stages import make_model
 
 
@@ -42,7 +43,7 @@ def test_mlp_fusion_parameter_count_and_shapes() -> None:
     assert mlp(x).shape == (3,) and mlp.forward_features(x).shape == (3, d + width)
     narrow = create_model("physics-cnn", image_size=32, fusion="mlp", fusion_width=8)
     assert narrow.num_features == d + 8
-    with pytest.raises(ConfigError, match="fusion must be one of concat, mlp"):
+    with pytest.raises(ConfigError, match="fusion must be one of concat, mlp, gated"):
         create_model("physics-cnn", image_size=32, fusion="sum")
 
 
@@ -145,3 +146,28 @@ def test_onnx_export_of_mlp_fusion_matches_torch_and_signed_is_refused(tmp_path:
     signed = create_model("physics-cnn", image_size=48, measures="signed").eval()
     with pytest.raises(ConfigError, match="measures='signed'"):
         export_onnx(signed, tmp_path / "signed.onnx")
+
+
+def test_gated_fusion_starts_as_its_backbone_and_learns_to_use_the_physics() -> None:
+    # At initialisation the gate is 0: the output is the backbone's head over its own
+    # features, whatever the physics features; the gate alone gets a gradient at first.
+    torch.manual_seed(0)
+    model = create_model("physics-cnn", image_size=32, fusion="gated").eval()
+    assert isinstance(model, PhysicsFusionRegressor) and model.fuse_gate is not None
+    x = torch.rand(4, 1, 32, 32)
+    d = model.backbone.num_features
+    phys = torch.randn(4, model.physics.num_features)
+    out = model(x, physics=phys)
+    deep = model.backbone.forward_features(x)
+    alone = deep @ model.head.weight[0, :d] + model.head.bias[0]
+    assert torch.allclose(out, alone, atol=1e-6)
+    assert torch.allclose(model(x, physics=100 * phys), out, atol=1e-6)
+    (model(x, physics=phys) ** 2).sum().backward()
+    assert float(model.fuse_gate.grad.abs()) > 0  # type: ignore[union-attr]
+    fuse_grads = [p.grad for p in model.fuse.parameters()]
+    assert all(g is None or float(g.abs().max()) == 0 for g in fuse_grads)
+    # the gate is decayed (towards the plain backbone), the other 1-D parameters are not
+    opt = make_optimizer(model, RECIPES["accurate"], lr=1e-3, weight_decay=0.05)
+    decayed = next(g for g in opt.param_groups if g["weight_decay"] > 0)["params"]
+    assert any(p is model.fuse_gate for p in decayed)
+    assert not any(p is model.head.bias for p in decayed)

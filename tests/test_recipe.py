@@ -27,11 +27,11 @@ from microdepth.data import Preprocessing, frame_dataset
 from microdepth.inference import predict_distribution
 from microdepth.io import read_dataset
 from microdepth.models import create_model
-from microdepth.physics import PhysicsBranch
+from microdepth.physics import PhysicsBranch, locate_robots
 from microdepth.schedule import warmup_cosine
 from microdepth.train import TrainConfig, train
 from microdepth.train._recipe import RECIPES, fold_standardisation, make_optimizer
-from microdepth.train._regime import physics_cache, standardised_cache
+from microdepth.train._regime import Regime, physics_cache, standardised_cache
 
 
 class FakeClock:
@@ -210,8 +210,9 @@ def test_cached_physics_features_follow_the_flips_and_turns(blur_data: Path) -> 
     ds = frame_dataset(index, list(range(12)), Preprocessing(False, 256, 32))
     images = torch.stack([ds[k][0] for k in range(len(ds))])
     branch = PhysicsBranch("adaptive")
-    raw = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
-                        progress=False)  # fmt: skip
+    raw, boxes = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
+                               progress=False)  # fmt: skip
+    assert boxes.shape == (12, 8, 4)
     branch.fit_normalisation(raw[:, 0])
     cache = standardised_cache(branch, raw)
     assert cache.shape == (12, 8, 312)
@@ -228,6 +229,43 @@ def test_cached_physics_features_follow_the_flips_and_turns(blur_data: Path) -> 
     model.physics.fit_normalisation(raw[:, 0])
     with torch.no_grad():
         assert torch.allclose(model(images, physics=cache[:, 0]), model(images), atol=1e-5)
+
+
+def test_physics_features_are_measured_on_the_augmented_batch(blur_data: Path) -> None:
+    # With physics_augmented the batch's features are those the branch measures on the
+    # image the CNN sees (gain, gamma, shift, noise and all), pooled on the cached box of
+    # the frame's symmetry moved by its shift; the recorded frame's cache is not used.
+    index = read_dataset(blur_data)
+    ds = frame_dataset(index, list(range(12)), Preprocessing(False, 256, 32))
+    images = torch.stack([ds[k][0] for k in range(len(ds))])
+    branch = PhysicsBranch("adaptive")
+    raw, boxes = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
+                               progress=False)  # fmt: skip
+    branch.fit_normalisation(raw[:, 0])
+    aug = AugmentConfig(shift_px=3, gain=(0.8, 1.2), offset=0.05, noise_std=(0.02, 0.02),
+                        noise_p=1.0)  # fmt: skip
+    regime = Regime(RECIPES["accurate"], augment=aug, cache=standardised_cache(branch, raw))
+    regime.physics, regime.boxes = branch, boxes
+    index_t = torch.arange(12)
+    regime.start_epoch(0, 7)
+    out, feats = regime.batch(images, index_t)
+    assert feats is not None
+    g = torch.Generator().manual_seed(7 * 100_003)
+    again, variant, shifts = augment_batch(images, g, aug, return_geometry=True)
+    assert torch.equal(out, again) and int(shifts.abs().max()) > 0
+    moved = (boxes[index_t, variant] + shifts.repeat(1, 2)).clamp(0, 32)
+    assert torch.allclose(feats, branch(out, moved), atol=1e-5)
+    # the gain and noise reach the features: they are not the recorded frame's
+    recorded = regime.cache[index_t, variant]  # type: ignore[index]
+    assert float((feats - recorded).abs().mean()) > 0.05
+    # a shift moves a box found on the frame with the frame: the box found on the shifted
+    # frame of a geometry-only draw is the cached one moved (the background is flat)
+    geometry = AugmentConfig(shift_px=2, gain=(1, 1), offset=0, gamma=(1, 1), noise_p=0)
+    g = torch.Generator().manual_seed(1)
+    shifted, variant, shifts = augment_batch(images, g, geometry, return_geometry=True)
+    found, _ = locate_robots(shifted[:, 0])
+    expected = (boxes[index_t, variant] + shifts.repeat(1, 2)).clamp(0, 32)
+    assert int((found - expected).abs().max()) <= 2
 
 
 def test_standardised_head_folds_back_to_micrometres() -> None:

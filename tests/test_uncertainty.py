@@ -65,6 +65,25 @@ def test_sign_metrics_by_hand() -> None:
     assert np.isnan(sign_metrics([1.0], [5.0])["sign_error_rate_near_focus"])
 
 
+def test_gross_sign_errors_count_frames_beyond_twice_the_rmse() -> None:
+    # 20 frames at |z| = 4 um, predicted within 0.1 um except two on the wrong side
+    # (-4 for +4): RMSE = sqrt(2 * 64 / 20) = 2.53 um, so |z| > 5.06 um would be needed
+    # and no frame counts; with 200 frames the RMSE is 0.80 um and both errors count.
+    for n, expected_n, expected_rate in ((20, 0, float("nan")), (200, 200, 2 / 200)):
+        true = np.full(n, 4.0)
+        true[::2] = -4.0
+        pred = true + 0.1
+        pred[1], pred[3] = -4.0, -4.0
+        m = sign_metrics(pred, true)
+        rmse = float(np.sqrt(np.mean((pred - true) ** 2)))
+        assert m["gross_sign_um"] == pytest.approx(2 * rmse)
+        assert m["n_gross"] == expected_n
+        if expected_n:
+            assert m["gross_sign_error_rate"] == pytest.approx(expected_rate)
+        else:
+            assert np.isnan(m["gross_sign_error_rate"])
+
+
 def test_fit_uncertainty_scales_a_model_sigma_and_replaces_a_point_one() -> None:
     gauss = create_model("cnn", image_size=32, head="gaussian")
     rng = np.random.default_rng(1)

@@ -266,6 +266,7 @@ def augment_batch(
     config: AugmentConfig | None = None,
     *,
     return_variant: bool = False,
+    return_geometry: bool = False,
 ) -> Any:
     """Apply the transforms of ``config`` to a ``(B, 1, S, S)`` batch in [0, 1].
 
@@ -275,7 +276,12 @@ def augment_batch(
 
     With ``return_variant`` the result is the pair ``(images, variant)``:
     ``variant`` ``(B,)`` int64 is the symmetry of the square each frame got
-    (`dihedral`'s numbering), the same random draws either way.
+    (`dihedral`'s numbering), the same random draws either way. With
+    ``return_geometry`` it is ``(images, variant, shifts)``: ``shifts``
+    ``(B, 2)`` int64, the (rows, cols) each frame was then moved by
+    (`shift_batch`; zeros without shifts), so that a box found on
+    `dihedral` ``variant`` of the frame plus ``shifts`` is the box on the
+    augmented frame.
 
     Examples
     --------
@@ -287,6 +293,7 @@ def augment_batch(
     _check_batch(images)
     b, dev = images.shape[0], images.device
     out, variant = _flip_rotate(images, generator, cfg.flips, cfg.rot90)
+    shifts = torch.zeros((b, 2), dtype=torch.int64, device=dev)
     if cfg.shift_px > 0:
         shifts = torch.randint(-cfg.shift_px, cfg.shift_px + 1, (b, 2), generator=generator,
                                device=dev)  # fmt: skip
@@ -304,6 +311,8 @@ def augment_batch(
         noise = correlated_noise((n, c, h, w), cfg.noise_corr, generator, device=dev)
         out = out + std.view(view) * noise
     out = out.clamp(0.0, 1.0)
+    if return_geometry:
+        return out, variant, shifts
     return (out, variant) if return_variant else out
 
 

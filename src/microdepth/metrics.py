@@ -141,20 +141,27 @@ def sign_metrics(
     """How often the predicted depth lies on the wrong side of the focal plane.
 
     A sign error is ``sign(predicted) != sign(true)``, counted over frames
-    with ``true != 0``; near focus means ``|true| < near_um``.
+    with ``true != 0``; near focus means ``|true| < near_um``. A gross sign
+    error is one on a frame farther from focus than twice the model's own
+    error, ``|true| > 2 RMSE`` (RMSE of ``predicted`` over all frames): a
+    frame whose side of focus the model's accuracy should leave in no doubt.
 
     Returns
     -------
     dict
         ``sign_error_rate`` and ``n_signed`` (all frames with a sign),
-        ``sign_error_rate_near_focus`` and ``n_near_focus``, ``near_focus_um``.
-        A rate is NaN when it has no frames.
+        ``sign_error_rate_near_focus`` and ``n_near_focus``, ``near_focus_um``;
+        ``gross_sign_error_rate`` and ``n_gross``: the rate and the number of
+        frames with ``|true| > gross_sign_um = 2 RMSE``. A rate is NaN when
+        it has no frames.
 
     Examples
     --------
     >>> m = sign_metrics([0.4, -0.2, 3.0, -5.0], [-0.5, -0.3, 2.0, 4.0])
     >>> m["sign_error_rate"], m["sign_error_rate_near_focus"], m["n_near_focus"]
     (0.5, 0.5, 2)
+    >>> m["n_gross"], m["gross_sign_error_rate"]  # RMSE 4.5 um: only |z| > 9 um counts
+    (0, nan)
     """
     p = np.asarray(predicted, np.float64).ravel()
     t = np.asarray(true, np.float64).ravel()
@@ -163,12 +170,17 @@ def sign_metrics(
     signed = t != 0
     wrong = np.sign(p) != np.sign(t)
     near = signed & (np.abs(t) < near_um)
+    gross_um = 2.0 * float(np.sqrt(np.mean((p - t) ** 2))) if p.size else float("nan")
+    gross = signed & (np.abs(t) > gross_um)
     return {
         "sign_error_rate": float(np.mean(wrong[signed])) if signed.any() else float("nan"),
         "n_signed": int(signed.sum()),
         "sign_error_rate_near_focus": float(np.mean(wrong[near])) if near.any() else float("nan"),
         "n_near_focus": int(near.sum()),
         "near_focus_um": float(near_um),
+        "gross_sign_error_rate": float(np.mean(wrong[gross])) if gross.any() else float("nan"),
+        "n_gross": int(gross.sum()),
+        "gross_sign_um": gross_um,
     }
 
 

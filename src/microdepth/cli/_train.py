@@ -104,9 +104,10 @@ def _model_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--fusion",
-        choices=("concat", "mlp"),
+        choices=("concat", "mlp", "gated"),
         help="how a physics-<backbone> model joins its physics features: concat (the paper's; "
-        "default of --recipe paper) or mlp (LayerNorm, Linear, GELU, Linear to 64 first; "
+        "default of --recipe paper), mlp (LayerNorm, Linear, GELU, Linear to 64 first) or "
+        "gated (mlp times a gate that starts at 0: the model starts as its backbone; "
         "default of --recipe accurate)",
     )
     p.add_argument("--weights", help="none (default), imagenet (local torch cache only) or PATH")

@@ -13,7 +13,7 @@ from microdepth.models._base import DepthRegressor
 from microdepth.physics import PhysicsBranch, locate_robots
 
 #: How `PhysicsFusionRegressor` joins the physics features to the backbone's.
-FUSIONS = ("concat", "mlp")
+FUSIONS = ("concat", "mlp", "gated")
 
 
 class PhysicsFusionRegressor(DepthRegressor):
@@ -26,7 +26,11 @@ class PhysicsFusionRegressor(DepthRegressor):
     physics.num_features`` (2048 + 312 for ``physics-resnet50`` on the
     adaptive grid); with ``"mlp"`` the physics features get layers of their
     own, ``LayerNorm -> Linear -> GELU -> Linear`` to ``fusion_width``, width
-    ``backbone.num_features + fusion_width``.
+    ``backbone.num_features + fusion_width``; ``"gated"`` is ``"mlp"`` times a
+    scalar gate ``fuse_gate`` that starts at 0, so that the fused model's
+    output is at first a function of the backbone's features alone and
+    the physics term grows only where that lowers the loss (the recipes put
+    weight decay on the gate, pulling it back to 0).
 
     Parameters
     ----------
@@ -36,7 +40,7 @@ class PhysicsFusionRegressor(DepthRegressor):
         ``"adaptive"`` or ``"uniform:N"``, passed to `PhysicsBranch`.
     measures : {"paper", "signed"}
         The physics branch's measure set (`microdepth.physics.MEASURES`).
-    fusion : {"concat", "mlp"}
+    fusion : {"concat", "mlp", "gated"}
         See above (`FUSIONS`).
     fusion_width : int
         Output width of the ``mlp`` fusion (and of its hidden layer).
@@ -61,7 +65,10 @@ class PhysicsFusionRegressor(DepthRegressor):
         self.fusion = fusion
         n_phys = int(self.physics.num_features)
         self.fuse: nn.Module = nn.Identity()
-        if fusion == "mlp":
+        self.fuse_gate: nn.Parameter | None = None
+        if fusion == "gated":
+            self.fuse_gate = nn.Parameter(torch.zeros(1))
+        if fusion in ("mlp", "gated"):
             width = int(fusion_width)
             self.fuse = nn.Sequential(
                 nn.LayerNorm(n_phys), nn.Linear(n_phys, width), nn.GELU(), nn.Linear(width, width)
@@ -75,6 +82,8 @@ class PhysicsFusionRegressor(DepthRegressor):
     def join(self, deep: torch.Tensor, phys: torch.Tensor) -> torch.Tensor:
         """(B, D) backbone and (B, P) normalised physics features -> (B, num_features)."""
         fused: torch.Tensor = self.fuse(phys.to(deep.dtype))
+        if self.fuse_gate is not None:
+            fused = fused * self.fuse_gate
         return torch.cat([deep, fused], dim=1)
 
     def forward_features(

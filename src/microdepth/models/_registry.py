@@ -73,7 +73,7 @@ def create_model(name: str, **kwargs: Any) -> DepthRegressor:
         ``"imagenet"`` or a path) for torchvision backbones; ``grid``
         (``"adaptive"`` or ``"uniform:N"``), ``measures`` (``"paper"``, the
         default, or ``"signed"``; `microdepth.physics.MEASURES`) for physics
-        models; ``fusion`` (``"concat"``, the default, or ``"mlp"``; see
+        models; ``fusion`` (``"concat"``, the default, ``"mlp"`` or ``"gated"``; see
         `PhysicsFusionRegressor`) and ``fusion_width`` for fused ones; ``head``
         (``"point"``, the default, or ``"gaussian"``; see `HEADS`) for all.
 

@@ -101,6 +101,10 @@ class Recipe:
     physics_cache : bool
         Compute the physics features of the training frames once, before
         the first epoch (`microdepth.train._physics_cache`).
+    physics_augmented : bool
+        With ``physics_cache``: measure the physics features of each
+        training batch on the augmented images the CNN sees (only the
+        robot boxes are cached), not on the recorded frames.
     fusion : str
         Default of `TrainConfig.fusion`: how a fused model joins its physics
         features to the backbone's (`microdepth.models.FUSIONS`).
@@ -123,6 +127,7 @@ class Recipe:
     ema_decay: float | None
     augment: Augmentation | None
     physics_cache: bool
+    physics_augmented: bool
     fusion: str
     model: str
     image_size: int
@@ -149,6 +154,7 @@ RECIPES: dict[str, Recipe] = {
         ema_decay=None,
         augment=None,
         physics_cache=False,
+        physics_augmented=False,
         fusion="concat",
         model="physics-resnet50",
         image_size=224,
@@ -169,6 +175,7 @@ RECIPES: dict[str, Recipe] = {
         ema_decay=0.998,
         augment=Augmentation(),
         physics_cache=True,
+        physics_augmented=True,
         fusion="mlp",
         model="resnet50",
         image_size=224,
@@ -199,16 +206,18 @@ def make_optimizer(
     """The recipe's optimizer over ``model``'s parameters.
 
     Adam over all parameters, or AdamW with two groups: weight decay on
-    the weights of two or more dimensions, none on norms and biases
-    (one-dimensional) unless ``decay_norms_and_biases``.
+    the weights of two or more dimensions and on a gated fusion's gate
+    (``fuse_gate``, decayed towards the plain backbone), none on norms and
+    biases (one-dimensional) unless ``decay_norms_and_biases``.
     """
     if recipe.optimizer == "adam":
         return torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
-    params = [p for p in model.parameters() if p.requires_grad]
+    named = [(n, p) for n, p in model.named_parameters() if p.requires_grad]
+    params = [p for _, p in named]
     if recipe.decay_norms_and_biases:
         return torch.optim.AdamW(params, lr=lr, weight_decay=weight_decay)
-    decay = [p for p in params if p.ndim > 1]
-    plain = [p for p in params if p.ndim <= 1]
+    decay = [p for n, p in named if p.ndim > 1 or n.endswith("fuse_gate")]
+    plain = [p for n, p in named if p.ndim <= 1 and not n.endswith("fuse_gate")]
     return torch.optim.AdamW(
         [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}],
         lr=lr,

@@ -13,10 +13,12 @@ training frame are computed before the first epoch (`physics_cache`): of
 the eight symmetries of the square (`microdepth.augment.dihedral`) when
 the frames are augmented, of the frame itself otherwise. A training batch
 then takes, per frame, the cached vector of the flip and quarter turn the
-augmentation gave that frame. Shifts, gain, offset, gamma and noise change
-the CNN's image only: the physics features are those of the recorded frame
-under the same flip and rotation, as a camera with the robot at that
-orientation would record it.
+augmentation gave that frame. With the recipe's ``physics_augmented`` only
+the robot boxes come from the cache (those of the frame's symmetry, moved by
+its shift): the focus measures are pooled on the augmented image the CNN
+sees, with its gain, offset, gamma and noise, as at test time the branch
+measures the camera's frame (`Regime.batch`). Without it the features are
+those of the recorded frame under the same flip and rotation.
 """
 
 from __future__ import annotations
@@ -35,7 +37,7 @@ from torch.utils.data import DataLoader, Dataset
 from tqdm import tqdm
 
 from microdepth.augment import AugmentConfig, augment_batch, dihedral
-from microdepth.physics import PhysicsBranch
+from microdepth.physics import PhysicsBranch, locate_robots
 from microdepth.schedule import LRSchedule, ModelEMA, StepBudget, TimeBudget
 from microdepth.train._recipe import Recipe, fold_standardisation
 
@@ -73,22 +75,30 @@ def physics_cache(
     batch_size: int,
     device: torch.device,
     progress: bool,
-) -> torch.Tensor:
-    """Raw physics features ``(N, variants, cells, 6)`` of every frame of ``dataset``.
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Raw physics features ``(N, variants, cells, M)`` of every frame of ``dataset``, and
+    the robot boxes ``(N, variants, 4)`` int64 they were pooled on.
 
     Variant ``v`` is `microdepth.augment.dihedral` ``v`` of the frame
-    (``variants`` is 1 or 8), in dataset order, computed by the branch's
+    (``variants`` is 1 or 8), in dataset order, located by
+    `microdepth.physics.locate_robots` and computed by the branch's
     `microdepth.physics.PhysicsBranch.raw_features`.
     """
-    raws = []
+    raws, boxes = [], []
     loader = DataLoader(dataset, batch_size=batch_size, shuffle=False)
     for images, *_ in tqdm(
         loader, desc="physics features", disable=not progress, leave=False, unit="batch"
     ):
         images = images.to(device)
-        per = [physics.raw_features(dihedral(images, v)).float().cpu() for v in range(variants)]
-        raws.append(torch.stack(per, 1))
-    return torch.cat(raws)
+        feats, where = [], []
+        for v in range(variants):
+            turned = dihedral(images, v)
+            located, _ = locate_robots(turned[:, 0])
+            feats.append(physics.raw_features(turned, located.to(device)).float().cpu())
+            where.append(located)
+        raws.append(torch.stack(feats, 1))
+        boxes.append(torch.stack(where, 1))
+    return torch.cat(raws), torch.cat(boxes)
 
 
 @dataclass
@@ -111,6 +121,11 @@ class Regime:
         Draws of the augmentation.
     cache : (N, V, F) tensor or None
         Standardised physics features of the training frames per variant.
+    physics : PhysicsBranch or None
+        Set (with ``boxes``): the features are measured on the augmented
+        images, in `batch`, rather than read from ``cache``.
+    boxes : (N, V, 4) int64 tensor or None
+        Robot boxes of the training frames per variant (`physics_cache`).
     """
 
     recipe: Recipe
@@ -122,6 +137,8 @@ class Regime:
     augment: AugmentConfig | None = None
     generator: torch.Generator = field(default_factory=torch.Generator)
     cache: torch.Tensor | None = None
+    physics: PhysicsBranch | None = None
+    boxes: torch.Tensor | None = None
 
     def start_budget(self) -> None:
         """Start a time budget's clock now (set-up before the epochs does not count)."""
@@ -137,15 +154,32 @@ class Regime:
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """The images the network sees and their physics features (None: computed in forward)."""
         variant = torch.zeros(len(images), dtype=torch.int64)
+        shifts = torch.zeros((len(images), 2), dtype=torch.int64)
         if self.augment is not None:
-            images, variant = augment_batch(
-                images, self.generator, self.augment, return_variant=True
+            images, variant, shifts = augment_batch(
+                images, self.generator, self.augment, return_geometry=True
             )
         if self.cache is None or index is None:
             return images, None
         if self.cache.shape[1] == 1:
             variant = torch.zeros_like(variant)
+        if self.physics is not None and self.boxes is not None:
+            return images, self.measured(images, self.boxes[index, variant.cpu()], shifts)
         return images, self.cache[index, variant.cpu()]
+
+    @torch.no_grad()
+    def measured(
+        self, images: torch.Tensor, boxes: torch.Tensor, shifts: torch.Tensor
+    ) -> torch.Tensor:
+        """Standardised ``(B, F)`` features of the augmented ``(B, 1, S, S)`` images.
+
+        ``boxes`` ``(B, 4)``: the robot boxes of the frames' symmetries,
+        moved here by ``shifts`` ``(B, 2)`` (rows, cols) and clipped to the frame.
+        """
+        assert self.physics is not None
+        side = images.shape[-1]
+        moved = (boxes + shifts.cpu().repeat(1, 2)).clamp(0, side)
+        return self.physics(images, moved.to(images.device))
 
     def target(self, depth: torch.Tensor) -> torch.Tensor:
         """Depths in um -> the training targets."""

@@ -299,6 +299,8 @@ class Fit:
     gaussian_loss: str = "detached"
     saved_tensors: dict[str, torch.Tensor] = field(default_factory=dict, repr=False)
     physics_raw: torch.Tensor | None = None
+    #: Robot boxes of the cached frames per symmetry, ``(N, V, 4)`` (`physics_cache`).
+    physics_boxes: torch.Tensor | None = None
 
     @property
     def gaussian(self) -> bool:
@@ -394,7 +396,7 @@ def build_or_resume(
     physics = getattr(model, "physics", None)
     train_ds = data.dataset(data.train_idx)
     if recipe.physics_cache and physics is not None:
-        fit.physics_raw = physics_cache(
+        fit.physics_raw, fit.physics_boxes = physics_cache(
             physics,
             train_ds,
             variants=1 if recipe.augment is None else DIHEDRAL_VARIANTS,

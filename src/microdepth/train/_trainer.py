@@ -179,6 +179,8 @@ def _regime(
     physics = getattr(fit.model, "physics", None)
     if fit.physics_raw is not None and physics is not None:
         regime.cache = standardised_cache(physics, fit.physics_raw)
+        if recipe.physics_augmented:
+            regime.physics, regime.boxes = physics, fit.physics_boxes
     return regime
 
 
