@@ -88,7 +88,7 @@ def test_train_config_passes_measures_and_fusion() -> None:
     paper = TrainConfig(model="physics-cnn", image_size=32, recipe="paper").resolved()
     assert make_model(paper).model_kwargs == {"image_size": 32, "grid": "adaptive"}
     accurate = TrainConfig(model="physics-cnn", image_size=32).resolved()
-    assert make_model(accurate).model_kwargs["fusion"] == "mlp"  # the accurate recipe's default
+    assert make_model(accurate).model_kwargs["fusion"] == "gated"  # the accurate recipe's default
     only = TrainConfig(model="physics-only", image_size=32).resolved()
     assert "fusion" not in make_model(only).model_kwargs
     for bad in ({"measures": "odd"}, {"fusion": "sum"}):
@@ -104,7 +104,7 @@ def test_train_command_line_sets_measures_and_fusion() -> None:
     assert (cfg.measures, cfg.fusion) == ("signed", "mlp")
     default = config_from_args(parser.parse_args(["train"]))
     assert (default.measures, default.fusion) == ("paper", None)
-    assert default.resolved().fusion == "mlp"
+    assert default.resolved().fusion == "gated"
     assert config_from_args(
         parser.parse_args(["train", "--recipe", "paper"])
     ).resolved().fusion == ("concat")

@@ -15,11 +15,12 @@
     (`microdepth.augment`: flips and quarter turns, shifts up to 4 px, gain
     0.9-1.1, offset 0.03, gamma 0.9-1.1, and camera noise whose level and
     neighbour correlation are measured on the six shipped real frames,
-    `camera_noise`); fused models join their physics features through their
-    own small MLP (``fusion="mlp"``). On a CPU it trains resnet-small at 96 px for at most 10
-    minutes; on CUDA resnet50 at 224 px for 20 epochs. Its default models are plain
-    backbones: on held-out robots the fused ones were worse at every budget measured
-    long enough to converge (docs/accuracy.md); ``--model physics-...`` selects one.
+    `camera_noise`); fused models measure their physics features on the
+    augmented images (``physics_augmented``) and join them through their own
+    small MLP behind a gate that starts at 0 (``fusion="gated"``). On a CPU it
+    trains resnet-small at 96 px for at most 10 minutes; on CUDA resnet50 at
+    224 px for 20 epochs. Its default models are plain backbones
+    (docs/accuracy.md); ``--model physics-...`` selects a fused one.
 """
 
 from __future__ import annotations
@@ -176,7 +177,7 @@ RECIPES: dict[str, Recipe] = {
         augment=Augmentation(),
         physics_cache=True,
         physics_augmented=True,
-        fusion="mlp",
+        fusion="gated",
         model="resnet50",
         image_size=224,
         epochs=20,
