@@ -61,6 +61,12 @@ def budget_args(n_train: int, budget: tuple[str, float]) -> tuple[list[str], dic
                                        "epochs": epochs}  # fmt: skip
 
 
+def _finished(run: Path) -> bool:
+    """Whether ``run`` holds a finished training run (``run.json`` says so)."""
+    record = run / "run.json"
+    return record.is_file() and bool(json.loads(record.read_text()).get("finished"))
+
+
 def one_run(a: argparse.Namespace, case: dict[str, Any], model: str, seed: int) -> dict[str, Any]:
     """Train ``model`` on ``case``'s frames and evaluate it on the case's test set."""
     size, budget = case["size"], case["budget"]
@@ -76,12 +82,13 @@ def one_run(a: argparse.Namespace, case: dict[str, Any], model: str, seed: int) 
     n_train = round(fraction * available)
     opts, record = budget_args(n_train, budget)
     log = a.results / "runs" / f"{run.name}.log"
-    _cli(
-        "train", "--data", str(train), "--model", model, "--seed", str(seed),
-        "--fraction", f"{fraction:.6f}", *opts, "--out", str(run), "--no-resume",
-        threads=a.threads, log=log,
-    )  # fmt: skip
-    evaluate = ["evaluate", "--checkpoint", str(run), "--data", str(test), "--json"]
+    if not _finished(run):  # a run trained before an interrupted evaluation is kept
+        _cli(
+            "train", "--data", str(train), "--model", model, "--seed", str(seed),
+            "--fraction", f"{fraction:.6f}", *opts, "--out", str(run), "--no-resume",
+            threads=a.threads, log=log,
+        )  # fmt: skip
+    evaluate = ["evaluate", "--checkpoint", str(run), "--data", str(test), "--json", "--no-bound"]
     ev = json.loads(_cli(*evaluate, "--out", str(run / "test"), threads=a.threads, log=log))
     history = json.loads((run / "run.json").read_text()).get("history", [])
     result = {
