@@ -205,13 +205,20 @@ def test_cpu_default_budget_is_said(
     assert len(result.history) == 1
 
 
-def test_cached_physics_features_follow_the_flips_and_turns(blur_data: Path) -> None:
-    index = read_dataset(blur_data)
-    ds = frame_dataset(index, list(range(12)), Preprocessing(False, 256, 32))
+def _cached_physics(
+    data: Path,
+) -> tuple[torch.Tensor, PhysicsBranch, torch.Tensor, torch.Tensor]:
+    """12 frames of ``data`` at 32 px, a branch, and their cached raw features and boxes."""
+    ds = frame_dataset(read_dataset(data), list(range(12)), Preprocessing(False, 256, 32))
     images = torch.stack([ds[k][0] for k in range(len(ds))])
     branch = PhysicsBranch("adaptive")
     raw, boxes = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
                                progress=False)  # fmt: skip
+    return images, branch, raw, boxes
+
+
+def test_cached_physics_features_follow_the_flips_and_turns(blur_data: Path) -> None:
+    images, branch, raw, boxes = _cached_physics(blur_data)
     assert boxes.shape == (12, 8, 4)
     branch.fit_normalisation(raw[:, 0])
     cache = standardised_cache(branch, raw)
@@ -235,12 +242,7 @@ def test_physics_features_are_measured_on_the_augmented_batch(blur_data: Path) -
     # With physics_augmented the batch's features are those the branch measures on the
     # image the CNN sees (gain, gamma, shift, noise and all), pooled on the cached box of
     # the frame's symmetry moved by its shift; the recorded frame's cache is not used.
-    index = read_dataset(blur_data)
-    ds = frame_dataset(index, list(range(12)), Preprocessing(False, 256, 32))
-    images = torch.stack([ds[k][0] for k in range(len(ds))])
-    branch = PhysicsBranch("adaptive")
-    raw, boxes = physics_cache(branch, ds, variants=8, batch_size=5, device=torch.device("cpu"),
-                               progress=False)  # fmt: skip
+    images, branch, raw, boxes = _cached_physics(blur_data)
     branch.fit_normalisation(raw[:, 0])
     aug = AugmentConfig(shift_px=3, gain=(0.8, 1.2), offset=0.05, noise_std=(0.02, 0.02),
                         noise_p=1.0)  # fmt: skip
