@@ -331,6 +331,8 @@ class Fit:
     physics_raw: torch.Tensor | None = None
     #: Seconds of a time budget used by the finished epochs (resumed runs start there).
     elapsed_s: float = 0.0
+    #: Robot boxes of the cached frames per symmetry, ``(N, V, 4)`` (`physics_cache`).
+    physics_boxes: torch.Tensor | None = None
 
     @property
     def gaussian(self) -> bool:
@@ -463,7 +465,7 @@ def build_or_resume(
     physics = getattr(model, "physics", None)
     train_ds = data.dataset(data.train_idx)
     if recipe.physics_cache and physics is not None:
-        fit.physics_raw = physics_cache(
+        fit.physics_raw, fit.physics_boxes = physics_cache(
             physics,
             train_ds,
             variants=1 if recipe.augment is None else DIHEDRAL_VARIANTS,
