@@ -21,6 +21,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
+from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.live import CoreZStage, FocusLock, lock
 from microdepth.microscope import TIME_TAG, Drift, SimulatedMicroscope
 from microdepth.predict import DepthEstimator
@@ -107,6 +108,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--seed", type=nonnegative_int, default=0, help="seed of the camera noise and drift"
     )
     add_device_option(p)
+    add_threads_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     p.set_defaults(func=run)
 
@@ -130,6 +132,7 @@ def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, f
 
 
 def run(args: argparse.Namespace) -> int:
+    start_threads(args.threads)
     estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
     limits: tuple[float, float] | None
     if args.source is None:

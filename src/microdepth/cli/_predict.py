@@ -8,6 +8,7 @@ import sys
 from microdepth._errors import ConfigError
 from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.export import export_onnx
 from microdepth.predict import DepthEstimator, predict_files
 
@@ -37,6 +38,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--batch-size", type=positive_int, default=32, help="frames per forward pass (default 32)"
     )
     add_device_option(p)
+    add_threads_option(p)
     p.add_argument("--onnx", help="also export the model to this .onnx file")
     p.add_argument(
         "--track",
@@ -64,6 +66,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    start_threads(args.threads)
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
     if args.onnx:

@@ -17,6 +17,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
+from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.train import GAUSSIAN_LOSSES, TrainConfig, load_config, train
 
 # option name on the command line -> TrainConfig field
@@ -45,6 +46,7 @@ _FLAGS = {
     "device": "device",
     "amp": "amp",
     "num_workers": "num_workers",
+    "threads": "threads",
     "robot": "simulate_robot",
     "n_simulated": "simulate_n",
     "no_preprocess": "preprocess",
@@ -176,6 +178,7 @@ def _run_options(p: argparse.ArgumentParser) -> None:
     add_device_option(p, default=None, what="training runs")
     p.add_argument("--amp", action="store_const", const=True, help="mixed precision on CUDA")
     p.add_argument("--num-workers", type=nonnegative_int, help="DataLoader workers (default 0)")
+    add_threads_option(p)
     p.add_argument(
         "--no-resume",
         action="store_const",
@@ -224,6 +227,7 @@ def config_from_args(args: argparse.Namespace) -> TrainConfig:
 
 def run(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
+    cfg.threads = start_threads(cfg.threads)
     result = train(cfg)
     summary = {
         "run_dir": str(result.run_dir),

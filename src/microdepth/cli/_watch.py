@@ -6,6 +6,7 @@ import argparse
 import sys
 
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
+from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.live import open_live_source, watch
 from microdepth.predict import DepthEstimator
 from microdepth.tracking import DepthKalman
@@ -67,11 +68,13 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--new-only", action="store_true", help="folder: skip the files already there")
     p.add_argument("--max-frames", type=positive_int, help="stop after this many frames")
     add_device_option(p)
+    add_threads_option(p)
     p.add_argument("--quiet", action="store_true", help="print only the summary")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    start_threads(args.threads)
     kalman = None
     if not args.no_track:
         kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)

@@ -75,6 +75,10 @@ class TrainConfig:
     device, amp
         ``"auto"`` (CUDA when available), ``"cpu"`` or ``"cuda"``; mixed
         precision on CUDA.
+    threads
+        CPU threads of torch and the focus-measure kernel for the run
+        (`microdepth._threads.set_threads`); None leaves the process's
+        setting as it is (the command line passes its ``--threads`` choice).
     """
 
     out: str = "runs/train"
@@ -105,6 +109,7 @@ class TrainConfig:
     device: str = "auto"
     amp: bool = field(default=False, metadata=_SAME_RUN)
     num_workers: int = 0
+    threads: int | None = None
     simulate_robot: str | None = field(default=None, metadata=_SAME_RUN)
     simulate_n: int = field(default=256, metadata=_SAME_RUN)
     resume: bool = True
@@ -117,7 +122,7 @@ class TrainConfig:
         the fields marked ``same_run`` in their metadata, with the recipe's
         values filled in (`resolved`). ``data`` is the absolute path. Fields
         a run can change between epochs (``out``, ``epochs``,
-        ``time_limit_min``, ``device``, ``num_workers``, ``resume``,
+        ``time_limit_min``, ``device``, ``num_workers``, ``threads``, ``resume``,
         ``progress``) are not part of it, nor is ``gaussian_loss`` of a
         point head (None).
         """
@@ -194,6 +199,7 @@ class TrainConfig:
             (self.device in ("auto", "cpu", "cuda"), "device", "auto, cpu or cuda", self.device),
             (self.simulate_n >= 2, "simulate_n", "at least 2", self.simulate_n),
             (self.num_workers >= 0, "num_workers", "0 or more", self.num_workers),
+            (self.threads is None or self.threads >= 1, "threads", "at least 1", self.threads),
             (self.head in HEADS, "head", " or ".join(HEADS), self.head),
             (
                 self.gaussian_loss in GAUSSIAN_LOSSES,

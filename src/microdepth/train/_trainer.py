@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError
+from microdepth._threads import set_threads
 from microdepth.models import DeepEnsemble
 from microdepth.train._config import TrainConfig
 from microdepth.train._recipe import RECIPES, camera_noise
@@ -86,6 +87,8 @@ def train(config: TrainConfig, *, clock: Clock = time.perf_counter) -> RunResult
         )
     cfg = config.resolved()
     cfg.validate()
+    if cfg.threads is not None:
+        set_threads(cfg.threads)
     if cfg.data is not None:
         cfg = dataclasses.replace(cfg, data=os.path.abspath(cfg.data))
     want_cuda = cfg.device == "cuda" or (cfg.device == "auto" and torch.cuda.is_available())
