@@ -463,15 +463,17 @@ def _config_of(result: ReproduceResult) -> ReproduceConfig:
 def test_run_demo_trains_measures_held_out_frames_and_predicts_the_real_ones(
     tmp_path: Path,
 ) -> None:
-    small = DemoSettings(
-        n_train=40, n_heldout=12, frames_per_scan=4, image_size=32, time_limit_min=0.02
-    )
+    small = DemoSettings(n_train=40, n_heldout=12, frames_per_scan=4, image_size=32, epochs=2)
     threads = torch.get_num_threads()
-    torch.set_num_threads(1)
     try:
-        result = run_demo(tmp_path / "demo", progress=False, settings=small)
+        result = run_demo(tmp_path / "demo", progress=False, settings=small, threads=1)
+        assert torch.get_num_threads() == 1
     finally:
         torch.set_num_threads(threads)
+    # the budget is the epochs (a count, whatever the machine's load), not a time
+    run = json.loads((tmp_path / "demo" / "train" / "run.json").read_text())
+    assert (run["config"]["epochs"], run["config"]["time_limit_min"]) == (2, None)
+    assert [h["epoch"] for h in run["history"]] == [1, 2] and run["threads"] == 1
     features = read_csv(result.files["features"])
     assert len(features) == 6 and len(features[0]) == 1 + 52 * 6
     assert len(sorted((tmp_path / "demo" / "overlays").glob("*.png"))) == 6

@@ -5,8 +5,10 @@ resnet-small, here at 64 px to fit its few minutes) on z-scans of one simulated 
 measures it on z-scans of the same robot under other poses and optics
 (another simulation seed, so no held-out frame shares a scan with a
 training frame), draws the predicted against the true depth, and predicts
-the six shipped real frames. `DemoSettings` sizes it to a few minutes on
-two CPU cores.
+the six shipped real frames. `DemoSettings` sizes it to about three minutes
+on two quiet CPU cores. The training budget is a number of epochs, not a
+time, so the result does not depend on what else the machine runs (only
+the time does).
 """
 
 from __future__ import annotations
@@ -44,8 +46,10 @@ class DemoSettings:
         Network input side, px.
     train_seed, heldout_seed : int
         Simulation seeds: each draws its own poses, optics and camera.
-    time_limit_min : float
-        Training budget (the epochs; simulation and set-up come on top).
+    epochs : int
+        Training budget, in epochs of ``0.9 * n_train / 16`` steps (batch 16);
+        the learning-rate schedule spans them. 80 epochs took about 2 min of
+        the demo's 3 on a quiet 2-core machine (one torch thread).
     """
 
     robot: str = "spring"
@@ -55,7 +59,7 @@ class DemoSettings:
     image_size: int = 64
     train_seed: int = 0
     heldout_seed: int = 1
-    time_limit_min: float = 2.0
+    epochs: int = 80
 
 
 @dataclass
@@ -92,12 +96,13 @@ def run_demo(
     *,
     progress: bool = True,
     settings: DemoSettings | None = None,
+    threads: int | None = None,
 ) -> DemoResult:
     """Train the default CPU model on simulated frames and measure it on held-out ones.
 
     Writes, under ``out_dir``: ``data/train`` and ``data/heldout`` (the
     simulated frames), ``train/`` (the run, `microdepth.train.train` with
-    the ``accurate`` recipe and ``settings.time_limit_min``),
+    the ``accurate`` recipe for ``settings.epochs``),
     ``heldout/pred_vs_true.png`` and ``heldout/evaluation.json`` (every
     held-out frame), ``real_depths.csv`` (the six shipped real frames
     predicted, with their status), ``features.csv`` and ``overlays/`` (the
@@ -108,6 +113,9 @@ def run_demo(
     out_dir : path
     progress : bool
     settings : DemoSettings, optional
+    threads : int, optional
+        CPU threads of torch for the whole demo (`TrainConfig.threads`);
+        None leaves the process's setting.
     """
     s = settings or DemoSettings()
     out = Path(out_dir)
@@ -129,7 +137,8 @@ def run_demo(
         data=str(data["train"]),
         device="cpu",
         image_size=s.image_size,
-        time_limit_min=s.time_limit_min,
+        epochs=s.epochs,
+        threads=threads,
         fractions=(0.9, 0.1, 0.0),
         resume=False,
         progress=progress,
