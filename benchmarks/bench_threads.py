@@ -38,6 +38,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 RESULTS = Path(__file__).parent / "results" / "threads"
 #: Load name -> (competing processes, their nice increment).
@@ -71,7 +72,7 @@ def _competitor(kind: str) -> None:  # pragma: no cover - runs in a child proces
             x = (x * 1_103_515_245 + 12_345) % 2_147_483_648
 
 
-def _measure(seconds: float, warmup: int, batch: int, size: int) -> dict[str, float]:
+def _measure(seconds: float, warmup: int, batch: int, size: int) -> dict[str, Any]:
     """Time training steps in this process (torch imported here, after the environment)."""
     import torch
 

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import os
+import subprocess
+import sys
 from collections.abc import Iterator
 
 import pytest
@@ -129,3 +132,20 @@ def test_the_demo_trains_a_number_of_epochs_not_for_a_time() -> None:
     assert not [n for n in fields if "time" in n or "min" in n.split("_")]
     epochs = DemoSettings().epochs
     assert isinstance(epochs, int) and epochs >= 1
+
+
+@pytest.mark.parametrize(("given", "expected"), [(None, "PASSIVE"), ("ACTIVE", "ACTIVE")])
+def test_importing_the_package_makes_idle_openmp_threads_sleep_unless_told_otherwise(
+    given: str | None, expected: str
+) -> None:
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if given is not None:
+        env["OMP_WAIT_POLICY"] = given
+    code = (
+        "import os, sys, microdepth; print(os.environ['OMP_WAIT_POLICY'], 'torch' in sys.modules)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    # set before torch is imported (OpenMP reads it once, when torch loads it)
+    assert out.stdout.split() == [expected, "False"]

@@ -6,8 +6,15 @@ that every command runs without recorded data.
 """
 
 import importlib
+import os
 
 __version__ = "0.1.0"
+
+# Idle OpenMP threads of torch sleep instead of spinning, so that a thread that lost its
+# core to another program does not leave the others burning theirs at every barrier
+# (docs/performance.md, "Threads under load"). OpenMP reads this once, when torch loads
+# it: here is before any module of the package imports torch. A value already set is kept.
+os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 # Heavy modules (torch, torchvision) load on first use so that ``import
