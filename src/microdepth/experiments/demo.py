@@ -48,8 +48,9 @@ class DemoSettings:
         Simulation seeds: each draws its own poses, optics and camera.
     epochs : int
         Training budget, in epochs of ``0.9 * n_train / 16`` steps (batch 16);
-        the learning-rate schedule spans them. 80 epochs took about 2 min of
-        the demo's 3 on a quiet 2-core machine (one torch thread).
+        the learning-rate schedule spans them. 80 epochs (1440 steps) are
+        about 2 min at the 10.8 steps/s of one torch thread measured by
+        ``benchmarks/bench_threads.py`` at load 3-4 on two cores.
     """
 
     robot: str = "spring"
