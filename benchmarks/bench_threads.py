@@ -14,7 +14,7 @@ torch's default or 1; each quiet and beside 1 and 2 competing processes (a
 Python busy loop, or ``--competitor numpy``: single-threaded 256x256 matrix
 products) at this process's priority and at nice +19. All configurations are
 measured in one run, their repeats interleaved, so the ratios loaded/quiet
-come from one session. Per configuration: the median over ``--repeats``
+come from one run. Per configuration: the median over ``--repeats``
 processes of steps/s, each timed over ``--seconds`` after ``--warmup`` steps.
 
 Prints the machine and versions; writes ``benchmarks/results/threads/threads.json``
