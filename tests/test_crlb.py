@@ -513,7 +513,7 @@ def test_limit_cli_writes_csv_and_png(tmp_path, capsys):
 @pytest.mark.parametrize(
     ("option", "value", "message"),
     [("--photons", "-3", "expected a number > 0"), ("--photons", "nan", "not a finite number"),
-     ("--n-depths", "0", "expected an integer >= 1"), ("--image-size", "x", "not an integer")],
+     ("--n-depths", "0", "expected an integer >= 2"), ("--image-size", "x", "not an integer")],
 )  # fmt: skip
 def test_limit_cli_rejects_bad_numbers(tmp_path, capsys, option, value, message):
     with pytest.raises(SystemExit):

@@ -74,12 +74,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    start_threads(args.threads)
     if not args.inputs and not args.onnx:
         raise ConfigError("give frames, folders or TIFF stacks to predict (or --onnx PATH)")
     for option, path in (("--out", args.out), ("--onnx", args.onnx)):
         if path:
             check_output_file(path, option)
+    start_threads(args.threads)
     if args.onnx:
         path = export_onnx(args.checkpoint, args.onnx)
         print(f"exported {path}", file=sys.stderr)
