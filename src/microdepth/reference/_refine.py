@@ -93,13 +93,25 @@ class Fit:
     ok: bool
 
 
+def _clamp(x: float, lo: float, hi: float) -> float:
+    """``x`` limited to [lo, hi] (a float; NaN stays NaN)."""
+    return lo if x < lo else hi if x > hi else x
+
+
+def inverse(m: np.ndarray) -> np.ndarray:
+    """The inverse of a (3, 3) affine map."""
+    out = np.eye(3)
+    out[:2] = cv2.invertAffineTransform(m[:2])
+    return out
+
+
 def parabola_min(y: np.ndarray, k: int) -> float:
     """Fractional index of the minimum of the parabola through y[k-1], y[k], y[k+1]."""
     if k <= 0 or k >= y.size - 1:
         return float(k)
     a, b, c = float(y[k - 1]), float(y[k]), float(y[k + 1])
     denom = a - 2 * b + c
-    return k + (float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5)) if denom > 0 else 0.0)
+    return k + (_clamp(0.5 * (a - c) / denom, -0.5, 0.5) if denom > 0 else 0.0)
 
 
 class StackSampler:
@@ -119,20 +131,40 @@ class StackSampler:
         flat = self.entries[:, self.mask].astype(np.float64)
         self._centred = flat - flat.mean(axis=1, keepdims=True)
         self._norms = np.maximum((self._centred**2).sum(axis=1), 1e-30)
+        # the model is linear in entries and slopes: their values and gradients on the
+        # mask, (K, N) each, so a depth's model and its columns are sums of rows
+        self._flat = {name: self._on_mask(name) for name in ("r", "s", "ry", "rx", "sy", "sx")}
 
-    def at(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
-        """The reference and its z-slope at ``z_um`` (cubic Hermite), (P, P) float32 each."""
+    def _on_mask(self, name: str) -> np.ndarray:
+        """(K, N) float64 rows on the mask: entries "r", slopes "s", their y/x gradients."""
+        base = self.entries if name[0] == "r" else self.slopes
+        if len(name) > 1:
+            base = np.gradient(base, axis=1 if name[1] == "y" else 2)
+        return np.ascontiguousarray(base[:, self.mask], np.float64)
+
+    def hermite(self, z_um: float) -> tuple[int, np.ndarray, np.ndarray]:
+        """Entry ``k`` below ``z_um`` and the cubic Hermite weights of entries k, k+1 and their
+        slopes (4,) for the value and (4,) for the z-slope (per um) there."""
         m = self.meta
         u_all = (z_um - m.z0_um) / m.z_step_um
-        k = int(np.clip(math.floor(u_all), 0, m.n_entries - 2))
+        k = min(max(math.floor(u_all), 0), m.n_entries - 2)
         u, h = u_all - k, m.z_step_um
-        r0, r1, s0, s1 = self.entries[k], self.entries[k + 1], self.slopes[k], self.slopes[k + 1]
         u2, u3 = u * u, u * u * u
-        value = (2 * u3 - 3 * u2 + 1) * r0 + (u3 - 2 * u2 + u) * h * s0
-        value += (3 * u2 - 2 * u3) * r1 + (u3 - u2) * h * s1
-        slope = (6 * u2 - 6 * u) * (r0 - r1) / h + (3 * u2 - 4 * u + 1) * s0
-        slope += (3 * u2 - 2 * u) * s1
-        return value, slope
+        h00, h01 = 2 * u3 - 3 * u2 + 1, 3 * u2 - 2 * u3
+        value = np.array([h00, h01, (u3 - 2 * u2 + u) * h, (u3 - u2) * h])
+        d00 = (6 * u2 - 6 * u) / h
+        slope = np.array([d00, -d00, 3 * u2 - 4 * u + 1, 3 * u2 - 2 * u])
+        return k, value, slope
+
+    def _mix(self, kind: str, k: int, w: np.ndarray) -> np.ndarray:
+        """Weights ``w`` (4,) on rows k, k+1 of "" (values) or "y"/"x" (gradients), (N,)."""
+        r, s = self._flat["r" + kind], self._flat["s" + kind]
+        return w[0] * r[k] + w[1] * r[k + 1] + w[2] * s[k] + w[3] * s[k + 1]
+
+    def at(self, z_um: float) -> tuple[np.ndarray, np.ndarray]:
+        """The reference and its z-slope at ``z_um`` on the mask (cubic Hermite), (N,) each."""
+        k, wv, ws = self.hermite(z_um)
+        return self._mix("", k, wv), self._mix("", k, ws)
 
     def misfits(self, patch: np.ndarray, m: np.ndarray, ks: np.ndarray) -> np.ndarray:
         """SSR of the patch seen through ``m`` against entries ``ks``, gain and offset fitted,
@@ -143,8 +175,9 @@ class StackSampler:
         if not sst > 0:
             return np.full(ks.size, np.inf)
         # gain and offset per entry in one product: SSR = |dv|^2 - (e . dv)^2 / |e|^2
-        c = self._centred[ks] @ dv
-        return np.clip(sst - c * c / self._norms[ks], 0.0, None) / sst
+        rows = slice(int(ks[0]), int(ks[-1]) + 1) if _contiguous(ks) else ks
+        c = self._centred[rows] @ dv
+        return np.clip(sst - c * c / self._norms[rows], 0.0, None) / sst
 
     def register(self, patch: np.ndarray, ks: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """The (3, 3) forward map of the reference onto the patch and the misfits of the
@@ -179,16 +212,22 @@ class StackSampler:
     def columns(self, z_um: float, gain: float) -> np.ndarray:
         """(N, 6) linearised model on the mask: R(z), 1, and gain times d/dy, d/dx,
         d/dangle (per degree) of a small map of the reference, and d/dz (per um)."""
-        value, slope = self.at(z_um)
-        gy, gx = np.gradient(value)
-        gy, gx = gy[self.mask].astype(np.float64), gx[self.mask].astype(np.float64)
-        d_angle = (gx * self._rows - gy * self._cols) * (math.pi / 180.0)
+        k, wv, ws = self.hermite(z_um)
+        gy, gx = self._mix("y", k, wv), self._mix("x", k, wv)
         cols = np.empty((gx.size, 6))
-        cols[:, 0] = value[self.mask]
+        cols[:, 0] = self._mix("", k, wv)
         cols[:, 1] = 1.0
-        cols[:, 2], cols[:, 3], cols[:, 4] = gain * gy, gain * gx, gain * d_angle
-        cols[:, 5] = gain * slope[self.mask]
+        cols[:, 2], cols[:, 3] = gain * gy, gain * gx
+        cols[:, 4] = (gx * self._rows - gy * self._cols) * (gain * math.pi / 180.0)
+        cols[:, 5] = gain * self._mix("", k, ws)
         return cols
+
+
+def _contiguous(ks: np.ndarray) -> bool:
+    """Whether the indices ``ks`` are a run of consecutive entries."""
+    if ks.size == 0 or int(ks[-1]) - int(ks[0]) != ks.size - 1:
+        return False
+    return bool(np.all(np.diff(ks) == 1))
 
 
 def _solve(a: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
@@ -207,7 +246,7 @@ def gauss_newton(sampler: StackSampler, patch: np.ndarray, m0: np.ndarray, z_um:
     m, gain, solved, last = m0.copy(), 1.0, None, False
     for it in range(MAX_ITER + 1):
         v = unwarp(patch, m)[sampler.mask].astype(np.float64)
-        gain = fit_gain(v, sampler.at(z_um)[0][sampler.mask].astype(np.float64))[0]
+        gain = fit_gain(v, sampler.at(z_um)[0])[0]
         if not gain > 0:
             break
         a = sampler.columns(z_um, gain)
@@ -215,9 +254,11 @@ def gauss_newton(sampler: StackSampler, patch: np.ndarray, m0: np.ndarray, z_um:
         if solved is None or last or it == MAX_ITER:
             break
         coef = solved[0]
-        dy, dx, da, dz = np.clip(coef[2:], [-2, -2, -5, -step], [2, 2, 5, step]).tolist()
-        m = m @ np.linalg.inv(matrix(size, Pose2D(da, dy, dx)))
-        z_um = float(np.clip(z_um + dz, meta.z0_um, meta.z_max_um))
+        dy, dx = _clamp(float(coef[2]), -2, 2), _clamp(float(coef[3]), -2, 2)
+        da = _clamp(float(coef[4]), -5, 5)
+        dz = _clamp(float(coef[5]), -step, step)
+        m = m @ inverse(matrix(size, Pose2D(da, dy, dx)))
+        z_um = _clamp(z_um + dz, meta.z0_um, meta.z_max_um)
         # converged: one more pass gives the residual and curvature at the end
         last = abs(dz) < TOL_STEPS * step and abs(dx) + abs(dy) < 0.01
     if solved is None or not gain > 0:
@@ -238,8 +279,8 @@ def candidates(meta: ReferenceMeta, start_um: float | None, search_um: float) ->
         return np.arange(meta.n_entries)
     k = (start_um - meta.z0_um) / meta.z_step_um
     reach = max(3.0, search_um / meta.z_step_um)
-    lo = int(np.clip(math.floor(k - reach), 0, meta.n_entries - 1))
-    hi = int(np.clip(math.ceil(k + reach), 0, meta.n_entries - 1))
+    lo = int(_clamp(math.floor(k - reach), 0, meta.n_entries - 1))
+    hi = int(_clamp(math.ceil(k + reach), 0, meta.n_entries - 1))
     return np.arange(lo, hi + 1)
 
 
