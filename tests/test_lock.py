@@ -9,14 +9,18 @@ controller, compared with the RMSE of its measurements (``SIGMA``).
 
 from __future__ import annotations
 
+import csv
 import itertools
 import math
+from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from microdepth._errors import ConfigError
-from microdepth.live import FocusLock, LockRow, lock
+from microdepth._predictions import REFERENCE_COLUMNS
+from microdepth.live import LOCK_COLUMNS, FocusLock, LockRow, lock
 from microdepth.live.microscope import Drift, SimulatedMicroscope
 from microdepth.live.truth import TrueDepthEstimator
 from microdepth.simulate import create_robot
@@ -129,3 +133,78 @@ def test_a_lock_that_never_saw_the_robot_fails() -> None:
     rows, summary = run_lock(scope, focus)
     assert len(rows) == N_FRAMES and all(math.isnan(r.command_um) for r in rows)
     assert summary.stopped == "" and "no frame of 120 gave an ok depth" in summary.failure  # type: ignore[attr-defined]
+
+
+@dataclass(frozen=True)
+class _Refined:
+    """A prediction with the reference fields of `microdepth.predict.FramePrediction`."""
+
+    depth_um: float
+    sigma_um: float
+    status: str
+    found: bool
+    detail: str
+    refined_depth_um: float
+    refined_sigma_um: float
+    match_chi2: float
+    match_r2: float
+    refined: bool
+
+
+class BiasedRefinedTruth(TrueDepthEstimator):
+    """A network ``BIAS`` um off the true depth + noise, and a refined depth of the true
+    depth + noise, flagged refined when ``refines`` (a poor match otherwise)."""
+
+    BIAS = 1.0
+
+    def __init__(self, scope: SimulatedMicroscope, refines: bool) -> None:
+        super().__init__(scope, SIGMA, np.random.default_rng(99))
+        self.refines = refines
+        self.reference = object()  # stands for a z-stack reference: adds the CSV columns
+
+    def predict(self, image: np.ndarray) -> _Refined:  # type: ignore[override]
+        p = super().predict(image)
+        net = p.depth_um + self.BIAS
+        # the refined depth is the right one either way: only the flag says to use it
+        return _Refined(net, SIGMA, p.status, p.found, p.detail, p.depth_um, SIGMA, 1.0, 0.99,
+                        self.refines)  # fmt: skip
+
+
+@pytest.mark.parametrize("refines", (True, False), ids=("refined", "not refined"))
+def test_the_lock_acts_on_the_refined_depth_when_there_is_one(
+    refines: bool, tmp_path: Path
+) -> None:
+    """The network is 1 um off: the lock holds the target only when it is fed the refined
+    depth, and is held 1 um off it on the network's depth when the match is poor."""
+    scope = scope_with(0, 5)
+    focus = FocusLock(scope, target_um=TARGET)
+    rows: list[LockRow] = []
+    est = BiasedRefinedTruth(scope, refines)
+    out = tmp_path / "lock.csv"
+    lock(scope.source(), est, focus, on_row=rows.append, max_frames=N_FRAMES, csv_path=out)
+    depth = np.array([shot.depth_um for shot in scope.history[SETTLE:N_FRAMES]])
+    if refines:
+        assert rms_error(scope) <= 2.0 * SIGMA
+    else:  # the network reads BIAS too deep, so the lock holds the robot BIAS too shallow
+        assert abs(float(np.mean(depth)) - (TARGET - est.BIAS)) < 2.0 * SIGMA
+    ok = [r for r in rows if r.status == "ok"]
+    assert all(r.refined is refines for r in ok)
+    assert [r.refined_depth_um for r in ok] == pytest.approx(
+        [r.depth_um - est.BIAS for r in ok], abs=1e-9
+    )
+    with open(out, newline="") as fh:
+        table = list(csv.DictReader(fh))
+    assert tuple(table[0]) == LOCK_COLUMNS + REFERENCE_COLUMNS
+    assert {r["refined"] for r in table} == {str(int(refines))}
+    assert float(table[-1]["refined_depth_um"]) == pytest.approx(
+        rows[-1].refined_depth_um, abs=1e-6
+    )
+
+
+def test_the_lock_csv_is_unchanged_without_a_reference(tmp_path: Path) -> None:
+    scope = scope_with(0, 5)
+    est = TrueDepthEstimator(scope, SIGMA, np.random.default_rng(99))
+    out = tmp_path / "lock.csv"
+    lock(scope.source(), est, FocusLock(scope, target_um=TARGET), max_frames=3, csv_path=out)
+    with open(out, newline="") as fh:
+        assert tuple(next(csv.reader(fh))) == LOCK_COLUMNS

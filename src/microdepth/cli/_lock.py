@@ -22,6 +22,7 @@ from microdepth.cli._args import (
     positive_float,
     positive_int,
 )
+from microdepth.cli._reference import add_reference_option, load_reference
 from microdepth.live import DEFAULT_DEAD_FRAMES, CoreZStage, FocusLock, lock
 from microdepth.live.microscope import TIME_TAG, Drift, SimulatedMicroscope
 from microdepth.live.sources import MMCoreSource, open_source, source_kind
@@ -52,6 +53,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--target", type=finite_float, default=0.0, help="depth to hold, um (default 0)")
     p.add_argument("--source", help="mmcore:[CONFIG] (default: the simulated microscope)")
     p.add_argument("--csv", help="CSV file to append one row per frame to")
+    add_reference_option(p)
     p.add_argument(
         "--gain",
         type=fraction,
@@ -145,7 +147,9 @@ def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, f
 
 
 def run(args: argparse.Namespace) -> int:
-    estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
+    estimator = DepthEstimator.from_checkpoint(
+        args.checkpoint, device=args.device, reference=load_reference(args)
+    )
     limits: tuple[float, float] | None
     if args.source is None:
         core, source, limits = _simulated(args)

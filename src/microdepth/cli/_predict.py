@@ -9,9 +9,9 @@ from microdepth._errors import ConfigError
 from microdepth.cli import print_failures
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
 from microdepth.cli._paths import check_output_file
+from microdepth.cli._reference import add_reference_option, load_reference
 from microdepth.export import export_onnx
 from microdepth.predict import DepthEstimator, predict_files
-from microdepth.reference import ZStackReference
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -61,12 +61,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="skip the frame checks (no_robot, multiple, cut_by_edge); out_of_range stays",
     )
-    p.add_argument(
-        "--reference",
-        metavar="REF",
-        help="z-stack reference of the robot (microdepth reference): refine each depth against "
-        "it (adds refined_depth_um, refined_sigma_um, match_chi2, match_r2, refined)",
-    )
+    add_reference_option(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -84,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
             return 0
     if args.fps is not None and not args.track:
         print("note: --fps is for --track; ignored without it", file=sys.stderr)
-    reference = ZStackReference.load(args.reference) if args.reference else None
+    reference = load_reference(args)
     estimator = DepthEstimator.from_checkpoint(
         args.checkpoint, device=args.device, check_frames=not args.no_checks, reference=reference
     )

@@ -68,3 +68,18 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def add_reference_option(p: argparse.ArgumentParser) -> None:
+    """``--reference REF`` of the commands that estimate depths (predict, watch, lock)."""
+    p.add_argument(
+        "--reference",
+        metavar="REF",
+        help="z-stack reference of the robot (microdepth reference): refine each depth against "
+        "it (adds refined_depth_um, refined_sigma_um, match_chi2, match_r2, refined)",
+    )
+
+
+def load_reference(args: argparse.Namespace) -> ZStackReference | None:
+    """The reference of ``--reference`` (None without it)."""
+    return ZStackReference.load(args.reference) if args.reference else None

@@ -7,6 +7,7 @@ import sys
 
 from microdepth.cli._args import add_device_option, nonnegative_float, positive_float, positive_int
 from microdepth.cli._paths import check_csv_to_append
+from microdepth.cli._reference import add_reference_option, load_reference
 from microdepth.live import open_live_source, watch
 from microdepth.predict import DepthEstimator
 from microdepth.tracking import DepthKalman
@@ -33,6 +34,7 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--checkpoint", required=True, help="run folder or .safetensors file")
     p.add_argument("--csv", help="CSV file to append rows to (created with a header)")
+    add_reference_option(p)
     p.add_argument("--no-track", action="store_true", help="no temporal filtering")
     p.add_argument(
         "--process-noise",
@@ -79,7 +81,9 @@ def run(args: argparse.Namespace) -> int:
     kalman = None
     if not args.no_track:
         kalman = DepthKalman(args.process_noise, measurement_sigma_um=args.sigma, gate=args.gate)
-    estimator = DepthEstimator.from_checkpoint(args.checkpoint, device=args.device)
+    estimator = DepthEstimator.from_checkpoint(
+        args.checkpoint, device=args.device, reference=load_reference(args)
+    )
     source = open_live_source(
         args.source,
         fps=args.fps,

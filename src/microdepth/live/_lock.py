@@ -23,11 +23,13 @@ from microdepth._errors import ConfigError
 from microdepth.calibration import fallback_sigma
 from microdepth.live._watch import (
     LiveRow,
+    Measured,
     WatchSummary,
     _CsvAppender,
     _depth_text,
     _prepared,
     _run,
+    csv_columns,
 )
 from microdepth.live.sources import (
     Frame,
@@ -387,11 +389,13 @@ def lock(
 ) -> LockSummary:
     """Run a focus lock over a source: estimate each frame, let `FocusLock` move the stage.
 
-    Parameters are those of `watch` (``csv_path`` gets `LOCK_COLUMNS`), with
-    the lock in place of the filter. A target outside the estimator's trained
-    depth range is refused (`check_target`, a `ConfigError`) before any frame
-    is read. The run ends with the source, at ``max_frames``, on Ctrl-C, or
-    when the lock stops (``summary.stopped``); ``summary.failure`` says
+    Parameters are those of `watch` (``csv_path`` gets `LOCK_COLUMNS`, and the
+    reference columns with a reference), with the lock in place of the filter.
+    With a z-stack reference, a frame's refined depth and sigma are the lock's
+    measurement when it was refined, the network's otherwise. A target outside
+    the estimator's trained depth range is refused (`check_target`, a
+    `ConfigError`) before any frame is read. The run ends with the source, at
+    ``max_frames``, on Ctrl-C, or when the lock stops (``summary.stopped``); ``summary.failure`` says
     whether it held the robot.
     """
     src, est = _prepared(source, estimator, device, max_frames, log, label)
@@ -402,12 +406,15 @@ def lock(
         raise
     if focus_lock.kalman.measurement_sigma_um is None:
         focus_lock.kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
-    writer = _CsvAppender(Path(csv_path), LOCK_COLUMNS) if csv_path is not None else None
+    columns = csv_columns(LOCK_COLUMNS, est)
+    writer = _CsvAppender(Path(csv_path), columns) if csv_path is not None else None
     summary = LockSummary(csv_path=writer.path if writer else None)
 
-    def step(frame: Frame, measured: tuple[float, float, str, str], arrived: float) -> LockRow:
-        depth, sigma, status, detail = measured
-        fd, fs, stage, command, action = focus_lock.step(frame, depth, sigma, status)
+    def step(frame: Frame, measured: Measured, arrived: float) -> LockRow:
+        depth, sigma, status, detail, match = measured
+        # a refined depth (a good match against the reference) is the better measurement
+        z_in, sigma_in = (match[0], match[1]) if match[4] else (depth, sigma)
+        fd, fs, stage, command, action = focus_lock.step(frame, z_in, sigma_in, status)
         summary.n_moves += math.isfinite(command)
         summary.n_limit += action == "limit"
         if action in ("move", "rate_limit", "limit", "hold"):
@@ -417,7 +424,7 @@ def lock(
         latency = (time.perf_counter() - arrived) * 1e3
         return LockRow(
             frame.index, float(frame.time_s), frame.name, depth, sigma, status, fd, fs, latency,
-            detail, stage_um=stage, command_um=command, action=action,
+            detail, *match, stage_um=stage, command_um=command, action=action,
         )  # fmt: skip
 
     _run(

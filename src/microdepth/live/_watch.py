@@ -27,6 +27,7 @@ from typing import IO, Any
 import numpy as np
 
 from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth._predictions import REFERENCE_COLUMNS
 from microdepth.calibration import fallback_sigma
 from microdepth.live.sources import (
     FolderSource,
@@ -59,6 +60,13 @@ CSV_COLUMNS = (
     "latency_ms",
 )
 
+#: A frame's match against a z-stack reference: refined depth and sigma (um), chi2, r2 and
+#: whether it was refined (NaN and None without a reference).
+Match = tuple[float, float, float, float, "bool | None"]
+NO_MATCH: Match = (math.nan, math.nan, math.nan, math.nan, None)
+#: What `_measure` gives for one frame: depth, sigma, status, detail and the `Match`.
+Measured = tuple[float, float, str, str, Match]
+
 
 @dataclass(frozen=True)
 class LiveRow:
@@ -67,7 +75,9 @@ class LiveRow:
     ``depth_um`` and ``sigma_um`` are the estimator's for this frame alone
     (NaN for a bad frame); ``filtered_*`` the Kalman filter's after it (NaN
     when tracking is off, or before the first good frame). ``latency_ms``
-    runs from the frame's arrival to its filtered depth.
+    runs from the frame's arrival to its filtered depth. ``refined_*``,
+    ``match_*`` and ``refined``: the estimator's z-stack reference match
+    (`microdepth.reference`; NaN and None without a reference).
     """
 
     frame: int
@@ -80,6 +90,11 @@ class LiveRow:
     filtered_sigma_um: float
     latency_ms: float
     detail: str = ""
+    refined_depth_um: float = math.nan
+    refined_sigma_um: float = math.nan
+    match_chi2: float = math.nan
+    match_r2: float = math.nan
+    refined: bool | None = None
 
 
 @dataclass
@@ -128,6 +143,8 @@ def format_row(row: LiveRow) -> str:
 
 def _csv_value(row: object, key: str) -> str | int:
     value = getattr(row, key)
+    if isinstance(value, bool) or value is None:
+        return "" if value is None else int(value)
     if isinstance(value, float):
         return _fmt(value, ".3f" if key == "latency_ms" else ".6f")
     return value
@@ -163,22 +180,36 @@ class _CsvAppender:
         self._fh.close()
 
 
-def _measure(estimator: Any, frame: Frame) -> tuple[float, float, str, str]:
-    """(depth, sigma, status, detail) of one frame; NaN depth for a frame that cannot be used."""
+def _measure(estimator: Any, frame: Frame) -> Measured:
+    """(depth, sigma, status, detail, match) of one frame; NaN depth for a frame that cannot
+    be used; the match against the estimator's reference (`NO_MATCH` without one)."""
     if frame.problem:
-        return math.nan, math.nan, "bad_frame", frame.problem
+        return math.nan, math.nan, "bad_frame", frame.problem, NO_MATCH
     try:
         pred = estimator.predict_detailed([frame.image])[0]
     except MicrodepthError as exc:
         problem = getattr(exc, "problem", None) or str(exc)
-        return math.nan, math.nan, "bad_frame", str(problem)
+        return math.nan, math.nan, "bad_frame", str(problem), NO_MATCH
     depth = float(pred.depth_um)
     sigma = getattr(pred, "sigma_um", None)
     sigma = math.nan if sigma is None else float(sigma)
     status = getattr(pred, "status", None)
     if status is None:
         status = "ok" if getattr(pred, "found", True) else "no_robot"
-    return depth, sigma, str(status), str(getattr(pred, "detail", "") or "")
+    detail = str(getattr(pred, "detail", "") or "")
+    refined = getattr(pred, "refined", None)
+    if refined is None:
+        return depth, sigma, str(status), detail, NO_MATCH
+    match: Match = (
+        float(pred.refined_depth_um), float(pred.refined_sigma_um), float(pred.match_chi2),
+        float(pred.match_r2), bool(refined),
+    )  # fmt: skip
+    return depth, sigma, str(status), detail, match
+
+
+def csv_columns(base: tuple[str, ...], estimator: Any) -> tuple[str, ...]:
+    """``base`` and, for an estimator with a z-stack reference, `REFERENCE_COLUMNS`."""
+    return base + (REFERENCE_COLUMNS if getattr(estimator, "reference", None) else ())
 
 
 def warm_frame(size: int = 256) -> np.ndarray:
@@ -258,7 +289,7 @@ def open_live_source(
 def _run(
     src: FrameSource,
     estimator: Any,
-    step: Callable[[Frame, tuple[float, float, str, str], float], Any],
+    step: Callable[[Frame, Measured, float], Any],
     summary: WatchSummary,
     *,
     writer: _CsvAppender | None,
@@ -355,8 +386,9 @@ def watch(
         ``measurement_sigma_um`` is given the checkpoint's validation RMSE,
         used for frames whose prediction has no sigma.
     csv_path : path, optional
-        CSV to append one row per frame to (`CSV_COLUMNS`; the header is
-        written to a new file and checked on an existing one).
+        CSV to append one row per frame to (`CSV_COLUMNS`, and `REFERENCE_COLUMNS`
+        when the estimator has a reference; the header is written to a new file
+        and checked on an existing one).
     out : text stream, optional
         Where to print one line per frame (`format_row`).
     on_row : callable, optional
@@ -380,12 +412,13 @@ def watch(
         kalman = DepthKalman(measurement_sigma_um=fallback_sigma(est.meta.uncertainty))
     if track and kalman is not None and kalman.measurement_sigma_um is None:
         kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
-    writer = _CsvAppender(Path(csv_path)) if csv_path is not None else None
+    columns = csv_columns(CSV_COLUMNS, est)
+    writer = _CsvAppender(Path(csv_path), columns) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)
     last_t = [0.0]
 
-    def step(frame: Frame, measured: tuple[float, float, str, str], arrived: float) -> LiveRow:
-        depth, sigma, status, detail = measured
+    def step(frame: Frame, measured: Measured, arrived: float) -> LiveRow:
+        depth, sigma, status, detail, match = measured
         fd = fs = math.nan
         t = max(float(frame.time_s), last_t[0])  # never negative, never back in time
         last_t[0] = t
@@ -400,7 +433,7 @@ def watch(
         latency = (time.perf_counter() - arrived) * 1e3
         return LiveRow(
             frame.index, t, frame.name, depth, sigma, status, fd, fs, latency,
-            detail,
+            detail, *match,
         )  # fmt: skip
 
     _run(
