@@ -19,8 +19,10 @@ import tifffile
 
 from microdepth import DepthEstimator
 from microdepth._errors import ConfigError, InputError
+from microdepth._predictions import REFERENCE_COLUMNS
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
 from microdepth.live.sources import Frame, FrameSource
+from microdepth.reference import ZStackReference
 from microdepth.simulate import create_robot, render_scan
 from microdepth.tracking import DepthKalman, filter_series
 
@@ -405,3 +407,40 @@ def test_watch_times_never_go_negative_or_back(run_dir: Path) -> None:
     ref_d, ref_s = filter_series(np.array([r.depth_um for r in rows]), sigma, times)
     np.testing.assert_allclose([r.filtered_depth_um for r in rows], ref_d, rtol=1e-9)
     np.testing.assert_allclose([r.filtered_sigma_um for r in rows], ref_s, rtol=1e-9)
+
+
+def test_watch_with_a_reference_adds_the_refined_columns(
+    run_dir: Path, tmp_path: Path, small_model: SmallModel, run_cli: RunCli
+) -> None:
+    """The rows carry the estimator's refined depths, near the true depths of the frames."""
+    z = np.round(np.arange(-3.0, 4.0 + 1e-9, 0.2), 6)  # through focus, past the frames
+    robot = create_robot("dumbbell", scale=small_model.robot_scale)
+    stack = render_scan(robot, z, seed=3, size=small_model.size).images
+    ref = ZStackReference.from_arrays(stack, z)
+    truth = np.array([1.2, 1.7, 2.2, 2.7, 3.2])  # five pages: four would read as planar RGBA
+    frames = list(render_scan(robot, truth, seed=9, size=small_model.size).images)
+    tifffile.imwrite(tmp_path / "rec.tif", np.stack(frames))
+    an_hour_ago = time.time() - 3600.0  # a finished recording: followed no longer
+    os.utime(tmp_path / "rec.tif", (an_hour_ago, an_hour_ago))
+    est = DepthEstimator.from_checkpoint(run_dir / "run", device="cpu", reference=ref)
+    rows: list[LiveRow] = []
+    out = tmp_path / "live.csv"
+    watch(tmp_path / "rec.tif", est, csv_path=out, on_row=rows.append)
+    expected = est.predict_detailed(frames)
+    assert [r.depth_um for r in rows] == pytest.approx([p.depth_um for p in expected], abs=1e-6)
+    assert [r.refined for r in rows] == [p.refined for p in expected]
+    got = np.array([r.refined_depth_um for r in rows])
+    np.testing.assert_allclose(got, [p.refined_depth_um for p in expected], atol=1e-6)
+    refined = np.array([bool(r.refined) for r in rows])
+    assert refined.sum() >= 2 and np.all(np.abs(got - truth)[refined] < 0.1), (got, refined)
+    table = read_rows(out)
+    assert tuple(table[0]) == CSV_COLUMNS + REFERENCE_COLUMNS
+    assert [r["refined"] for r in table] == [str(int(f)) for f in refined]
+    # the command: --reference REF; a reference that is not there is one line, exit 2
+    ref.save(tmp_path / "ref.safetensors")
+    base = ["watch", str(tmp_path / "rec.tif"), "--checkpoint", str(run_dir / "run")]
+    cli_csv = tmp_path / "cli.csv"
+    args = [*base, "--reference", str(tmp_path / "ref.safetensors"), "--csv", str(cli_csv)]
+    assert run_cli("_watch", args) == 0
+    assert [r["refined"] for r in read_rows(cli_csv)] == [str(int(f)) for f in refined]
+    assert run_cli("_watch", [*base, "--reference", str(tmp_path / "none.safetensors")]) == 2
