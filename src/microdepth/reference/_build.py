@@ -227,6 +227,13 @@ def build_stack(
     contrast = np.sqrt(np.mean((smooth - background) ** 2, axis=(1, 2)))
     focus = check_focus(contrast, z, source)
     noise, acf = _noise(raw, smooth, h0)
+    if 2 * math.ceil((smooth_um / step) / 2) + 1 < 5 <= raw.shape[0]:
+        # the shortest cubic window spans more than asked (a coarse step): it would bias
+        # the table where the image changes fastest, near focus; keep the entries as
+        # recorded, slopes from the quartic through 5 (the noise as measured above)
+        smooth, window, order, h0 = raw.astype(np.float32), 5, 4, 1.0
+        slopes = savgol_filter(raw, 5, 4, deriv=1, delta=step, axis=0, mode="interp")
+        slopes = slopes.astype(np.float32)
     meta = ReferenceMeta(
         z0_um=z0,
         z_step_um=step,
