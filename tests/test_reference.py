@@ -9,6 +9,7 @@ from typing import Any
 import numpy as np
 import pytest
 import tifffile
+from scipy.signal import savgol_filter
 
 from microdepth._errors import FieldError, MicrodepthError
 from microdepth.reference import ReferenceError, ReferenceMeta, StackError, ZStackReference
@@ -225,3 +226,45 @@ def test_predict_files_writes_the_refined_columns(
     assert [r["refined"] for r in table.rows] == [1, 1]
     got = [float(r["refined_depth_um"]) for r in table.rows]
     np.testing.assert_allclose(got, [-0.7, 1.3], atol=0.2 * STEP)
+
+
+def test_the_model_on_the_mask_is_the_hermite_image_and_its_gradients(
+    ref: ZStackReference,
+) -> None:
+    """The precomputed rows give, between two entries, the cubic Hermite image of the entries
+    and slopes and its pixel gradients, as computed on the whole image (float32 rounding)."""
+    s, m = ref._sampler, ref.meta
+    u, k = 0.37, 12
+    z = m.z0_um + (k + u) * m.z_step_um
+    h = m.z_step_um
+    e, d = ref.model.entries.astype(np.float64), ref.model.slopes.astype(np.float64)
+    image = (2 * u**3 - 3 * u**2 + 1) * e[k] + (3 * u**2 - 2 * u**3) * e[k + 1]
+    image += (u**3 - 2 * u**2 + u) * h * d[k] + (u**3 - u**2) * h * d[k + 1]
+    value, _ = s.at(z)
+    scale = float(np.abs(image).max())
+    np.testing.assert_allclose(value, image[s.mask], atol=1e-5 * scale)
+    np.testing.assert_allclose(s.at(m.z0_um + k * h)[0], e[k][s.mask], atol=1e-5 * scale)
+    gy, gx = np.gradient(image)
+    cols = s.columns(z, 2.0)
+    np.testing.assert_allclose(cols[:, 2], 2.0 * gy[s.mask], atol=1e-5 * scale)
+    np.testing.assert_allclose(cols[:, 3], 2.0 * gx[s.mask], atol=1e-5 * scale)
+
+
+def test_a_coarse_stack_keeps_its_entries_unsmoothed(sim_robot: Any) -> None:
+    """At 0.3 um steps the shortest cubic window would span 1.2 um for a 0.5 um span: the
+    entries stay as recorded, and frames near focus still come back within 0.2 step."""
+    z = np.round(np.arange(-3.0, 3.0 + 1e-9, 0.3), 6)
+    stack = sim_robot.frames(z, seed=1)
+    coarse = ZStackReference.from_arrays(stack, z)
+    smoothed = ZStackReference.from_arrays(stack, z, smooth_um=0.9)  # asks for window 5
+    assert (coarse.meta.smoothing_order, coarse.meta.smoothed_gain) == (4, 1.0)
+    assert smoothed.meta.smoothing_order == 3
+    # the same patches, once as recorded and once through the cubic window of 5
+    cubic = savgol_filter(coarse.model.entries.astype(np.float64), 5, 3, axis=0, mode="interp")
+    np.testing.assert_allclose(smoothed.model.entries, cubic, atol=1e-5)
+    assert np.abs(coarse.model.entries - smoothed.model.entries).max() > 1e-3
+    truth = np.array([0.15, 0.45, 0.75])
+    frames = sim_robot.frames(truth, seed=7)
+    got = [coarse.refine(f, t + 0.3) for f, t in zip(frames, truth, strict=True)]
+    assert all(r.refined for r in got), [r.detail for r in got]
+    assert np.max(np.abs([r.depth_um for r in got] - truth)) < 0.2 * 0.3
