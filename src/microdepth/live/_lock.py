@@ -395,8 +395,8 @@ def lock(
     measurement when it was refined, the network's otherwise. A target outside
     the estimator's trained depth range is refused (`check_target`, a
     `ConfigError`) before any frame is read. The run ends with the source, at
-    ``max_frames``, on Ctrl-C, or when the lock stops (``summary.stopped``); ``summary.failure`` says
-    whether it held the robot.
+    ``max_frames``, on Ctrl-C, or when the lock stops (``summary.stopped``);
+    ``summary.failure`` says whether it held the robot.
     """
     src, est = _prepared(source, estimator, device, max_frames, log, label)
     try:
