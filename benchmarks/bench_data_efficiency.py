@@ -41,7 +41,7 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt
 
-from bench_accuracy import _cli, _spread, dataset
+from bench_accuracy import _cli, _spread, dataset, portable_path
 from microdepth.cost import cpu_name, versions
 
 RESULTS = Path(__file__).resolve().parent / "results" / "data_efficiency"
@@ -213,7 +213,7 @@ def main() -> None:
             print(f"{r['case']:22s} n={r['n_train']:4d} {r['model']:22s} seed {r['seed']}: "
                   f"MSE {r['mse_um2']:.4g} um^2, budget {r['budget']}", flush=True)  # fmt: skip
             runs.append(r)
-    args = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
+    args = {k: (portable_path(v) if isinstance(v, Path) else v) for k, v in vars(a).items()}
     record = {"machine": machine, "versions": versions(), "load": os.getloadavg(), "args": args,
               "summary": summarise(runs, fused, plain), "runs": runs}  # fmt: skip
     (a.results / "data_efficiency.json").write_text(json.dumps(record, indent=1))

@@ -405,3 +405,34 @@ def test_folder_frame_times_are_never_negative_nor_frozen_by_a_future_file(
     assert 10.0 <= times[2] <= 10.0 + elapsed + 1.0
     assert times[3] == times[2]  # the next file is not held 1 year ahead
     assert times == sorted(times)
+
+
+def test_taken_files_are_stat_ed_only_at_each_recheck(tmp_path: Path, monkeypatch) -> None:
+    """Every poll stat'ed every file already taken: a folder of thousands kept a core busy."""
+    for i, frame in enumerate(gradient_frames(6)):
+        (tmp_path / f"f{i}.png").write_bytes(png_bytes(frame))
+    source = FolderSource(tmp_path, poll_s=0.01, settle_s=0.0, idle_timeout_s=0.2, recheck_s=0.05)
+    assert [f.name for f in source] == [f"f{i}.png" for i in range(6)]
+    stats: list[str] = []
+    real_scandir = os.scandir
+
+    class Counted:
+        def __init__(self, entry: os.DirEntry) -> None:
+            self._entry, self.name, self.path = entry, entry.name, entry.path
+
+        def is_file(self) -> bool:
+            return self._entry.is_file()
+
+        def stat(self) -> os.stat_result:
+            stats.append(self.name)
+            return self._entry.stat()
+
+    monkeypatch.setattr(os, "scandir", lambda path: [Counted(e) for e in real_scandir(path)])
+    source._rechecked_at = time.monotonic()  # just rechecked
+    (tmp_path / "new.png").write_bytes(png_bytes(gradient_frames(1)[0]))
+    assert [p.name for p, _ in source._candidates()] == ["new.png"]
+    assert stats == ["new.png"]  # the six taken files were not stat'ed
+    time.sleep(0.06)
+    (tmp_path / "f0.png").write_bytes(png_bytes(gradient_frames(3)[2]))  # a new version
+    assert [p.name for p, _ in source._candidates()] == ["f0.png", "new.png"]
+    assert len(stats) == 1 + 7

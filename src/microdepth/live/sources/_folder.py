@@ -7,7 +7,7 @@ import os
 import re
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Container, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -67,6 +67,11 @@ class FolderSource(FrameSource):
         Report a file as bad once it stays undecodable or empty this long.
     clock : {"mtime", "arrival"}
         Frame time from the file's mtime or from when it was taken.
+    recheck_s : float
+        How often the files already taken are looked at again for a new
+        version (new files are looked for at every poll; at most a quarter of
+        ``idle_timeout_s``); a folder of thousands of taken files then costs a
+        ``stat`` of each only this often.
     on_note : callable, optional
         Called with each one-line note (a file not read for its suffix).
     """
@@ -81,6 +86,7 @@ class FolderSource(FrameSource):
         idle_timeout_s: float | None = 10.0,
         give_up_s: float = 2.0,
         clock: str = "mtime",
+        recheck_s: float = 0.5,
         on_note: Callable[[str], None] | None = None,
     ) -> None:
         self.path = Path(path)
@@ -95,6 +101,11 @@ class FolderSource(FrameSource):
         if clock not in ("mtime", "arrival"):
             raise ConfigError(f"clock must be 'mtime' or 'arrival', got {clock!r}")
         self.clock = clock
+        # A new version must be seen before the idle timeout can fire.
+        self.recheck_s = float(_positive("recheck_s", recheck_s) or 0.0)
+        if self.idle_timeout_s is not None:
+            self.recheck_s = min(self.recheck_s, self.idle_timeout_s / 4)
+        self._rechecked_at = -math.inf
         self.on_note: Callable[[str], None] | None = None
         #: One line for each file not read for its suffix, in the order seen.
         self.notes: list[str] = []
@@ -131,12 +142,20 @@ class FolderSource(FrameSource):
         if self.on_note is not None:
             self.on_note(text)
 
-    def _candidates(self) -> list[tuple[Path, _State]]:
-        """Frame files with a version not taken yet, in natural name order, with their state."""
+    def _candidates(self, pending: Container[str] = ()) -> list[tuple[Path, _State]]:
+        """Frame files with a version not taken yet, in natural name order, with their state.
+
+        A taken file is looked at again only at a recheck, or while its new
+        version is ``pending`` (seen, not yet settled).
+        """
         try:
             entries = list(os.scandir(self.path))
         except OSError as exc:
             raise InputError(f"{self.path}: cannot list the folder ({exc})") from None
+        now = time.monotonic()
+        recheck = now - self._rechecked_at >= self.recheck_s
+        if recheck:
+            self._rechecked_at = now
         out = []
         for entry in entries:
             name = entry.name
@@ -145,11 +164,13 @@ class FolderSource(FrameSource):
             try:
                 if not entry.is_file():
                     continue
+                if os.path.splitext(name)[1].lower() not in self._suffixes:
+                    self._note(name)
+                    continue
+                if not recheck and name in self._taken and name not in pending:
+                    continue
                 st = entry.stat()
             except FileNotFoundError:  # renamed or deleted meanwhile
-                continue
-            if os.path.splitext(name)[1].lower() not in self._suffixes:
-                self._note(name)
                 continue
             state = (st.st_size, st.st_mtime_ns, st.st_ino)
             if self._taken.get(name) != state:
@@ -199,7 +220,7 @@ class FolderSource(FrameSource):
         last_change = time.monotonic()
         while not self._stop.is_set():
             progressed = False
-            candidates = self._candidates()
+            candidates = self._candidates(seen)
             listed = {p.name for p, _ in candidates}
             for gone in [name for name in seen if name not in listed]:
                 del seen[gone]  # deleted or renamed before it was complete
