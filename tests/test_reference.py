@@ -268,3 +268,49 @@ def test_a_coarse_stack_keeps_its_entries_unsmoothed(sim_robot: Any) -> None:
     got = [coarse.refine(f, t + 0.3) for f, t in zip(frames, truth, strict=True)]
     assert all(r.refined for r in got), [r.detail for r in got]
     assert np.max(np.abs([r.depth_um for r in got] - truth)) < 0.2 * 0.3
+
+
+def test_evaluate_reports_the_refined_rmse_beside_the_network(
+    ref: ZStackReference, sim_robot: Any, tmp_path: Path, run_cli: Any
+) -> None:
+    """`evaluate --reference`: the refined depths' RMSE per band beside the network's."""
+    import cv2
+    import torch
+
+    from microdepth import _checkpoint as ckpt
+    from microdepth.calibration import Uncertainty
+    from microdepth.data import Preprocessing
+    from microdepth.evaluate import evaluate
+    from microdepth.models import create_model
+
+    torch.manual_seed(0)
+    model = create_model("cnn", image_size=64)  # untrained: its depths are far off
+    meta = ckpt.CheckpointMeta(
+        model=ckpt.ModelSpec.of(model),
+        preprocessing=Preprocessing(enabled=False, image_size=64),
+        uncertainty=Uncertainty("residual", 1.0, 0.8, 12, "val"),
+    )
+    checkpoint = ckpt.write_checkpoint(tmp_path / "m.safetensors", ckpt.model_tensors(model), meta)
+    depths = [-2.55, -1.7, -0.93, -0.31, 0.45, 1.12, 1.88, 2.63]
+    rows = ["path,depth_um"]
+    for k, (frame, z) in enumerate(zip(sim_robot.frames(depths, seed=21), depths, strict=True)):
+        cv2.imwrite(str(tmp_path / f"f{k}.png"), frame)
+        rows.append(f"f{k}.png,{z}")
+    manifest = tmp_path / "frames.csv"
+    manifest.write_text("\n".join(rows) + "\n")
+    wide = ZStackReference(ref.model, search_um=20.0)  # search the whole stack
+    res = evaluate(checkpoint, manifest, bound=False, plots=False, reference=wide,
+                   out_dir=tmp_path / "eval", n_bands=4)  # fmt: skip
+    r = res.refined
+    assert r is not None and r.refined.all()
+    np.testing.assert_allclose(r.depth_um, depths, atol=0.2 * STEP)
+    assert r.metrics["rmse"] < 0.1 * res.metrics["rmse"]
+    assert [b["n"] for b in r.bands] == [b["n"] for b in res.bands] == [2, 2, 2, 2]
+    record = json.loads((tmp_path / "eval" / "evaluation.json").read_text())
+    assert record["refined"]["n_refined"] == 8
+    wide.save(tmp_path / "ref.safetensors")
+    argv = ["evaluate", "--checkpoint", str(checkpoint), "--data", str(manifest), "--no-bound",
+            "--no-plots", "--out", str(tmp_path / "eval2"), "--reference",
+            str(tmp_path / "ref.safetensors")]  # fmt: skip
+    assert run_cli("_evaluate", argv) == 0
+    assert json.loads((tmp_path / "eval2" / "evaluation.json").read_text())["refined"] is not None

@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from matplotlib.axes import Axes
 from matplotlib.figure import Figure
+from tqdm.auto import tqdm
 
 from microdepth import _checkpoint as ckpt
 from microdepth import _json
@@ -36,6 +37,7 @@ from microdepth.data import Preprocessing, dataset_fingerprint, frame_dataset
 from microdepth.inference import predict_distribution
 from microdepth.io import DatasetIndex, atomic_write_text, read_dataset
 from microdepth.metrics import depth_bands, regression_metrics, uncertainty_metrics
+from microdepth.reference import ZStackReference
 from microdepth.simulate import (
     DepthBound,
     SimulatedSetup,
@@ -362,6 +364,62 @@ def plot_against_bound(
 
 
 @dataclass
+class RefinedDepths:
+    """The frames of `evaluate` refined against a z-stack reference (`microdepth.reference`).
+
+    ``depth_um``, ``sigma_um`` (N,): the refined depth and sigma (the network's
+    where the match was poor); ``refined`` (N,) bool: which frames matched;
+    ``metrics`` and ``bands`` as `EvalResult`'s, of the refined depths;
+    ``bound_bands``: their RMSE per band beside the same bound as the
+    network's (None without a bound).
+    """
+
+    depth_um: np.ndarray
+    sigma_um: np.ndarray
+    refined: np.ndarray
+    metrics: dict[str, Any]
+    bands: list[dict[str, Any]]
+    bound_bands: tuple[BandBound, ...] | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready summary."""
+        return {
+            **self.metrics,
+            "n_refined": int(np.count_nonzero(self.refined)),
+            "bands": self.bands,
+            "bound_bands": None
+            if self.bound_bands is None
+            else [dataclasses.asdict(b) for b in self.bound_bands],
+        }
+
+
+def refine_depths(
+    index: DatasetIndex,
+    indices: np.ndarray,
+    reference: ZStackReference,
+    predicted: np.ndarray,
+    sigma: np.ndarray | None,
+    *,
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Each frame ``index.load(i)`` of ``indices`` refined from the network's depth.
+
+    Returns the refined depths and sigmas (N,), um, and the refined flags (N,) bool.
+    """
+    n = len(indices)
+    depth, spread, refined = np.empty(n), np.empty(n), np.zeros(n, bool)
+    for k, i in enumerate(tqdm(indices, desc="refine", disable=not progress, leave=False)):
+        start = float(predicted[k])
+        r = reference.refine(
+            index.load(int(i)),
+            start if math.isfinite(start) else None,
+            float(sigma[k]) if sigma is not None else math.nan,
+        )
+        depth[k], spread[k], refined[k] = r.depth_um, r.sigma_um, r.refined
+    return depth, spread, refined
+
+
+@dataclass
 class EvalResult:
     """What `evaluate` measured."""
 
@@ -380,6 +438,8 @@ class EvalResult:
     bound: BoundComparison | None = None
     #: The checkpoint's training depth range (lo, hi), um; None when it holds none.
     trained_range_um: tuple[float, float] | None = None
+    #: The depths refined against a z-stack reference (None without one).
+    refined: RefinedDepths | None = None
 
     def labels_beyond_range(self, margin_fraction: float = 0.1) -> int:
         """How many true depths lie beyond `trained_range_um` by more than
@@ -407,6 +467,7 @@ class EvalResult:
             "plots": [str(p) for p in self.plots],
             "cost": self.cost,
             "bound": None if self.bound is None else self.bound.to_dict(),
+            "refined": None if self.refined is None else self.refined.to_dict(),
         }
 
 
@@ -426,6 +487,7 @@ def evaluate(
     bound: bool = True,
     photons_per_dn: float | None = None,
     bound_depths: int = BOUND_DEPTHS,
+    reference: ZStackReference | None = None,
 ) -> EvalResult:
     """Evaluate a checkpoint on its run's test split, or on every frame of ``data``.
 
@@ -457,6 +519,10 @@ def evaluate(
     bound_depths : int
         About how many depths the bound is computed at, spread over the bands
         (at least 2 per band).
+    reference : ZStackReference, optional
+        Also refine every frame against this z-stack of the robot, starting
+        from the network's depth, and report the refined depths' metrics and
+        RMSE per band beside the same bound (`RefinedDepths`).
 
     Returns
     -------
@@ -482,6 +548,19 @@ def evaluate(
             pred, true, band_edges(bands), setup, meta.preprocessing,
             total_depths=bound_depths, device=dev.type, progress=progress,
         )  # fmt: skip
+    refined = None
+    if reference is not None:
+        depth, spread, ok = refine_depths(index, indices, reference, pred, sigma, progress=progress)
+        rows = None if comparison is None else against_bound(depth, true, comparison.bound,
+                                                             band_edges(bands))  # fmt: skip
+        refined = RefinedDepths(
+            depth,
+            spread,
+            ok,
+            regression_metrics(depth, true),
+            depth_bands(depth, true, n_bands),
+            rows,
+        )
     out = Path(out_dir) if out_dir is not None else path.parent / "eval"
     plot_paths = plot_predictions(pred, true, out, title=meta.model.name) if plots else []
     if plots and comparison is not None:
@@ -507,6 +586,7 @@ def evaluate(
         sigma_source=_sigma_source(meta),
         bound=comparison,
         trained_range_um=meta.depth_range_um,
+        refined=refined,
     )
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "evaluation.json", _json.dumps(result.to_dict(), indent=2) + "\n")

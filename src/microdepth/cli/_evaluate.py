@@ -14,7 +14,8 @@ from microdepth.cli._args import (
     nonzero_float,
     positive_int,
 )
-from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, evaluate, format_ratio
+from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, EvalResult, evaluate, format_ratio
+from microdepth.reference import ZStackReference
 from microdepth.simulate import Camera
 
 #: Camera gains the bound is computed for, e-/DN: cameras lie between 0.01 and 100.
@@ -76,6 +77,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=BOUND_DEPTHS,
         help=f"about how many depths the bound is computed at (default {BOUND_DEPTHS})",
     )
+    p.add_argument(
+        "--reference",
+        metavar="REF",
+        help="z-stack reference of the robot (microdepth reference): also refine every frame "
+        "against it and report the refined RMSE per band beside the network's and the bound",
+    )
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.set_defaults(func=run)
 
@@ -106,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
         bound=not args.no_bound,
         photons_per_dn=args.photons_per_dn,
         bound_depths=args.bound_depths,
+        reference=ZStackReference.load(args.reference) if args.reference else None,
     )
     if args.json:
         print(_json.dumps(res.to_dict()))
@@ -154,6 +162,8 @@ def run(args: argparse.Namespace) -> int:
         )
     if res.bound is not None:
         _print_bound(res.bound)
+    if res.refined is not None:
+        _print_refined(res)
     if res.cost:
         c = res.cost
         print(
@@ -169,6 +179,25 @@ def run(args: argparse.Namespace) -> int:
 
 def _nm(x: float) -> str:
     return "-" if not math.isfinite(x) else f"{1e3 * x:.3g}"
+
+
+def _print_refined(res: EvalResult) -> None:
+    """The refined depths' RMSE per band beside the network's (and the bound, when computed)."""
+    r = res.refined
+    assert r is not None
+    print(
+        f"refined against the reference: {int(r.refined.sum())} of {r.refined.size} frames "
+        f"matched; RMSE {_fmt(r.metrics['rmse'])} um (network {_fmt(res.metrics['rmse'])} um)"
+    )
+    bound = {(b.lo_um, b.hi_um): b for b in r.bound_bands or ()}
+    print("depth band (um)        n  network RMSE  refined RMSE  refined/bound")
+    for net, ref in zip(res.bands, r.bands, strict=True):
+        row = bound.get((ref["lo_um"], ref["hi_um"]))
+        ratio = format_ratio(row.ratio) if row is not None else "-"
+        print(
+            f"{ref['lo_um']:8.3f} .. {ref['hi_um']:8.3f}  {ref['n']:5d} "
+            f"{_fmt(math.sqrt(net['mse'])):>13} {_fmt(math.sqrt(ref['mse'])):>13} {ratio:>14}"
+        )
 
 
 def _print_bound(comparison: BoundComparison) -> None:
