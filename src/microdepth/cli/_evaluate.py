@@ -14,8 +14,8 @@ from microdepth.cli._args import (
     nonzero_float,
     positive_int,
 )
+from microdepth.cli._reference import add_reference_option, load_reference
 from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, EvalResult, evaluate, format_ratio
-from microdepth.reference import ZStackReference
 from microdepth.simulate import Camera
 
 #: Camera gains the bound is computed for, e-/DN: cameras lie between 0.01 and 100.
@@ -77,9 +77,8 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=BOUND_DEPTHS,
         help=f"about how many depths the bound is computed at (default {BOUND_DEPTHS})",
     )
-    p.add_argument(
-        "--reference",
-        metavar="REF",
+    add_reference_option(
+        p,
         help="z-stack reference of the robot (microdepth reference): also refine every frame "
         "against it and report the refined RMSE per band beside the network's and the bound",
     )
@@ -113,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
         bound=not args.no_bound,
         photons_per_dn=args.photons_per_dn,
         bound_depths=args.bound_depths,
-        reference=ZStackReference.load(args.reference) if args.reference else None,
+        reference=load_reference(args),
     )
     if args.json:
         print(_json.dumps(res.to_dict()))

@@ -70,14 +70,15 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def add_reference_option(p: argparse.ArgumentParser) -> None:
-    """``--reference REF`` of the commands that estimate depths (predict, watch, lock)."""
-    p.add_argument(
-        "--reference",
-        metavar="REF",
-        help="z-stack reference of the robot (microdepth reference): refine each depth against "
-        "it (adds refined_depth_um, refined_sigma_um, match_chi2, match_r2, refined)",
-    )
+REFERENCE_HELP = (
+    "z-stack reference of the robot (microdepth reference): refine each depth against "
+    "it (adds refined_depth_um, refined_sigma_um, match_chi2, match_r2, refined)"
+)
+
+
+def add_reference_option(p: argparse.ArgumentParser, help: str = REFERENCE_HELP) -> None:
+    """``--reference REF`` of the commands that estimate depths (predict, watch, lock, evaluate)."""
+    p.add_argument("--reference", metavar="REF", help=help)
 
 
 def load_reference(args: argparse.Namespace) -> ZStackReference | None:
