@@ -379,8 +379,12 @@ def write_dataset(
     frames_per_scan: int,
     jpeg_quality: int,
     microscope_seed: int | None = None,
+    z_step: float | None = None,
 ) -> dict[str, object]:
     """Render ``n`` frames in z-scans of ``frames_per_scan`` into ``out`` (OTMR layout).
+
+    Depths are uniform in -5..5 um, sorted, or with ``z_step`` a stage's
+    z-stack: -5, -5 + z_step, ... (the first ``frames_per_scan`` steps).
 
     With ``microscope_seed`` the optics, camera and robot are drawn once from
     that seed (a training and a test set made with the same one share them,
@@ -401,7 +405,10 @@ def write_dataset(
     t0 = time.perf_counter()
     for s in tqdm(range(n_scans), desc=f"{shape} scans", unit="scan"):
         count = min(frames_per_scan, n - s * frames_per_scan)
-        depths = np.sort(rng.uniform(-5.0, 5.0, count))
+        if z_step is None:
+            depths = np.sort(rng.uniform(-5.0, 5.0, count))
+        else:
+            depths = -5.0 + z_step * np.arange(count)
         p = scan_params(rng, scope)
         frames = expose(render_intensity(p, shape, depths), p, sensor, rng)
         for f, (img, z) in enumerate(zip(frames, depths, strict=True)):
@@ -417,6 +424,7 @@ def write_dataset(
         "seed": seed,
         "jpeg_quality": jpeg_quality,
         "microscope_seed": microscope_seed,
+        "z_step_um": z_step,
         "seconds": round(time.perf_counter() - t0, 1),
         "scans": scans,
     }
@@ -449,6 +457,7 @@ def main() -> None:
         default=None,
         help="draw optics, camera and robot once from this seed (only the pose varies per scan)",
     )
+    parser.add_argument("--z-step", type=float, help="z-stacks with this step from -5 um")
     parser.add_argument("--preview", type=Path, help="write one scan as a tiled PNG instead")
     parser.add_argument("--threads", type=int, default=1)
     args = parser.parse_args()
@@ -466,6 +475,7 @@ def main() -> None:
         frames_per_scan=args.frames_per_scan,
         jpeg_quality=args.jpeg,
         microscope_seed=args.microscope_seed,
+        z_step=args.z_step,
     )
     print(f"wrote {args.n} frames of {args.robot} to {args.out} in {rec['seconds']} s")
 

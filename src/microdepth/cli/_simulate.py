@@ -59,6 +59,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="frames per pose (default 20, or every step with --z-step)",
     )  # fmt: skip
     p.add_argument(
+        "--ranges", choices=("lab", "wide"), default="lab",
+        help="parameter ranges: lab set-ups (default) or wide domain randomisation (more "
+        "objectives, condensers, tilt, aberrations, LED spectra, JPEG); with --robot random "
+        "every scan is a new procedural robot",
+    )  # fmt: skip
+    p.add_argument(
         "--overwrite", action="store_true", help="allow a non-empty folder that is not an output"
     )
     p.set_defaults(func=run)
@@ -75,6 +81,7 @@ def run(args: argparse.Namespace) -> int:
         size=args.size,
         preset=args.preset,
         frames_per_scan=args.frames_per_scan,
+        ranges=args.ranges,
         overwrite=args.overwrite,
         device=args.device,
         progress=not args.quiet,

@@ -23,6 +23,7 @@ import json
 import math
 import os
 import re
+from collections.abc import Callable
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -36,10 +37,11 @@ from microdepth._errors import ConfigError, InputError
 from microdepth.io import atomic_write_text
 from microdepth.simulate._camera import Camera
 from microdepth.simulate._optics import PRESETS, Optics
+from microdepth.simulate._random import RANDOM_ROBOT, WIDE_RANGES, random_robot
 from microdepth.simulate._render import MIN_SIZE, Microscope, Sample
-from microdepth.simulate._sample import Pose, create_robot, list_robots
+from microdepth.simulate._sample import Pose, Robot, create_robot, list_robots
 
-__all__ = ["RANGES", "DatasetSummary", "draw_scan", "scan_depths", "simulate_dataset"]
+__all__ = ["RANGES", "RANGE_SETS", "DatasetSummary", "draw_scan", "scan_depths", "simulate_dataset"]
 
 #: Ranges each scan's parameters are drawn from (uniform unless noted).
 RANGES: dict[str, tuple[float, float]] = {
@@ -62,6 +64,12 @@ RANGES: dict[str, tuple[float, float]] = {
     "drift_um_per_frame": (0.0, 0.012),  # speed, random direction
     "flicker_std": (0.0, 0.008),
 }
+
+#: The named range sets of ``simulate_dataset(ranges=...)``: the lab set-ups, and
+#: domain randomisation (`microdepth.simulate._random.WIDE_RANGES`).
+RANGE_SETS: dict[str, dict[str, tuple[float, float]]] = {"lab": RANGES, "wide": WIDE_RANGES}
+#: Share of the scans of ``robot="random"`` that show one of the named robots.
+NAMED_SHARE = 0.25
 
 _FRAME_RE = re.compile(r"^s\d{4,}_f\d{4,}\.(png|tmp)$")
 _OWN_FILES = {"labels.txt", "simulation.json", ".simulation-incomplete", "labels.txt.tmp",
@@ -90,55 +98,90 @@ class ScanSpec:
     scale: float
     drift_um_per_frame: tuple[float, float]
     flicker_std: float
+    jpeg_quality: int | None = None
 
 
-def _u(rng: np.random.Generator, key: str) -> float:
-    lo, hi = RANGES[key]
+def _u(rng: np.random.Generator, key: str, ranges: dict[str, tuple[float, float]]) -> float:
+    lo, hi = ranges[key]
     return float(rng.uniform(lo, hi))
 
 
+def _robot(rng: np.random.Generator, name: str, scale: float, n_particle: float) -> Robot:
+    """The named robot; for `RANDOM_ROBOT` a new procedural one (one scan in four: a named one)."""
+    if name == RANDOM_ROBOT:
+        if rng.uniform() >= NAMED_SHARE:
+            return random_robot(rng, scale=scale, n_particle=n_particle)
+        name = str(rng.choice(list_robots()))
+    return create_robot(name, scale=scale, n_particle=n_particle)
+
+
 def draw_scan(
-    rng: np.random.Generator, robot: str, preset: str, *, randomize: bool = True
+    rng: np.random.Generator,
+    robot: str,
+    preset: str,
+    *,
+    randomize: bool = True,
+    ranges: dict[str, tuple[float, float]] = RANGES,
 ) -> ScanSpec:
-    """Draw the pose, sample, optics and camera of one scan from `RANGES`.
+    """Draw the pose, sample, optics and camera of one scan from ``ranges``.
 
     With ``randomize=False`` the nominal values are used (pose at rest,
-    preset optics, default camera, no drift or flicker).
+    preset optics, default camera, no drift or flicker). The keys beyond
+    `RANGES` (astigmatism, JPEG, in `RANGE_SETS["wide"]`) are used when
+    present; `RANGES` draws exactly what it always drew.
     """
     base = Optics.preset(preset)
     if not randomize:
-        return ScanSpec(Sample(create_robot(robot)), base, Camera(), 1.0, (0.0, 0.0), 0.0)
-    scale = _u(rng, "scale")
-    rob = create_robot(robot, scale=scale, n_particle=_u(rng, "n_particle"))
+        rob = _robot(rng, robot, 1.0, 1.52)
+        return ScanSpec(Sample(rob), base, Camera(), 1.0, (0.0, 0.0), 0.0)
+
+    def u(key: str) -> float:
+        return _u(rng, key, ranges)
+
+    scale = u("scale")
+    rob = _robot(rng, robot, scale, u("n_particle"))
     pose = Pose(
-        rotation_deg=_u(rng, "rotation_deg"),
-        tilt_deg=_u(rng, "tilt_deg"),
-        tilt_azimuth_deg=_u(rng, "tilt_azimuth_deg"),
-        offset_um=(_u(rng, "offset_um"), _u(rng, "offset_um")),
+        rotation_deg=u("rotation_deg"),
+        tilt_deg=u("tilt_deg"),
+        tilt_azimuth_deg=u("tilt_azimuth_deg"),
+        offset_um=(u("offset_um"), u("offset_um")),
     )
-    centroid = float(np.average(base.wavelengths_um, weights=base.wavelength_weights))
-    factor = _u(rng, "wavelength_centroid_um") / centroid
-    optics = base.with_(
-        na=_u(rng, "na"),
-        condenser_na=_u(rng, "condenser_na"),
-        wavelengths_um=tuple(round(w * factor, 6) for w in base.wavelengths_um),
-        n_medium=_u(rng, "n_medium"),
-        pixel_um=_u(rng, "pixel_um"),
-        defocus_scale=_u(rng, "defocus_scale"),
-        spherical_waves=_u(rng, "spherical_waves"),
-    )
-    lo, hi = RANGES["gain_e_per_dn"]
+    optics = _draw_optics(base, u, ranges)
+    lo, hi = ranges["gain_e_per_dn"]
     camera = Camera(
-        background_dn=_u(rng, "background_dn"),
+        background_dn=u("background_dn"),
         gain_e_per_dn=float(math.exp(rng.uniform(math.log(lo), math.log(hi)))),
-        gradient=_u(rng, "gradient"),
+        gradient=u("gradient"),
         gradient_angle_deg=float(rng.normal(90.0, 15.0)),
         n_dust=int(rng.integers(4, 11)),
     )
-    speed = _u(rng, "drift_um_per_frame")
+    speed = u("drift_um_per_frame")
     angle = float(rng.uniform(0, 2 * math.pi))
     drift = (speed * math.sin(angle), speed * math.cos(angle))
-    return ScanSpec(Sample(rob, pose), optics, camera, scale, drift, _u(rng, "flicker_std"))
+    jpeg = None
+    if "jpeg_share" in ranges and rng.uniform() < ranges["jpeg_share"][0]:
+        jpeg = round(u("jpeg_quality"))
+    return ScanSpec(Sample(rob, pose), optics, camera, scale, drift, u("flicker_std"), jpeg)
+
+
+def _draw_optics(
+    base: Optics, u: Callable[[str], float], ranges: dict[str, tuple[float, float]]
+) -> Optics:
+    """``base`` with NA, condenser, spectrum, medium, pixel and aberrations drawn by ``u``."""
+    centroid = float(np.average(base.wavelengths_um, weights=base.wavelength_weights))
+    factor = u("wavelength_centroid_um") / centroid
+    optics = base.with_(
+        na=u("na"),
+        condenser_na=u("condenser_na"),
+        wavelengths_um=tuple(round(w * factor, 6) for w in base.wavelengths_um),
+        n_medium=u("n_medium"),
+        pixel_um=u("pixel_um"),
+        defocus_scale=u("defocus_scale"),
+        spherical_waves=u("spherical_waves"),
+    )
+    if "astig_waves" not in ranges:
+        return optics
+    return optics.with_(astig_waves=u("astig_waves"), astig_angle_deg=u("astig_angle_deg"))
 
 
 def scan_depths(
@@ -171,8 +214,9 @@ def _check_args(
     frames_per_scan: int | None,
 ) -> int:
     """Validate the arguments; return the number of frames per scan."""
-    if robot not in list_robots():
-        raise ConfigError(f"unknown robot {robot!r}; valid robots: {', '.join(list_robots())}")
+    if robot not in list_robots() and robot != RANDOM_ROBOT:
+        valid = ", ".join([*list_robots(), RANDOM_ROBOT])
+        raise ConfigError(f"unknown robot {robot!r}; valid robots: {valid}")
     if not isinstance(n, int) or n <= 0:
         raise ConfigError(f"n (number of frames) must be a positive integer, got {n!r}")
     lo, hi = (float(v) for v in z_range)
@@ -237,7 +281,50 @@ def _spec_record(spec: ScanSpec) -> dict[str, object]:
         "camera": asdict(spec.camera),
         "drift_um_per_frame": list(spec.drift_um_per_frame),
         "flicker_std": spec.flicker_std,
+        "jpeg_quality": spec.jpeg_quality,
     }
+
+
+def _encode(img: np.ndarray, jpeg_quality: int | None, name: Path) -> bytes:
+    """PNG bytes of ``img``, after a JPEG round trip at ``jpeg_quality`` when given."""
+    if jpeg_quality is not None:
+        ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
+        decoded = cv2.imdecode(jpg, cv2.IMREAD_UNCHANGED) if ok else None
+        img = img if decoded is None else decoded
+    ok, buf = cv2.imencode(".png", img)
+    if not ok:  # pragma: no cover - OpenCV fails only on broken installs
+        raise InputError(f"{name}: PNG encoding failed")
+    return bytes(buf.tobytes())
+
+
+def _write_scan(
+    out: Path, scan_id: int, rng: np.random.Generator, spec: ScanSpec, depths: np.ndarray,
+    *, width: int, size: int, device: str | torch.device, bar: tqdm,
+) -> tuple[list[str], dict[str, object]]:  # fmt: skip
+    """Render one scan's frames into ``out``; its label lines and its record."""
+    count = depths.size
+    steps = np.arange(count, dtype=np.float64)[:, None]
+    shifts = steps * np.asarray(spec.drift_um_per_frame)[None, :]
+    flicker = 1.0 + spec.flicker_std * rng.standard_normal(count)
+    scope = Microscope(spec.optics, spec.camera, size=size, device=device)
+    images, illum = scope.record(spec.sample, depths, rng, shifts_um=shifts, flicker=flicker)
+    labels, names = [], []
+    for k, (img, depth) in enumerate(zip(images, depths, strict=True)):
+        name = f"s{scan_id:0{width}d}_f{k:0{width}d}.png"
+        (out / name).write_bytes(_encode(img, spec.jpeg_quality, out / name))
+        labels.append(f"{name} {scan_id} {depth:.6f}")
+        names.append(name)
+        bar.update(1)
+    record = {
+        "scan_id": scan_id,
+        "n_frames": count,
+        "first_frame": names[0],
+        **_spec_record(spec),
+        "depths_um": [round(float(d), 6) for d in depths],
+        "flicker": [round(float(f), 6) for f in flicker],
+        "dust": [[round(v, 3) for v in d] for d in illum.dust],
+    }
+    return labels, record
 
 
 def simulate_dataset(
@@ -252,6 +339,7 @@ def simulate_dataset(
     preset: str = "fast",
     frames_per_scan: int | None = None,
     randomize: bool = True,
+    ranges: str = "lab",
     overwrite: bool = False,
     device: str | torch.device = "cpu",
     progress: bool = True,
@@ -264,7 +352,8 @@ def simulate_dataset(
         Empty folder, a previous simulation output (replaced), or any folder
         with ``overwrite=True`` (only earlier simulation files are removed).
     robot : str
-        Registered robot name (`list_robots`).
+        Registered robot name (`list_robots`), or ``"random"``: a new
+        procedural robot for every scan (`microdepth.simulate._random`).
     n : int
         Total number of frames.
     z_range : (float, float)
@@ -279,7 +368,10 @@ def simulate_dataset(
     frames_per_scan : int, optional
         Frames per pose (default 20, or every step of the grid with ``z_step``).
     randomize : bool
-        Draw each scan's parameters from `RANGES` (else the nominal values).
+        Draw each scan's parameters from the ranges (else the nominal values).
+    ranges : {"lab", "wide"}
+        `RANGE_SETS`: the lab set-ups (`RANGES`) or domain randomisation
+        (wider optics, astigmatism, JPEG on half of the scans).
     overwrite : bool
         Allow writing into a non-empty folder that is not a simulation output.
     device : str or torch.device
@@ -298,6 +390,8 @@ def simulate_dataset(
         For an unusable output folder.
     """
     per_scan = _check_args(robot, n, z_range, z_step, size, preset, frames_per_scan)
+    if ranges not in RANGE_SETS:
+        raise ConfigError(f"unknown ranges {ranges!r}; valid: {', '.join(RANGE_SETS)}")
     z_lo, z_hi = float(z_range[0]), float(z_range[1])
     out = Path(out_dir)
     _prepare_dir(out, overwrite)
@@ -306,43 +400,16 @@ def simulate_dataset(
     width = max(4, len(str(max(n_scans, per_scan) - 1)))
     labels: list[str] = []
     scans: list[dict[str, object]] = []
-    bar = tqdm(total=n, desc="simulate", unit="frame", disable=not progress)
-    try:
+    with tqdm(total=n, desc="simulate", unit="frame", disable=not progress) as bar:
         for scan_id, child in enumerate(children):
             rng = np.random.default_rng(child)
             count = min(per_scan, n - scan_id * per_scan)
-            spec = draw_scan(rng, robot, preset, randomize=randomize)
+            spec = draw_scan(rng, robot, preset, randomize=randomize, ranges=RANGE_SETS[ranges])
             depths = scan_depths(rng, count, (z_lo, z_hi), z_step)
-            steps = np.arange(count, dtype=np.float64)[:, None]
-            shifts = steps * np.asarray(spec.drift_um_per_frame)[None, :]
-            flicker = 1.0 + spec.flicker_std * rng.standard_normal(count)
-            scope = Microscope(spec.optics, spec.camera, size=size, device=device)
-            images, illum = scope.record(
-                spec.sample, depths, rng, shifts_um=shifts, flicker=flicker
-            )
-            names = []
-            for k, (img, depth) in enumerate(zip(images, depths, strict=True)):
-                name = f"s{scan_id:0{width}d}_f{k:0{width}d}.png"
-                ok, buf = cv2.imencode(".png", img)
-                if not ok:  # pragma: no cover - OpenCV fails only on broken installs
-                    raise InputError(f"{out / name}: PNG encoding failed")
-                (out / name).write_bytes(buf.tobytes())
-                labels.append(f"{name} {scan_id} {depth:.6f}")
-                names.append(name)
-                bar.update(1)
-            scans.append(
-                {
-                    "scan_id": scan_id,
-                    "n_frames": count,
-                    "first_frame": names[0],
-                    **_spec_record(spec),
-                    "depths_um": [round(float(d), 6) for d in depths],
-                    "flicker": [round(float(f), 6) for f in flicker],
-                    "dust": [[round(v, 3) for v in d] for d in illum.dust],
-                }
-            )
-    finally:
-        bar.close()
+            lines, record = _write_scan(out, scan_id, rng, spec, depths, width=width,
+                                        size=size, device=device, bar=bar)  # fmt: skip
+            labels += lines
+            scans.append(record)
     labels_path = out / "labels.txt"
     atomic_write_text(labels_path, "\n".join(labels) + "\n")
     meta = {
@@ -359,7 +426,8 @@ def simulate_dataset(
         "preset": preset,
         "preset_optics": asdict(Optics.preset(preset)),
         "randomize": randomize,
-        "ranges": {k: list(v) for k, v in RANGES.items()},
+        "range_set": ranges,
+        "ranges": {k: list(v) for k, v in RANGE_SETS[ranges].items()},
         "depth_convention": "depth_um > 0: focal plane downstream of the robot along the light",
         "labels": "labels.txt: <frame_name> <scan_id> <depth_um>",
         "scans": scans,

@@ -67,6 +67,9 @@ class Optics:
         eta: optical defocus per um of stage motion; None means n_medium / n_oil.
     spherical_waves : float
         Primary spherical aberration, in waves (Zernike Z(4, 0) coefficient).
+    astig_waves, astig_angle_deg : float
+        Primary astigmatism, in waves (coefficient of rho^2 cos 2(phi - angle),
+        Zernike Z(2, 2) turned by ``astig_angle_deg`` from the rows).
     pad_factor : float
         Padded grid side over frame side, so FFT wrap-around never reaches the frame.
     patch_blur : bool
@@ -83,6 +86,8 @@ class Optics:
     pixel_um: float = 0.055
     defocus_scale: float | None = None
     spherical_waves: float = 0.0
+    astig_waves: float = 0.0
+    astig_angle_deg: float = 0.0
     pad_factor: float = 1.5
     patch_blur: bool = True
 
@@ -248,6 +253,24 @@ def source_points(
     return bins, weights / weights.sum()
 
 
+def _aberration(
+    optics: Optics, rho: torch.Tensor, f_row: torch.Tensor, f_col: torch.Tensor
+) -> torch.Tensor | None:
+    """Pupil phase (rad) of the spherical aberration and astigmatism on ``rho``'s grid, or None."""
+    if not (optics.spherical_waves or optics.astig_waves):
+        return None
+    r2 = torch.clamp(rho, max=1.0) ** 2
+    phase = None
+    if optics.spherical_waves:
+        zernike = 6.0 * r2 * r2 - 6.0 * r2 + 1.0
+        phase = (2.0 * math.pi * optics.spherical_waves) * zernike
+    if optics.astig_waves:
+        phi = torch.atan2(f_col, f_row) - math.radians(optics.astig_angle_deg)
+        astig = (2.0 * math.pi * optics.astig_waves) * r2 * torch.cos(2.0 * phi)
+        phase = astig if phase is None else phase + astig
+    return phase
+
+
 class Imager:
     """Partially coherent imaging of one exit spectrum at many depths, one wavelength.
 
@@ -305,11 +328,7 @@ class Imager:
         # a one-bin soft edge keeps the pupil from ringing on the grid
         self._pupil = torch.clamp((1.0 - rho) * (cut / df) + 0.5, 0.0, 1.0) * prop
         self._kz = kzm * optics.eta
-        self._ab: torch.Tensor | None = None
-        if optics.spherical_waves:
-            r2 = torch.clamp(rho, max=1.0) ** 2
-            zernike = 6.0 * r2 * r2 - 6.0 * r2 + 1.0
-            self._ab = (2.0 * math.pi * optics.spherical_waves) * zernike
+        self._ab = _aberration(optics, rho, f_row, f_col)
         self._weights = torch.as_tensor(weights, dtype=torch.float32, device=device)
         self.source_bins = bins
         self.source_weights = weights

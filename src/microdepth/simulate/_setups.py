@@ -31,6 +31,7 @@ from microdepth.simulate._camera import Camera
 from microdepth.simulate._crlb import DepthBound, depth_crlb
 from microdepth.simulate._dataset import DatasetSummary
 from microdepth.simulate._optics import Optics
+from microdepth.simulate._random import RANDOM_ROBOT
 from microdepth.simulate._render import MIN_SIZE, render_scan
 from microdepth.simulate._sample import Pose, Robot, create_robot, list_robots
 
@@ -290,6 +291,8 @@ def recorded_setup(
         robots = [r["robot"] for r in records]
         scale = float(np.median([float(r["scale"]) for r in robots]))
         n_particle = float(np.median([float(r["n_particle"]) for r in robots]))
+        if meta["robot"] == RANDOM_ROBOT:
+            raise InputError(f"{path}: holds a new procedural robot per scan, not one setup")
         robot = create_robot(str(meta["robot"]), scale=scale, n_particle=n_particle)
         pose = Pose(**_median_of([r["pose"] for r in records], Pose))  # type: ignore[arg-type]
         optics = Optics(**_median_of([r["optics"] for r in records], Optics))  # type: ignore[arg-type]
@@ -396,6 +399,11 @@ def nearest_setup(
     )  # fmt: skip
 
 
+def _procedural(record: Path) -> bool:
+    """Whether a ``simulation.json`` holds procedural robots (a new shape per scan)."""
+    return bool(_read_record(record).get("robot") == RANDOM_ROBOT)
+
+
 def dataset_setup(
     index: DatasetIndex,
     picks: Sequence[int] | np.ndarray,
@@ -423,7 +431,7 @@ def dataset_setup(
     if chosen.size == 0:
         raise InputError(f"{index.source}: no frames to compute a depth bound for")
     record = index.source / SIMULATION_RECORD
-    if index.source.is_dir() and record.is_file():
+    if index.source.is_dir() and record.is_file() and not _procedural(record):
         return recorded_setup(record, scans=index.scan[chosen], photons_per_dn=photons_per_dn)
     order = chosen[np.argsort(index.depth_um[chosen], kind="stable")]
     spread = order[np.unique(np.linspace(0, order.size - 1, SHAPE_FRAMES).round().astype(int))]
