@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-stamp
 
-.PHONY: demo test lint bench clean-venv
+.PHONY: demo test lint bench pretrained clean-venv
 
 $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
@@ -22,6 +22,10 @@ lint: $(STAMP)
 	$(BIN)/ruff check src tests benchmarks
 	$(BIN)/ruff format --check src tests benchmarks
 	$(BIN)/mypy
+
+# The shipped simulator-pretrained start (docs/pretrained.md): about an hour on 1 core.
+pretrained: $(STAMP)
+	$(BIN)/microdepth pretrain --data data/pretrain --out runs/pretrained
 
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_physics.py

@@ -25,6 +25,8 @@ COMMANDS = (
     "_grid",
     "_models",
     "_train",
+    "_calibrate",
+    "_pretrain",
     "_evaluate",
     "_predict",
     "_reference",

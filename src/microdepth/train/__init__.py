@@ -55,6 +55,7 @@ which this module switches on for multi-GPU runs).
 
 from microdepth.train._config import IDENTITY_FIELDS, TrainConfig, load_config
 from microdepth.train._losses import GAUSSIAN_LOSSES, gaussian_loss, gaussian_nll
+from microdepth.train._pretrain import PretrainSettings, pretrain, publish
 from microdepth.train._record import (
     RUN_FILE,
     TrainRecord,
@@ -69,6 +70,7 @@ __all__ = [
     "GAUSSIAN_LOSSES",
     "IDENTITY_FIELDS",
     "RUN_FILE",
+    "PretrainSettings",
     "RunResult",
     "TrainConfig",
     "TrainRecord",
@@ -77,6 +79,8 @@ __all__ = [
     "gaussian_loss",
     "gaussian_nll",
     "load_config",
+    "pretrain",
+    "publish",
     "reusable",
     "robot_span_px",
     "train",

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 from dataclasses import dataclass, field
@@ -12,11 +13,13 @@ from typing import Any
 import torch
 import yaml
 
+from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError, FieldError
 from microdepth.models import FUSIONS, HEADS, resolve_model_name
 from microdepth.physics import MEASURES
+from microdepth.pretrained import PRETRAINED, pretrained_path
 from microdepth.train._losses import GAUSSIAN_LOSSES
-from microdepth.train._recipe import RECIPES
+from microdepth.train._recipe import RECIPES, Recipe
 
 #: Field metadata marking a `TrainConfig` setting that changes what the epochs compute.
 _SAME_RUN = {"same_run": True}
@@ -58,7 +61,11 @@ class TrainConfig:
     model, grid, weights
         `create_model` name; physics grid (``"adaptive"`` or ``"uniform:N"``,
         used by physics models only); ``"none"``, ``"imagenet"`` (local
-        torch cache only) or a weights file.
+        torch cache only), ``"pretrained"`` (the shipped simulator-pretrained
+        generalist, `microdepth.pretrained`) or a weights file. A start from
+        a microdepth checkpoint (``"pretrained"`` or a checkpoint file)
+        fine-tunes (`Recipe.finetuned`), and its model and image size are
+        the defaults of ``model`` and ``image_size``.
     measures, fusion
         Physics models only: the measure set (``"paper"`` or ``"signed"``,
         `microdepth.physics.MEASURES`); how a fused model joins them to the
@@ -166,10 +173,13 @@ class TrainConfig:
         values: dict[str, Any] = {
             "model": r.model if cuda else r.cpu_model,
             "image_size": r.image_size if cuda else r.cpu_image_size,
-            "lr": r.lr,
+            "lr": self.recipe_settings.lr,
             "weight_decay": r.weight_decay,
             "fusion": r.fusion,
         }
+        start = self.start_checkpoint()
+        if start is not None:
+            values["model"], values["image_size"] = _start_model(str(start))
         values = {k: v for k, v in values.items() if getattr(self, k) is None}
         if self.epochs is None and self.time_limit_min is None:
             if not cuda and r.cpu_time_limit_min is not None:
@@ -177,6 +187,25 @@ class TrainConfig:
             else:
                 values["epochs"] = r.epochs
         return dataclasses.replace(self, **values)
+
+    def start_checkpoint(self) -> Path | None:
+        """The microdepth checkpoint the run starts from, or None (a fresh or backbone start).
+
+        ``weights`` ``"pretrained"`` is the shipped generalist
+        (`microdepth.pretrained.pretrained_path`, an error when not
+        installed); a path is used when it is a microdepth checkpoint.
+        """
+        if self.weights.lower() == PRETRAINED:
+            return pretrained_path()
+        return Path(self.weights) if _is_checkpoint(self.weights) else None
+
+    @property
+    def recipe_settings(self) -> Recipe:
+        """The recipe this run follows: `RECIPES` [``recipe``], fine-tuning when it has a start."""
+        if self.recipe not in RECIPES:
+            raise ConfigError(f"recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
+        r = RECIPES[self.recipe]
+        return r.finetuned() if self.start_checkpoint() is not None else r
 
     @property
     def input_size(self) -> int:
@@ -282,6 +311,31 @@ class TrainConfig:
             except FieldError as exc:
                 raise ConfigError(f"{source}: {exc}") from None
         return cls(**typed)
+
+
+def _is_checkpoint(weights: str) -> bool:
+    """Whether ``weights`` names a microdepth checkpoint file (each version's header read once)."""
+    if weights.lower() in ("none", "imagenet"):
+        return False
+    try:
+        stamp = os.stat(weights).st_mtime_ns
+    except OSError:
+        return False
+    return _header_says_checkpoint(weights, stamp)
+
+
+@functools.lru_cache(maxsize=16)
+def _header_says_checkpoint(path: str, stamp: int) -> bool:
+    """`microdepth._checkpoint.is_checkpoint` of ``path`` at modification time ``stamp``."""
+    return ckpt.is_checkpoint(path)
+
+
+@functools.lru_cache(maxsize=16)
+def _start_model(path: str) -> tuple[str, int]:
+    """The model name and image size of the checkpoint at ``path``."""
+    meta = ckpt.read_checkpoint(path)[1]
+    size = meta.model.kwargs.get("image_size", meta.preprocessing.image_size)
+    return meta.model.name, int(size)
 
 
 #: `TrainConfig` fields that must match for a run to be resumed (see `TrainConfig.identity`).

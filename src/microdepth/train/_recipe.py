@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 import torch
@@ -115,6 +115,14 @@ class Recipe:
         Defaults on a CPU.
     cpu_time_limit_min : float or None
         Budget on a CPU when neither epochs nor a time limit is given.
+    finetune_lr, finetune_warmup, finetune_frozen : float
+        A run that starts from a microdepth checkpoint (``--weights
+        pretrained`` or a checkpoint file) fine-tunes: its learning rate is
+        ``finetune_lr`` times ``lr``, its warm-up ``finetune_warmup`` of the
+        budget, and the backbone stays frozen (only the head learns) for the
+        first ``finetune_frozen`` of the budget (`finetuned`).
+    frozen : float
+        Share of the budget with the backbone frozen (0 unless `finetuned`).
     """
 
     name: str
@@ -136,10 +144,24 @@ class Recipe:
     cpu_model: str
     cpu_image_size: int
     cpu_time_limit_min: float | None
+    finetune_lr: float = 0.25
+    finetune_warmup: float = 0.1
+    finetune_frozen: float = 0.1
+    frozen: float = 0.0
 
     def to_dict(self) -> dict[str, Any]:
         """The JSON record ``run.json`` keeps."""
         return asdict(self)
+
+    def finetuned(self) -> Recipe:
+        """This recipe as a fine-tune of a trained start (see ``finetune_*``).
+
+        A recipe without a warm-up schedule (``paper``) keeps its constant
+        learning rate, scaled, and never freezes.
+        """
+        frozen = self.finetune_frozen if self.warmup_cosine else 0.0
+        warmup = self.finetune_warmup if self.warmup_cosine else self.warmup
+        return replace(self, lr=self.lr * self.finetune_lr, warmup=warmup, frozen=frozen)
 
 
 RECIPES: dict[str, Recipe] = {
@@ -223,6 +245,23 @@ def make_optimizer(
         [{"params": decay, "weight_decay": weight_decay}, {"params": plain, "weight_decay": 0.0}],
         lr=lr,
     )
+
+
+@torch.no_grad()
+def unfold_standardisation(model: nn.Module, mean: float, std: float) -> None:
+    """Undo `fold_standardisation`: a head that predicts um then predicts ``(z - mean) / std``.
+
+    A fine-tune starts from a saved model, whose head predicts um; training
+    targets are standardised, so the head is rescaled to them first. In place.
+    """
+    head = getattr(model, "head", None)
+    if not isinstance(head, nn.Linear):
+        raise TypeError(f"standardised training needs an nn.Linear head, got {type(head)}")
+    head.weight[0].div_(std)
+    if head.bias is not None:
+        head.bias[0].sub_(mean).div_(std)
+        if head.out_features > 1:
+            head.bias[1].sub_(2.0 * math.log(std))
 
 
 @torch.no_grad()

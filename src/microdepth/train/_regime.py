@@ -139,6 +139,7 @@ class Regime:
     cache: torch.Tensor | None = None
     physics: PhysicsBranch | None = None
     boxes: torch.Tensor | None = None
+    frozen: list[nn.Parameter] = field(default_factory=list)
 
     def start_budget(self, elapsed_s: float = 0.0) -> None:
         """Start a time budget's clock now (set-up before the epochs does not count), with
@@ -193,8 +194,14 @@ class Regime:
         return (depth - self.mean) / self.std
 
     def before_step(self) -> None:
-        if self.schedule is not None:
-            self.schedule.step()
+        """Set the next step's learning rate; thaw a frozen backbone once its share is spent."""
+        if self.schedule is None:
+            return
+        if self.frozen and self.schedule.budget.progress(self.schedule.steps) >= self.recipe.frozen:
+            for p in self.frozen:
+                p.requires_grad_(True)
+            self.frozen = []
+        self.schedule.step()
 
     def after_step(self, model: nn.Module) -> None:
         if self.ema is not None:
@@ -258,7 +265,17 @@ def make_regime(
     if recipe.warmup_cosine and budget is not None:
         schedule = LRSchedule(optimizer, budget, warmup=recipe.warmup, start=0.01)
     ema = ModelEMA(model, recipe.ema_decay) if recipe.ema_decay is not None else None
-    return Regime(recipe, mean, std, schedule, budget, ema, augment)
+    regime = Regime(recipe, mean, std, schedule, budget, ema, augment)
+    if recipe.frozen > 0 and schedule is not None:
+        regime.frozen = backbone_parameters(model)
+        for p in regime.frozen:
+            p.requires_grad_(False)
+    return regime
+
+
+def backbone_parameters(model: nn.Module) -> list[nn.Parameter]:
+    """The trainable parameters of ``model`` outside its output head (``head.*``)."""
+    return [p for n, p in model.named_parameters() if p.requires_grad and not n.startswith("head.")]
 
 
 def standardised_cache(physics: PhysicsBranch, raw: torch.Tensor) -> torch.Tensor:

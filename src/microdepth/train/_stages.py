@@ -56,7 +56,7 @@ from microdepth.physics.quality import assess_frame
 from microdepth.simulate import simulate_dataset
 from microdepth.train._config import TrainConfig
 from microdepth.train._losses import gaussian_loss
-from microdepth.train._recipe import RECIPES, make_optimizer
+from microdepth.train._recipe import make_optimizer, unfold_standardisation
 from microdepth.train._record import (
     RUN_FILE,
     TrainRecord,
@@ -357,8 +357,8 @@ def make_model(cfg: TrainConfig) -> DepthRegressor:
             kwargs["fusion"] = cfg.fusion
     if cfg.head != "point":
         kwargs["head"] = cfg.head
-    start = Path(cfg.weights)
-    if not ckpt.is_checkpoint(start):
+    start = cfg.start_checkpoint()
+    if start is None:
         if cfg.weights.lower() != "none":
             kwargs["weights"] = cfg.weights
         return create_model(name, **kwargs)
@@ -425,6 +425,34 @@ def _start_at_the_mean(model: DepthRegressor, depths: np.ndarray) -> None:
                 head.bias[1] = math.log(max(float(np.var(depths)), 1e-6))
 
 
+def _start(
+    cfg: TrainConfig,
+    fit: Fit,
+    train_ds: FrameDataset,
+    depths: np.ndarray,
+    *,
+    device: torch.device,
+    progress: bool,
+) -> None:
+    """Ready a new run's model: physics statistics fitted, output started at the mean depth.
+
+    A fine-tune (a checkpoint start) keeps its start's physics statistics and
+    output, rescaled to standardised targets (`unfold_standardisation`).
+    """
+    model, recipe = fit.model, cfg.recipe_settings
+    mean, std = target_scale(recipe, depths)
+    if cfg.start_checkpoint() is not None:
+        if recipe.standardise:
+            unfold_standardisation(model, mean, std)
+        return
+    physics = getattr(model, "physics", None)
+    if fit.physics_raw is not None and physics is not None:
+        physics.fit_normalisation(fit.physics_raw[:, 0])
+    else:
+        _fit_physics(model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress)
+    _start_at_the_mean(model, (depths - mean) / std if recipe.standardise else depths)
+
+
 def build_or_resume(
     cfg: TrainConfig,
     data: RunData,
@@ -458,7 +486,7 @@ def build_or_resume(
         config=cfg.to_dict(),
     )
     model.to(device)
-    recipe = RECIPES[cfg.recipe]
+    recipe = cfg.recipe_settings
     assert cfg.lr is not None and cfg.weight_decay is not None
     optimizer = make_optimizer(model, recipe, lr=cfg.lr, weight_decay=cfg.weight_decay)
     fit = Fit(model, optimizer, meta, gaussian_loss=cfg.gaussian_loss)
@@ -474,14 +502,7 @@ def build_or_resume(
             progress=progress,
         )
     if saved is None:
-        if fit.physics_raw is not None:
-            physics.fit_normalisation(fit.physics_raw[:, 0])  # type: ignore[union-attr]
-        else:
-            _fit_physics(
-                model, train_ds, batch_size=cfg.batch_size, device=device, progress=progress
-            )
-        mean, std = target_scale(recipe, depths)
-        _start_at_the_mean(model, (depths - mean) / std if recipe.standardise else depths)
+        _start(cfg, fit, train_ds, depths, device=device, progress=progress)
         return fit
     tensors, last = saved
     assert last.resume is not None and last.epoch is not None
@@ -733,7 +754,7 @@ def run_record(
     """The `TrainRecord` fields every run has (unfinished, no metrics yet), and ``extra``."""
     return TrainRecord(
         config=cfg.to_dict(),
-        recipe=RECIPES[cfg.recipe].to_dict(),
+        recipe=cfg.recipe_settings.to_dict(),
         data=str(data.path),
         data_fingerprint=data.fingerprint,
         n_frames=len(data.index.depth_um),

@@ -19,7 +19,7 @@ from microdepth._errors import ConfigError
 from microdepth._threads import set_threads
 from microdepth.models import DeepEnsemble
 from microdepth.train._config import TrainConfig
-from microdepth.train._recipe import RECIPES, camera_noise
+from microdepth.train._recipe import camera_noise
 from microdepth.train._record import locked_run_folder
 from microdepth.train._regime import Clock, Regime, make_regime, standardised_cache
 from microdepth.train._stages import (
@@ -168,7 +168,7 @@ def _regime(
     cfg: TrainConfig, data: RunData, fit: Fit, steps_per_epoch: int, clock: Clock
 ) -> Regime:
     """The recipe's `Regime` of the run, restored to ``fit.start_epoch`` on a resume."""
-    recipe = RECIPES[cfg.recipe]
+    recipe = cfg.recipe_settings
     # A resumed optimizer holds the last scheduled rate; the schedule's base is the run's.
     for group in fit.optimizer.param_groups:
         group["lr"] = cfg.lr
