@@ -9,8 +9,12 @@ budget at a given size, and the budget grows with the size: ``--steps``
 where a time budget buys fewer steps under load) or ``--minutes`` (wall-clock
 per run, one number per size). The budget is written beside every result.
 
-Two cases: one microscope (``--microscope-seed``: the training and test sets
-share optics, light and camera, only the pose changes per scan; every size),
+Two comparisons: the fused model against its plain backbone (the default),
+or, with ``--inits scratch pretrained``, the plain model from random weights
+against the same model fine-tuned from the shipped simulator-pretrained start
+(``--weights pretrained``). Two cases: one microscope (``--microscope-seed``:
+the training and test sets share optics, light and camera, only the pose
+changes per scan; every size),
 and a microscope per scan (``--per-scan-sizes``, sets rendered without a
 microscope seed under ``--per-scan-root``). ``--seeds`` for every size, and
 ``--extra-seeds`` at ``--extra-seed-sizes``. Reported per run: test MSE, R^2,
@@ -67,9 +71,21 @@ def _finished(run: Path) -> bool:
     return record.is_file() and bool(json.loads(record.read_text()).get("finished"))
 
 
-def one_run(a: argparse.Namespace, case: dict[str, Any], model: str, seed: int) -> dict[str, Any]:
-    """Train ``model`` on ``case``'s frames and evaluate it on the case's test set."""
+def variants(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
+    """The compared variants, baseline first: ``(label, extra train options)``."""
+    plain = a.model.removeprefix("physics-")
+    if a.inits:
+        return [(f"{plain}-{i}", ["--model", plain, "--weights", "none" if i == "scratch" else i])
+                for i in a.inits]  # fmt: skip
+    return [(plain, ["--model", plain]), (a.model, ["--model", a.model])]
+
+
+def one_run(
+    a: argparse.Namespace, case: dict[str, Any], variant: tuple[str, list[str]], seed: int
+) -> dict[str, Any]:
+    """Train ``variant`` on ``case``'s frames and evaluate it on the case's test set."""
     size, budget = case["size"], case["budget"]
+    model, extra = variant
     tag = f"{budget[0][0]}{budget[1]:g}"
     run = a.results / "runs" / f"{case['name']}-n{size}-{tag}-{model}-s{seed}"
     summary = run / "bench.json"
@@ -84,7 +100,7 @@ def one_run(a: argparse.Namespace, case: dict[str, Any], model: str, seed: int) 
     log = a.results / "runs" / f"{run.name}.log"
     if not _finished(run):  # a run trained before an interrupted evaluation is kept
         _cli(
-            "train", "--data", str(train), "--model", model, "--seed", str(seed),
+            "train", "--data", str(train), *extra, "--seed", str(seed),
             "--fraction", f"{fraction:.6f}", *opts, "--out", str(run), "--no-resume",
             threads=a.threads, log=log,
         )  # fmt: skip
@@ -129,7 +145,8 @@ def cases(a: argparse.Namespace) -> list[dict[str, Any]]:
 
 
 def summarise(runs: list[dict[str, Any]], fused: str, plain: str) -> dict[str, Any]:
-    """Per case and size: median and range over seeds per model, and fused / plain."""
+    """Per case and size: median and range over seeds per variant, and ``fused / plain``
+    (the second variant over the first, baseline)."""
     out: dict[str, Any] = {}
     for name in sorted({r["case"] for r in runs}):
         for size in sorted({r["size"] for r in runs if r["case"] == name}):
@@ -145,9 +162,9 @@ def summarise(runs: list[dict[str, Any]], fused: str, plain: str) -> dict[str, A
                 ratio = per[fused]["mse_um2"]["median"] / per[plain]["mse_um2"]["median"]
                 spread = per[plain]["mse_um2"]["max"] - per[plain]["mse_um2"]["min"]
                 worse = per[fused]["mse_um2"]["median"] - per[plain]["mse_um2"]["median"]
-                per["fused_over_plain"] = ratio
-                per["fused_within_seed_spread"] = worse <= spread
-                per["fused_target_0.8"] = ratio <= TARGET_RATIO
+                per["over_baseline"] = ratio
+                per["within_seed_spread"] = worse <= spread
+                per["target_0.8"] = ratio <= TARGET_RATIO
             out[f"{name} n={size}"] = per
     return out
 
@@ -184,6 +201,10 @@ def parse() -> argparse.Namespace:
     ap.add_argument("--extra-seeds", nargs="*", type=int, default=[2])
     ap.add_argument("--extra-seed-sizes", nargs="*", type=int, default=[100, 200])
     ap.add_argument("--model", default="physics-resnet-small", help="the fused model")
+    ap.add_argument(
+        "--inits", nargs=2, metavar=("BASE", "OTHER"),
+        help="compare starts of the plain model instead (e.g. scratch pretrained)",
+    )  # fmt: skip
     ap.add_argument("--microscope-seed", type=int, default=7, help="the one microscope")
     ap.add_argument("--data-root", type=Path, default=Path("data/heldout_one_microscope"))
     ap.add_argument("--per-scan-sizes", nargs="*", type=int, default=[200, 1000])
@@ -199,14 +220,15 @@ def parse() -> argparse.Namespace:
 
 def main() -> None:
     a = parse()
-    fused, plain = a.model, a.model.removeprefix("physics-")
+    compared = variants(a)
+    plain, fused = compared[0][0], compared[1][0]
     machine = {"cpu": cpu_name(), "cores": os.cpu_count(), "platform": platform.platform()}
     print(f"machine: {machine}\nversions: {versions()}", flush=True)
     a.results.mkdir(parents=True, exist_ok=True)
     jobs = []
     for case in cases(a):
         seeds = a.seeds + (a.extra_seeds if case["size"] in a.extra_seed_sizes else [])
-        jobs += [(case, m, s) for s in seeds for m in (plain, fused)]
+        jobs += [(case, v, s) for s in seeds for v in compared]
     runs = []
     with ThreadPoolExecutor(a.jobs) as pool:
         for r in pool.map(lambda j: one_run(a, *j), jobs):
