@@ -19,11 +19,18 @@ the user's own recordings:
 5. **Against the physical limit** (`bound`): each Table I cell's test RMSE
    per depth band beside the Cramer-Rao bound of its robot's simulated setup.
 
-The modules, in the order a reproduction uses them: `config` (the config and
-presets), `datasets` (the robots' data), `plan` (the runs, their configs and
+6. **Grids** (`grids`, Fig. 4): the uniform and adaptive grids drawn on real
+   and simulated frames.
+
+Each study is one `Study` record (`study`): its runs, rows, tables,
+figures, claim and report section; `studies.STUDIES` lists them once, in
+the order of the report's sections, so a new study is one module and one
+line there. The modules, in the order a reproduction uses them: `config`
+(the config and presets), `datasets` (the robots' data), `studies`
+(`plan_runs`: every study's runs, each once), `plan` (the runs' configs and
 the reuse rule), `runner` (training them, in a process pool with ``jobs``),
-the study modules above, `reproduce` (tables, figures, report; the report's
-text is `microdepth.report.text`) and `demo`.
+the study modules above, `reproduce` (runs the studies and writes the
+report; its text is `microdepth.report.text`) and `demo`.
 
 Every training run is one `microdepth.train.train` call with its own run
 folder under ``<out>/runs``; its test predictions are written next to it
@@ -41,18 +48,23 @@ test prediction of every run), ``cost.csv``, ``focus_correlation.csv``,
 
 from microdepth.experiments.config import PRESETS, ReproduceConfig
 from microdepth.experiments.demo import DemoResult, DemoSettings, run_demo
-from microdepth.experiments.plan import RunSpec, plan_runs
+from microdepth.experiments.plan import RunSpec
 from microdepth.experiments.reproduce import ReproduceResult, reproduce
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.studies import STUDIES, plan_runs
+from microdepth.experiments.study import Study, StudyContext
 
 __all__ = [
     "PRESETS",
+    "STUDIES",
     "DemoResult",
     "DemoSettings",
     "ReproduceConfig",
     "ReproduceResult",
     "RunRecord",
     "RunSpec",
+    "Study",
+    "StudyContext",
     "plan_runs",
     "reproduce",
     "run_demo",

@@ -2,16 +2,19 @@
 
 `ablation_rows` summarises its runs per (robot, split, grid) (``ablation.csv``,
 `ABLATION_COLUMNS`); `ablation_figure` draws MSE and R^2 per grid;
-`grid_claim` checks that the adaptive grid beats every uniform one.
+`grid_claim` checks that the adaptive grid beats every uniform one. `STUDY`
+is the study.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from microdepth.experiments.config import AblationSettings
+from microdepth.experiments.config import AblationSettings, ReproduceConfig
+from microdepth.experiments.plan import RunSpec
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.study import Study, StudyContext
 from microdepth.experiments.summary import (
     FIGURE_METRICS,
     count,
@@ -22,12 +25,30 @@ from microdepth.experiments.summary import (
     write_summaries,
 )
 from microdepth.report import plot_metric_bars
+from microdepth.report import text as md
 from microdepth.report.records import Claim, SeedSummary
 
-__all__ = ["ABLATION_COLUMNS", "ablation_figure", "ablation_rows", "grid_claim", "write_ablation"]
+__all__ = [
+    "ABLATION_COLUMNS",
+    "STUDY",
+    "ablation_figure",
+    "ablation_rows",
+    "ablation_runs",
+    "grid_claim",
+    "write_ablation",
+]
 
 ABLATION_KEYS = ("robot", "split", "grid")
 ABLATION_COLUMNS = summary_columns(ABLATION_KEYS)
+
+
+def ablation_runs(cfg: ReproduceConfig, robots: Sequence[str]) -> Iterator[RunSpec]:
+    """The ablation model on robot 1 with each grid, split and seed (all data)."""
+    abl = cfg.ablation
+    for grid in abl.grids:
+        for split in abl.splits:
+            for seed in abl.seeds:
+                yield RunSpec(robots[0], abl.model, grid, split, 1.0, int(seed))
 
 
 def ablation_rows(settings: AblationSettings, records: Sequence[RunRecord]) -> list[SeedSummary]:
@@ -103,3 +124,26 @@ def grid_claim(
         seeds=count(wins),
         seeds_lower=count(wins),
     )
+
+
+def _figure(ctx: StudyContext, rows: list[SeedSummary]) -> dict[str, Path]:
+    if not rows:
+        return {}
+    model, path = ctx.cfg.ablation.model, ctx.fig_dir / "ablation_grids.png"
+    return {"ablation_figure": ablation_figure(rows, model, ctx.robots[0], path)}
+
+
+def _claim(ctx: StudyContext, rows: list[SeedSummary], split: str) -> Claim | None:
+    return grid_claim(ctx.robots[0], split, ctx.cfg.ablation.model, rows, ctx.runs)
+
+
+#: The grid ablation: its runs tag ``"ablation"``.
+STUDY = Study(
+    "ablation",
+    runs=ablation_runs,
+    rows=lambda ctx: ablation_rows(ctx.cfg.ablation, ctx.runs),
+    table=lambda ctx, rows: {"ablation": write_ablation(ctx.out / "ablation.csv", rows)},
+    figure=_figure,
+    claim=_claim,
+    section=lambda ctx, rows: md.ablation_section(ctx.cfg.ablation.model, ctx.robots[0], rows),
+)

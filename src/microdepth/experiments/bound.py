@@ -7,12 +7,14 @@ runs' input, on depths dense in `N_BANDS` bands of equal width over the
 robot's depths. `bound_rows` sets the test predictions of each Table I cell
 (robot, split, method), pooled over its seeds, against it band by band
 (`microdepth.evaluate.against_bound`); `write_bound_table` writes
-``bound.csv`` (`BOUND_COLUMNS`) and `bound_figure` the figure.
+``bound.csv`` (`BOUND_COLUMNS`) and `bound_figure` the figure. `STUDY` is
+the study.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -21,14 +23,24 @@ from microdepth.data import Preprocessing
 from microdepth.evaluate import BandBound, against_bound, band_edges, input_bound
 from microdepth.experiments.config import ReproduceConfig
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.study import Study, StudyContext
 from microdepth.experiments.table1 import table_records
 from microdepth.io import read_dataset, write_csv
 from microdepth.metrics import depth_bands
 from microdepth.report import plot_bound_panels
+from microdepth.report import text as md
 from microdepth.report.records import BOUND_COLUMNS, BoundRow, RobotBound
 from microdepth.simulate import dataset_setup
 
-__all__ = ["N_BANDS", "bound_figure", "bound_rows", "robot_bounds", "write_bound_table"]
+__all__ = [
+    "N_BANDS",
+    "STUDY",
+    "BoundStudy",
+    "bound_figure",
+    "bound_rows",
+    "robot_bounds",
+    "write_bound_table",
+]
 
 #: Depth bands of the comparison, of equal width over each robot's depths.
 N_BANDS = 5
@@ -92,3 +104,31 @@ def bound_figure(
         if series:
             panels[robot] = (rb.bound, list(series.items()))
     return plot_bound_panels(panels, path, title="test RMSE per depth band against the bound")
+
+
+@dataclass(frozen=True)
+class BoundStudy:
+    """Each robot's bound (none with ``bound_depths`` 0) and every Table I cell's rows beside it."""
+
+    bounds: dict[str, RobotBound]
+    rows: list[BoundRow]
+
+
+def _rows(ctx: StudyContext) -> BoundStudy:
+    bounds = robot_bounds(ctx.cfg, ctx.datasets)
+    return BoundStudy(bounds, bound_rows(ctx.runs, bounds))
+
+
+def _figure(ctx: StudyContext, found: BoundStudy) -> dict[str, Path]:
+    png = bound_figure(found.rows, found.bounds, ctx.fig_dir / "bound.png")
+    return {} if png is None else {"bound_figure": png}
+
+
+#: Table I against the physical limit (no runs of its own).
+STUDY = Study(
+    "bound",
+    rows=_rows,
+    table=lambda ctx, found: {"bound": write_bound_table(ctx.out / "bound.csv", found.rows)},
+    figure=_figure,
+    section=lambda ctx, found: md.bound_section(list(found.bounds.values()), found.rows),
+)

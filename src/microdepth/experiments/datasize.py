@@ -3,16 +3,18 @@
 `datasize_rows` summarises its runs per (robot, split, method, fraction)
 (``datasize.csv``, `DATASIZE_COLUMNS`); `datasize_figure` draws MSE and R^2
 against the share; `datasize_claim` checks that the fused model on the
-smallest share beats ResNet50 on all of it.
+smallest share beats ResNet50 on all of it. `STUDY` is the study.
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 
-from microdepth.experiments.config import DataSizeSettings
+from microdepth.experiments.config import DataSizeSettings, ReproduceConfig
+from microdepth.experiments.plan import RunSpec
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.study import Study, StudyContext
 from microdepth.experiments.summary import (
     FIGURE_METRICS,
     count,
@@ -23,18 +25,31 @@ from microdepth.experiments.summary import (
     write_summaries,
 )
 from microdepth.report import plot_metric_curves
+from microdepth.report import text as md
 from microdepth.report.records import Claim, SeedSummary
 
 __all__ = [
     "DATASIZE_COLUMNS",
+    "STUDY",
     "datasize_claim",
     "datasize_figure",
     "datasize_rows",
+    "datasize_runs",
     "write_datasize",
 ]
 
 DATASIZE_KEYS = ("robot", "split", "method", "fraction")
 DATASIZE_COLUMNS = summary_columns(DATASIZE_KEYS)
+
+
+def datasize_runs(cfg: ReproduceConfig, robots: Sequence[str]) -> Iterator[RunSpec]:
+    """Each method of the study on robot 1 with each share of the data, split and seed."""
+    ds = cfg.datasize
+    for method in ds.methods:
+        for fraction in ds.fractions:
+            for split in ds.splits:
+                for seed in ds.seeds:
+                    yield RunSpec(robots[0], method, "adaptive", split, float(fraction), int(seed))
 
 
 def datasize_rows(settings: DataSizeSettings, records: Sequence[RunRecord]) -> list[SeedSummary]:
@@ -101,3 +116,22 @@ def datasize_claim(
         seeds=count(wins),
         seeds_lower=count(wins),
     )
+
+
+def _figure(ctx: StudyContext, rows: list[SeedSummary]) -> dict[str, Path]:
+    if not rows:
+        return {}
+    path = ctx.fig_dir / "datasize.png"
+    return {"datasize_figure": datasize_figure(rows, ctx.robots[0], path)}
+
+
+#: The training-data-size study: its runs tag ``"datasize"``.
+STUDY = Study(
+    "datasize",
+    runs=datasize_runs,
+    rows=lambda ctx: datasize_rows(ctx.cfg.datasize, ctx.runs),
+    table=lambda ctx, rows: {"datasize": write_datasize(ctx.out / "datasize.csv", rows)},
+    figure=_figure,
+    claim=lambda ctx, rows, split: datasize_claim(ctx.robots[0], split, rows, ctx.runs),
+    section=lambda ctx, rows: md.datasize_section(ctx.robots[0], rows),
+)

@@ -8,7 +8,8 @@
 - `fusion_knockout`: the fused Table I models' test MSE with their physics
   features replaced by the training mean (``fusion_knockout.csv``).
 
-Each CSV has the fields of its record (`microdepth.report.records`).
+Each CSV has the fields of its record (`microdepth.report.records`). `FOCUS`,
+`PROBE` and `KNOCKOUT` are the three studies.
 """
 
 from __future__ import annotations
@@ -26,22 +27,27 @@ from microdepth.data import frame_dataset, split_indices
 from microdepth.experiments.config import PAPER_SIZE, ReproduceConfig
 from microdepth.experiments.datasets import prepared_frames
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.study import Study, StudyContext
 from microdepth.experiments.summary import write_records
 from microdepth.io import DatasetIndex, read_dataset
 from microdepth.metrics import regression_metrics
 from microdepth.physics import extract_features, locate_robots
 from microdepth.report import plot_focus_vs_depth
+from microdepth.report import text as md
 from microdepth.report.records import FocusCorrelation, KnockoutSummary, ProbeScore
 
 __all__ = [
+    "FOCUS",
+    "KNOCKOUT",
     "PHYSICS_MEASURES",
+    "PROBE",
     "PROBE_PENALTIES",
     "FocusStudy",
+    "focus_figure",
     "focus_study",
     "fusion_knockout",
     "physics_probe",
     "ridge_fit",
-    "write_diagnostics",
 ]
 
 #: The six focus measures, in the physics features' order.
@@ -275,18 +281,39 @@ def fusion_knockout(
     ]
 
 
-def write_diagnostics(
-    out: Path,
-    focus: FocusStudy,
-    probe: Sequence[ProbeScore],
-    knockout: Sequence[KnockoutSummary],
-) -> dict[str, Path]:
-    """The three CSV files and the focus figure; name -> path."""
-    return {
+def _focus_figure(ctx: StudyContext, study: FocusStudy) -> dict[str, Path]:
+    return {"focus_vs_depth": focus_figure(study, ctx.fig_dir / "focus_vs_depth.png")}
+
+
+#: The focus measures against depth on every robot.
+FOCUS = Study(
+    "focus",
+    rows=lambda ctx: focus_study(ctx.cfg.recipe.input_size, ctx.datasets),
+    table=lambda ctx, study: {
         "focus_correlation": write_records(
-            out / "focus_correlation.csv", focus.correlations, FocusCorrelation
-        ),
-        "physics_probe": write_records(out / "physics_probe.csv", probe, ProbeScore),
-        "fusion_knockout": write_records(out / "fusion_knockout.csv", knockout, KnockoutSummary),
-        "focus_vs_depth": focus_figure(focus, out / "figures" / "focus_vs_depth.png"),
-    }
+            ctx.out / "focus_correlation.csv", study.correlations, FocusCorrelation
+        )
+    },
+    figure=_focus_figure,
+    section=lambda ctx, study: md.focus_section(study.correlations),
+)
+
+#: The linear probe of the physics features.
+PROBE = Study(
+    "probe",
+    rows=lambda ctx: physics_probe(ctx.cfg, ctx.datasets),
+    table=lambda ctx, rows: {
+        "physics_probe": write_records(ctx.out / "physics_probe.csv", rows, ProbeScore)
+    },
+    section=lambda ctx, rows: md.probe_section(rows),
+)
+
+#: The fused Table I models with their physics features knocked out.
+KNOCKOUT = Study(
+    "knockout",
+    rows=lambda ctx: fusion_knockout(ctx.runs, ctx.out, ctx.datasets),
+    table=lambda ctx, rows: {
+        "fusion_knockout": write_records(ctx.out / "fusion_knockout.csv", rows, KnockoutSummary)
+    },
+    section=lambda ctx, rows: md.knockout_section(rows),
+)

@@ -1,7 +1,9 @@
 """The runs a reproduction needs, their folders and training configs, and which may be reused.
 
 Every training run is a `RunSpec` (robot, method, grid, split, data
-fraction, seed). `plan_runs` lists the runs of every study once: a run two
+fraction, seed); each study lists its own
+(`microdepth.experiments.study.Study.runs`) and
+`microdepth.experiments.studies.plan_runs` keeps each run once: a run two
 studies share (the fused model with the adaptive grid on 100 % of robot 1
 is in all three) is trained once. `train_config` turns a spec into the
 `microdepth.train.TrainConfig` of its run: the recipe with the run's own
@@ -13,7 +15,6 @@ with the same number of epochs.
 from __future__ import annotations
 
 import dataclasses
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -26,7 +27,6 @@ from microdepth.train import TrainConfig, TrainRecordError, reusable
 __all__ = [
     "RunSpec",
     "RunState",
-    "plan_runs",
     "resolve_weights",
     "run_dir",
     "run_state",
@@ -60,47 +60,6 @@ class RunSpec:
         """Folder name, unique per run: ``<method>[_<grid>]_<split>_f<pct>_s<seed>``."""
         grid = f"_{self.grid.replace(':', '')}" if self.uses_grid else ""
         return f"{self.method}{grid}_{self.split}_f{round(self.fraction * 100):03d}_s{self.seed}"
-
-
-def plan_runs(cfg: ReproduceConfig, robots: Sequence[str]) -> dict[RunSpec, frozenset[str]]:
-    """Every run the config asks for, each once, with the studies that use it.
-
-    Parameters
-    ----------
-    cfg : ReproduceConfig
-    robots : robot labels in table order; the first is robot 1
-
-    Returns
-    -------
-    dict
-        `RunSpec` -> the studies among ``"table"``, ``"ablation"``,
-        ``"datasize"`` that use it, in the order the runs are trained
-        (Table I first, its methods in their order).
-    """
-    plan: dict[RunSpec, set[str]] = {}
-
-    def add(spec: RunSpec, study: str) -> None:
-        plan.setdefault(spec, set()).add(study)
-
-    for method in cfg.methods:
-        seeds = cfg.method_seeds.get(method, cfg.seeds)
-        n_robots = cfg.method_robots.get(method, len(robots))
-        for robot in robots[:n_robots]:
-            for split in cfg.splits:
-                for seed in seeds:
-                    add(RunSpec(robot, method, "adaptive", split, 1.0, int(seed)), "table")
-    robot1, abl, ds = robots[0], cfg.ablation, cfg.datasize
-    for grid in abl.grids:
-        for split in abl.splits:
-            for seed in abl.seeds:
-                add(RunSpec(robot1, abl.model, grid, split, 1.0, int(seed)), "ablation")
-    for method in ds.methods:
-        for fraction in ds.fractions:
-            for split in ds.splits:
-                for seed in ds.seeds:
-                    spec = RunSpec(robot1, method, "adaptive", split, float(fraction), int(seed))
-                    add(spec, "datasize")
-    return {spec: frozenset(studies) for spec, studies in plan.items()}
 
 
 def run_dir(out: Path, spec: RunSpec) -> Path:

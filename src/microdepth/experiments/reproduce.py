@@ -8,14 +8,11 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-
-from microdepth.experiments import ablation, bound, datasize, diagnostics, table1
-from microdepth.experiments.config import ABLATION_GRIDS, ReproduceConfig
-from microdepth.experiments.cost_table import model_costs, write_costs
+from microdepth.experiments.config import ReproduceConfig
 from microdepth.experiments.datasets import robot_datasets
-from microdepth.experiments.plan import plan_runs, run_dir
+from microdepth.experiments.plan import run_dir
 from microdepth.experiments.runner import (
     RunRecord,
     pending_runs,
@@ -25,21 +22,11 @@ from microdepth.experiments.runner import (
     write_predictions,
     write_runs,
 )
-from microdepth.io import atomic_write_text, read_dataset, read_frame
-from microdepth.physics.preprocess import preprocess_frame
-from microdepth.report import plot_grid_comparison
+from microdepth.experiments.studies import STUDIES, plan_runs
+from microdepth.experiments.study import StudyContext
+from microdepth.io import atomic_write_text
 from microdepth.report import text as md
-from microdepth.report.records import (
-    BoundRow,
-    Claim,
-    Invocation,
-    KnockoutSummary,
-    ModelCost,
-    ProbeScore,
-    RobotBound,
-    SeedSummary,
-)
-from microdepth.samples import real_frame_paths
+from microdepth.report.records import BoundRow, Claim, Invocation, SeedSummary
 
 try:  # not on Windows
     import resource
@@ -53,35 +40,46 @@ __all__ = ["ReproduceResult", "reproduce"]
 class ReproduceResult:
     """What `reproduce` produced.
 
-    ``runs``: every planned run; ``table``, ``ablation``, ``datasize``: the
-    studies' summaries over seeds; ``bound``: the Table I cells' test RMSE per
-    depth band beside each robot's bound; ``claims``: the paper's claims checked;
-    ``files``: name -> path of every file written; ``trained`` and
-    ``skipped``: runs trained by this call and found done; ``invocations``:
-    this call and the earlier ones on the same output folder.
+    ``runs``: every planned run; ``rows``: study name -> its rows
+    (`microdepth.experiments.studies.STUDIES`; `table`, `ablation`,
+    `datasize` and `bound` read the paper's studies from it); ``claims``: the
+    paper's claims checked; ``files``: name -> path of every file written;
+    ``trained`` and ``skipped``: runs trained by this call and found done;
+    ``invocations``: this call and the earlier ones on the same output folder.
     """
 
     out_dir: Path
     report: Path
     files: dict[str, Path] = field(default_factory=dict)
     runs: list[RunRecord] = field(default_factory=list)
-    table: list[SeedSummary] = field(default_factory=list)
-    ablation: list[SeedSummary] = field(default_factory=list)
-    datasize: list[SeedSummary] = field(default_factory=list)
-    bound: list[BoundRow] = field(default_factory=list)
+    rows: dict[str, Any] = field(default_factory=dict)
     claims: list[Claim] = field(default_factory=list)
     seconds: float = 0.0
     trained: int = 0
     skipped: int = 0
     invocations: list[Invocation] = field(default_factory=list)
 
+    @property
+    def table(self) -> list[SeedSummary]:
+        """Table I: one summary over the seeds per (robot, split, method)."""
+        found = self.rows.get("table")
+        return [] if found is None else list(found.summaries)
 
-@dataclass(frozen=True)
-class _Diagnostics:
-    focus: diagnostics.FocusStudy
-    probe: list[ProbeScore]
-    knockout: list[KnockoutSummary]
-    bounds: dict[str, RobotBound]
+    @property
+    def ablation(self) -> list[SeedSummary]:
+        """The grid ablation: one summary per (robot, split, grid)."""
+        return list(self.rows.get("ablation") or [])
+
+    @property
+    def datasize(self) -> list[SeedSummary]:
+        """The data-size study: one summary per (robot, split, method, fraction)."""
+        return list(self.rows.get("datasize") or [])
+
+    @property
+    def bound(self) -> list[BoundRow]:
+        """Each Table I cell's test RMSE per depth band beside its robot's bound."""
+        found = self.rows.get("bound")
+        return [] if found is None else list(found.rows)
 
 
 def reproduce(config: ReproduceConfig, *, command: str | None = None) -> ReproduceResult:
@@ -91,6 +89,9 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     folder under ``<out>/runs``; a finished run made with the same settings
     is reused (`microdepth.experiments.plan.run_state`) and an interrupted
     one resumes, so running the same command again continues where it stopped.
+    Then each study of `microdepth.experiments.studies.STUDIES` computes its
+    rows, writes its tables and figures, checks its claims and writes its
+    section of ``report.md``.
 
     Parameters
     ----------
@@ -118,108 +119,34 @@ def reproduce(config: ReproduceConfig, *, command: str | None = None) -> Reprodu
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "config.json", json.dumps(cfg.to_dict(), indent=2) + "\n")
     datasets = robot_datasets(cfg, out)
-    robots = list(datasets)
-    plan = plan_runs(cfg, robots)
+    plan = plan_runs(cfg, list(datasets))
     result = ReproduceResult(out_dir=out, report=out / "report.md")
     todo = pending_runs(cfg, list(plan), datasets, out)
     result.skipped = len(plan) - len(todo)
     train_all(cfg, todo, datasets, out)
     result.trained = len(todo)
     result.runs = [run_record(s, run_dir(out, s), studies) for s, studies in plan.items()]
+    result.files["runs"] = write_runs(out / "runs.csv", result.runs)
+    result.files["predictions"] = write_predictions(out / "predictions.csv", result.runs)
 
-    methods = list(dict.fromkeys(cfg.methods))
-    costs = model_costs(cfg, methods, out, datasets[robots[0]]) if methods else {}
-    diag = _Diagnostics(
-        focus=diagnostics.focus_study(cfg.recipe.input_size, datasets),
-        probe=diagnostics.physics_probe(cfg, datasets),
-        knockout=diagnostics.fusion_knockout(result.runs, out, datasets),
-        bounds=bound.robot_bounds(cfg, datasets),
-    )
-    result.table = table1.table_rows(result.runs)
-    result.bound = bound.bound_rows(result.runs, diag.bounds)
-    result.ablation = ablation.ablation_rows(cfg.ablation, result.runs)
-    result.datasize = datasize.datasize_rows(cfg.datasize, result.runs)
-    result.files.update(_write_tables(out, result, costs, diag))
-    result.files.update(_figures(cfg, out, result, datasets))
-    bound_png = bound.bound_figure(result.bound, diag.bounds, out / "figures" / "bound.png")
-    if bound_png is not None:
-        result.files["bound_figure"] = bound_png
-    result.claims = _claims(cfg, robots[0], result)
+    ctx = StudyContext(cfg, out, datasets, result.runs)
+    result.rows = {s.name: s.rows(ctx) for s in STUDIES}
+    for study in STUDIES:
+        result.files.update(study.table(ctx, result.rows[study.name]))
+    for study in STUDIES:
+        result.files.update(study.figure(ctx, result.rows[study.name]))
+    result.claims = [
+        claim
+        for split in cfg.splits
+        for study in STUDIES
+        if (claim := study.claim(ctx, result.rows[study.name], split)) is not None
+    ]
     result.seconds = time.perf_counter() - t0
     result.invocations = _log_invocation(out, result, command)
-    result.report = _write_report(cfg, result, datasets, list(costs.values()), diag, command)
+    ctx = dataclasses.replace(ctx, claims=tuple(result.claims))
+    result.report = _write_report(ctx, result, command)
     result.files["report"] = result.report
     return result
-
-
-def _write_tables(
-    out: Path, result: ReproduceResult, costs: dict[str, ModelCost], diag: _Diagnostics
-) -> dict[str, Path]:
-    """Every CSV file (and the focus figure, drawn from the same study); name -> path."""
-    return {
-        "runs": write_runs(out / "runs.csv", result.runs),
-        "predictions": write_predictions(out / "predictions.csv", result.runs),
-        "table1": table1.write_table1(out / "table1.csv", result.table, costs),
-        "ablation": ablation.write_ablation(out / "ablation.csv", result.ablation),
-        "datasize": datasize.write_datasize(out / "datasize.csv", result.datasize),
-        "cost": write_costs(out / "cost.csv", list(costs.values())),
-        "bound": bound.write_bound_table(out / "bound.csv", result.bound),
-        **diagnostics.write_diagnostics(out, diag.focus, diag.probe, diag.knockout),
-    }
-
-
-def _figures(
-    cfg: ReproduceConfig, out: Path, result: ReproduceResult, datasets: dict[str, Path]
-) -> dict[str, Path]:
-    """The figures of Table I, the ablation, the data-size study and the grids."""
-    fig_dir = out / "figures"
-    robots = list(datasets)
-    files = table1.prediction_figures(result.runs, robots, cfg.methods, cfg.splits, fig_dir)
-    if result.ablation:
-        files["ablation"] = ablation.ablation_figure(
-            result.ablation, cfg.ablation.model, robots[0], fig_dir / "ablation_grids.png"
-        )
-    if result.datasize:
-        files["datasize"] = datasize.datasize_figure(
-            result.datasize, robots[0], fig_dir / "datasize.png"
-        )
-    files["grids"] = plot_grid_comparison(
-        _overlay_frames(datasets), ABLATION_GRIDS, fig_dir / "grids.png"
-    )
-    return files
-
-
-def _overlay_frames(datasets: dict[str, Path]) -> list[tuple[str, np.ndarray]]:
-    """Frames for the grid figure, preprocessed: two real ones, then each robot near focus.
-
-    Robot 1 also defocused (at 0.6 of its largest depth); the other robots
-    near focus only, which keeps the figure small.
-    """
-    frames: list[tuple[str, np.ndarray]] = []
-    real = real_frame_paths()
-    for p in (real[0], real[-1]):
-        frames.append((f"real {p.stem}", preprocess_frame(read_frame(p), source=p).image))
-    for k, (robot, path) in enumerate(datasets.items()):
-        index = read_dataset(path)
-        z = index.depth_um
-        for target in (0.0, float(z.max()) * 0.6) if k == 0 else (0.0,):
-            i = int(np.argmin(np.abs(z - target)))
-            img = preprocess_frame(index.load(i), source=index.frame_name(i)).image
-            frames.append((f"{robot} z={z[i]:.1f} um", img))
-    return frames
-
-
-def _claims(cfg: ReproduceConfig, robot: str, result: ReproduceResult) -> list[Claim]:
-    """The paper's three headline claims on robot 1, for each split (where their runs exist)."""
-    claims = []
-    for split in cfg.splits:
-        found = (
-            table1.fusion_claim(robot, split, result.table, result.runs),
-            ablation.grid_claim(robot, split, cfg.ablation.model, result.ablation, result.runs),
-            datasize.datasize_claim(robot, split, result.datasize, result.runs),
-        )
-        claims += [c for c in found if c is not None]
-    return claims
 
 
 def _cpu_seconds() -> float:
@@ -281,18 +208,11 @@ def _log_invocation(out: Path, result: ReproduceResult, command: str | None) -> 
     return past
 
 
-def _write_report(
-    cfg: ReproduceConfig,
-    result: ReproduceResult,
-    datasets: dict[str, Path],
-    costs: list[ModelCost],
-    diag: _Diagnostics,
-    command: str | None,
-) -> Path:
-    """``report.md``: the sections of `microdepth.report.text`, in order."""
-    robots, sim = list(datasets), cfg.simulation
+def _write_report(ctx: StudyContext, result: ReproduceResult, command: str | None) -> Path:
+    """``report.md``: the header and settings, each study's section in order, the files."""
+    cfg, robots, sim = ctx.cfg, ctx.robots, ctx.cfg.simulation
     data = (
-        md.recorded_data(list(datasets.values()))
+        md.recorded_data(list(ctx.datasets.values()))
         if cfg.data
         else md.simulated_data(
             robots,
@@ -327,21 +247,7 @@ def _write_report(
             train_seconds=sum(r.train_seconds for r in result.runs),
             reduced_rows=reduced,
         ),
-        md.table1_section(robots, cfg.splits, cfg.methods, result.table),
-        md.cost_section(
-            costs, image_size=cfg.recipe.input_size, batch_size=cfg.cost.batch_size, robot=robots[0]
-        ),
-        md.prediction_figures_section(
-            [s for s in cfg.splits if f"pred_vs_true_{s}" in result.files]
-        ),
-        md.ablation_section(cfg.ablation.model, robots[0], result.ablation),
-        md.datasize_section(robots[0], result.datasize),
-        md.claims_section(result.claims),
-        md.bound_section(list(diag.bounds.values()), result.bound),
-        md.focus_section(diag.focus.correlations),
-        md.probe_section(diag.probe),
-        md.knockout_section(diag.knockout),
-        md.grids_section(),
+        *(study.section(ctx, result.rows[study.name]) for study in STUDIES),
         md.files_section(),
     ]
     return md.write_markdown(result.out_dir / "report.md", sections)

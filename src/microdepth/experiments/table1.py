@@ -2,30 +2,40 @@
 
 `table_rows` summarises the Table I runs per (robot, split, method);
 `write_table1` writes them with the methods' cost (``table1.csv``,
-`TABLE1_COLUMNS`); `prediction_figures` draws the test predictions of the
-lowest seed of each cell; `fusion_claim` checks the paper's first claim.
+`TABLE1_COLUMNS`; the cost is `microdepth.experiments.cost_table`'s);
+`prediction_figures` draws the test predictions of the lowest seed of each
+cell; `fusion_claim` checks the paper's first claim. `STUDY` is the study.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from microdepth.experiments.config import ReproduceConfig
+from microdepth.experiments.cost_table import model_costs, write_costs
+from microdepth.experiments.plan import RunSpec
 from microdepth.experiments.runner import RunRecord
+from microdepth.experiments.study import Study, StudyContext
 from microdepth.experiments.summary import count, per_seed, summarise, summary_columns
 from microdepth.io import write_csv
 from microdepth.report import plot_prediction_panels
+from microdepth.report import text as md
 from microdepth.report.records import Claim, ModelCost, SeedSummary
 
 __all__ = [
+    "STUDY",
     "TABLE1_COLUMNS",
     "TABLE1_KEYS",
+    "Table1",
     "fusion_claim",
     "prediction_figures",
     "table_records",
     "table_rows",
+    "table_runs",
     "write_table1",
 ]
 
@@ -33,6 +43,21 @@ TABLE1_KEYS = ("robot", "split", "method")
 #: The cost columns of ``table1.csv`` (parameters in millions, thop GFLOPs, frames/s).
 COST_COLUMNS = ("params_m", "gflops", "params_m_224", "gflops_224", "throughput_fps")
 TABLE1_COLUMNS = (*summary_columns(TABLE1_KEYS), *COST_COLUMNS)
+
+
+def table_runs(cfg: ReproduceConfig, robots: Sequence[str]) -> Iterator[RunSpec]:
+    """Every method of ``cfg.methods`` on its robots, splits and seeds (adaptive grid, all data).
+
+    ``cfg.method_seeds`` and ``cfg.method_robots`` reduce a method's seeds
+    and robots (the first robots).
+    """
+    for method in cfg.methods:
+        seeds = cfg.method_seeds.get(method, cfg.seeds)
+        n_robots = cfg.method_robots.get(method, len(robots))
+        for robot in robots[:n_robots]:
+            for split in cfg.splits:
+                for seed in seeds:
+                    yield RunSpec(robot, method, "adaptive", split, 1.0, int(seed))
 
 
 def table_records(records: Sequence[RunRecord]) -> list[RunRecord]:
@@ -128,3 +153,63 @@ def fusion_claim(
         seeds=count([f_s[k] < 0.4 * b_s[k] for k in both]),
         seeds_lower=count([f_s[k] < b_s[k] for k in both]),
     )
+
+
+@dataclass(frozen=True)
+class Table1:
+    """The rows of Table I: one summary per cell, and each method's cost by method."""
+
+    summaries: list[SeedSummary]
+    costs: dict[str, ModelCost]
+
+
+def _rows(ctx: StudyContext) -> Table1:
+    """Summaries of the Table I runs and each method's cost, timed on robot 1's frames."""
+    methods = list(dict.fromkeys(ctx.cfg.methods))
+    data = ctx.datasets[ctx.robots[0]]
+    costs = model_costs(ctx.cfg, methods, ctx.out, data) if methods else {}
+    return Table1(table_rows(ctx.runs), costs)
+
+
+def _tables(ctx: StudyContext, rows: Table1) -> dict[str, Path]:
+    return {
+        "table1": write_table1(ctx.out / "table1.csv", rows.summaries, rows.costs),
+        "cost": write_costs(ctx.out / "cost.csv", list(rows.costs.values())),
+    }
+
+
+def _figures(ctx: StudyContext, rows: Table1) -> dict[str, Path]:
+    cfg = ctx.cfg
+    return prediction_figures(ctx.runs, ctx.robots, cfg.methods, cfg.splits, ctx.fig_dir)
+
+
+def _claim(ctx: StudyContext, rows: Table1, split: str) -> Claim | None:
+    return fusion_claim(ctx.robots[0], split, rows.summaries, ctx.runs)
+
+
+def _section(ctx: StudyContext, rows: Table1) -> md.Lines:
+    """Table I, the methods' cost, then the prediction figures of the splits that have runs."""
+    cfg, robots = ctx.cfg, ctx.robots
+    drawn = {r.split for r in table_records(ctx.runs)}
+    return [
+        *md.table1_section(robots, cfg.splits, cfg.methods, rows.summaries),
+        *md.cost_section(
+            list(rows.costs.values()),
+            image_size=cfg.recipe.input_size,
+            batch_size=cfg.cost.batch_size,
+            robot=robots[0],
+        ),
+        *md.prediction_figures_section([s for s in cfg.splits if s in drawn]),
+    ]
+
+
+#: Table I: its runs tag ``"table"``.
+STUDY = Study(
+    "table",
+    runs=table_runs,
+    rows=_rows,
+    table=_tables,
+    figure=_figures,
+    claim=_claim,
+    section=_section,
+)
