@@ -85,7 +85,7 @@ def one_run(a: argparse.Namespace, variant: str, seed: int) -> dict[str, Any]:
         fractions=SPLIT, resume=False, progress=False, device="cpu", **spec,
     )  # fmt: skip
     result = train(cfg)
-    ev = evaluate(run, a.data_root / f"{a.set}_test", plots=False, bound=False).to_dict()
+    ev = evaluate(run, a.data_root / f"{a.set}_test", bound=False).to_dict()
     record = json.loads((run / "run.json").read_text())
     out = {
         "set": a.set, "variant": variant, "seed": seed, "frames": record["n_train"],

@@ -19,6 +19,7 @@ from microdepth.cost import measure_cost
 from microdepth.evaluate import BAND_BOUND_COLUMNS, EvalResult, evaluate, format_ratio
 from microdepth.metrics import depth_bands, regression_metrics
 from microdepth.models import create_model
+from microdepth.report import evaluation_figures
 from microdepth.simulate import list_robots, simulate_dataset
 from microdepth.train import TrainConfig, train
 
@@ -84,9 +85,7 @@ def test_evaluate_on_the_runs_test_split(
 
 
 def test_evaluate_on_a_whole_dataset(run_dir: Path, tmp_path: Path) -> None:
-    res = evaluate(
-        run_dir / "run", run_dir / "data", out_dir=tmp_path, device="cpu", plots=False, bound=False
-    )
+    res = evaluate(run_dir / "run", run_dir / "data", out_dir=tmp_path, device="cpu", bound=False)
     assert res.metrics["n"] == 48
     assert sum(b["n"] for b in res.bands) == 48
     assert res.plots == []
@@ -203,11 +202,14 @@ def simulated_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 @pytest.fixture(scope="module")
 def against(simulated_run: Path) -> EvalResult:
-    """The tiny model on all 24 frames, in two depth bands, the bound at four depths."""
-    return evaluate(
+    """The tiny model on all 24 frames, in two depth bands, the bound at four depths, drawn."""
+    res = evaluate(
         simulated_run / "run", simulated_run / "data", out_dir=simulated_run / "eval",
         device="cpu", n_bands=2, bound_depths=4,
     )  # fmt: skip
+    assert res.plots == []  # evaluate draws nothing; the report package does
+    evaluation_figures(res)
+    return res
 
 
 def test_each_band_has_its_rmse_beside_the_bound(against: EvalResult) -> None:
@@ -264,6 +266,8 @@ def test_bound_in_the_json_summary_and_plot(
     assert [list(b) for b in bound["bands"]] == [list(BAND_BOUND_COLUMNS)] * 2
     assert bound["network_input"] == {"image_size": 32, "roi_size": 96, "crop": False}
     assert len(bound["depths"]) == 4 and bound["label"] == against.bound.label  # type: ignore[union-attr]
+    names = ["pred_vs_true.png", "residual_vs_depth.png", "rmse_vs_bound.png"]
+    assert written["plots"] == [str(simulated_run / "eval" / n) for n in names]
     png = cv2.imread(str(simulated_run / "eval" / "rmse_vs_bound.png"))
     assert png is not None and png.shape[0] > 300 and png.std() > 10
     # the printed summary: one row per band, the label first
@@ -286,7 +290,7 @@ def test_recordings_get_the_nearest_simulated_robot(simulated_run: Path, tmp_pat
     (data / "simulation.json").unlink()
     res = evaluate(
         simulated_run / "run", data, out_dir=tmp_path / "eval", device="cpu", n_bands=1,
-        bound_depths=2, plots=False, photons_per_dn=7.0,
+        bound_depths=2, photons_per_dn=7.0,
     )  # fmt: skip
     comparison = res.bound
     assert comparison is not None and comparison.setup.origin == "nearest"

@@ -299,7 +299,7 @@ def test_evaluate_reports_the_refined_rmse_beside_the_network(
     manifest = tmp_path / "frames.csv"
     manifest.write_text("\n".join(rows) + "\n")
     wide = ZStackReference(ref.model, search_um=20.0)  # search the whole stack
-    res = evaluate(checkpoint, manifest, bound=False, plots=False, reference=wide,
+    res = evaluate(checkpoint, manifest, bound=False, reference=wide,
                    out_dir=tmp_path / "eval", n_bands=4)  # fmt: skip
     r = res.refined
     assert r is not None and r.refined.all()

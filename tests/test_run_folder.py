@@ -123,12 +123,12 @@ def test_1_evaluate_refuses_a_regenerated_dataset(
     assert record is not None and record.data_fingerprint is not None
     _, meta = ckpt.read_checkpoint(tmp_path / "run" / ckpt.MODEL_FILE)
     assert meta.data_fingerprint == record.data_fingerprint
-    evaluate(tmp_path / "run", plots=False, out_dir=tmp_path / "e1", device="cpu", bound=False)
+    evaluate(tmp_path / "run", out_dir=tmp_path / "e1", device="cpu", bound=False)
     # the same number of frames, other depths: the split's indices mean other frames now
     shutil.rmtree(data)
     make_blur_dataset(data, n=40, size=32, seed=1)
     with pytest.raises(InputError, match=r"is not the dataset the run was trained on"):
-        evaluate(tmp_path / "run", plots=False, out_dir=tmp_path / "e2", device="cpu", bound=False)
+        evaluate(tmp_path / "run", out_dir=tmp_path / "e2", device="cpu", bound=False)
     # and a resume on it is refused too
     with pytest.raises(ConfigError, match=r"the dataset changed since the run"):
         train(tiny_config(data, tmp_path / "run", epochs=2))

@@ -239,7 +239,7 @@ def test_mixed_precision_on_cuda(
         cfg.device, cfg.amp, cfg.epochs, cfg.head = "cuda", True, 4, head
         result = train(cfg)
         assert result.test_metrics["r2"] > 0.5, result.test_metrics
-        res = evaluate(tmp_path / head, device="cuda", plots=False, cost=True, cost_batch_size=16)
+        res = evaluate(tmp_path / head, device="cuda", cost=True, cost_batch_size=16)
         assert res.cost is not None and res.cost["device"].startswith("cuda")
         assert res.uncertainty["n_sigma"] == res.metrics["n"]
 
@@ -321,11 +321,11 @@ def test_the_data_path_is_stored_absolute(
     assert run["data"] == run["config"]["data"] == meta.data == where
     # evaluated from another folder: the run's own test split is found
     monkeypatch.chdir(tmp_path)
-    assert evaluate(tmp_path / "a" / "run", plots=False).metrics["n"] == run["n_test"]
+    assert evaluate(tmp_path / "a" / "run").metrics["n"] == run["n_test"]
     # a dataset that has moved: the message says it is the stored path, and what to do
     (tmp_path / "a" / "sim").rename(tmp_path / "moved")
     with pytest.raises(InputError, match=r"the run's stored dataset path .*sim.* --data"):
-        evaluate(tmp_path / "a" / "run", plots=False)
+        evaluate(tmp_path / "a" / "run")
 
 
 def test_a_run_that_cannot_start_leaves_no_folder(

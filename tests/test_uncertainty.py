@@ -243,7 +243,7 @@ def test_gaussian_head_is_calibrated_on_held_out_frames(blur: Path, gaussian_run
     assert meta.uncertainty.kind == "model" and meta.uncertainty.split == "val"
     run = json.loads((gaussian_run / "run.json").read_text())
     assert run["selection"] == "val_nll" and "val_nll" in run["history"][0]
-    res = evaluate(gaussian_run, blur / "fresh", device="cpu", plots=False)
+    res = evaluate(gaussian_run, blur / "fresh", device="cpu")
     u = res.uncertainty
     assert res.metrics["n"] == 80 and u["n_sigma"] == 80
     # 80 frames: the binomial spread of a 95 % coverage is about 2.4 %

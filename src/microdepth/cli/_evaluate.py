@@ -16,6 +16,7 @@ from microdepth.cli._args import (
 )
 from microdepth.cli._reference import add_reference_option, load_reference
 from microdepth.evaluate import BOUND_DEPTHS, BoundComparison, EvalResult, evaluate, format_ratio
+from microdepth.report import evaluation_figures
 from microdepth.simulate import Camera
 
 #: Camera gains the bound is computed for, e-/DN: cameras lie between 0.01 and 100.
@@ -60,6 +61,18 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=128,
         help="batch size of the --cost throughput timing (default 128)",
     )
+    _add_bound_options(p)
+    add_reference_option(
+        p,
+        help="z-stack reference of the robot (microdepth reference): also refine every frame "
+        "against it and report the refined RMSE per band beside the network's and the bound",
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.set_defaults(func=run)
+
+
+def _add_bound_options(p: argparse.ArgumentParser) -> None:
+    """``--no-bound``, ``--photons-per-dn`` and ``--bound-depths``."""
     p.add_argument(
         "--no-bound", action="store_true", help="skip the Cramer-Rao bound (it takes seconds)"
     )
@@ -77,13 +90,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         default=BOUND_DEPTHS,
         help=f"about how many depths the bound is computed at (default {BOUND_DEPTHS})",
     )
-    add_reference_option(
-        p,
-        help="z-stack reference of the robot (microdepth reference): also refine every frame "
-        "against it and report the refined RMSE per band beside the network's and the bound",
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.set_defaults(func=run)
 
 
 def _fmt(x: float) -> str:
@@ -104,7 +110,6 @@ def run(args: argparse.Namespace) -> int:
         batch_size=args.batch_size,
         device=args.device,
         n_bands=args.bands,
-        plots=not args.no_plots,
         cost=args.cost,
         cost_batch_size=args.cost_batch_size,
         progress=not args.json,
@@ -114,9 +119,32 @@ def run(args: argparse.Namespace) -> int:
         bound_depths=args.bound_depths,
         reference=load_reference(args),
     )
+    if not args.no_plots:
+        evaluation_figures(res)
     if args.json:
         print(_json.dumps(res.to_dict()))
         return 0
+    _print_accuracy(res)
+    _print_uncertainty(res)
+    if res.bound is not None:
+        _print_bound(res.bound)
+    if res.refined is not None:
+        _print_refined(res)
+    if res.cost:
+        c = res.cost
+        print(
+            f"cost: {c['params_m']:.2f} M params, {c['gflops']:.2f} GFLOPs, "
+            f"{c['throughput_fps']:.1f} frames/s at batch {c['batch_size']} FP32, "
+            f"latency {c['latency_ms']:.2f} ms/frame on {c['device']} ({c['device_name']}, "
+            f"{c['threads']} threads)"
+        )
+    for p in res.plots:
+        print(f"plot: {p}")
+    return 0
+
+
+def _print_accuracy(res: EvalResult) -> None:
+    """What was evaluated, a warning for labels beyond the trained range, the errors by band."""
     m = res.metrics
     print(f"{res.model} on {res.source}")
     beyond = res.labels_beyond_range()
@@ -131,6 +159,10 @@ def run(args: argparse.Namespace) -> int:
         f"MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  MAE {_fmt(m['mae'])} um  "
         f"R^2 {_fmt(m['r2'])}  bias {_fmt(m['bias'])} um  n={m['n']}"
     )
+
+
+def _print_uncertainty(res: EvalResult) -> None:
+    """Where sigma comes from, its calibration, the sign errors, then the errors by band."""
     u = res.uncertainty
     src = res.sigma_source
     scale, split = src.get("scale", 1.0), src.get("split", "val")
@@ -159,21 +191,6 @@ def run(args: argparse.Namespace) -> int:
         print(
             f"{band}  {b['n']:5d} {_fmt(b['mse']):>10} {_fmt(b['mae']):>10} {_fmt(b['bias']):>10}"
         )
-    if res.bound is not None:
-        _print_bound(res.bound)
-    if res.refined is not None:
-        _print_refined(res)
-    if res.cost:
-        c = res.cost
-        print(
-            f"cost: {c['params_m']:.2f} M params, {c['gflops']:.2f} GFLOPs, "
-            f"{c['throughput_fps']:.1f} frames/s at batch {c['batch_size']} FP32, "
-            f"latency {c['latency_ms']:.2f} ms/frame on {c['device']} ({c['device_name']}, "
-            f"{c['threads']} threads)"
-        )
-    for p in res.plots:
-        print(f"plot: {p}")
-    return 0
 
 
 def _nm(x: float) -> str:

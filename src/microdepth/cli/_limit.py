@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 import numpy as np
 
 from microdepth.cli._args import MIN_IMAGE_SIZE, Number, int_at_least, positive_float
 from microdepth.cli._paths import check_output_folder
 from microdepth.cli._simulate import add_optics_options
+from microdepth.report import plot_bound
 from microdepth.simulate import depth_crlb, write_bound
 
 #: Network input sides the bound is computed at: up to twice the 256 px ROI.
@@ -66,7 +68,7 @@ def run(args: argparse.Namespace) -> int:
         device=args.device,
         progress=not args.quiet,
     )
-    paths = write_bound(bound, args.out)
+    paths = [*write_bound(bound, args.out), plot_bound(bound, Path(args.out) / "limit.png")]
     s = bound.settings
     print(
         f"{s.robot}, {s.photons_per_pixel:.0f} photons per background pixel, "

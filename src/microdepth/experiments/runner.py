@@ -136,7 +136,7 @@ def train_one(spec: RunSpec, cfg: ReproduceConfig, data: Path, folder: Path) -> 
         shutil.rmtree(folder)
     train(tcfg)
     # the bound is computed once per robot for the report (`experiments.bound`), not per run
-    result = evaluate(folder, plots=False, out_dir=folder / "eval", device=tcfg.device, bound=False)
+    result = evaluate(folder, out_dir=folder / "eval", device=tcfg.device, bound=False)
     _, data_path, split = _finished_record(folder)
     index = read_dataset(data_path)
     test = np.asarray(split.test, np.int64)

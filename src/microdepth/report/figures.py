@@ -17,10 +17,11 @@ from matplotlib.figure import Figure
 from matplotlib.patches import Rectangle
 
 from microdepth._errors import ConfigError
-from microdepth.evaluate import BandBound, draw_against_bound
+from microdepth.evaluate import BandBound
 from microdepth.io import read_frame
 from microdepth.physics.grids import adaptive_grid, parse_grid, uniform_cells
 from microdepth.physics.preprocess import preprocess_frame
+from microdepth.report.accuracy import draw_against_bound
 from microdepth.simulate import DepthBound
 
 __all__ = [
@@ -368,7 +369,7 @@ def plot_bound_panels(
     Parameters
     ----------
     panels : mapping robot -> (bound, [(series label, BandBound rows), ...])
-        Each panel as `microdepth.evaluate.draw_against_bound` draws it.
+        Each panel as `microdepth.report.accuracy.draw_against_bound` draws it.
     """
     fig, axes = _metric_panels(max(len(panels), 1))
     fig.set_size_inches(5.0 * max(len(panels), 1), 4.2)

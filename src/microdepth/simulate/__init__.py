@@ -11,18 +11,14 @@ says which simulated setup a dataset's bound is for (its `simulation.json`,
 or the nearest simulated robot to real frames) and `setup_bound` computes it.
 """
 
+from microdepth.simulate._bins import BinnedBound, bin_depths, bound_per_bin, depths_in_bins
 from microdepth.simulate._camera import Camera, IlluminationField
 from microdepth.simulate._crlb import (
     NUISANCE,
-    BinnedBound,
     BoundSettings,
     DepthBound,
     DerivativeSteps,
-    bin_depths,
-    bound_per_bin,
     depth_crlb,
-    depths_in_bins,
-    plot_bound,
     write_bound,
 )
 from microdepth.simulate._dataset import RANGES, DatasetSummary, simulate_dataset
@@ -110,7 +106,6 @@ __all__ = [
     "list_robots",
     "nearest_setup",
     "occupancy_slices",
-    "plot_bound",
     "recorded_setup",
     "register_robot",
     "render",

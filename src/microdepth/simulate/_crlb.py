@@ -6,10 +6,8 @@
 and the nuisance parameters (lateral shift, in-plane rotation, lamp
 brightness), at full resolution and at the network's input (the ROI around
 the robot, area-resized to the input side as `microdepth.physics.preprocess` does).
-`bound_per_bin` summarises a bound over depth bins, to print beside the RMSE
-of an estimator (`depths_in_bins` gives depths dense in every bin,
-`bin_depths` the rule that puts a depth in a bin); `write_bound` writes the
-CSV, JSON and PNG of `microdepth limit`.
+`microdepth.simulate._bins` summarises a bound over depth bins; `write_bound` writes the
+CSV and JSON of `microdepth limit` (its figure is `microdepth.report.plot_bound`).
 """
 
 from __future__ import annotations
@@ -23,8 +21,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from matplotlib.figure import Figure
-from matplotlib.ticker import FormatStrFormatter
 from tqdm import tqdm
 
 from microdepth._errors import ConfigError
@@ -44,15 +40,10 @@ from microdepth.simulate._sample import Pose, Robot
 
 __all__ = [
     "NUISANCE",
-    "BinnedBound",
     "BoundSettings",
     "DepthBound",
     "DerivativeSteps",
-    "bin_depths",
-    "bound_per_bin",
     "depth_crlb",
-    "depths_in_bins",
-    "plot_bound",
     "write_bound",
 ]
 
@@ -265,6 +256,28 @@ def _input_fisher(
     return binned_fisher(roi_jac, roi_var, image_size)
 
 
+def _gain_field(illumination: IlluminationField | None, size: int) -> np.ndarray:
+    """The illumination gain (size, size): flat (ones) unless given."""
+    gain = np.ones((size, size)) if illumination is None else np.asarray(illumination.gain, float)
+    if gain.shape != (size, size):
+        raise ConfigError(f"illumination field is {gain.shape}, the frame ({size}, {size})")
+    return gain
+
+
+def _check_sides(size: int, roi_size: int, image_size: int | None, crop: bool, chunk: int) -> None:
+    """Refuse sides below 1 and a network input over twice the side it is resized from."""
+    if chunk < 1 or roi_size < 1 or (image_size is not None and image_size < 1):
+        raise ConfigError(
+            f"chunk, roi_size and image_size must be >= 1, got {chunk}, {roi_size}, {image_size}"
+        )
+    source_side = roi_size if crop else size
+    if image_size is not None and image_size > 2 * source_side:
+        raise ConfigError(
+            f"image_size {image_size} is more than twice the {source_side} px it is resized "
+            "from: the bound would only interpolate, at a cost that grows with its square"
+        )
+
+
 def depth_crlb(
     robot: str | Robot,
     depths_um: Sequence[float] | np.ndarray,
@@ -359,19 +372,8 @@ def depth_crlb(
         Optics.preset(preset) if optics is None else optics, cam, size=size, device=device
     )
     sample = Sample(_as_robot(robot), Pose() if pose is None else pose)
-    gain = np.ones((size, size)) if illumination is None else np.asarray(illumination.gain, float)
-    if gain.shape != (size, size):
-        raise ConfigError(f"illumination field is {gain.shape}, the frame ({size}, {size})")
-    if chunk < 1 or roi_size < 1 or (image_size is not None and image_size < 1):
-        raise ConfigError(
-            f"chunk, roi_size and image_size must be >= 1, got {chunk}, {roi_size}, {image_size}"
-        )
-    source_side = roi_size if crop else size
-    if image_size is not None and image_size > 2 * source_side:
-        raise ConfigError(
-            f"image_size {image_size} is more than twice the {source_side} px it is resized "
-            "from: the bound would only interpolate, at a cost that grows with its square"
-        )
+    gain = _gain_field(illumination, size)
+    _check_sides(size, roi_size, image_size, crop, chunk)
     render = _PoseJacobian(scope, sample, steps, names)
     centre = _robot_centre(scope, sample) if crop else (size / 2.0, size / 2.0)
     roi_size = roi_size if crop else size
@@ -414,168 +416,12 @@ def depth_crlb(
     return DepthBound(depths, known, full, known_in, full_in, fisher, fisher_in, settings)
 
 
-@dataclass(frozen=True)
-class BinnedBound:
-    """A `DepthBound` summarised over depth bins (see `bound_per_bin`).
-
-    Attributes
-    ----------
-    edges_um : (B + 1,) float64 ndarray
-    centres_um : (B,) float64 ndarray
-    counts : (B,) int64 ndarray
-        Depths of the bound in each bin.
-    known_um, full_um, input_known_um, input_full_um : (B,) float64 ndarray
-        RMS over the bin of the corresponding bound of `DepthBound`, um.
-    """
-
-    edges_um: np.ndarray
-    centres_um: np.ndarray
-    counts: np.ndarray
-    known_um: np.ndarray
-    full_um: np.ndarray
-    input_known_um: np.ndarray
-    input_full_um: np.ndarray
-
-
-def _check_edges(edges_um: Sequence[float] | np.ndarray) -> np.ndarray:
-    edges = np.asarray(edges_um, np.float64)
-    if edges.ndim != 1 or edges.size < 2 or not np.all(np.diff(edges) > 0):
-        raise ConfigError(f"edges_um must be increasing, with 2 or more edges, got {edges}")
-    return edges
-
-
-def bin_depths(
-    depths_um: Sequence[float] | np.ndarray, edges_um: Sequence[float] | np.ndarray
-) -> np.ndarray:
-    """The bin of each depth: bins ``[edges[i], edges[i + 1])``, the last one closed.
-
-    Parameters
-    ----------
-    depths_um : (N,) float
-    edges_um : (B + 1,) increasing float
-
-    Returns
-    -------
-    (N,) int64 ndarray
-        0 .. B - 1, or -1 for a depth outside ``[edges[0], edges[-1]]``.
-    """
-    edges = _check_edges(edges_um)
-    depths = np.asarray(depths_um, np.float64).ravel()
-    index = np.searchsorted(edges, depths, side="right") - 1
-    index[depths == edges[-1]] = edges.size - 2
-    index[(index < 0) | (index > edges.size - 2)] = -1
-    return index.astype(np.int64)
-
-
-def depths_in_bins(edges_um: Sequence[float] | np.ndarray, per_bin: int) -> np.ndarray:
-    """``per_bin`` depths inside each bin, evenly spaced: where to compute a bound for it.
-
-    Bin ``[a, b)`` gets the centres of its ``per_bin`` equal parts,
-    ``a + (k + 1/2) (b - a) / per_bin``, so `bound_per_bin` averages over the
-    bin evenly and no depth sits on an edge.
-
-    Returns
-    -------
-    (B * per_bin,) float64 ndarray, increasing, um.
-    """
-    edges = _check_edges(edges_um)
-    if per_bin < 1:
-        raise ConfigError(f"per_bin must be >= 1, got {per_bin}")
-    parts = (np.arange(per_bin) + 0.5) / per_bin
-    return (edges[:-1, None] + np.diff(edges)[:, None] * parts[None, :]).ravel()
-
-
-def bound_per_bin(bound: DepthBound, edges_um: Sequence[float] | np.ndarray) -> BinnedBound:
-    """The bound over depth bins: the RMS of the bound at its depths inside each bin.
-
-    An unbiased estimator reaching the bound at every depth, on frames spread
-    evenly over a bin's depths, has this RMSE in the bin: the number to print
-    beside an estimator's RMSE per bin. Bins are ``[edges[i], edges[i + 1])``,
-    the last one closed. Compute the bound on depths dense in every bin (a
-    few per bin at least); a bin holding none of them gets NaN, one holding a
-    depth where the bound diverges gets inf.
-
-    Parameters
-    ----------
-    bound : DepthBound
-    edges_um : (B + 1,) increasing float
-        Bin edges, um.
-
-    Returns
-    -------
-    BinnedBound
-    """
-    edges = _check_edges(edges_um)
-    index = bin_depths(bound.depths_um, edges)
-    n_bins = edges.size - 1
-    counts = np.array([np.sum(index == b) for b in range(n_bins)], np.int64)
-
-    def rms(values: np.ndarray) -> np.ndarray:
-        out = np.full(n_bins, np.nan)
-        for b in range(n_bins):
-            if counts[b]:
-                out[b] = math.sqrt(float(np.mean(values[index == b] ** 2)))
-        return out
-
-    return BinnedBound(
-        edges,
-        0.5 * (edges[:-1] + edges[1:]),
-        counts,
-        rms(bound.crlb_known_um),
-        rms(bound.crlb_full_um),
-        rms(bound.input_known_um),
-        rms(bound.input_full_um),
-    )
-
-
-def plot_bound(bound: DepthBound, path: str | os.PathLike[str]) -> Path:
-    """PNG of the bound against depth: pose known and unknown, both resolutions.
-
-    Top: the bounds in nm on a log axis. Bottom: each bound over the
-    full-resolution, pose-known one, which shows what the nuisance parameters
-    and the network's input cost.
-    """
-    s = bound.settings
-    fig = Figure(figsize=(6.4, 5.6), dpi=120)
-    top, bottom = fig.subplots(2, 1, sharex=True, height_ratios=(2.2, 1.0))
-    reference = bound.crlb_known_um
-    curves = [
-        (bound.crlb_known_um, f"{s.size} px, pose known", "C0", "-"),
-        (bound.crlb_full_um, f"{s.size} px, pose unknown", "C0", "--"),
-        (bound.input_known_um, f"input {s.image_size} px, pose known", "C1", "-"),
-        (bound.input_full_um, f"input {s.image_size} px, pose unknown", "C1", "--"),
-    ]
-    for values, label, colour, style in curves:
-        finite = np.isfinite(values)
-        if not np.any(finite):
-            continue
-        nm = np.where(finite, values * 1e3, np.nan)
-        top.plot(bound.depths_um, nm, style, color=colour, marker=".", label=label)
-        with np.errstate(invalid="ignore", divide="ignore"):
-            bottom.plot(bound.depths_um, values / reference, style, color=colour, marker=".")
-    top.set_yscale("log")
-    top.yaxis.set_major_formatter(FormatStrFormatter("%g"))
-    top.yaxis.set_minor_formatter(FormatStrFormatter("%g"))
-    top.set_ylabel("Cramer-Rao bound on z (nm)")
-    top.set_title(f"{s.robot}, {s.photons_per_pixel:.0f} photons per background pixel")
-    top.legend(fontsize=8)
-    bottom.set_ylabel(f"over {s.size} px known")
-    bottom.set_xlabel("depth z (um)")
-    for ax in (top, bottom):
-        ax.grid(True, which="both", alpha=0.3)
-    fig.tight_layout()
-    out = Path(path)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(out)
-    return out
-
-
 def write_bound(
     bound: DepthBound, out_dir: str | os.PathLike[str], *, stem: str = "limit"
 ) -> list[Path]:
-    """Write ``<stem>.csv`` (`DepthBound.to_rows`), ``<stem>.json`` (settings and rows)
-    and ``<stem>.png`` (`plot_bound`) into ``out_dir``; returns their paths."""
+    """Write ``<stem>.csv`` (`DepthBound.to_rows`) and ``<stem>.json`` (settings and rows)
+    into ``out_dir``; returns their paths. The figure is `microdepth.report.plot_bound`."""
     out = Path(out_dir)
     csv_path = write_csv(out / f"{stem}.csv", bound.COLUMNS, bound.to_rows())
     json_path = atomic_write_text(out / f"{stem}.json", json.dumps(bound.to_dict(), indent=1))
-    return [csv_path, json_path, plot_bound(bound, out / f"{stem}.png")]
+    return [csv_path, json_path]
