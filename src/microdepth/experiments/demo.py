@@ -21,7 +21,7 @@ from microdepth.evaluate import evaluate
 from microdepth.io import write_csv
 from microdepth.physics import feature_names, features_for_files
 from microdepth.predict import DepthEstimator, predict_files
-from microdepth.report import grid_overlay_for_file
+from microdepth.report import evaluation_figures, grid_overlay_for_file
 from microdepth.samples import real_frame_paths
 from microdepth.simulate import simulate_dataset
 from microdepth.train import TrainConfig, train
@@ -148,7 +148,7 @@ def run_demo(
     result.files["checkpoint"] = run.checkpoint
     ev = evaluate(run.checkpoint, data["heldout"], out_dir=out / "heldout", bound=False)
     result.heldout_r2, result.heldout_mse = float(ev.metrics["r2"]), float(ev.metrics["mse"])
-    for p in ev.plots:
+    for p in evaluation_figures(ev):
         result.files[p.stem] = p
     result.notes.append(
         f"held-out frames (seed {s.heldout_seed}, n={len(ev.true)}): "
