@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import importlib
 import json
 from pathlib import Path
 
@@ -19,10 +20,13 @@ import torch
 
 from microdepth._errors import ConfigError
 from microdepth.experiments import (
+    STUDIES,
     DemoSettings,
     ReproduceConfig,
     ReproduceResult,
     RunSpec,
+    Study,
+    StudyContext,
     plan_runs,
     reproduce,
     run_demo,
@@ -32,7 +36,8 @@ from microdepth.experiments.diagnostics import PROBE_PENALTIES, ridge_fit
 from microdepth.experiments.plan import resolve_weights, run_dir, run_state, train_config
 from microdepth.experiments.runner import Predictions, RunRecord, train_all
 from microdepth.experiments.summary import per_seed, summarise
-from microdepth.report.records import BOUND_COLUMNS
+from microdepth.io import write_csv
+from microdepth.report.records import BOUND_COLUMNS, Claim
 from microdepth.samples import real_frame_paths
 from microdepth.train import TrainConfig
 
@@ -79,6 +84,22 @@ class TestPlan:
         big = [s for s in plan if s.method == "resnet50"]
         assert len(cnn) == 2 * 2 * 3  # robots x splits x seeds
         assert {s.robot for s in big} == {"a"} and {s.seed for s in big} == {0}
+
+    def test_a_new_study_adds_its_runs_in_registry_order(self) -> None:
+        cfg = ReproduceConfig.preset_config(
+            "smoke",
+            methods=("physics-only",),
+            splits=("random",),
+            ablation={"grids": ()},
+            datasize={"methods": ()},
+        )
+        own = RunSpec("b", "cnn", "adaptive", "random", 0.5, 7)
+        shared = RunSpec("a", "physics-only", "adaptive", "random", 1.0, 0)
+        extra = Study("extra", runs=lambda cfg, robots: [own, shared])
+        plan = plan_runs(cfg, ["a", "b"], (*STUDIES, extra))
+        assert plan[own] == {"extra"} and plan[shared] == {"table", "extra"}
+        assert list(plan)[-1] == own  # Table I's runs first
+        assert own not in plan_runs(cfg, ["a", "b"])
 
     def test_bad_options_are_named(self) -> None:
         with pytest.raises(ConfigError, match="unknown preset"):
@@ -487,3 +508,37 @@ def test_run_demo_trains_measures_held_out_frames_and_predicts_the_real_ones(
     real = read_csv(result.files["real_depths"])
     assert [Path(r["file"]).name for r in real] == [p.name for p in real_frame_paths()]
     assert all(np.isfinite(float(r["depth_um"])) for r in real)
+
+
+def test_a_new_study_is_one_record(smoke: ReproduceResult, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A study added to the registry gets the finished runs, writes its table and section."""
+
+    def rows(ctx: StudyContext) -> list[tuple[str, float]]:
+        return [(r.run, r.mse) for r in ctx.runs if r.split == "random"]
+
+    def claim(ctx: StudyContext, found: list[tuple[str, float]], split: str) -> Claim:
+        n = str(len(found))
+        return Claim("extra", "-", split, n, True, True, n, n)
+
+    extra = Study(
+        "extra",
+        rows=rows,
+        table=lambda ctx, found: {"extra": write_csv(ctx.out / "extra.csv", ("run", "mse"), found)},
+        section=lambda ctx, found: ["## Extra", "", f"{len(found)} runs, {len(ctx.claims)}", ""],
+        claim=claim,
+    )
+    # the module, not the function the package exports under the same name
+    reproduce_module = importlib.import_module("microdepth.experiments.reproduce")
+    monkeypatch.setattr(reproduce_module, "STUDIES", (*STUDIES, extra))
+    again = reproduce(_config_of(smoke))
+    random_runs = [r for r in again.runs if r.split == "random"]
+    assert again.trained == 0 and again.rows["extra"] == [(r.run, r.mse) for r in random_runs]
+    written = read_csv(again.files["extra"])
+    assert [r["run"] for r in written] == [name for name, _ in again.rows["extra"]]
+    mse = [float(r["mse"]) for r in written]
+    np.testing.assert_allclose(mse, [m for _, m in again.rows["extra"]], rtol=1e-6)
+    assert [c.observed for c in again.claims if c.claim == "extra"] == [str(len(random_runs))] * 2
+    report = again.report.read_text()
+    n_claims = len(again.claims)
+    assert f"## Extra\n\n{len(random_runs)} runs, {n_claims}\n" in report
+    assert report.index("## Grids") < report.index("## Extra") < report.index("## Files")
