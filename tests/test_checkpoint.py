@@ -131,7 +131,7 @@ def test_older_records_are_completed_when_read(tmp_path: Path) -> None:
     est = DepthEstimator.from_checkpoint(path, device="cpu", check_frames=False)
     frame = np.random.default_rng(0).integers(0, 255, (40, 40), dtype=np.uint8)
     assert est.predict(frame).sigma_um == pytest.approx(0.6)
-    assert math.isclose(est._fallback_sigma() or 0.0, 0.6)
+    assert math.isclose(est.fallback_sigma_um or 0.0, 0.6)
 
 
 def test_metadata_is_strict_json(tmp_path: Path) -> None:

@@ -14,11 +14,11 @@ import tifffile
 import torch
 
 from microdepth import DepthEstimator
-from microdepth import predict as predict_module
 from microdepth._errors import FrameError, InputError
 from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
 from microdepth.predict import CSV_COLUMNS, FramePrediction, predict_files
+from microdepth.predict._frames import check_pool
 from microdepth.train import TrainConfig, train
 
 
@@ -271,7 +271,7 @@ def test_track_on_a_moving_robot_refuses_and_filters(sim_run: Path, sim_robot: A
     depth = np.where(ok, raw, np.nan)
     sigma = np.array([p.sigma_um for p in out])
     ref_d, ref_s = filter_series(
-        depth, sigma, t, process_noise=1.0, measurement_sigma_um=est._fallback_sigma()
+        depth, sigma, t, process_noise=1.0, measurement_sigma_um=est.fallback_sigma_um
     )
     np.testing.assert_allclose(filtered, ref_d, rtol=1e-12)
     np.testing.assert_allclose(fsigma, ref_s, rtol=1e-12)
@@ -353,10 +353,10 @@ def test_the_frame_check_thread_follows_torchs_thread_count() -> None:
     threads = torch.get_num_threads()
     try:
         torch.set_num_threads(1)
-        assert predict_module._check_thread() is None
+        assert check_pool() is None
         torch.set_num_threads(2)
-        pool = predict_module._check_thread()
-        assert pool is not None and pool is predict_module._check_thread()
+        pool = check_pool()
+        assert pool is not None and pool is check_pool()
         assert pool._max_workers == 1
     finally:
         torch.set_num_threads(threads)

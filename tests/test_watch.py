@@ -8,9 +8,9 @@ import math
 import os
 import threading
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import cv2
 import numpy as np
@@ -22,6 +22,7 @@ from microdepth._errors import ConfigError, InputError
 from microdepth._predictions import REFERENCE_COLUMNS
 from microdepth.live import CSV_COLUMNS, LiveRow, format_row, open_live_source, watch
 from microdepth.live.sources import Frame, FrameSource
+from microdepth.predict import StreamFrame
 from microdepth.reference import ZStackReference
 from microdepth.simulate import create_robot, render_scan
 from microdepth.tracking import DepthKalman, filter_series
@@ -304,10 +305,15 @@ class CountingEstimator:
         self.inner, self.events = inner, events
         self.meta, self.roi_size, self.preprocess = inner.meta, 64, False
         self.image_size = inner.image_size
+        self.reference, self.depth_range_um = None, inner.depth_range_um
 
-    def predict_detailed(self, frames: list[np.ndarray]) -> list[object]:
-        self.events.append(f"predict {frames[0].shape}")
-        return self.inner.predict_detailed(frames)
+    def stream(self, frames: Iterable[StreamFrame], **options: Any) -> Iterator[Any]:
+        def counted() -> Iterator[StreamFrame]:
+            for item in frames:
+                self.events.append(f"predict {item.image.shape}")
+                yield item
+
+        return self.inner.stream(counted(), **options)
 
 
 def test_watch_says_when_it_is_ready_after_warming_up(run_dir: Path, tmp_path: Path) -> None:

@@ -121,6 +121,13 @@ class FramePrediction:
         """Whether the depth may steer a robot (status ``ok``)."""
         return self.status == "ok"
 
+    @classmethod
+    def unusable(cls, problem: str) -> FramePrediction:
+        """The record of a frame that could not be used at all: NaN depth and
+        sigma, no robot, empty boxes, status ``error`` with ``problem``."""
+        empty = (0, 0, 0, 0)
+        return cls(_NAN, empty, False, empty, status="error", detail=problem)
+
     def __float__(self) -> float:
         return float(self.depth_um)
 

@@ -55,6 +55,16 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("--source", help="mmcore:[CONFIG] (default: the simulated microscope)")
     p.add_argument("--csv", help="CSV file to append one row per frame to")
     add_reference_option(p)
+    _add_control_options(p)
+    _add_simulator_options(p.add_argument_group("simulated microscope (without --source)"))
+    add_device_option(p)
+    add_threads_option(p)
+    p.add_argument("--quiet", action="store_true", help="print only the summary")
+    p.set_defaults(func=run)
+
+
+def _add_control_options(p: argparse.ArgumentParser) -> None:
+    """The lock's controller and filter options: gains, limits, delay, frames."""
     p.add_argument(
         "--gain",
         type=fraction,
@@ -96,7 +106,10 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         "--frames", type=positive_int, default=200, help="stop after this many frames (200)"
     )
     p.add_argument("--off", action="store_true", help="run the loop without moving (reference)")
-    sim = p.add_argument_group("simulated microscope (without --source)")
+
+
+def _add_simulator_options(sim: argparse._ArgumentGroup) -> None:
+    """The simulated microscope's options (used without --source)."""
     sim.add_argument("--robot", default="dumbbell", help="robot to simulate (dumbbell)")
     sim.add_argument(
         "--robot-scale",
@@ -124,10 +137,6 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
     sim.add_argument(
         "--seed", type=nonnegative_int, default=0, help="seed of the camera noise and drift"
     )
-    add_device_option(p)
-    add_threads_option(p)
-    p.add_argument("--quiet", action="store_true", help="print only the summary")
-    p.set_defaults(func=run)
 
 
 def _simulated(args: argparse.Namespace) -> tuple[object, object, tuple[float, float]]:

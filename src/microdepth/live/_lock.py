@@ -21,20 +21,21 @@ import numpy as np
 
 from microdepth._errors import ConfigError
 from microdepth.calibration import fallback_sigma
+from microdepth.live._estimator import LiveEstimator, LivePrediction, measure
 from microdepth.live._watch import (
+    CsvAppender,
     LiveRow,
-    Measured,
     WatchSummary,
-    _CsvAppender,
-    _depth_text,
-    _prepared,
-    _run,
     csv_columns,
+    depth_text,
+    run_rows,
+    start_live,
 )
 from microdepth.live.sources import (
     Frame,
     FrameSource,
 )
+from microdepth.predict import Streamed
 from microdepth.tracking import DepthKalman
 
 #: Columns of the CSV `lock` appends to, in order.
@@ -96,7 +97,7 @@ class LockRow(LiveRow):
 
 def format_lock_row(row: LockRow) -> str:
     """One line for a terminal: frame, time, depth +- sigma, status, stage, action."""
-    line = f"{row.frame:6d} {row.time_s:9.3f} s  {_depth_text(row.depth_um, row.sigma_um)}  "
+    line = f"{row.frame:6d} {row.time_s:9.3f} s  {depth_text(row.depth_um, row.sigma_um)}  "
     line += f"{row.status:<12} stage {row.stage_um:+9.3f} um"
     if math.isfinite(row.command_um):
         line += f" -> {row.command_um:+9.3f} um"
@@ -362,10 +363,10 @@ class LockSummary(WatchSummary):
         return ""
 
 
-def check_target(target_um: float, estimator: Any) -> None:
+def check_target(target_um: float, estimator: LiveEstimator) -> None:
     """Refuse a target outside the depth range the estimator was trained on
     (``estimator.depth_range_um``; nothing to check when it has none)."""
-    span = getattr(estimator, "depth_range_um", None)
+    span = estimator.depth_range_um
     if span is not None and not float(span[0]) <= target_um <= float(span[1]):
         raise ConfigError(
             f"target {target_um:g} um lies outside the depths the model was trained on "
@@ -376,7 +377,7 @@ def check_target(target_um: float, estimator: Any) -> None:
 
 def lock(
     source: FrameSource | str | os.PathLike[str],
-    estimator: Any,
+    estimator: LiveEstimator | str | os.PathLike[str],
     focus_lock: FocusLock,
     *,
     csv_path: str | os.PathLike[str] | None = None,
@@ -398,7 +399,7 @@ def lock(
     ``max_frames``, on Ctrl-C, or when the lock stops (``summary.stopped``);
     ``summary.failure`` says whether it held the robot.
     """
-    src, est = _prepared(source, estimator, device, max_frames, log, label)
+    src, est = start_live(source, estimator, device, max_frames, log, label)
     try:
         check_target(focus_lock.target_um, est)
     except ConfigError:
@@ -407,11 +408,11 @@ def lock(
     if focus_lock.kalman.measurement_sigma_um is None:
         focus_lock.kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     columns = csv_columns(LOCK_COLUMNS, est)
-    writer = _CsvAppender(Path(csv_path), columns) if csv_path is not None else None
+    writer = CsvAppender(Path(csv_path), columns) if csv_path is not None else None
     summary = LockSummary(csv_path=writer.path if writer else None)
 
-    def step(frame: Frame, measured: Measured, arrived: float) -> LockRow:
-        depth, sigma, status, detail, match = measured
+    def step(frame: Frame, out: Streamed[LivePrediction], arrived: float) -> LockRow:
+        depth, sigma, status, detail, match = measure(out)
         # a refined depth (a good match against the reference) is the better measurement
         z_in, sigma_in = (match[0], match[1]) if match[4] else (depth, sigma)
         fd, fs, stage, command, action = focus_lock.step(frame, z_in, sigma_in, status)
@@ -427,7 +428,7 @@ def lock(
             detail, *match, stage_um=stage, command_um=command, action=action,
         )  # fmt: skip
 
-    _run(
+    run_rows(
         src, est, step, summary, writer=writer, out=out, show=format_lock_row, on_row=on_row,
         max_frames=max_frames,
     )  # fmt: skip

@@ -19,16 +19,18 @@ import csv
 import math
 import os
 import time
-from collections.abc import Callable, Iterable
+from collections import deque
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Any
+from typing import IO, Any, TypeVar
 
 import numpy as np
 
 from microdepth._errors import ConfigError, InputError, MicrodepthError
 from microdepth._predictions import REFERENCE_COLUMNS
 from microdepth.calibration import fallback_sigma
+from microdepth.live._estimator import LiveEstimator, LivePrediction, measure
 from microdepth.live.sources import (
     FolderSource,
     Frame,
@@ -40,7 +42,7 @@ from microdepth.live.sources import (
     open_source,
     source_kind,
 )
-from microdepth.predict import DepthEstimator
+from microdepth.predict import DepthEstimator, Streamed, StreamFrame
 from microdepth.tracking import DepthKalman
 
 #: Seconds a TIFF stack must stay unchanged before `open_live_source`'s
@@ -59,13 +61,6 @@ CSV_COLUMNS = (
     "filtered_sigma_um",
     "latency_ms",
 )
-
-#: A frame's match against a z-stack reference: refined depth and sigma (um), chi2, r2 and
-#: whether it was refined (NaN and None without a reference).
-Match = tuple[float, float, float, float, "bool | None"]
-NO_MATCH: Match = (math.nan, math.nan, math.nan, math.nan, None)
-#: What `_measure` gives for one frame: depth, sigma, status, detail and the `Match`.
-Measured = tuple[float, float, str, str, Match]
 
 
 @dataclass(frozen=True)
@@ -97,6 +92,9 @@ class LiveRow:
     refined: bool | None = None
 
 
+RowT = TypeVar("RowT", bound=LiveRow)
+
+
 @dataclass
 class WatchSummary:
     """What `watch` or `lock` did.
@@ -123,7 +121,7 @@ def _fmt(value: float, spec: str) -> str:
     return "" if not math.isfinite(value) else format(value, spec)
 
 
-def _depth_text(depth: float, sigma: float) -> str:
+def depth_text(depth: float, sigma: float) -> str:
     if math.isfinite(depth) and math.isfinite(sigma):
         return f"{depth:+8.3f} +- {sigma:.3f} um"
     return f"{depth:+8.3f} um" if math.isfinite(depth) else "       - um"
@@ -131,7 +129,7 @@ def _depth_text(depth: float, sigma: float) -> str:
 
 def format_row(row: LiveRow) -> str:
     """One line for a terminal: frame, time, depth +- sigma, status, filtered depth."""
-    line = f"{row.frame:6d} {row.time_s:9.3f} s  {_depth_text(row.depth_um, row.sigma_um)}  "
+    line = f"{row.frame:6d} {row.time_s:9.3f} s  {depth_text(row.depth_um, row.sigma_um)}  "
     line += f"{row.status:<12}"
     if math.isfinite(row.filtered_depth_um):
         line += f" filtered {row.filtered_depth_um:+8.3f} +- {row.filtered_sigma_um:.3f} um"
@@ -150,7 +148,7 @@ def _csv_value(row: object, key: str) -> str | int:
     return value
 
 
-class _CsvAppender:
+class CsvAppender:
     """Append rows to a CSV, flushing each; checks an existing file's header."""
 
     def __init__(self, path: Path, columns: tuple[str, ...] = CSV_COLUMNS) -> None:
@@ -180,36 +178,9 @@ class _CsvAppender:
         self._fh.close()
 
 
-def _measure(estimator: Any, frame: Frame) -> Measured:
-    """(depth, sigma, status, detail, match) of one frame; NaN depth for a frame that cannot
-    be used; the match against the estimator's reference (`NO_MATCH` without one)."""
-    if frame.problem:
-        return math.nan, math.nan, "bad_frame", frame.problem, NO_MATCH
-    try:
-        pred = estimator.predict_detailed([frame.image])[0]
-    except MicrodepthError as exc:
-        problem = getattr(exc, "problem", None) or str(exc)
-        return math.nan, math.nan, "bad_frame", str(problem), NO_MATCH
-    depth = float(pred.depth_um)
-    sigma = getattr(pred, "sigma_um", None)
-    sigma = math.nan if sigma is None else float(sigma)
-    status = getattr(pred, "status", None)
-    if status is None:
-        status = "ok" if getattr(pred, "found", True) else "no_robot"
-    detail = str(getattr(pred, "detail", "") or "")
-    refined = getattr(pred, "refined", None)
-    if refined is None:
-        return depth, sigma, str(status), detail, NO_MATCH
-    match: Match = (
-        float(pred.refined_depth_um), float(pred.refined_sigma_um), float(pred.match_chi2),
-        float(pred.match_r2), bool(refined),
-    )  # fmt: skip
-    return depth, sigma, str(status), detail, match
-
-
-def csv_columns(base: tuple[str, ...], estimator: Any) -> tuple[str, ...]:
+def csv_columns(base: tuple[str, ...], estimator: LiveEstimator) -> tuple[str, ...]:
     """``base`` and, for an estimator with a z-stack reference, `REFERENCE_COLUMNS`."""
-    return base + (REFERENCE_COLUMNS if getattr(estimator, "reference", None) else ())
+    return base + (REFERENCE_COLUMNS if estimator.reference is not None else ())
 
 
 def warm_frame(size: int = 256) -> np.ndarray:
@@ -222,18 +193,14 @@ def warm_frame(size: int = 256) -> np.ndarray:
     return np.clip(80.0 - 45.0 * ring + noise, 0, 255).astype(np.uint8)
 
 
-def _warm_up(estimator: Any) -> None:
-    size = int(getattr(estimator, "roi_size", 256) if getattr(estimator, "preprocess", True)
-               else getattr(estimator, "image_size", 256))  # fmt: skip
+def _warm_up(estimator: LiveEstimator) -> None:
+    """Predict `warm_frame` once (a refusal still ran the path up to it)."""
+    size = estimator.roi_size if estimator.preprocess else estimator.image_size
     try:
-        estimator.predict_detailed([warm_frame(max(size, 64))])
+        for _ in estimator.stream([StreamFrame(warm_frame(max(int(size), 64)), "warm-up frame")]):
+            pass
     except MicrodepthError:
         pass  # a refusal still ran the path up to it
-
-
-def _model_name(estimator: Any) -> str:
-    spec = getattr(getattr(estimator, "meta", None), "model", None)
-    return str(getattr(spec, "name", type(estimator).__name__))
 
 
 def open_live_source(
@@ -286,33 +253,45 @@ def open_live_source(
     return open_source(spec, **options)
 
 
-def _run(
+def _arrivals(src: FrameSource, arrived: deque[tuple[Frame, float]]) -> Iterator[StreamFrame]:
+    """The source's frames for the stream, each noted with its arrival time in
+    ``arrived``; times never negative, never back in time."""
+    last_t = 0.0
+    for frame in src:
+        arrived.append((frame, time.perf_counter()))
+        last_t = max(float(frame.time_s), last_t)
+        yield StreamFrame(frame.image, frame.name, last_t, frame.problem)
+
+
+def run_rows(
     src: FrameSource,
-    estimator: Any,
-    step: Callable[[Frame, Measured, float], Any],
+    estimator: LiveEstimator,
+    step: Callable[[Frame, Streamed[LivePrediction], float], RowT],
     summary: WatchSummary,
     *,
-    writer: _CsvAppender | None,
+    kalman: DepthKalman | None = None,
+    writer: CsvAppender | None,
     out: IO[str] | None,
-    show: Callable[[Any], str],
-    on_row: Callable[[Any], None] | None,
+    show: Callable[[RowT], str],
+    on_row: Callable[[RowT], None] | None,
     max_frames: int | None,
 ) -> None:
-    """The loop `watch` and `lock` share: measure each frame, ``step`` it into a
+    """The loop `watch` and `lock` share: the source's frames one at a time through
+    the estimator's stream (filtered by ``kalman`` when given), ``step`` each into a
     row, then write, print and hand on the row; Ctrl-C ends it cleanly."""
-    handlers: list[Callable[[Any], None]] = [writer.write] if writer is not None else []
+    handlers: list[Callable[[RowT], None]] = [writer.write] if writer is not None else []
     if on_row is not None:
         handlers.append(on_row)
     if out is not None:
         handlers.insert(1, lambda row: print(show(row), file=out, flush=True))
     start = time.perf_counter()
+    arrived: deque[tuple[Frame, float]] = deque()
+    results = estimator.stream(_arrivals(src, arrived), batch_size=1, kalman=kalman)
     try:
         with src:
-            frames: Iterable[Frame] = src
-            for frame in frames:
-                arrived = time.perf_counter()
-                measured = _measure(estimator, frame)
-                row = step(frame, measured, arrived)
+            for streamed in results:
+                frame, t_arrived = arrived.popleft()
+                row = step(frame, streamed, t_arrived)
                 summary.n_frames += 1
                 summary.n_ok += row.status == "ok"
                 summary.n_bad_files += bool(frame.problem)
@@ -325,24 +304,25 @@ def _run(
     except KeyboardInterrupt:
         summary.interrupted = True
     finally:
+        results.close()  # stops reading the source
         if writer is not None:
             writer.close()
         summary.seconds = time.perf_counter() - start
 
 
-def _prepared(
+def start_live(
     source: FrameSource | str | os.PathLike[str],
-    estimator: Any,
+    estimator: LiveEstimator | str | os.PathLike[str],
     device: str,
     max_frames: int | None,
     log: IO[str] | None,
     label: str | None,
-) -> tuple[FrameSource, Any]:
+) -> tuple[FrameSource, LiveEstimator]:
     """The source and the estimator, loaded and warmed up; the ready line on ``log``."""
-    est = (
-        estimator
-        if hasattr(estimator, "predict_detailed")
-        else DepthEstimator.from_checkpoint(estimator, device=device)
+    est: LiveEstimator = (
+        DepthEstimator.from_checkpoint(estimator, device=device)
+        if isinstance(estimator, str | os.PathLike)
+        else estimator
     )
     if max_frames is not None and int(max_frames) < 1:
         raise ConfigError(f"max_frames must be at least 1, got {max_frames!r}")
@@ -353,13 +333,13 @@ def _prepared(
     if log is not None:
         spec = type(src).__name__ if isinstance(source, FrameSource) else os.fspath(source)
         what = label or spec
-        print(f"watching {what} (model {_model_name(est)}, ready)", file=log, flush=True)
+        print(f"watching {what} (model {est.meta.model.name}, ready)", file=log, flush=True)
     return src, est
 
 
 def watch(
     source: FrameSource | str | os.PathLike[str],
-    estimator: Any,
+    estimator: LiveEstimator | str | os.PathLike[str],
     *,
     track: bool = True,
     kalman: DepthKalman | None = None,
@@ -407,38 +387,27 @@ def watch(
         Counts per status and of unreadable files; ``interrupted`` after a
         Ctrl-C, which ends the watch cleanly with every row so far written.
     """
-    src, est = _prepared(source, estimator, device, max_frames, log, label)
+    src, est = start_live(source, estimator, device, max_frames, log, label)
     if track and kalman is None:
         kalman = DepthKalman(measurement_sigma_um=fallback_sigma(est.meta.uncertainty))
     if track and kalman is not None and kalman.measurement_sigma_um is None:
         kalman.measurement_sigma_um = fallback_sigma(est.meta.uncertainty)
     columns = csv_columns(CSV_COLUMNS, est)
-    writer = _CsvAppender(Path(csv_path), columns) if csv_path is not None else None
+    writer = CsvAppender(Path(csv_path), columns) if csv_path is not None else None
     summary = WatchSummary(csv_path=writer.path if writer else None)
-    last_t = [0.0]
 
-    def step(frame: Frame, measured: Measured, arrived: float) -> LiveRow:
-        depth, sigma, status, detail, match = measured
-        fd = fs = math.nan
-        t = max(float(frame.time_s), last_t[0])  # never negative, never back in time
-        last_t[0] = t
-        if track and kalman is not None:
-            good = status == "ok" and math.isfinite(depth)
-            if good and not math.isfinite(sigma) and kalman.measurement_sigma_um is None:
-                raise ConfigError(
-                    "the model gives no sigma_um and its checkpoint no validation "
-                    "error: give the filter a measurement sigma (--sigma) or --no-track"
-                )
-            fd, fs = kalman.update(depth if good else math.nan, sigma, t)
+    def step(frame: Frame, out: Streamed[LivePrediction], arrived: float) -> LiveRow:
+        depth, sigma, status, detail, match = measure(out)
+        t = float(out.frame.time_s or 0.0)  # the source's, never negative nor back in time
         latency = (time.perf_counter() - arrived) * 1e3
         return LiveRow(
-            frame.index, t, frame.name, depth, sigma, status, fd, fs, latency,
-            detail, *match,
+            frame.index, t, frame.name, depth, sigma, status, out.filtered_depth_um,
+            out.filtered_sigma_um, latency, detail, *match,
         )  # fmt: skip
 
-    _run(
-        src, est, step, summary, writer=writer, out=out, show=format_row, on_row=on_row,
-        max_frames=max_frames,
+    run_rows(
+        src, est, step, summary, kalman=kalman if track else None, writer=writer, out=out,
+        show=format_row, on_row=on_row, max_frames=max_frames,
     )  # fmt: skip
     return summary
 

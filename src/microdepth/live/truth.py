@@ -4,7 +4,7 @@
 each rendered when the reader asks for it (`SimulatedMicroscope.source`).
 
 `TrueDepthEstimator` stands where a `microdepth.predict.DepthEstimator`
-stands (``predict_detailed``, ``meta``, ``depth_range_um``) for frames of a
+stands (``stream``, ``meta``, ``depth_range_um``) for frames of a
 simulated microscope (`microdepth.live.microscope.SimulatedMicroscope`): it looks
 each image up among the frames the microscope rendered and returns the
 depth that frame was exposed at plus ``N(0, sigma_um^2)`` noise from the
@@ -16,7 +16,7 @@ of the controller alone, measured against an estimate of known error
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Sequence
+from collections.abc import Generator, Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from typing import Any, Protocol
 
@@ -25,6 +25,8 @@ import numpy as np
 from microdepth._errors import ConfigError
 from microdepth.calibration import Uncertainty
 from microdepth.live.sources import Frame, FrameSource
+from microdepth.predict import Streamed, StreamFrame, stream_frames
+from microdepth.tracking import DepthKalman
 
 __all__ = ["ScopeSource", "TrueDepthEstimator", "TruePrediction"]
 
@@ -77,6 +79,8 @@ class TruePrediction:
     ``status``: ``ok``; ``no_robot`` (the robot out of view, or an image the
     microscope did not render); ``out_of_range`` (the true depth outside
     ``depth_range_um``, as a model refuses depths it was not trained on).
+    The match fields are those of an estimator without a z-stack reference
+    (NaN, ``refined`` None).
     """
 
     depth_um: float
@@ -84,6 +88,11 @@ class TruePrediction:
     status: str
     found: bool
     detail: str = ""
+    refined_depth_um: float = math.nan
+    refined_sigma_um: float = math.nan
+    match_chi2: float = math.nan
+    match_r2: float = math.nan
+    refined: bool | None = None
 
 
 @dataclass(frozen=True)
@@ -115,6 +124,8 @@ class TrueDepthEstimator:
     """
 
     preprocess = False
+    #: No z-stack reference: the CSVs get no match columns.
+    reference: object | None = None
 
     def __init__(
         self,
@@ -134,7 +145,7 @@ class TrueDepthEstimator:
         self.depth_range_um = None if depth_range_um is None else (
             float(depth_range_um[0]), float(depth_range_um[1])
         )  # fmt: skip
-        self.image_size = int(scope.size)
+        self.image_size = self.roi_size = int(scope.size)
         name = _ModelName(f"true depth + N(0, {self.sigma_um:g} um)")
         record = Uncertainty("residual", residual_um=self.sigma_um)
         self.meta = _Meta(name, record, self.depth_range_um)
@@ -155,3 +166,20 @@ class TrueDepthEstimator:
     def predict_detailed(self, images: Sequence[Any]) -> list[TruePrediction]:
         """`predict` of each image, in order."""
         return [self.predict(image) for image in images]
+
+    def stream(
+        self,
+        frames: Iterable[StreamFrame],
+        *,
+        batch_size: int = 1,
+        kalman: DepthKalman | None = None,
+    ) -> Generator[Streamed[TruePrediction], None, None]:
+        """`predict` of each frame as it comes, through the loop of
+        `microdepth.predict.DepthEstimator.stream` (the filter optional)."""
+
+        def run(images: list[np.ndarray]) -> list[TruePrediction]:
+            return self.predict_detailed(images)
+
+        yield from stream_frames(
+            frames, lambda item: np.asarray(item.image), run, batch_size=batch_size, kalman=kalman
+        )

@@ -2,8 +2,10 @@
 
 `DepthWidget` loads a checkpoint (`microdepth.predict.DepthEstimator`),
 estimates every frame of the chosen image layer (one frame, a time series or
-a z-stack: the leading axis is the frame index) on a worker thread (napari's
-``thread_worker``) with a progress bar, then adds a shapes layer with each
+a z-stack: the leading axis is the frame index) through
+`DepthEstimator.stream` on a worker thread (napari's ``thread_worker``) with
+a progress bar (a frame that cannot be used gets status ``error`` and the
+others go on), then adds a shapes layer with each
 frame's robot box and adaptive grid (`microdepth.physics.grids.adaptive_grid` on the
 network image, mapped back to the frame through the ROI the preprocessing
 cut: a cell edge at network pixel ``x`` lies at ``roi0 + x * roi_side /
@@ -182,16 +184,17 @@ class DepthWidget(QWidget):
         self.progress.setRange(0, len(frames))
         self.progress.setValue(0)
         estimator = self.estimator
+        assert estimator is not None  # loaded above
 
         @thread_worker
         def work() -> Iterator[FrameResult]:
-            for k, frame in enumerate(frames):
-                pred = estimator.predict(frame)  # type: ignore[union-attr]
+            for out in estimator.stream(frames, batch_size=1):
+                pred = out.prediction or FramePrediction.unusable(out.problem)
                 try:
-                    box, cells = frame_grid(estimator, frame)  # type: ignore[arg-type]
+                    box, cells = frame_grid(estimator, frames[out.index])
                 except MicrodepthError:
                     box, cells = (0.0, 0.0, 0.0, 0.0), np.zeros((0, 4))
-                yield FrameResult(k, pred, box, cells)
+                yield FrameResult(out.index, pred, box, cells)
 
         self.worker = work()
         self.worker.yielded.connect(self._one_done)

@@ -1,80 +1,28 @@
-"""Prediction: depth, sigma and status of raw frames from a checkpoint, and CSV output.
+"""`DepthEstimator`: a trained model with its preprocessing, raw frames to depths.
 
-`DepthEstimator` runs exactly the path of training: the frame goes through
-`microdepth.data.prepare_frame` with the preprocessing record the checkpoint
-holds (`microdepth.physics.preprocess.preprocess_frame` with its ROI and output
-size, or a plain resize), then the model, physics branch included, in its
-inference form (`microdepth.models.inference_form`: batch norms folded into
-the convolutions, the faster memory layout; the same depths to float32
-rounding). Every prediction carries
-
-``depth_um``
-    the model's depth;
-``sigma_um``
-    its standard deviation, as the checkpoint's ``uncertainty`` record
-    says (`microdepth.calibration.calibrated_sigma`): a Gaussian head's or an
-    ensemble's own sigma calibrated on the validation split, or a point
-    model's validation RMSE;
-``status``
-    ``ok``, or why the depth should not steer a robot: ``no_robot``,
-    ``multiple``, ``cut_by_edge`` (`microdepth.physics.quality.assess_frame`, judged
-    on the raw frame before the model runs); ``no_robot`` also when the
-    physics branch's localisation (`microdepth.physics.locate_robots`) finds
-    no robot on the network image, whatever the raw frame showed, so that
-    ``ok`` always comes with ``found``; or ``out_of_range`` (the depth lies
-    beyond the training depth range stored in the checkpoint by more than
-    its sigma explains: `microdepth.physics.quality.out_of_range_status` at a tail
-    probability of 1 %). The checks apply in that order, the first refusal
-    wins. The depth and sigma are reported either way, for inspection; a
-    controller reads them only when the status is ``ok``.
-
-With a z-stack reference of the robot (``reference=``, a
-`microdepth.reference.ZStackReference`), each frame's depth is also refined
-against the stack from the network's depth (``refined_depth_um``,
-``refined_sigma_um``, ``match_chi2``, ``match_r2``, ``refined``); a poor
-match keeps the network's depth with ``refined=False``. The status is the
-network's either way.
-
-`DepthEstimator.track` runs a constant-velocity Kalman filter
-(`microdepth.tracking`) over a sequence of frames, refused frames only
-predicting.
-
-`predict_files` reads frame files, folders and TIFF stacks page by page,
-keeps every good row when some files or pages are bad and lists the bad
-ones. The records it returns live in `microdepth._predictions`; the ONNX
-export in `microdepth.export`.
+`microdepth.predict` describes what each prediction holds. Frames reach the
+model through `stream` (batches, the filter optional); `predict`,
+`predict_batch`, `track` and `microdepth.predict.predict_files` all use
+that path.
 """
 
 from __future__ import annotations
 
 import math
 import os
-import threading
-from collections.abc import Iterable, Iterator, Mapping, Sequence
-from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Generator, Iterable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
 import torch
 from torch import nn
-from tqdm import tqdm
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import ConfigError, FrameError, InputError, MicrodepthError
-from microdepth._predictions import (
-    CSV_COLUMNS,
-    REFERENCE_COLUMNS,
-    TRACK_COLUMNS,
-    BatchPrediction,
-    FailedInput,
-    FramePrediction,
-    PredictionTable,
-)
+from microdepth._errors import ConfigError, InputError, MicrodepthError
+from microdepth._predictions import BatchPrediction, FramePrediction
 from microdepth.calibration import calibrated_sigma, fallback_sigma
 from microdepth.data import PreparedFrame, prepare_frame
-from microdepth.io import list_frames, read_frame, read_tiff_page, tiff_page_count, to_gray
+from microdepth.io import to_gray
 from microdepth.models import DepthRegressor, inference_form, model_spec
 from microdepth.physics import locate_robots
 from microdepth.physics.quality import (
@@ -83,137 +31,22 @@ from microdepth.physics.quality import (
     out_of_range_status,
     range_tail_probability,
 )
+from microdepth.predict._frames import (
+    Prepared,
+    check_pool,
+    filled_frame,
+    frame_array,
+    problem_of,
+)
+from microdepth.predict._stream import Streamed, StreamFrame, stream_frames
 from microdepth.reference import ZStackReference
-from microdepth.tracking import filter_series
+from microdepth.tracking import DepthKalman
 
-__all__ = [
-    "CSV_COLUMNS",
-    "TRACK_COLUMNS",
-    "BatchPrediction",
-    "DepthEstimator",
-    "FailedInput",
-    "FramePrediction",
-    "PredictionTable",
-    "predict_files",
-]
+__all__ = ["DepthEstimator", "Frame"]
 
 _NAN = float("nan")
 #: What `DepthEstimator.predict` takes: a raw frame array, or the path of a frame file.
 Frame = np.ndarray | str | os.PathLike[str]
-
-
-@dataclass
-class _Prepared:
-    """A frame made ready for the model, with the verdict on the raw frame
-    (the frame check, still running on the side thread while ``check`` is set)."""
-
-    image: np.ndarray
-    roi: tuple[int, int, int, int]
-    shape: tuple[int, int]
-    status: str = "ok"
-    detail: str = ""
-    check: Future[tuple[str, str]] | None = None
-    frame: np.ndarray | None = None
-
-    def verdict(self) -> tuple[str, str]:
-        """Status and reason, once the check is done; a check that failed on a
-        frame the preparation could use gives ``error``."""
-        if self.check is not None:
-            try:
-                self.status, self.detail = self.check.result()
-            except MicrodepthError as exc:
-                self.status, self.detail = "error", _problem(exc)
-            self.check = None
-        return self.status, self.detail
-
-
-_CHECK_LOCK = threading.Lock()
-_CHECK_POOL: tuple[int, ThreadPoolExecutor] | None = None
-
-
-def _check_thread() -> ThreadPoolExecutor | None:
-    """This module's one worker thread for the frame check beside a frame's preparation.
-
-    None while torch runs on one thread: a caller that asked for one core
-    gets the check in line, after the preparation. A forked child (a data
-    loading worker) makes its own: the parent's thread does not exist there.
-    """
-    global _CHECK_POOL
-    if torch.get_num_threads() < 2:
-        return None
-    with _CHECK_LOCK:
-        if _CHECK_POOL is None or _CHECK_POOL[0] != os.getpid():
-            executor = ThreadPoolExecutor(1, thread_name_prefix="microdepth-check")
-            _CHECK_POOL = (os.getpid(), executor)
-        return _CHECK_POOL[1]
-
-
-def _frame_array(frame: object, source: object) -> np.ndarray:
-    """One raw frame as an array the estimator reads, or `FrameError` naming what arrived.
-
-    A str or path is read with `microdepth.io.read_frame`. An array (or a
-    nested list) must be one (H, W) or (H, W, C) frame, not empty; uint8,
-    uint16 and float pass as they are. Other integer types (a list gives
-    int64) hold 8- or 16-bit levels when their values lie in 0..255 or
-    0..65535 and are read as such; other values are refused, never scaled by
-    the dtype's maximum into a black frame.
-    """
-    if isinstance(frame, str | os.PathLike):
-        return read_frame(frame)
-    if frame is None:
-        raise FrameError(source, "got None; expected an (H, W) or (H, W, C) frame or a file path")
-    try:
-        arr = np.asarray(frame)
-    except ValueError:  # ragged nested lists
-        raise FrameError(
-            source, f"a {type(frame).__name__} that is not one rectangular array"
-        ) from None
-    if arr.ndim not in (2, 3) or arr.size == 0:
-        kind = "an empty" if arr.size == 0 else f"a {arr.ndim}-D"
-        raise FrameError(
-            source,
-            f"got {kind} {type(frame).__name__} of shape {arr.shape}; expected one (H, W) or "
-            "(H, W, C) frame",
-        )
-    if arr.dtype in (np.uint8, np.uint16) or not np.issubdtype(arr.dtype, np.integer):
-        return arr
-    lo, hi = int(arr.min()), int(arr.max())
-    for levels in (np.uint8, np.uint16):
-        if lo >= 0 and hi <= np.iinfo(levels).max:
-            return arr.astype(levels)
-    raise FrameError(
-        source,
-        f"{arr.dtype} pixels span {lo}..{hi}, outside 16-bit levels (0..65535); convert the "
-        "frame to uint8, uint16 or float",
-    )
-
-
-def _filled_frame(
-    box: tuple[int, int, int, int], shape: tuple[int, int], detail: str
-) -> tuple[str, str, bool]:
-    """Status, reason and found flag of a frame whose raw check saw no robot while the
-    localisation on the network image found one at ``box`` (frame pixels).
-
-    The raw check measures against the frame's border; a robot that fills the
-    frame is its own border, and the network image (the ROI, padded past the
-    frame) shows it reaching the frame's edge: ``cut_by_edge``, found. A box
-    clear of every border is not that case: ``no_robot``, not found, as the
-    raw check said.
-    """
-    r0, c0, r1, c1 = box
-    h, w = shape
-    if min(r0, c0) <= 0 or r1 >= h or c1 >= w:
-        why = (
-            f"the robot {box} reaches the frame's border and fills it: no background around "
-            f"it on the raw frame ({detail})"
-        )
-        return "cut_by_edge", why, True
-    return "no_robot", detail, False
-
-
-def _problem(exc: MicrodepthError) -> str:
-    """The reason of an error without the name of the file it came from."""
-    return getattr(exc, "problem", None) or str(exc)
 
 
 class DepthEstimator:
@@ -362,38 +195,38 @@ class DepthEstimator:
         q = assess_frame(gray, robot_span_px=self.robot_span_px, source=source)
         return q.status, q.message
 
-    def _prepare(self, frame: Frame, source: object) -> _Prepared:
-        frame = _frame_array(frame, source)
+    def _prepare(self, frame: Frame, source: object) -> Prepared:
+        frame = frame_array(frame, source)
         prepared = self._prepare_image(frame, source)
         if self.reference is not None:
             prepared.frame = frame
         return prepared
 
-    def _prepare_image(self, frame: np.ndarray, source: object) -> _Prepared:
+    def _prepare_image(self, frame: np.ndarray, source: object) -> Prepared:
         shape = (int(frame.shape[0]), int(frame.shape[1]))
         if not self.check_frames:
             ready = self.prepare(frame, source=source)
-            return _Prepared(ready.image, ready.roi, shape, "ok", "")
+            return Prepared(ready.image, ready.roi, shape, "ok", "")
         # The check and the preparation read the same raw frame and share
         # nothing: the check runs on a second thread meanwhile (their compiled
         # and OpenCV parts release the GIL), which takes it off the latency.
         # Its verdict is read only when the depth is reported (`_finish`), so
         # it also overlaps the localisation and the physics branch.
-        pool = _check_thread()
+        pool = check_pool()
         if pool is None:
             ready = self.prepare(frame, source=source)
             try:
                 status, detail = self.assess(frame, source=source)
             except MicrodepthError as exc:
-                status, detail = "error", _problem(exc)
-            return _Prepared(ready.image, ready.roi, shape, status, detail)
+                status, detail = "error", problem_of(exc)
+            return Prepared(ready.image, ready.roi, shape, status, detail)
         check = pool.submit(self.assess, frame, source=source)
         try:
             ready = self.prepare(frame, source=source)
         except BaseException:
             check.exception()  # let the check finish before the error goes up
             raise
-        return _Prepared(ready.image, ready.roi, shape, check=check)
+        return Prepared(ready.image, ready.roi, shape, check=check)
 
     def _run(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Depths, calibrated sigmas, robot boxes and found flags of prepared images."""
@@ -416,7 +249,7 @@ class DepthEstimator:
 
     def _finish(
         self,
-        prepared: Sequence[_Prepared],
+        prepared: Sequence[Prepared],
         depth: np.ndarray,
         sigma: np.ndarray,
         boxes: np.ndarray,
@@ -427,7 +260,7 @@ class DepthEstimator:
             status, detail = p.verdict()
             frame_box = self._to_frame(box, p.roi, p.shape)
             if status == "no_robot" and ok:
-                status, detail, ok = _filled_frame(frame_box, p.shape, detail)
+                status, detail, ok = filled_frame(frame_box, p.shape, detail)
             elif status == "ok" and not ok:
                 status = "no_robot"
                 detail = (
@@ -506,6 +339,59 @@ class DepthEstimator:
         """`predict_batch` as a list of `FramePrediction`."""
         return list(self.predict_batch(frames))
 
+    def stream(
+        self,
+        frames: Iterable[Frame | StreamFrame],
+        *,
+        batch_size: int = 32,
+        kalman: DepthKalman | None = None,
+    ) -> Generator[Streamed[FramePrediction], None, None]:
+        """Predict frames as they come, ``batch_size`` at a time; the filter optional.
+
+        Parameters
+        ----------
+        frames : iterable of frames, paths or StreamFrame
+            Raw (H, W) or (H, W, C) frames (a list, a ``(N, H, W)`` array, a
+            generator, a live source's frames) or frame files; a
+            `StreamFrame` adds the frame's name in messages, its time for
+            the filter, or the problem of a frame that could not be read.
+        batch_size : int
+            Prepared frames run through the model at once; nothing is read
+            ahead of a full batch (1: each result before the next frame is
+            asked for, as a control loop needs).
+        kalman : DepthKalman, optional
+            Updated with each frame in turn at its ``time_s``: an ``ok``
+            depth with its sigma, any other frame only predicting. The
+            prediction's ``filtered_depth_um``, ``filtered_sigma_um`` and
+            ``time_s`` are set too.
+
+        Yields
+        ------
+        Streamed
+            One per frame, in order: its `FramePrediction`, or None with the
+            problem of a frame that could not be read or prepared (the
+            others go on).
+
+        Raises
+        ------
+        ConfigError
+            For a batch size below 1, or an ``ok`` depth without a sigma for
+            a filter without ``measurement_sigma_um``.
+        """
+
+        def prepare(item: StreamFrame) -> Prepared:
+            return self._prepare(item.image, item.source)
+
+        def run(ready: list[Prepared]) -> list[FramePrediction]:
+            return self._finish(ready, *self._run(np.stack([p.image for p in ready])))
+
+        for out in stream_frames(frames, prepare, run, batch_size=batch_size, kalman=kalman):
+            if kalman is not None and out.prediction is not None:
+                out.prediction.filtered_depth_um = out.filtered_depth_um
+                out.prediction.filtered_sigma_um = out.filtered_sigma_um
+                out.prediction.time_s = out.time_s
+            yield out
+
     def track(
         self,
         frames: Iterable[Frame],
@@ -517,11 +403,11 @@ class DepthEstimator:
     ) -> list[FramePrediction]:
         """Predict a sequence of frames and filter the depths over time.
 
-        A constant-velocity Kalman filter (`microdepth.tracking.filter_series`)
-        takes each ``ok`` frame's depth and sigma; a refused frame (any
-        other status, or a frame that cannot be used at all, reported with
-        status ``error``) only predicts. The filter is causal: each filtered
-        depth uses the frames up to its own.
+        A constant-velocity Kalman filter (`microdepth.tracking.DepthKalman`,
+        through `stream`) takes each ``ok`` frame's depth and sigma; a
+        refused frame (any other status, or a frame that cannot be used at
+        all, reported with status ``error``) only predicts. The filter is
+        causal: each filtered depth uses the frames up to its own.
 
         Parameters
         ----------
@@ -544,55 +430,40 @@ class DepthEstimator:
             One per frame, with the raw ``depth_um`` / ``sigma_um`` and the
             filtered ``filtered_depth_um`` / ``filtered_sigma_um`` and ``time_s``.
         """
-        if batch_size < 1:
-            raise ConfigError(f"batch_size must be at least 1, got {batch_size!r}")
-        preds: list[FramePrediction] = []
-        pending: list[_Prepared | FramePrediction] = []
+        clock = None if times is None else np.asarray(times, np.float64)
+        step = float(kalman.get("frame_interval_s", 1.0))
+        kalman.setdefault("measurement_sigma_um", self.fallback_sigma_um)
+        kf = DepthKalman(process_noise, **kalman)
 
-        def flush() -> None:
-            ready = [p for p in pending if isinstance(p, _Prepared)]
-            done: Iterator[FramePrediction] = iter(())
-            if ready:
-                images = np.stack([p.image for p in ready])
-                done = iter(self._finish(ready, *self._run(images)))
-            for p in pending:
-                preds.append(next(done) if isinstance(p, _Prepared) else p)
-            pending.clear()
+        def timed() -> Iterator[StreamFrame]:
+            for i, frame in enumerate(frames):
+                if clock is not None and (clock.ndim != 1 or i >= clock.size):
+                    raise InputError(
+                        f"times has shape {clock.shape}, fewer than the frames (frame {i} has "
+                        "none); give one per frame"
+                    )
+                t = step * float(i) if clock is None else float(clock[i])
+                yield StreamFrame(frame, f"frame {i}", t)
 
-        for i, frame in enumerate(frames):
-            try:
-                pending.append(self._prepare(frame, f"frame {i}"))
-            except MicrodepthError as exc:
-                problem = _problem(exc)
-                nan_box = (0, 0, 0, 0)
-                pending.append(
-                    FramePrediction(_NAN, nan_box, False, nan_box, status="error", detail=problem)
-                )
-            if len(pending) >= batch_size:
-                flush()
-        flush()
-        if not preds:
-            return preds
-        depth = np.asarray([p.depth_um if p.ok else _NAN for p in preds], np.float64)
-        sigma = np.asarray([p.sigma_um for p in preds], np.float64)
-        if times is None:
-            step = float(kalman.get("frame_interval_s", 1.0))
-            t = step * np.arange(len(preds), dtype=np.float64)
-        else:
-            t = np.asarray(times, np.float64)
-            if t.shape != (len(preds),):
-                raise InputError(
-                    f"times has shape {t.shape}, expected ({len(preds)},), one per frame"
-                )
-        kalman.setdefault("measurement_sigma_um", self._fallback_sigma())
-        fd, fs = filter_series(depth, sigma, t, process_noise=process_noise, **kalman)
-        for p, d, s, ti in zip(preds, fd, fs, t, strict=True):
-            p.filtered_depth_um, p.filtered_sigma_um, p.time_s = float(d), float(s), float(ti)
+        preds = []
+        for out in self.stream(timed(), batch_size=batch_size, kalman=kf):
+            pred = out.prediction or FramePrediction.unusable(out.problem)
+            pred.filtered_depth_um, pred.filtered_sigma_um = (
+                out.filtered_depth_um,
+                (out.filtered_sigma_um),
+            )
+            pred.time_s = out.time_s
+            preds.append(pred)
+        if preds and clock is not None and clock.shape != (len(preds),):
+            raise InputError(
+                f"times has shape {clock.shape}, expected ({len(preds)},), one per frame"
+            )
         return preds
 
-    def _fallback_sigma(self) -> float | None:
-        """The validation RMSE, for measurements whose sigma is unknown
-        (`microdepth.calibration.fallback_sigma`)."""
+    @property
+    def fallback_sigma_um(self) -> float | None:
+        """The validation RMSE, um, for measurements whose sigma is unknown
+        (`microdepth.calibration.fallback_sigma`; None when the checkpoint has none)."""
         return fallback_sigma(self.meta.uncertainty)
 
     def _range_refusal(self, depth: float, sigma: float) -> str | None:
@@ -624,98 +495,3 @@ class DepthEstimator:
         row0, row1 = (min(max(v, 0), h) for v in rows)
         col0, col1 = (min(max(v, 0), w) for v in cols)
         return row0, col0, row1, col1
-
-
-def _frames_of(path: Path) -> Iterator[tuple[int | None, np.ndarray | FailedInput]]:
-    """(frame index, frame) of a file: one for an image, one per page for a TIFF stack.
-
-    A frame that cannot be read comes as a `FailedInput` in its place (index
-    None when the file as a whole cannot be read), so the other pages go on.
-    """
-    try:
-        if path.suffix.lower() not in (".tif", ".tiff"):
-            yield 0, read_frame(path)
-            return
-        n_pages = tiff_page_count(path)
-    except MicrodepthError as exc:
-        yield None, FailedInput(str(path), None, _problem(exc))
-        return
-    for page in range(n_pages):
-        try:
-            frame = read_tiff_page(path, page)
-        except MicrodepthError as exc:
-            yield page, FailedInput(str(path), page, _problem(exc))
-            continue
-        yield page, frame
-
-
-def predict_files(
-    estimator: DepthEstimator,
-    inputs: Sequence[str | os.PathLike[str]],
-    *,
-    batch_size: int = 32,
-    progress: bool = False,
-    track: bool = False,
-    fps: float = 1.0,
-    process_noise: float = 10.0,
-) -> PredictionTable:
-    """Predict every frame of the given files, folders and TIFF stacks (page by page).
-
-    A file or page that cannot be read or prepared is recorded in ``failed``
-    (a `FailedInput`: file, page, problem) and the others go on. With
-    ``track`` the frames, in the order given, are one recording at ``fps``
-    frames per second, filtered by `DepthEstimator.track`'s Kalman filter
-    (``time_s``, ``filtered_depth_um``, ``filtered_sigma_um`` columns; a
-    failed file or page is a gap in time).
-    """
-    if not (math.isfinite(fps) and fps > 0):
-        raise ConfigError(f"fps must be a positive number of frames per second, got {fps!r}")
-    files = list_frames(inputs)
-    if not files:
-        raise InputError(f"no frame files found in {[str(p) for p in inputs]}")
-    extra = REFERENCE_COLUMNS if estimator.reference is not None else ()
-    table = PredictionTable(columns=CSV_COLUMNS + extra + (TRACK_COLUMNS if track else ()))
-    pending: list[tuple[str, int, _Prepared]] = []
-    preds: list[FramePrediction] = []
-    positions: list[int] = []  # place of each predicted frame in the recording
-
-    def flush() -> None:
-        if pending:
-            prepared = [p for _, _, p in pending]
-            images = np.stack([p.image for p in prepared])
-            for (name, idx, _), pred in zip(
-                pending, estimator._finish(prepared, *estimator._run(images)), strict=True
-            ):
-                table.add(name, idx, pred)
-                preds.append(pred)
-            pending.clear()
-
-    position = -1
-    for path in tqdm(files, desc="predict", unit="file", disable=not progress):
-        for idx, frame in _frames_of(Path(path)):
-            position += 1
-            if isinstance(frame, FailedInput):
-                table.failed.append(frame)
-                continue
-            assert idx is not None
-            try:
-                ready = estimator._prepare(frame, f"{path} frame {idx}")
-            except MicrodepthError as exc:
-                table.failed.append(FailedInput(str(path), idx, _problem(exc)))
-                continue
-            pending.append((str(path), idx, ready))
-            positions.append(position)
-            if len(pending) >= batch_size:
-                flush()
-    flush()
-    if track and preds:
-        t = np.asarray(positions, np.float64) / fps
-        depth = np.asarray([p.depth_um if p.ok else _NAN for p in preds], np.float64)
-        sigma = np.asarray([p.sigma_um for p in preds], np.float64)
-        fallback = estimator._fallback_sigma()
-        fd, fs = filter_series(
-            depth, sigma, t, process_noise=process_noise, measurement_sigma_um=fallback
-        )
-        for row, (ti, d, s) in enumerate(zip(t, fd, fs, strict=True)):
-            table.add_track(row, float(ti), float(d), float(s))
-    return table
