@@ -17,8 +17,9 @@ from microdepth import DepthEstimator
 from microdepth._errors import FrameError, InputError
 from microdepth.data import FrameDataset
 from microdepth.io import read_dataset
-from microdepth.predict import CSV_COLUMNS, FramePrediction, predict_files
+from microdepth.predict import CSV_COLUMNS, FramePrediction, StreamFrame, predict_files
 from microdepth.predict._frames import check_pool
+from microdepth.tracking import DepthKalman, filter_series
 from microdepth.train import TrainConfig, train
 
 
@@ -472,3 +473,46 @@ def test_a_robot_filling_the_frame_is_cut_by_edge_and_status_agrees_with_found(
     filled = est.predict(far)
     assert (filled.status, filled.found) == ("cut_by_edge", True), filled.detail
     assert filled.box == (0, 0, 48, 48) and "fills it" in filled.detail
+
+
+def test_the_stream_predicts_in_batches_in_order_and_reads_no_frame_ahead(
+    sim_run: Path, sim_robot: Any
+) -> None:
+    """`DepthEstimator.stream` gives `predict_batch`'s predictions in input order, a bad
+    frame in its place without a prediction; with ``batch_size=1`` each result comes
+    before the next frame is read (what a control loop needs)."""
+    est = DepthEstimator.from_checkpoint(sim_run, device="cpu")
+    frames = list(sim_robot.frames(np.linspace(1.5, 4.5, 5), seed=3))
+    bad = np.zeros((4,), np.uint8)  # 1-D: not a frame
+    read: list[int] = []
+
+    def source() -> Any:
+        for k, frame in enumerate([*frames[:2], bad, *frames[2:]]):
+            read.append(k)
+            yield frame
+
+    seen = []
+    for out in est.stream(source(), batch_size=1):
+        seen.append((out.index, len(read)))
+    assert seen == [(k, k + 1) for k in range(6)]
+    outs = list(est.stream([*frames[:2], bad, *frames[2:]], batch_size=2))
+    assert [o.index for o in outs] == list(range(6))
+    assert outs[2].prediction is None and "1-D" in outs[2].problem
+    want = est.predict_batch(frames)
+    got = [o.prediction for o in outs if o.prediction is not None]
+    np.testing.assert_allclose([p.depth_um for p in got], want.depth_um, rtol=1e-5, atol=1e-5)
+    assert [p.status for p in got] == want.status
+    # with a filter: each frame updates it at its time, the bad one only predicting
+    kalman = DepthKalman(1.0, measurement_sigma_um=est.fallback_sigma_um)
+    items = [StreamFrame(f, time_s=0.1 * k) for k, f in enumerate([*frames[:2], bad])]
+    filtered = list(est.stream(items, kalman=kalman))
+    ref_d, ref_s = filter_series(
+        [p.depth_um if p.ok else np.nan for p in [*got[:2]]] + [np.nan],
+        [p.sigma_um for p in got[:2]] + [np.nan],
+        [0.0, 0.1, 0.2],
+        process_noise=1.0,
+        measurement_sigma_um=est.fallback_sigma_um,
+    )
+    np.testing.assert_allclose([o.filtered_depth_um for o in filtered], ref_d, rtol=1e-6)
+    np.testing.assert_allclose([o.filtered_sigma_um for o in filtered], ref_s, rtol=1e-6)
+    assert filtered[1].prediction is not None and filtered[1].prediction.time_s == 0.1
