@@ -13,7 +13,7 @@ from collections.abc import Generator, Iterable
 from typing import Protocol
 
 from microdepth.calibration import Uncertainty
-from microdepth.predict import Streamed, StreamFrame
+from microdepth.predict import Streamed, StreamFrame, StreamPrediction
 from microdepth.tracking import DepthKalman
 
 __all__ = [
@@ -34,16 +34,11 @@ NO_MATCH: Match = (math.nan, math.nan, math.nan, math.nan, None)
 Measured = tuple[float, float, str, str, Match]
 
 
-class LivePrediction(Protocol):
+class LivePrediction(StreamPrediction, Protocol):
     """What watch and the lock read of one frame's prediction
-    (`microdepth.predict.FramePrediction`, or a stand-in's)."""
+    (`microdepth.predict.FramePrediction`, or a stand-in's): the filter's fields
+    (`microdepth.predict.StreamPrediction`), the reason and the reference match."""
 
-    @property
-    def depth_um(self) -> float: ...
-    @property
-    def sigma_um(self) -> float: ...
-    @property
-    def status(self) -> str: ...
     @property
     def detail(self) -> str: ...
     @property

@@ -62,7 +62,7 @@ from microdepth._predictions import (
 )
 from microdepth.predict._estimator import DepthEstimator, Frame
 from microdepth.predict._files import predict_files
-from microdepth.predict._stream import Streamed, StreamFrame, stream_frames
+from microdepth.predict._stream import Streamed, StreamFrame, StreamPrediction, stream_frames
 
 __all__ = [
     "CSV_COLUMNS",
@@ -74,6 +74,7 @@ __all__ = [
     "FramePrediction",
     "PredictionTable",
     "StreamFrame",
+    "StreamPrediction",
     "Streamed",
     "predict_files",
     "stream_frames",

@@ -22,12 +22,12 @@ from microdepth._errors import ConfigError, MicrodepthError
 from microdepth.predict._frames import problem_of
 from microdepth.tracking import DepthKalman
 
-__all__ = ["StreamFrame", "Streamed", "stream_frames"]
+__all__ = ["StreamFrame", "StreamPrediction", "Streamed", "stream_frames"]
 
 _NAN = float("nan")
 
 
-class Measured(Protocol):
+class StreamPrediction(Protocol):
     """What the filter reads of a prediction."""
 
     @property
@@ -38,8 +38,8 @@ class Measured(Protocol):
     def status(self) -> str: ...
 
 
-P = TypeVar("P", bound=Measured)
-P_co = TypeVar("P_co", bound=Measured, covariant=True)
+P = TypeVar("P", bound=StreamPrediction)
+P_co = TypeVar("P_co", bound=StreamPrediction, covariant=True)
 R = TypeVar("R")
 
 
