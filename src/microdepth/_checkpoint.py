@@ -688,10 +688,27 @@ def load_model(
     spec = meta.model
     if expect is not None and resolve_model_name(expect) != spec.name:
         raise CheckpointError(p, f"holds a {spec.name} model, not {resolve_model_name(expect)}")
+    return rebuild_model(tensors, spec, source=p), meta
+
+
+def rebuild_model(
+    tensors: dict[str, torch.Tensor], spec: ModelSpec, *, source: object = "checkpoint"
+) -> Any:
+    """The model ``spec`` describes with the ``model.`` ``tensors`` loaded, in eval mode, CPU.
+
+    What `load_model` does once the file is read; a training run builds its
+    best model from the weights it holds in memory this way.
+
+    Raises
+    ------
+    CheckpointError
+        ``spec`` names no architecture this microdepth builds, or the
+        tensors do not fit it (``source`` named).
+    """
     try:
         model = build_model(spec.to_dict())
     except ConfigError as exc:
-        raise CheckpointError(p, f"cannot rebuild its architecture: {exc}") from None
-    load_model_state(model, tensors, source=p)
+        raise CheckpointError(source, f"cannot rebuild its architecture: {exc}") from None
+    load_model_state(model, tensors, source=source)
     model.eval()
-    return model, meta
+    return model

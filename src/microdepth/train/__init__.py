@@ -40,10 +40,12 @@ run is resumed only with the settings it was started with
 written, and ``resume=False`` replaces the earlier run, saying so. The run
 folder is made once the inputs (data, weights) have been read.
 
-The run reads as its stages (`microdepth.train._stages`): data set-up,
-build or resume, then per epoch one pass over the training frames,
-validation and saving, and at the end the sigma's calibration, the test
-split and ``run.json``. The single-model and ensemble runs share them.
+One object owns a run (`microdepth.train._run.TrainingRun`): its config,
+data, fit state, device and place in a distributed run, with one method per
+stage: data set-up, build or resume, the epochs (per epoch one pass over the
+training frames, validation, the best weights kept in memory, saving), and
+the finish (the sigma's calibration, the test split, the final checkpoint
+and ``run.json``), one finish for single models and ensembles alike.
 
 Distributed data parallel: launch with ``torchrun --nproc-per-node N
 -m microdepth train ...``. ``batch_size`` is the *global* batch, split
@@ -62,7 +64,8 @@ from microdepth.train._record import (
     changed_settings,
     reusable,
 )
-from microdepth.train._stages import RunResult, robot_span_px
+from microdepth.train._run import RunResult
+from microdepth.train._setup import robot_span_px
 from microdepth.train._trainer import train
 
 __all__ = [

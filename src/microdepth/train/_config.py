@@ -185,6 +185,15 @@ class TrainConfig:
         assert size is not None
         return size
 
+    @property
+    def member_seed(self) -> int:
+        """The seed of initialisation and shuffling: ``init_seed``, else ``seed``.
+
+        An ensemble's members get ``init_seed`` ``seed + k``; the split always
+        follows ``seed``.
+        """
+        return self.seed if self.init_seed is None else self.init_seed
+
     def uses_default_budget(self) -> bool:
         """Whether `resolved` gives this config the recipe's CPU time limit."""
         return (
