@@ -357,3 +357,50 @@ def test_training_leaves_the_callers_random_state_alone(
     assert first.best_val_mse == second.best_val_mse
     wa, wb = _weights(first.checkpoint), _weights(second.checkpoint)
     assert all(torch.equal(wa[k], wb[k]) for k in wa)
+
+
+def test_member_seed_is_the_init_seed_else_the_seed() -> None:
+    assert TrainConfig(seed=5).member_seed == 5
+    assert TrainConfig(seed=5, init_seed=9).member_seed == 9
+    assert TrainConfig(seed=5, init_seed=0).member_seed == 0
+
+
+def test_the_best_epoch_is_kept_in_memory_while_later_epochs_train_on(
+    blur_data: Path,
+    tmp_path: Path,
+    tiny_config: Callable[..., TrainConfig],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Epoch 2 of 3 scores best: the finished model.safetensors holds exactly the weights a
+    2-epoch run of the same seed ends with, and the finish never reads the file back."""
+    import microdepth.train._run as run_module
+
+    real_validate = run_module.validate
+    scripted = iter([3.0, 1.0, 2.0])
+
+    def scripted_validate(*args: object, **kwargs: object) -> dict[str, float]:
+        scores = real_validate(*args, **kwargs)  # type: ignore[arg-type]
+        return {**scores, "val_mse": next(scripted)}
+
+    real_read = ckpt.read_checkpoint
+
+    def no_best_read(path: object) -> object:
+        assert Path(str(path)).name != ckpt.MODEL_FILE, "the best model was read back"
+        return real_read(path)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(run_module, "validate", scripted_validate)
+    monkeypatch.setattr(ckpt, "read_checkpoint", no_best_read)
+    result = train(tiny_config(blur_data, tmp_path / "three", epochs=3))
+    monkeypatch.undo()
+    assert result.best_epoch == 2 and [h["val_mse"] for h in result.history] == [3.0, 1.0, 2.0]
+
+    two = train(tiny_config(blur_data, tmp_path / "two", epochs=2))
+    kept, meta = ckpt.read_checkpoint(result.checkpoint)
+    after_two, _ = ckpt.read_checkpoint(two.run_dir / ckpt.LAST_FILE)
+    last_of_three, _ = ckpt.read_checkpoint(result.run_dir / ckpt.LAST_FILE)
+    names = sorted(kept)
+    assert names and all(k.startswith("model.") for k in names)
+    assert all(torch.equal(kept[k], after_two[k]) for k in names)
+    assert not all(torch.equal(kept[k], last_of_three[k]) for k in names)
+    assert meta.epoch == 2 and meta.metrics is not None and len(meta.metrics.history) == 2
+    assert meta.uncertainty.n > 0  # fitted at the finish, on the validation frames
