@@ -1,7 +1,7 @@
 """What a recipe does during the epochs: budget, schedule, EMA, target scale, augmentation.
 
 `Regime` is the per-run state of a `microdepth.train._recipe.Recipe`; the
-epochs of `microdepth.train._stages` call it around every optimizer step.
+epochs of `microdepth.train._run.TrainingRun` call it around every optimizer step.
 For the ``paper`` recipe every one of its steps is the identity, so that
 recipe trains exactly as the project always did.
 

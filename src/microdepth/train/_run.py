@@ -157,12 +157,12 @@ class TrainingRun:
             self.train_members()
             return self.finish()
         self.prepare_data()
-        fit = self.build_or_resume()
+        self.build_or_resume()
+        # the run folder is made over only once the inputs (data, weights) were read
         replace_earlier_run(self.run_dir, self.dist, resume=self.cfg.resume)
         if self.saved is not None and self.dist.main:
             print(f"resuming {self.run_dir} after epoch {self._done()}", file=sys.stderr)
         self.fit()
-        assert fit is self.fit_state
         return self.finish()
 
     # ------------------------------------------------------------------ data
