@@ -144,7 +144,7 @@ def test_the_shipped_generalist_loads_and_names_no_machine_path():
     path = pretrained_path()
     assert path.stat().st_size < 8 * 2**20
     with safe_open(str(path), framework="pt") as fh:
-        assert not any(k.startswith("optimizer.") for k in fh.keys())  # noqa: SIM118
+        assert not any(k.startswith("optimizer.") for k in fh.keys())
     meta = ckpt.read_checkpoint(path)[1]
     texts = [meta.data or "", *(str(v) for v in (meta.config or {}).values())]
     assert not [t for t in texts if os.sep in t]
@@ -198,7 +198,9 @@ def test_held_out_split():
         (np.linspace(-3, 3, MIN_STACK_FRAMES), True, "no robot in view"),
     ],
 )
-def test_a_stack_calibration_cannot_use_is_refused_with_the_reason(tmp_path, depths, blank, message):
+def test_a_stack_calibration_cannot_use_is_refused_with_the_reason(
+    tmp_path, depths, blank, message
+):
     path = _stack(tmp_path, [3.0] * len(depths), blank=blank)
     index = read_dataset(path, z_step_um=0.25)
     index.depth_um[:] = depths  # the depths a stage could report
