@@ -94,7 +94,7 @@ class TestReference:
         torch.testing.assert_close(as_float, as_u8, rtol=1e-4, atol=1e-4)
 
     def test_gaussian_taps_are_normalised_sigma_one(self) -> None:
-        taps = np.array(gaussian_taps())
+        taps = gaussian_taps().numpy()
         assert taps.size == 9 and taps.sum() == pytest.approx(1.0)
         np.testing.assert_allclose(taps, cv2.getGaussianKernel(9, 1.0).ravel(), rtol=1e-12)
 

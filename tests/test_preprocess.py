@@ -13,7 +13,6 @@ import scipy.signal
 from microdepth._errors import FrameError
 from microdepth.io import read_frame
 from microdepth.physics.preprocess import (
-    _ring,
     _wiener,
     background_level,
     background_plane,
@@ -34,6 +33,7 @@ from microdepth.physics.preprocess import (
     to_uint8,
     wiener,
 )
+from microdepth.physics.threshold import _ring
 from microdepth.samples import real_frame_paths
 
 

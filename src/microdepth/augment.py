@@ -29,6 +29,7 @@ All randomness comes from an explicit `torch.Generator`, one draw per frame.
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -38,7 +39,7 @@ import numpy as np
 import torch
 
 from microdepth._errors import ConfigError, InputError
-from microdepth.physics.focus import separable_filter
+from microdepth.physics.gaussian import gaussian_taps, separable_filter
 
 __all__ = [
     "DIHEDRAL_VARIANTS",
@@ -211,12 +212,6 @@ def _lag1(taps: np.ndarray) -> float:
     return float((taps[1:] * taps[:-1]).sum() / (taps * taps).sum())
 
 
-def _sampled_gaussian(sigma: float) -> np.ndarray:
-    radius = max(1, math.ceil(4 * sigma))
-    x = np.arange(-radius, radius + 1, dtype=np.float64)
-    return np.exp(-(x**2) / (2 * sigma**2))
-
-
 def noise_kernel(corr: float) -> torch.Tensor:
     """1-D Gaussian taps whose separable smoothing of white noise gives lag-1 correlation ``corr``.
 
@@ -232,12 +227,21 @@ def noise_kernel(corr: float) -> torch.Tensor:
         raise ConfigError(f"corr must be in [0, 1), got {corr}")
     if corr == 0:
         return torch.ones(1, dtype=torch.float64)
+    return torch.from_numpy(_noise_taps(float(corr)).copy())
+
+
+@functools.lru_cache(maxsize=128)
+def _noise_taps(corr: float) -> np.ndarray:
+    """The taps of `noise_kernel` for ``0 < corr < 1``, float64, read-only (shared)."""
     lo, hi = 0.05, 50.0  # lag-1 correlation grows with sigma from ~0 to ~1
     for _ in range(80):
         mid = 0.5 * (lo + hi)
-        lo, hi = (mid, hi) if _lag1(_sampled_gaussian(mid)) < corr else (lo, mid)
-    taps = _sampled_gaussian(0.5 * (lo + hi))
-    return torch.from_numpy(taps / np.sqrt((taps * taps).sum()))
+        below = _lag1(gaussian_taps(mid, normalise=False).numpy()) < corr
+        lo, hi = (mid, hi) if below else (lo, mid)
+    taps = gaussian_taps(0.5 * (lo + hi), normalise=False).numpy()
+    out = taps / np.sqrt((taps * taps).sum())
+    out.flags.writeable = False
+    return out
 
 
 def correlated_noise(

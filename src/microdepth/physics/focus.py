@@ -15,7 +15,8 @@ images, maxima and histograms through one scatter over the pixels.
 Definitions (docs/design.md): intensities in [0, 255] (a float frame in [0, 1] is
 scaled by 255); borders reflected without repeating the edge pixel (OpenCV's
 reflect-101); Gaussian 9 taps, sigma 1, normalised; Laplacian the 5-point
-stencil; Sobel 3x3.
+stencil; Sobel 3x3. The Gaussian's taps come from
+`microdepth.physics.gaussian.gaussian_taps` (also this module's name).
 
 ==============  ==============================================  =====================
 name            per-pixel map                                   pooled per cell
@@ -31,7 +32,6 @@ max_gradient    sqrt(Gx^2 + Gy^2)                               max
 
 from __future__ import annotations
 
-import math
 import warnings
 from typing import NamedTuple
 
@@ -40,6 +40,8 @@ import torch
 import torch.nn.functional as F
 
 from microdepth.physics import _kernels
+from microdepth.physics.gaussian import gaussian_taps as gaussian_taps
+from microdepth.physics.gaussian import separable_filter as separable_filter
 
 #: Metric names in feature order (the last axis of every feature tensor).
 METRICS = ("entropy", "log", "tenengrad", "brenner", "gray_variance", "max_gradient")
@@ -49,13 +51,10 @@ _GAUSS_SIGMA = 1.0
 _GAUSS_RADIUS = 4
 _PAD = _GAUSS_RADIUS + 1  # Gaussian radius plus one for the Laplacian / Sobel ring
 _SCALE = 255.0
-
-
-def gaussian_taps(sigma: float = _GAUSS_SIGMA, radius: int = _GAUSS_RADIUS) -> list[float]:
-    """Sampled, normalised 1-D Gaussian of ``2 * radius + 1`` taps (centre first half)."""
-    w = [math.exp(-(k * k) / (2.0 * sigma * sigma)) for k in range(-radius, radius + 1)]
-    total = sum(w)
-    return [v / total for v in w]
+#: The smoothing's taps, float64: as Python floats for the torch code, as an array for the kernel.
+_TAP_VALUES: list[float] = gaussian_taps(_GAUSS_SIGMA, _GAUSS_RADIUS).tolist()
+_TAPS = np.array(_TAP_VALUES, np.float64)
+_TAPS.flags.writeable = False
 
 
 class FocusMaps(NamedTuple):
@@ -85,16 +84,6 @@ class Partition(NamedTuple):
     col_edges: torch.Tensor
     block_cell: torch.Tensor
     num_cells: int
-
-
-def separable_filter(images: torch.Tensor, taps: torch.Tensor) -> torch.Tensor:
-    """``(B, 1, H, W)`` images through 1-D ``taps`` (odd length, centred) along rows,
-    then columns; borders reflected (reflect-101). Same shape out; ``taps`` in the
-    images' dtype and device."""
-    r = (taps.numel() - 1) // 2
-    padded = F.pad(images, (r, r, r, r), mode="reflect")
-    out = F.conv2d(padded, taps.view(1, 1, 1, -1))
-    return F.conv2d(out, taps.view(1, 1, -1, 1))
 
 
 def as_float_frames(frames: torch.Tensor | np.ndarray) -> torch.Tensor:
@@ -153,7 +142,7 @@ def focus_maps(frames: torch.Tensor) -> FocusMaps:
     if h <= _PAD or w <= _PAD:
         raise ValueError(f"frames: need more than {_PAD} pixels per side, got {(h, w)}")
     p = F.pad(frames[:, None] * _SCALE, (_PAD, _PAD, _PAD, _PAD), mode="reflect")[:, 0]
-    t = gaussian_taps()
+    t = _TAP_VALUES
     r = _GAUSS_RADIUS
     # Separable Gaussian over the padded frame; the result keeps a one-pixel
     # ring, which equals reflect-101 padding of the smoothed frame because the
@@ -322,98 +311,135 @@ def _block_areas(row_edges: torch.Tensor, col_edges: torch.Tensor, width: int) -
     return torch.stack([a.reshape(b, -1) for a in areas], dim=1)
 
 
-def _cell_histograms(
-    lv: torch.Tensor,
-    rseg: torch.Tensor,
-    cseg: torch.Tensor,
-    flat_cells: torch.Tensor,
-    blocks: tuple[int, int],
-    slots: int,
-    n_cells: int,
-) -> torch.Tensor:
+class _Blocks(NamedTuple):
+    """Where each pixel and block of a batch goes, for pooling: a `Partition` on a device.
+
+    ``rseg`` (B, H) and ``cseg`` (B, W): the row and column block of each
+    pixel; ``flat_rows`` (B * H,): ``frame * R + row block`` of each row;
+    ``flat_cells`` (B * R * C,): ``frame * slots + cell`` of each block,
+    frame-major, where ``slots = num_cells + 1`` (the last slot collects the
+    blocks of no cell).
+    """
+
+    row_edges: torch.Tensor
+    col_edges: torch.Tensor
+    rseg: torch.Tensor
+    cseg: torch.Tensor
+    flat_rows: torch.Tensor
+    flat_cells: torch.Tensor
+    n_rb: int
+    n_cb: int
+    slots: int
+    n_cells: int
+
+
+def _blocks(partition: Partition, shape: tuple[int, int, int], dev: torch.device) -> _Blocks:
+    """The `_Blocks` of a partition of (B, H, W) frames ``shape``, on ``dev``."""
+    b, h, w = shape
+    row_edges = partition.row_edges.to(dev)
+    col_edges = partition.col_edges.to(dev)
+    block_cell = partition.block_cell.to(dev)
+    n_rb, n_cb = block_cell.shape[1], block_cell.shape[2]
+    slots = partition.num_cells + 1
+    frame_ids = torch.arange(b, device=dev)[:, None]
+    rseg = _segment_index(row_edges, h)  # (B, H)
+    cseg = _segment_index(col_edges, w)  # (B, W)
+    flat_rows = (rseg + frame_ids * n_rb).reshape(-1)
+    flat_cells = (block_cell.reshape(b, n_rb * n_cb) + frame_ids * slots).reshape(-1)
+    return _Blocks(
+        row_edges, col_edges, rseg, cseg, flat_rows, flat_cells, n_rb, n_cb, slots, slots - 1
+    )
+
+
+def _cell_histograms(lv: torch.Tensor, blk: _Blocks) -> torch.Tensor:
     """Normalised 256-bin histograms of each cell, ``(B, n_cells, 256)`` float64.
 
-    ``lv`` (B, H, W) int32 gray levels 0-255; ``rseg`` (B, H) and ``cseg``
-    (B, W) the row and column block of each pixel; ``flat_cells`` the slot
-    of each of the (R, C) ``blocks`` of every frame, frame-major. One
-    histogram per block (a single bincount), then summed into cells.
+    ``lv`` (B, H, W) int32 gray levels 0-255. One histogram per block (a
+    single bincount), then summed into cells.
     """
     b = lv.shape[0]
-    n_rb, n_cb = blocks
+    n_rb, n_cb = blk.n_rb, blk.n_cb
     frame_ids = torch.arange(b, device=lv.device)[:, None]
-    row_off = ((frame_ids * n_rb + rseg) * (n_cb * 256)).to(torch.int32)  # (B, H)
-    col_off = (cseg * 256).to(torch.int32)  # (B, W)
+    row_off = ((frame_ids * n_rb + blk.rseg) * (n_cb * 256)).to(torch.int32)  # (B, H)
+    col_off = (blk.cseg * 256).to(torch.int32)  # (B, W)
     bins = (row_off[:, :, None] + col_off[:, None, :]).add_(lv)
     block_hist = torch.bincount(bins.reshape(-1), minlength=b * n_rb * n_cb * 256)
     block_hist = block_hist.view(b * n_rb * n_cb, 256).to(torch.float64)
-    hist = block_hist.new_zeros((b * slots, 256)).index_add_(0, flat_cells, block_hist)
-    hist = hist.view(b, slots, 256)[:, :n_cells]
+    hist = block_hist.new_zeros((b * blk.slots, 256)).index_add_(0, blk.flat_cells, block_hist)
+    hist = hist.view(b, blk.slots, 256)[:, : blk.n_cells]
     return hist / hist.sum(-1, keepdim=True).clamp(min=1.0)
+
+
+def _cell_sums(
+    maps: FocusMaps, x: torch.Tensor, levels: torch.Tensor | None, blk: _Blocks
+) -> torch.Tensor:
+    """Per-cell sums, ``(B, n_cells, K)`` float64: of the LoG, Tenengrad and
+    Brenner maps, (for float frames) of the centred intensity and its square,
+    then the cell's pixel count and its count of defined Brenner pixels.
+
+    Rows through one vectorised index_add per map, columns on the small
+    per-row-block result. The gray-level moments come exactly from the
+    histograms when the frames are 8-bit; otherwise the intensity is centred
+    on the first pixel and summed in float64 so the variance keeps its digits
+    and a constant frame gives exactly zero.
+    """
+    b, _, w = x.shape
+    n_rb, n_cb = blk.n_rb, blk.n_cb
+    summed = [maps.log, maps.tenengrad, maps.brenner]
+    per_row = [_row_segments(m, blk.flat_rows, n_rb, "sum").to(torch.float64) for m in summed]
+    if levels is None:
+        centred = (x - x[:, :1, :1]).to(torch.float64)
+        per_row += [
+            _row_segments(m, blk.flat_rows, n_rb, "sum") for m in (centred, centred * centred)
+        ]
+    n_sums = len(per_row)
+    sums = _col_sums(torch.stack(per_row, dim=1), blk.col_edges)  # (B, n_sums, R, C)
+    per_block = torch.cat(
+        (sums.reshape(b, n_sums, n_rb * n_cb), _block_areas(blk.row_edges, blk.col_edges, w)), 1
+    )
+    per_cell = per_block.new_zeros((b * blk.slots, n_sums + 2))
+    per_cell.index_add_(0, blk.flat_cells, per_block.transpose(1, 2).reshape(-1, n_sums + 2))
+    return per_cell.view(b, blk.slots, n_sums + 2)[:, : blk.n_cells]
+
+
+def _cell_maxima(gradient: torch.Tensor, blk: _Blocks) -> torch.Tensor:
+    """Maximum of a (B, H, W) map over each cell, ``(B, n_cells)``: rows as in
+    `_cell_sums`, then the small per-row-block maxima to blocks and cells."""
+    b, _, w = gradient.shape
+    row_max = _row_segments(gradient, blk.flat_rows, blk.n_rb, "amax")  # (B, R, W)
+    block_max = row_max.new_zeros((b, blk.n_rb, blk.n_cb))
+    block_max.scatter_reduce_(2, blk.cseg[:, None, :].expand(b, blk.n_rb, w), row_max, "amax")
+    cell_max = block_max.new_zeros((b * blk.slots,))
+    cell_max.scatter_reduce_(0, blk.flat_cells, block_max.reshape(-1), "amax")
+    return cell_max.view(b, blk.slots)[:, : blk.n_cells]
 
 
 def _focus_features(
     x: torch.Tensor, levels: torch.Tensor | None, partition: Partition
 ) -> torch.Tensor:
+    """`focus_features` in torch of (B, H, W) float32 frames in [0, 1] (``levels``:
+    the same frames' uint8 values, when they were 8-bit): (B, N, 6) float32."""
     b, h, w = x.shape
-    dev = x.device
-    row_edges, col_edges, block_cell, n_cells = (
-        partition.row_edges.to(dev),
-        partition.col_edges.to(dev),
-        partition.block_cell.to(dev),
-        partition.num_cells,
-    )
-    n_rb, n_cb = block_cell.shape[1], block_cell.shape[2]
-    slots = n_cells + 1  # the last slot collects blocks that belong to no cell
-    frame_ids = torch.arange(b, device=dev)[:, None]
-    rseg = _segment_index(row_edges, h)  # (B, H)
-    cseg = _segment_index(col_edges, w)  # (B, W)
-    flat_rows = (rseg + frame_ids * n_rb).reshape(-1)
-
+    blk = _blocks(partition, (b, h, w), x.device)
     maps = focus_maps(x)
-
-    # Sums: rows through one vectorised index_add per map, columns on the
-    # small per-row-block result. The gray-level moments come exactly from
-    # the histograms below when the frames are 8-bit; otherwise the
-    # intensity is centred on the first pixel and summed in float64 so the
-    # variance keeps its digits and a constant frame gives exactly zero.
-    summed = [maps.log, maps.tenengrad, maps.brenner]
-    per_row = [_row_segments(m, flat_rows, n_rb, "sum").to(torch.float64) for m in summed]
-    if levels is None:
-        centred = (x - x[:, :1, :1]).to(torch.float64)
-        per_row += [_row_segments(m, flat_rows, n_rb, "sum") for m in (centred, centred * centred)]
-    n_sums = len(per_row)
-    sums = _col_sums(torch.stack(per_row, dim=1), col_edges)  # (B, n_sums, R, C)
-    per_block = torch.cat(
-        (sums.reshape(b, n_sums, n_rb * n_cb), _block_areas(row_edges, col_edges, w)), 1
-    )
-    flat_cells = (block_cell.reshape(b, n_rb * n_cb) + frame_ids * slots).reshape(-1)  # (B*R*C,)
-    per_cell = per_block.new_zeros((b * slots, n_sums + 2))
-    per_cell.index_add_(0, flat_cells, per_block.transpose(1, 2).reshape(-1, n_sums + 2))
-    per_cell = per_cell.view(b, slots, n_sums + 2)[:, :n_cells]
+    per_cell = _cell_sums(maps, x, levels, blk)
     s_log, s_ten, s_bren = per_cell[..., 0], per_cell[..., 1], per_cell[..., 2]
     count, count_b = per_cell[..., -2], per_cell[..., -1]
     safe = count.clamp(min=1.0)
-
-    # Maximum: rows as above, then the small per-row-block maxima to blocks and cells.
-    row_max = _row_segments(maps.gradient, flat_rows, n_rb, "amax")  # (B, R, W)
-    block_max = row_max.new_zeros((b, n_rb, n_cb))
-    block_max.scatter_reduce_(2, cseg[:, None, :].expand(b, n_rb, w), row_max, "amax")
-    cell_max = block_max.new_zeros((b * slots,))
-    cell_max.scatter_reduce_(0, flat_cells, block_max.reshape(-1), "amax")
-    cell_max = cell_max.view(b, slots)[:, :n_cells]
+    cell_max = _cell_maxima(maps.gradient, blk)
 
     if levels is None:
         lv = torch.round(x * _SCALE).clamp_(0, 255).to(torch.int32)
     else:
         lv = levels.reshape(b, h, w).to(torch.int32)
-    prob = _cell_histograms(lv, rseg, cseg, flat_cells, (n_rb, n_cb), slots, n_cells)
+    prob = _cell_histograms(lv, blk)
     entropy = -(prob * torch.log2(torch.where(prob > 0, prob, torch.ones_like(prob)))).sum(-1)
 
     if levels is None:
         mean_i = per_cell[..., 3] / safe
         variance = (per_cell[..., 4] / safe - mean_i * mean_i).clamp(min=0.0)
     else:  # exact moments of the 8-bit values, on the [0, 1] scale
-        v = torch.arange(256, dtype=torch.float64, device=dev) / _SCALE
+        v = torch.arange(256, dtype=torch.float64, device=x.device) / _SCALE
         mean_i = prob @ v
         variance = (prob @ (v * v) - mean_i * mean_i).clamp(min=0.0)
 
@@ -430,10 +456,6 @@ def _focus_features(
         dim=-1,
     )
     return features.masked_fill((count == 0)[..., None], 0.0).to(torch.float32)
-
-
-_TAPS = np.asarray(gaussian_taps(), np.float64)
-_TAPS.flags.writeable = False
 
 
 def _fused_features(x: torch.Tensor, partition: Partition) -> torch.Tensor:

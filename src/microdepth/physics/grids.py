@@ -29,7 +29,13 @@ import torch
 
 from microdepth._errors import ConfigError
 from microdepth.physics.focus import Partition
-from microdepth.physics.preprocess import Threshold, scale_box, working_threshold
+from microdepth.physics.threshold import (
+    LOCALISATION,
+    LocalisationSettings,
+    Threshold,
+    scale_box,
+    working_threshold,
+)
 
 __all__ = [
     "AdaptiveGrid",
@@ -122,13 +128,18 @@ def localise(
     frame: np.ndarray,
     *,
     expand: float = 1.2,
-    blur_sigma: float = 1.5,
-    close_px: int = 7,
-    min_area_fraction: float = 0.002,
+    blur_sigma: float = LOCALISATION.blur_sigma,
+    close_px: int = LOCALISATION.close_px,
+    min_area_fraction: float = LOCALISATION.min_area_fraction,
     low_fraction: float = 0.4,
-    working_size: int = 128,
+    working_size: int = LOCALISATION.working_size,
 ) -> Localisation:
     """Find the robot: Gaussian blur, Otsu on the deviation from the background, largest contour.
+
+    The defaults of ``blur_sigma``, ``close_px``, ``min_area_fraction`` and
+    ``working_size`` are those of `microdepth.physics.threshold.LOCALISATION`;
+    ``blur_sigma`` and ``close_px`` are scaled to the working size
+    (`microdepth.physics.threshold.LocalisationSettings`).
 
     Parameters
     ----------
@@ -157,13 +168,13 @@ def localise(
     arr = np.asarray(frame)
     if arr.ndim != 2:
         raise ValueError(f"frame: expected one (H, W) frame, got shape {arr.shape}")
+    settings = LocalisationSettings(blur_sigma, close_px, min_area_fraction, working_size)
     h, w = arr.shape
     whole = (0, 0, h, w)
     # The box needs no pixel precision: work at about 128 px, which also
     # averages the noise down (and is several times faster).
-    thr, f = working_threshold(arr, working_size, blur_sigma=blur_sigma)
-    if f > 1:
-        close_px = max(1, round(close_px / f) | 1)
+    thr, f = working_threshold(arr, settings.working_size, blur_sigma=settings.blur_sigma)
+    close_px = settings.closing_at(f)
     if not thr.significant:
         return Localisation(whole, False, None, thr.level)
     mask = _hysteresis(thr, low_fraction)
@@ -176,7 +187,7 @@ def localise(
     if not contours:
         return Localisation(whole, False, None, thr.level)
     largest = max(contours, key=cv2.contourArea)
-    if cv2.contourArea(largest) < min_area_fraction * mask.size:
+    if cv2.contourArea(largest) < settings.min_area_fraction * mask.size:
         return Localisation(whole, False, None, thr.level)
     c0, r0, bw, bh = cv2.boundingRect(largest)
     contour_box = scale_box((r0, c0, r0 + bh, c0 + bw), f, mask.shape, (h, w))

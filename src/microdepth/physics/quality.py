@@ -58,10 +58,15 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from scipy import special
 
 from microdepth._errors import ConfigError, FrameError
-from microdepth.physics.preprocess import scale_box, working_threshold
+from microdepth.physics._range import RANGE_TAIL, out_of_range_status, range_tail_probability
+from microdepth.physics.threshold import (
+    LOCALISATION,
+    LocalisationSettings,
+    scale_box,
+    working_threshold,
+)
 
 __all__ = [
     "FRAME_STATUSES",
@@ -239,18 +244,15 @@ def _wide_blur(image: np.ndarray, sigma: float) -> np.ndarray:
 
 def _regions(
     frame: np.ndarray,
+    settings: LocalisationSettings,
     *,
-    blur_sigma: float,
-    close_px: int,
     neck_fraction: float,
     noise_multiple: float,
     min_level_dn: float,
-    working_size: int,
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, float, bool, int]:
     """Region masks and their strong (Otsu) parts at working size, largest first."""
-    thr, f = working_threshold(frame, working_size, blur_sigma=blur_sigma)
-    if f > 1:
-        close_px = max(1, round(close_px / f) | 1)
+    thr, f = working_threshold(frame, settings.working_size, blur_sigma=settings.blur_sigma)
+    close_px = settings.closing_at(f)
     if not thr.significant:
         return [], thr.level, thr.noise, False, f
     strong = thr.mask > 0
@@ -320,15 +322,15 @@ def _frame_regions(
 def assess_frame(
     frame: np.ndarray,
     *,
-    min_area_fraction: float = 0.002,
+    min_area_fraction: float = LOCALISATION.min_area_fraction,
     robot_fraction: float = 0.25,
     edge_margin_px: int = 0,
     noise_multiple: float = 3.0,
     min_level_dn: float = 2.0,
-    blur_sigma: float = 1.5,
-    close_px: int = 7,
+    blur_sigma: float = LOCALISATION.blur_sigma,
+    close_px: int = LOCALISATION.close_px,
     neck_fraction: float = 0.07,
-    working_size: int = 128,
+    working_size: int = LOCALISATION.working_size,
     robot_span_px: float | None = None,
     centre_fraction: float = 0.35,
     source: object = "frame",
@@ -361,7 +363,9 @@ def assess_frame(
         at least ``max(noise_multiple * noise, min_level_dn)`` DN.
     blur_sigma, close_px, working_size
         As in `microdepth.physics.grids.localise`: blur (px), closing side (px; two
-        regions closer than about this are one), working frame side.
+        regions closer than about this are one), working frame side; the
+        defaults, with ``min_area_fraction``'s, are those of
+        `microdepth.physics.threshold.LOCALISATION`.
     robot_span_px : float, optional
         The most room one robot takes, frame pixels (from training frames,
         `FrameQuality.span_px`). Out of focus some robots show as separate
@@ -399,37 +403,27 @@ def assess_frame(
     arr = np.asarray(frame)
     if arr.ndim != 2:
         raise FrameError(source, f"expected one (H, W) gray frame, got shape {arr.shape}")
-    if not 0.0 < robot_fraction <= 1.0:
-        raise ConfigError(f"robot_fraction: expected a fraction in (0, 1], got {robot_fraction}")
-    if edge_margin_px < 0:
-        raise ConfigError(f"edge_margin_px: expected >= 0 pixels, got {edge_margin_px}")
-    if not 0.0 <= centre_fraction <= 0.5:
-        raise ConfigError(
-            f"centre_fraction: expected a fraction in [0, 0.5], got {centre_fraction}"
-        )
+    _check_options(robot_fraction, edge_margin_px, centre_fraction)
+    settings = LocalisationSettings(blur_sigma, close_px, min_area_fraction, working_size)
     h, w = arr.shape
     found, level, noise, significant, f = _regions(
         arr,
-        blur_sigma=blur_sigma,
-        close_px=close_px,
+        settings,
         neck_fraction=neck_fraction,
         noise_multiple=noise_multiple,
         min_level_dn=min_level_dn,
-        working_size=working_size,
     )
-
-    regions = _frame_regions(found, f, (h, w), min_area_fraction)
+    regions = _frame_regions(found, f, (h, w), settings.min_area_fraction)
     if not significant or not regions:
         why = (
             f"nothing stands out of the background (Otsu level {level:.1f} DN, "
             f"noise {noise:.2f} DN)"
             if not significant
-            else f"no region covers {min_area_fraction:.2%} of the frame"
+            else f"no region covers {settings.min_area_fraction:.2%} of the frame"
         )
         return FrameQuality("no_robot", (), regions, None, level, noise, why)
     largest = regions[0].area_px
     robots = tuple(r for r in regions if r.area_px >= robot_fraction * largest)
-    main = robots[0]
     if len(robots) >= 2:
         core = _union(r.core_box for r in robots)
         span = max(core[2] - core[0], core[3] - core[1])
@@ -438,24 +432,9 @@ def assess_frame(
             why = f"{len(robots)} robot-sized regions at {boxes}"
             if robot_span_px is not None:
                 why += f", {span} px across (one robot: at most {robot_span_px:.0f} px)"
-            return FrameQuality("multiple", robots, regions, main.margin_px, level, noise, why)
-        # One robot seen as several spots: judge the whole of it at the edge.
-        whole = _union(r.box for r in robots)
-        margin = max(0, min(whole[0], whole[1], h - whole[2], w - whole[3]))
-        total = sum(r.area_px for r in robots)
-        centre = (
-            sum(r.core_centre[0] * r.area_px for r in robots) / total,
-            sum(r.core_centre[1] * r.area_px for r in robots) / total,
-        )
-        main = Region(
-            whole,
-            total,
-            sum(r.area_fraction for r in robots),
-            core,
-            margin,
-            centre,
-        )
-        robots = (main,)
+            return FrameQuality("multiple", robots, regions, robots[0].margin_px, level, noise, why)
+        robots = (_one_robot(robots, (h, w)),)  # one robot seen as several spots
+    main = robots[0]
     side = _cut_side(main, h, w, edge_margin_px, centre_fraction)
     if side is not None:
         why = (
@@ -467,105 +446,33 @@ def assess_frame(
     return FrameQuality("ok", robots, regions, main.margin_px, level, noise, why)
 
 
-def range_tail_probability(
-    depth_um: float | Sequence[float] | np.ndarray,
-    sigma_um: float | Sequence[float] | np.ndarray,
-    trained_range: tuple[float, float],
-) -> float | np.ndarray:
-    """How likely a true depth on the trained side of the range's nearer end is, given a depth.
-
-    With ``z ~ N(depth, sigma^2)`` the true depth: ``min(P(z >= lo), P(z <= hi))``
-    ``= Phi(min(depth - lo, hi - depth) / sigma)``. At least 0.5 for a depth
-    inside the range; below 0.5, and falling with the distance in sigmas, for
-    a depth beyond it. A depth with no sigma (NaN, or 0) gives 1 inside the
-    range and 0 outside; a NaN depth gives 0.
-
-    Parameters
-    ----------
-    depth_um, sigma_um : float or (N,) array
-        Estimated depths and their standard deviations, um.
-    trained_range : (lo, hi)
-        Smallest and largest training depth, um.
-
-    Returns
-    -------
-    float or (N,) float64 array, shaped like ``depth_um``.
-    """
-    lo, hi = _trained_range(trained_range)
-    d = np.asarray(depth_um, np.float64)
-    s = np.abs(np.broadcast_to(np.asarray(sigma_um, np.float64), d.shape))
-    margin = np.minimum(d - lo, hi - d)  # um inside the range (negative: beyond it)
-    known = np.isfinite(s) & (s > 0)
-    with np.errstate(invalid="ignore"):
-        p = special.ndtr(margin / np.where(known, s, 1.0))
-    p = np.where(known, p, (margin >= 0).astype(np.float64))
-    p = np.where(np.isfinite(d), p, 0.0)
-    return float(p) if p.ndim == 0 else p
-
-
-def _trained_range(trained_range: tuple[float, float]) -> tuple[float, float]:
-    lo, hi = (float(v) for v in trained_range)
-    if not (np.isfinite(lo) and np.isfinite(hi) and lo < hi):
+def _check_options(robot_fraction: float, edge_margin_px: int, centre_fraction: float) -> None:
+    """`assess_frame`'s own options, each in its range, or a `ConfigError` naming it."""
+    if not 0.0 < robot_fraction <= 1.0:
+        raise ConfigError(f"robot_fraction: expected a fraction in (0, 1], got {robot_fraction}")
+    if edge_margin_px < 0:
+        raise ConfigError(f"edge_margin_px: expected >= 0 pixels, got {edge_margin_px}")
+    if not 0.0 <= centre_fraction <= 0.5:
         raise ConfigError(
-            f"trained_range: expected finite (lo, hi) with lo < hi, got {trained_range}"
+            f"centre_fraction: expected a fraction in [0, 0.5], got {centre_fraction}"
         )
-    return lo, hi
 
 
-#: Default tail probability of `out_of_range_status`: the share of frames at an end of the
-#: trained range that a calibrated model has refused.
-RANGE_TAIL = 0.01
+def _one_robot(robots: Sequence[Region], shape: tuple[int, int]) -> Region:
+    """Robot-sized regions that make one robot, as one `Region` of a frame of ``shape``.
 
-
-def out_of_range_status(
-    depth_um: float | Sequence[float] | np.ndarray,
-    sigma_um: float | Sequence[float] | np.ndarray,
-    trained_range: tuple[float, float],
-    *,
-    tail: float = RANGE_TAIL,
-) -> str | np.ndarray:
-    """``"out_of_range"`` where a depth lies beyond the trained range by more than chance allows.
-
-    A regressor reports depths near its training labels; a frame from far
-    beyond them comes out past the range's end, or near it with a large
-    sigma. A depth is refused when `range_tail_probability` is below
-    ``tail``: when it lies beyond the range by more than ``k`` sigmas,
-    ``k = Phi^-1(1 - tail)`` (2.33 for the default 1 %). For a frame whose
-    true depth lies inside the range and a calibrated sigma (the error is
-    ``N(0, sigma^2)``), that happens with probability at most ``tail`` at
-    either end of the range, exactly ``tail`` at the end itself (plus the
-    other end's share, negligible while sigma is small beside the range),
-    and less inside it: in-range frames are rarely refused. A depth inside
-    the range is never refused. With no sigma known (NaN) the depth alone is
-    checked against the range.
-
-    Parameters
-    ----------
-    depth_um : float or (N,) array
-        Estimated depths, um.
-    sigma_um : float or (N,) array
-        Their standard deviations, um (NaN: no uncertainty known).
-    trained_range : (lo, hi)
-        Smallest and largest training depth, um.
-    tail : float
-        The tail probability, in (0, 0.5]: 0.5 refuses every depth beyond
-        the range, smaller values allow more sigmas beyond it.
-
-    Returns
-    -------
-    str or (N,) array of str
-        ``"ok"`` or ``"out_of_range"``, shaped like ``depth_um``; a NaN
-        depth is ``"out_of_range"``.
-
-    Examples
-    --------
-    >>> out_of_range_status(10.5, 0.3, (-10.0, 10.0))  # 1.7 sigma beyond
-    'ok'
-    >>> out_of_range_status(10.8, 0.3, (-10.0, 10.0))  # 2.7 sigma beyond
-    'out_of_range'
+    Its box and core box hold the parts', its area is their sum, its margin
+    is the box's to the frame border, and its centre is the parts' strong
+    pixel centres weighted by their areas: the whole robot is judged at the
+    edge.
     """
-    if not (np.isfinite(tail) and 0.0 < tail <= 0.5):
-        raise ConfigError(f"tail: expected a probability in (0, 0.5], got {tail}")
-    p = np.asarray(range_tail_probability(depth_um, sigma_um, trained_range))
-    out = np.where(p >= tail, "ok", "out_of_range")
-    return str(out) if out.ndim == 0 else out
+    h, w = shape
+    whole = _union(r.box for r in robots)
+    margin = max(0, min(whole[0], whole[1], h - whole[2], w - whole[3]))
+    total = sum(r.area_px for r in robots)
+    centre = (
+        sum(r.core_centre[0] * r.area_px for r in robots) / total,
+        sum(r.core_centre[1] * r.area_px for r in robots) / total,
+    )
+    core = _union(r.core_box for r in robots)
+    return Region(whole, total, sum(r.area_fraction for r in robots), core, margin, centre)

@@ -31,7 +31,8 @@ import math
 import torch
 import torch.nn.functional as F
 
-from microdepth.physics.focus import Partition, separable_filter
+from microdepth.physics.focus import Partition
+from microdepth.physics.gaussian import gaussian_taps, separable_filter
 
 __all__ = ["SIGNED_METRICS", "signed_features", "signed_maps"]
 
@@ -44,9 +45,8 @@ _MIN_BACKGROUND = 1e-3  # a background darker than this (in [0, 1]) is taken as 
 def _blur(x: torch.Tensor, sigma: float) -> torch.Tensor:
     """Separable Gaussian blur of (B, H, W), radius 4 sigma, borders reflected (reflect-101)."""
     radius = min(math.ceil(4.0 * sigma), x.shape[-1] - 1, x.shape[-2] - 1)
-    k = torch.arange(-radius, radius + 1, dtype=x.dtype, device=x.device)
-    taps = torch.exp(-0.5 * (k / sigma) ** 2)
-    return separable_filter(x[:, None], taps / taps.sum())[:, 0]
+    taps = gaussian_taps(sigma, radius, dtype=x.dtype, device=x.device)
+    return separable_filter(x[:, None], taps)[:, 0]
 
 
 def _laplacian(x: torch.Tensor) -> torch.Tensor:
