@@ -33,8 +33,8 @@ from microdepth.physics.threshold import (
     LOCALISATION,
     LocalisationSettings,
     Threshold,
+    rough_look,
     scale_box,
-    working_threshold,
 )
 
 __all__ = [
@@ -173,7 +173,7 @@ def localise(
     whole = (0, 0, h, w)
     # The box needs no pixel precision: work at about 128 px, which also
     # averages the noise down (and is several times faster).
-    thr, f = working_threshold(arr, settings.working_size, blur_sigma=settings.blur_sigma)
+    thr, f = rough_look(arr, settings)
     close_px = settings.closing_at(f)
     if not thr.significant:
         return Localisation(whole, False, None, thr.level)

@@ -64,8 +64,8 @@ from microdepth.physics._range import RANGE_TAIL, out_of_range_status, range_tai
 from microdepth.physics.threshold import (
     LOCALISATION,
     LocalisationSettings,
+    rough_look,
     scale_box,
-    working_threshold,
 )
 
 __all__ = [
@@ -251,7 +251,7 @@ def _regions(
     min_level_dn: float,
 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], float, float, bool, int]:
     """Region masks and their strong (Otsu) parts at working size, largest first."""
-    thr, f = working_threshold(frame, settings.working_size, blur_sigma=settings.blur_sigma)
+    thr, f = rough_look(frame, settings)
     close_px = settings.closing_at(f)
     if not thr.significant:
         return [], thr.level, thr.noise, False, f

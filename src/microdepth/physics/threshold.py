@@ -31,6 +31,7 @@ __all__ = [
     "gaussian_blur_u8",
     "noise_level",
     "plane_through",
+    "rough_look",
     "scale_box",
     "shrink",
     "to_uint8",
@@ -341,7 +342,15 @@ def working_threshold(
     pixels) scaled by 1 / f (`LocalisationSettings.factor` and ``blur_at``).
     Returns the threshold (at the shrunk size) and f.
     """
-    settings = LocalisationSettings(blur_sigma=blur_sigma, working_size=working_size)
+    return rough_look(frame, LocalisationSettings(blur_sigma=blur_sigma, working_size=working_size))
+
+
+def rough_look(
+    frame: np.ndarray, settings: LocalisationSettings = LOCALISATION
+) -> tuple[Threshold, int]:
+    """`working_threshold` of a (H, W) frame (float in [0, 1] or uint8) with the
+    blur and working size of ``settings``: the threshold at the shrunk size
+    and the shrink factor f."""
     u8 = to_uint8(np.asarray(frame))
     f = settings.factor(u8.shape)
     if f > 1:
