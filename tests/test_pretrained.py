@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 
@@ -13,6 +14,8 @@ from safetensors import safe_open
 
 from microdepth import _checkpoint as ckpt
 from microdepth._errors import ConfigError
+from microdepth.calibration import unfitted_uncertainty
+from microdepth.data import Preprocessing
 from microdepth.finetune import (
     MIN_STACK_FRAMES,
     Stack,
@@ -131,7 +134,11 @@ def test_finetune_freezes_the_backbone_for_its_share_of_the_budget():
 
 def test_a_checkpoint_start_fine_tunes_with_its_own_model(tmp_path):
     model = create_model("resnet-small", image_size=48)
-    meta = ckpt.CheckpointMeta(model=ckpt.ModelSpec.of(model))
+    meta = ckpt.CheckpointMeta(
+        model=ckpt.ModelSpec.of(model),
+        preprocessing=Preprocessing(image_size=48),
+        uncertainty=unfitted_uncertainty(own_sigma=False, best_val_mse=None),
+    )
     path = ckpt.write_checkpoint(tmp_path / "start.safetensors", ckpt.model_tensors(model), meta)
     cfg = TrainConfig(weights=str(path), device="cpu").resolved()
     assert (cfg.model, cfg.image_size) == ("resnet-small", 48)
@@ -177,7 +184,7 @@ def _stack(tmp_path, depths, *, name="stack.tif", blank=False) -> str:
 
             frames.append(render("spring", float(z), seed=k, size=128))
     path = tmp_path / name
-    tifffile.imwrite(path, np.stack(frames))
+    tifffile.imwrite(path, np.stack(frames), photometric="minisblack")
     return str(path)
 
 
@@ -202,8 +209,9 @@ def test_a_stack_calibration_cannot_use_is_refused_with_the_reason(
     tmp_path, depths, blank, message
 ):
     path = _stack(tmp_path, [3.0] * len(depths), blank=blank)
-    index = read_dataset(path, z_step_um=0.25)
-    index.depth_um[:] = depths  # the depths a stage could report
+    index = dataclasses.replace(  # the depths a stage could report
+        read_dataset(path, z_step_um=0.25), depth_um=np.asarray(depths, np.float64)
+    )
     with pytest.raises(StackRefused, match=message) as exc:
         check_stack(Stack(path, index, np.arange(len(index))))
     assert str(exc.value).startswith(path) and "\n" not in str(exc.value)
@@ -213,3 +221,33 @@ def test_a_tiff_stack_with_a_step_reads_as_one_stack(tmp_path):
     path = _stack(tmp_path, np.linspace(-3, 3, MIN_STACK_FRAMES))
     (stack,) = read_stacks([path], z_step_um=0.6)
     assert np.allclose(stack.depth_um, 0.6 * np.arange(MIN_STACK_FRAMES))
+
+
+def test_calibrate_command_holds_out_whole_stacks_and_writes_a_usable_run(tmp_path, capsys):
+    from microdepth.cli import main
+    from microdepth.predict import DepthEstimator
+
+    stacks = tmp_path / "stacks"
+    simulate_dataset(stacks, robot="spring", n=36, z_range=(-3.0, 2.5), z_step=0.5,
+                     frames_per_scan=12, size=96, progress=False, seed=2)  # fmt: skip
+    out = tmp_path / "run"
+    args = ["calibrate", str(stacks), "--start", "none", "--epochs", "1", "--no-bound",
+            "--no-progress", "--out", str(out), "--threads", "1"]  # fmt: skip
+    assert main(args) == 0
+    printed = capsys.readouterr().out
+    assert "3 stack(s); held out: " in printed and "(scan " in printed
+    assert "held-out MSE" in printed and "checkpoint: " in printed
+    record = json.loads((out / "run.json").read_text())
+    assert record["config"]["split"] == "blocked"
+    est = DepthEstimator.from_checkpoint(out, device="cpu")
+    assert np.isfinite(est.predict(read_dataset(stacks).load(0)).depth_um)
+
+
+def test_calibrate_refuses_a_bad_stack_in_one_line(tmp_path, capsys):
+    from microdepth.cli import main
+
+    path = _stack(tmp_path, [3.0] * 4)
+    assert main(["calibrate", path, "--z-step", "0.25", "--out", str(tmp_path / "r")]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err[-1].startswith("microdepth calibrate: error: ") and "too few frames: 4" in err[-1]
+    assert not (tmp_path / "r" / "run.json").exists()
