@@ -43,7 +43,12 @@ def add_parser(subparsers: argparse._SubParsersAction) -> None:
         help="stacks held out for the evaluation (default a quarter of them, at least one)",
     )  # fmt: skip
     p.add_argument("--seed", type=nonnegative_int, default=0, help="seed of split and training")
-    p.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    p.add_argument(
+        "--device",
+        default="auto",
+        choices=("auto", "cpu", "cuda"),
+        help="where to train (auto: CUDA when available)",
+    )
     p.add_argument("--no-bound", action="store_true", help="skip the Cramer-Rao bound")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     add_threads_option(p)
