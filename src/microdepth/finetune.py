@@ -25,11 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from microdepth import _checkpoint as ckpt
-from microdepth._errors import ConfigError, InputError, with_source
+from microdepth._errors import ConfigError
 from microdepth.evaluate import EvalResult, evaluate
 from microdepth.io import DatasetIndex, read_dataset
 from microdepth.physics.quality import assess_frame
 from microdepth.pretrained import PRETRAINED
+from microdepth.reference import StackError
 from microdepth.train import TrainConfig, train
 
 __all__ = [
@@ -59,13 +60,9 @@ DEFAULT_MINUTES = 3.0
 MANIFEST = "stacks.csv"
 
 
-class StackRefused(InputError):
-    """A z-stack that calibration cannot use, with the stack named and the reason."""
-
-    def __init__(self, source: object, problem: str) -> None:
-        self.source = str(source)
-        self.problem = problem
-        super().__init__(with_source(source, problem))
+#: A z-stack that calibration cannot use, with the stack named and the reason (the
+#: error of a z-stack refused as a reference, `microdepth.reference.StackError`).
+StackRefused = StackError
 
 
 @dataclass(frozen=True)

@@ -15,7 +15,7 @@ STEP_TOLERANCE = 0.25
 
 
 class StackError(InputError):
-    """A z-stack refused as a reference, with the stack named."""
+    """A z-stack refused (as a reference, or by ``microdepth calibrate``), with the stack named."""
 
     def __init__(self, source: object, problem: str) -> None:
         self.source = str(source)

@@ -247,6 +247,13 @@ def make_optimizer(
     )
 
 
+def _linear_head(model: nn.Module) -> nn.Linear:
+    head = getattr(model, "head", None)
+    if not isinstance(head, nn.Linear):
+        raise TypeError(f"standardised training needs an nn.Linear head, got {type(head)}")
+    return head
+
+
 @torch.no_grad()
 def unfold_standardisation(model: nn.Module, mean: float, std: float) -> None:
     """Undo `fold_standardisation`: a head that predicts um then predicts ``(z - mean) / std``.
@@ -254,9 +261,7 @@ def unfold_standardisation(model: nn.Module, mean: float, std: float) -> None:
     A fine-tune starts from a saved model, whose head predicts um; training
     targets are standardised, so the head is rescaled to them first. In place.
     """
-    head = getattr(model, "head", None)
-    if not isinstance(head, nn.Linear):
-        raise TypeError(f"standardised training needs an nn.Linear head, got {type(head)}")
+    head = _linear_head(model)
     head.weight[0].div_(std)
     if head.bias is not None:
         head.bias[0].sub_(mean).div_(std)
@@ -272,9 +277,7 @@ def fold_standardisation(model: nn.Module, mean: float, std: float) -> None:
     ``w std`` and ``b std + mean``; a Gaussian head's log-variance (output
     1) gets ``+ 2 log std``. In place.
     """
-    head = getattr(model, "head", None)
-    if not isinstance(head, nn.Linear):
-        raise TypeError(f"standardised training needs an nn.Linear head, got {type(head)}")
+    head = _linear_head(model)
     head.weight[0].mul_(std)
     if head.bias is not None:
         head.bias[0].mul_(std).add_(mean)
