@@ -237,6 +237,7 @@ def test_calibrate_command_holds_out_whole_stacks_and_writes_a_usable_run(tmp_pa
     printed = capsys.readouterr().out
     assert "3 stack(s); held out: " in printed and "(scan " in printed
     assert "held-out MSE" in printed and "checkpoint: " in printed
+    assert (out / "eval" / "pred_vs_true.png").is_file() and "plot: " in printed
     record = json.loads((out / "run.json").read_text())
     assert record["config"]["split"] == "blocked"
     est = DepthEstimator.from_checkpoint(out, device="cpu")

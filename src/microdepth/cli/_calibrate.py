@@ -9,6 +9,7 @@ from microdepth.cli._args import nonnegative_int, positive_float, positive_int
 from microdepth.cli._evaluate import _fmt, _print_bound
 from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.finetune import DEFAULT_MINUTES, CalibrateConfig, Calibration, calibrate
+from microdepth.report import evaluation_figures
 
 
 def add_parser(subparsers: argparse._SubParsersAction) -> None:
@@ -62,7 +63,9 @@ def run(args: argparse.Namespace) -> int:
         held_out=args.held_out, seed=args.seed, threads=start_threads(args.threads),
         device=args.device, progress=not args.no_progress, bound=not args.no_bound,
     )  # fmt: skip
-    report(calibrate(cfg))
+    cal = calibrate(cfg)
+    evaluation_figures(cal.evaluation)
+    report(cal)
     return 0
 
 
@@ -89,4 +92,6 @@ def report(cal: Calibration) -> None:
             print(
                 f"{b['lo_um']:8.3f} .. {b['hi_um']:8.3f}  {b['n']:5d} {_fmt(b['mse'] ** 0.5):>10}"
             )
+    for path in ev.plots:
+        print(f"plot: {path}")
     print(f"checkpoint: {cal.run} (predict, watch, lock and napari take it)")
