@@ -30,6 +30,13 @@ DOCUMENTED = [
     ("microdepth.simulate", "render_scan"),
     ("microdepth.simulate", "depth_crlb"),
     ("microdepth.evaluate", "against_bound"),
+    ("microdepth.finetune", "calibrate"),
+    ("microdepth.finetune", "read_stacks"),
+    ("microdepth.pretrained", "pretrained_path"),
+    ("microdepth.train", "pretrain"),
+    ("microdepth.train", "publish"),
+    ("microdepth.predict", "DepthEstimator"),
+    ("microdepth.report", "evaluation_figures"),
 ]
 
 
