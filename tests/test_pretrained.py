@@ -252,3 +252,18 @@ def test_calibrate_refuses_a_bad_stack_in_one_line(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert err[-1].startswith("microdepth calibrate: error: ") and "too few frames: 4" in err[-1]
     assert not (tmp_path / "r" / "run.json").exists()
+
+
+def test_pretrain_renders_trains_and_publishes_a_start_without_machine_paths(tmp_path):
+    from microdepth.train import PretrainSettings, pretrain
+
+    settings = PretrainSettings(n=40, minutes=0.05)
+    path = pretrain(tmp_path / "data", tmp_path / "run", tmp_path / "out", settings=settings,
+                    threads=1, progress=False)  # fmt: skip
+    assert path == tmp_path / "out" / "generalist.safetensors"
+    meta = json.loads((tmp_path / "data" / "simulation.json").read_text())
+    assert (meta["robot"], meta["range_set"], meta["n"]) == ("random", "wide", 40)
+    tensors, published = ckpt.read_checkpoint(path)
+    assert published.data == "data" and published.resume is None
+    assert all(k.startswith("model.") for k in tensors)
+    assert TrainConfig(weights=str(path), device="cpu").resolved().model == "resnet-small"
