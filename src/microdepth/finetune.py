@@ -108,10 +108,10 @@ def read_stacks(
     for path in paths:
         index = read_dataset(path, z_step_um=z_step_um)
         scans = np.asarray(index.scan, np.int64)
-        for s in np.unique(scans):
-            rows = np.flatnonzero(scans == s)
-            name = str(path) if np.unique(scans).size == 1 else f"{path} (scan {int(s)})"
-            stacks.append(check_stack(Stack(name, index, rows)))
+        ids = np.unique(scans)
+        for s in ids:
+            name = str(path) if ids.size == 1 else f"{path} (scan {int(s)})"
+            stacks.append(check_stack(Stack(name, index, np.flatnonzero(scans == s))))
     return stacks
 
 
@@ -282,11 +282,11 @@ def calibrate(cfg: CalibrateConfig) -> Calibration:
     ev = evaluate(result.run_dir, bound=cfg.bound, progress=cfg.progress)
     split = ckpt.read_checkpoint(result.checkpoint)[1].split
     test = np.zeros(0, np.int64) if split is None else split.test
-    test_scans = sorted({int(s) for s in read_dataset(manifest).scan[test]})
+    stack_of_row = np.concatenate([np.full(s.rows.size, k) for k, s in enumerate(stacks)])
     return Calibration(
         run=Path(result.run_dir),
         stacks=tuple(s.source for s in stacks),
-        held_out=tuple(stacks[k].source for k in test_scans),
+        held_out=tuple(stacks[k].source for k in np.unique(stack_of_row[test])),
         same_pose=len(stacks) == 1,
         evaluation=ev,
     )

@@ -6,7 +6,7 @@ import argparse
 import sys
 
 from microdepth.cli._args import nonnegative_int, positive_float, positive_int
-from microdepth.cli._evaluate import _fmt, _print_bound
+from microdepth.cli._evaluate import fmt, print_bound
 from microdepth.cli._threads import add_threads_option, start_threads
 from microdepth.finetune import DEFAULT_MINUTES, CalibrateConfig, Calibration, calibrate
 from microdepth.report import evaluation_figures
@@ -81,17 +81,15 @@ def report(cal: Calibration) -> None:
             file=sys.stderr,
         )
     print(
-        f"held-out MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  R^2 {_fmt(m['r2'])}  "
+        f"held-out MSE {fmt(m['mse'])} um^2  RMSE {fmt(m['rmse'])} um  R^2 {fmt(m['r2'])}  "
         f"n={m['n']}"
     )
     if ev.bound is not None:
-        _print_bound(ev.bound)
+        print_bound(ev.bound)
     else:
         print("depth band (um)        n       RMSE")
         for b in ev.bands:
-            print(
-                f"{b['lo_um']:8.3f} .. {b['hi_um']:8.3f}  {b['n']:5d} {_fmt(b['mse'] ** 0.5):>10}"
-            )
+            print(f"{b['lo_um']:8.3f} .. {b['hi_um']:8.3f}  {b['n']:5d} {fmt(b['mse'] ** 0.5):>10}")
     for path in ev.plots:
         print(f"plot: {path}")
     print(f"checkpoint: {cal.run} (predict, watch, lock and napari take it)")

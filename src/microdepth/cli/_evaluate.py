@@ -92,7 +92,8 @@ def _add_bound_options(p: argparse.ArgumentParser) -> None:
     )
 
 
-def _fmt(x: float) -> str:
+def fmt(x: float) -> str:
+    """``x`` to 4 significant digits, ``-`` for NaN (the commands' tables)."""
     return "-" if isinstance(x, float) and math.isnan(x) else f"{x:.4g}"
 
 
@@ -127,7 +128,7 @@ def run(args: argparse.Namespace) -> int:
     _print_accuracy(res)
     _print_uncertainty(res)
     if res.bound is not None:
-        _print_bound(res.bound)
+        print_bound(res.bound)
     if res.refined is not None:
         _print_refined(res)
     if res.cost:
@@ -156,8 +157,8 @@ def _print_accuracy(res: EvalResult) -> None:
             file=sys.stderr,
         )
     print(
-        f"MSE {_fmt(m['mse'])} um^2  RMSE {_fmt(m['rmse'])} um  MAE {_fmt(m['mae'])} um  "
-        f"R^2 {_fmt(m['r2'])}  bias {_fmt(m['bias'])} um  n={m['n']}"
+        f"MSE {fmt(m['mse'])} um^2  RMSE {fmt(m['rmse'])} um  MAE {fmt(m['mae'])} um  "
+        f"R^2 {fmt(m['r2'])}  bias {fmt(m['bias'])} um  n={m['n']}"
     )
 
 
@@ -174,9 +175,9 @@ def _print_uncertainty(res: EvalResult) -> None:
     if u.get("n_sigma"):
         print(
             f"calibration: {_pct(u['coverage_68'])} of true depths inside the 68 % interval "
-            f"(mean width {_fmt(u['mean_width_68_um'])} um), {_pct(u['coverage_95'])} inside the "
-            f"95 % interval (mean width {_fmt(u['mean_width_95_um'])} um); z RMS "
-            f"{_fmt(u['z_rms'])}, NLL {_fmt(u['nll'])}"
+            f"(mean width {fmt(u['mean_width_68_um'])} um), {_pct(u['coverage_95'])} inside the "
+            f"95 % interval (mean width {fmt(u['mean_width_95_um'])} um); z RMS "
+            f"{fmt(u['z_rms'])}, NLL {fmt(u['nll'])}"
         )
     else:
         print("calibration: no sigma for these frames")
@@ -188,9 +189,7 @@ def _print_uncertainty(res: EvalResult) -> None:
     print("depth band (um)        n        MSE        MAE       bias")
     for b in res.bands:
         band = f"{b['lo_um']:8.3f} .. {b['hi_um']:8.3f}"
-        print(
-            f"{band}  {b['n']:5d} {_fmt(b['mse']):>10} {_fmt(b['mae']):>10} {_fmt(b['bias']):>10}"
-        )
+        print(f"{band}  {b['n']:5d} {fmt(b['mse']):>10} {fmt(b['mae']):>10} {fmt(b['bias']):>10}")
 
 
 def _nm(x: float) -> str:
@@ -203,7 +202,7 @@ def _print_refined(res: EvalResult) -> None:
     assert r is not None
     print(
         f"refined against the reference: {int(r.refined.sum())} of {r.refined.size} frames "
-        f"matched; RMSE {_fmt(r.metrics['rmse'])} um (network {_fmt(res.metrics['rmse'])} um)"
+        f"matched; RMSE {fmt(r.metrics['rmse'])} um (network {fmt(res.metrics['rmse'])} um)"
     )
     bound = {(b.lo_um, b.hi_um): b for b in r.bound_bands or ()}
     print("depth band (um)        n  network RMSE  refined RMSE  refined/bound")
@@ -212,11 +211,11 @@ def _print_refined(res: EvalResult) -> None:
         ratio = format_ratio(row.ratio) if row is not None else "-"
         print(
             f"{ref['lo_um']:8.3f} .. {ref['hi_um']:8.3f}  {ref['n']:5d} "
-            f"{_fmt(math.sqrt(net['mse'])):>13} {_fmt(math.sqrt(ref['mse'])):>13} {ratio:>14}"
+            f"{fmt(math.sqrt(net['mse'])):>13} {fmt(math.sqrt(ref['mse'])):>13} {ratio:>14}"
         )
 
 
-def _print_bound(comparison: BoundComparison) -> None:
+def print_bound(comparison: BoundComparison) -> None:
     """The RMSE per depth band beside the bound, one row per band."""
     s = comparison.bound.settings
     print(comparison.label)
@@ -230,7 +229,7 @@ def _print_bound(comparison: BoundComparison) -> None:
         band = f"{b.lo_um:8.3f} .. {b.hi_um:8.3f}"
         ratio = format_ratio(b.ratio)
         print(
-            f"{band}  {b.n:5d} {_fmt(b.rmse_um):>10} {_nm(b.bound_known_um):>17} "
+            f"{band}  {b.n:5d} {fmt(b.rmse_um):>10} {_nm(b.bound_known_um):>17} "
             f"{_nm(b.bound_full_um):>19} {ratio:>11}"
         )
     full = [b.full_res_full_um for b in comparison.bands if math.isfinite(b.full_res_full_um)]

@@ -41,7 +41,7 @@ def pretrained_path() -> Path:
         When the file is not installed (a source tree where ``make
         pretrained`` has not been run), naming the path and the fix.
     """
-    path = Path(str(resources.files(__name__) / GENERALIST_FILE))
+    path = package_folder() / GENERALIST_FILE
     if not path.is_file():
         raise ConfigError(
             f"{path}: the pretrained start is not installed; build it with `make pretrained`"

@@ -290,7 +290,9 @@ def _encode(img: np.ndarray, jpeg_quality: int | None, name: Path) -> bytes:
     if jpeg_quality is not None:
         ok, jpg = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
         decoded = cv2.imdecode(jpg, cv2.IMREAD_UNCHANGED) if ok else None
-        img = img if decoded is None else decoded
+        if decoded is None:  # pragma: no cover - OpenCV fails only on broken installs
+            raise InputError(f"{name}: JPEG round trip failed")
+        img = decoded
     ok, buf = cv2.imencode(".png", img)
     if not ok:  # pragma: no cover - OpenCV fails only on broken installs
         raise InputError(f"{name}: PNG encoding failed")

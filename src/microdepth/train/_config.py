@@ -165,15 +165,13 @@ class TrainConfig:
         time limit applies (if it has one); otherwise ``epochs`` defaults
         to the recipe's.
         """
-        if self.recipe not in RECIPES:
-            raise ConfigError(f"recipe must be one of {', '.join(RECIPES)}, got {self.recipe!r}")
-        r = RECIPES[self.recipe]
+        r = self.recipe_settings
         if cuda is None:
             cuda = self.device == "cuda" or (self.device == "auto" and torch.cuda.is_available())
         values: dict[str, Any] = {
             "model": r.model if cuda else r.cpu_model,
             "image_size": r.image_size if cuda else r.cpu_image_size,
-            "lr": self.recipe_settings.lr,
+            "lr": r.lr,
             "weight_decay": r.weight_decay,
             "fusion": r.fusion,
         }
